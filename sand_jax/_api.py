@@ -1,0 +1,203 @@
+"""The functional surface of the network: ``init``, ``features``, ``apply_train`` and ``sample``."""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sand_jax.network import DEFAULT_PADDING, SandBranch
+
+Variables = dict[str, Any]
+
+# Any small input initialises the same variables (they do not depend on the image size).
+_INIT_HW = (64, 64)
+
+
+def _module(variables: Variables, padding: int = DEFAULT_PADDING) -> SandBranch:
+    """The module that matches ``variables`` (n_dims is read off the final kernel)."""
+    return SandBranch(n_dims=n_dims_of(variables), padding=padding)
+
+
+def n_dims_of(variables: Variables) -> int:
+    """The descriptor dimensionality stored in ``variables``."""
+    try:
+        return int(variables["params"]["final"]["kernel"].shape[-1])
+    except (KeyError, TypeError) as e:
+        raise ValueError(
+            "variables do not hold a SAND branch: expected variables['params']['final']['kernel']"
+        ) from e
+
+
+def init(key: jax.Array, n_dims: int = 32, *, padding: int = DEFAULT_PADDING) -> Variables:
+    """Random variables for one SAND branch.
+
+    Args:
+      key: a PRNG key (``jax.random.key``).
+      n_dims: descriptor channels.
+      padding: the zero border of the network; the variables do not depend on it, so pass
+        the same value to :func:`features` and :func:`apply_train`.
+
+    Returns:
+      ``{'params': ..., 'batch_stats': ...}``, a plain pytree of float32 arrays
+      (He-normal convolutions, BN scale 1 / bias 0, running mean 0 / var 1, as PyTorch).
+    """
+    if int(n_dims) < 1:
+        raise ValueError(f"n_dims must be positive, got {n_dims}")
+    module = SandBranch(n_dims=int(n_dims), padding=padding)
+    dummy = jnp.zeros((1, *_INIT_HW, 3), jnp.float32)
+    variables = jax.jit(functools.partial(module.init, train=False))(key, dummy)
+    return {k: dict(v) for k, v in variables.items()}
+
+
+def prepare_images(images: Any) -> tuple[jax.Array, bool]:
+    """Checks and converts user images to a float32 ``(B, H, W, 3)`` batch in [0, 1].
+
+    Accepted: ``(H, W)`` grey, ``(H, W, C)`` or ``(B, H, W, C)`` with C = 1 (grey, replicated),
+    3 (RGB) or 4 (RGBA, alpha dropped); uint8 (read as value / 255) or a float dtype.
+
+    Returns:
+      ``(batch, was_batched)``.
+    """
+    shape = tuple(images.shape)
+    dtype = np.dtype(images.dtype)
+    if len(shape) == 2:
+        images = images[..., None]
+        shape = tuple(images.shape)
+    if len(shape) not in (3, 4):
+        raise ValueError(
+            f"images must be (H, W), (H, W, C) or (B, H, W, C) with C in (1, 3, 4); got shape {shape}"
+        )
+    if shape[-1] not in (1, 3, 4):
+        raise ValueError(
+            f"images must have 1 (grey), 3 (RGB) or 4 (RGBA) channels; got shape {shape}"
+        )
+    if any(s == 0 for s in shape):
+        raise ValueError(f"images must not be empty; got shape {shape}")
+    batched = len(shape) == 4
+    x = jnp.asarray(images)
+    if dtype == np.uint8:
+        x = x.astype(jnp.float32) / 255.0
+    elif jnp.issubdtype(dtype, jnp.floating):
+        x = x.astype(jnp.float32)
+    else:
+        raise ValueError(f"images must be uint8 or floating point; got dtype {dtype}")
+    if not batched:
+        x = x[None]
+    if shape[-1] == 1:
+        x = jnp.broadcast_to(x, (*x.shape[:-1], 3))
+    elif shape[-1] == 4:
+        x = x[..., :3]
+    return x, batched
+
+
+@functools.partial(jax.jit, static_argnames="padding")
+def _features(variables: Variables, batch: jax.Array, padding: int) -> jax.Array:
+    return _module(variables, padding).apply(variables, batch, train=False)
+
+
+def features(variables: Variables, images: Any, *, padding: int = DEFAULT_PADDING) -> jax.Array:
+    """Dense SAND descriptors of one image or a batch, in inference mode (BN running stats).
+
+    Pure and jit-compatible: ``jax.jit`` and ``jax.grad`` may wrap it (the checks below look
+    at static shapes and dtypes only). Repeated calls with the same shapes reuse one compiled
+    program.
+
+    Args:
+      variables: from :func:`init`, :func:`sand_jax.checkpoint.load` or ``load_torch``.
+      images: ``(H, W, 3)`` or ``(B, H, W, 3)`` in [0, 1] (float) or uint8; grey ``(H, W)``
+        or ``(..., 1)`` is replicated to three channels, RGBA ``(..., 4)`` drops alpha. Any
+        H, W >= 1: where a pooling window is longer than the 1/4-scale map (inputs under about
+        153 px on a side), that pyramid branch averages the whole axis.
+      padding: the zero border (50 for the published weights).
+
+    Returns:
+      float32 ``(H, W, n_dims)`` or ``(B, H, W, n_dims)``.
+
+    Raises:
+      ValueError: on any other shape (the message names it), an empty image or a non-image dtype.
+    """
+    batch, batched = prepare_images(images)
+    dense = _features(variables, batch, int(padding))
+    return dense if batched else dense[0]
+
+
+def apply_train(
+    variables: Variables, images: jax.Array, *, padding: int = DEFAULT_PADDING
+) -> tuple[jax.Array, Variables]:
+    """Training-mode forward pass: BN uses batch statistics and updates the running ones.
+
+    Args:
+      variables: ``{'params', 'batch_stats'}``.
+      images: float32 ``(B, H, W, 3)`` in [0, 1] (already prepared; no conversion here, so that
+        the training step stays a single static program).
+
+    Returns:
+      ``(dense (B, H, W, n_dims), new_batch_stats)``.
+    """
+    if images.ndim != 4 or images.shape[-1] != 3:
+        raise ValueError(f"apply_train expects (B, H, W, 3) images; got shape {images.shape}")
+    dense, updates = _module(variables, padding).apply(
+        variables, images, train=True, mutable=["batch_stats"]
+    )
+    return dense, updates["batch_stats"]
+
+
+def sample(dense: jax.Array, points: jax.Array) -> jax.Array:
+    """Bilinear samples of a dense map at sub-pixel points.
+
+    Points are ``(x, y)``: x to the right, y down, pixel centres at integers, so at an integer
+    point the result equals ``dense[y, x]``. Points outside the map take the value of the
+    nearest border (coordinates are clamped to [0, W - 1] x [0, H - 1]).
+
+    Args:
+      dense: ``(H, W, C)``, or ``(B, H, W, C)`` for a batch.
+      points: ``(..., 2)`` with ``dense (H, W, C)``; ``(B, ..., 2)`` with a batched map.
+
+    Returns:
+      ``(..., C)`` or ``(B, ..., C)``, in ``dense``'s dtype.
+    """
+    dense = jnp.asarray(dense)
+    points = jnp.asarray(points)
+    if points.ndim < 1 or points.shape[-1] != 2:
+        raise ValueError(f"points must have a last axis of 2 (x, y); got shape {points.shape}")
+    if dense.ndim == 4:
+        if points.ndim < 2 or points.shape[0] != dense.shape[0]:
+            raise ValueError(
+                f"a batched dense map {dense.shape} needs points (B, ..., 2) with the same B; "
+                f"got points of shape {points.shape}"
+            )
+        return jax.vmap(_sample_one)(dense, points)
+    if dense.ndim != 3:
+        raise ValueError(f"dense must be (H, W, C) or (B, H, W, C); got shape {dense.shape}")
+    return _sample_one(dense, points)
+
+
+def _sample_one(dense: jax.Array, points: jax.Array) -> jax.Array:
+    h, w, c = dense.shape
+    lead = points.shape[:-1]
+    pts = points.reshape(-1, 2).astype(jnp.float32)
+    x = jnp.clip(pts[:, 0], 0.0, w - 1)
+    y = jnp.clip(pts[:, 1], 0.0, h - 1)
+    x0 = jnp.clip(jnp.floor(x), 0, max(w - 2, 0))
+    y0 = jnp.clip(jnp.floor(y), 0, max(h - 2, 0))
+    fx = (x - x0)[:, None]
+    fy = (y - y0)[:, None]
+    x0 = x0.astype(jnp.int32)
+    y0 = y0.astype(jnp.int32)
+    x1 = jnp.minimum(x0 + 1, w - 1)
+    y1 = jnp.minimum(y0 + 1, h - 1)
+    flat = dense.reshape(h * w, c)
+    v00 = flat[y0 * w + x0]
+    v01 = flat[y0 * w + x1]
+    v10 = flat[y1 * w + x0]
+    v11 = flat[y1 * w + x1]
+    # Weighted sums (not a + (b - a) * t) so that a weight of exactly 1 returns the sample
+    # exactly, at the last row and column too.
+    top = v00 * (1 - fx) + v01 * fx
+    bottom = v10 * (1 - fx) + v11 * fx
+    out = top * (1 - fy) + bottom * fy
+    return out.reshape(*lead, c).astype(dense.dtype)

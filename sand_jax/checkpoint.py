@@ -1,0 +1,295 @@
+"""Checkpoints: Orbax run directories written by training, and the published PyTorch weights.
+
+Run directory layout (written by ``python -m train.main`` or :func:`save`)::
+
+    RUN_DIR/
+      config.json              the full training config (also saved in every checkpoint)
+      metrics.jsonl            training logs (training only)
+      checkpoints/<step>/      one Orbax checkpoint per saved step, items:
+        state/                 {'variables': {'params', 'batch_stats'}, ...training state}
+        config/                the config as JSON, with FORMAT_VERSION and n_dims
+
+Orbax writes each step into a temporary folder and renames it when complete, so a run killed
+mid-save leaves the previous checkpoints intact.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+from sand_jax.network import POOL_BRANCHES, STAGES
+
+FORMAT_VERSION = 1
+CHECKPOINT_SUBDIR = "checkpoints"
+
+Variables = dict[str, Any]
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used; the message names the path or key."""
+
+
+# --------------------------------------------------------------------------------------------
+# Orbax run directories
+
+
+def manager(
+    run_dir: str | os.PathLike, *, keep: int | None = 3, read_only: bool = False
+) -> ocp.CheckpointManager:
+    """The Orbax ``CheckpointManager`` of a run directory (keeps the latest ``keep`` steps)."""
+    policy = None
+    if keep is not None and not read_only:
+        policy = ocp.checkpoint_managers.LatestN(n=int(keep))
+    options = ocp.CheckpointManagerOptions(
+        preservation_policy=policy, create=not read_only, read_only=read_only
+    )
+    return ocp.CheckpointManager(
+        Path(run_dir).absolute() / CHECKPOINT_SUBDIR,
+        options=options,
+        item_names=("state", "config"),
+    )
+
+
+def checkpoint_config(config: dict[str, Any], variables: Variables) -> dict[str, Any]:
+    """The config as stored with a checkpoint: marked with the format version and n_dims."""
+    n_dims = int(variables["params"]["final"]["kernel"].shape[-1])
+    return {**config, "format_version": FORMAT_VERSION, "n_dims": n_dims}
+
+
+def save(
+    run_dir: str | os.PathLike,
+    variables: Variables,
+    config: dict[str, Any],
+    step: int,
+) -> Path:
+    """Saves ``variables`` (no optimiser state) as step ``step`` of ``run_dir``.
+
+    For exporting and tests; training saves its full state through :func:`manager`. Refuses to
+    replace an existing step (nothing a user saved is overwritten).
+
+    Returns:
+      The checkpoint's folder.
+    """
+    mngr = manager(run_dir, keep=None)
+    if step in mngr.all_steps():
+        raise CheckpointError(f"{run_dir}: step {step} already exists; refusing to overwrite it")
+    tree = {"variables": jax.tree.map(np.asarray, variables)}
+    mngr.save(
+        step,
+        args=ocp.args.Composite(
+            state=ocp.args.StandardSave(tree),
+            config=ocp.args.JsonSave(checkpoint_config(config, variables)),
+        ),
+    )
+    mngr.wait_until_finished()
+    mngr.close()
+    return Path(run_dir).absolute() / CHECKPOINT_SUBDIR / str(step)
+
+
+def _resolve(path: str | os.PathLike, step: int | None) -> tuple[Path, int]:
+    """(run_dir, step) for a run directory, its checkpoints/ folder or one step folder."""
+    path = Path(path).absolute()
+    if not path.exists():
+        raise CheckpointError(f"{path}: no such run directory or checkpoint")
+    if path.is_dir() and re.fullmatch(r"\d+", path.name) and path.parent.name == CHECKPOINT_SUBDIR:
+        if step is not None and step != int(path.name):
+            raise CheckpointError(f"{path} is step {path.name}, not the requested step {step}")
+        return path.parent.parent, int(path.name)
+    if path.name == CHECKPOINT_SUBDIR:
+        path = path.parent
+    if not (path / CHECKPOINT_SUBDIR).is_dir():
+        raise CheckpointError(
+            f"{path}: not a run directory (no {CHECKPOINT_SUBDIR}/ folder) or checkpoint step folder"
+        )
+    steps = manager(path, read_only=True).all_steps()
+    if not steps:
+        raise CheckpointError(f"{path}: the run has no complete checkpoint yet")
+    if step is None:
+        return path, max(steps)
+    if step not in steps:
+        raise CheckpointError(f"{path}: no checkpoint for step {step}; saved steps: {sorted(steps)}")
+    return path, int(step)
+
+
+def load(path: str | os.PathLike, step: int | None = None) -> tuple[Variables, dict[str, Any]]:
+    """Loads the variables and config of a training run.
+
+    Args:
+      path: a run directory (its latest checkpoint, or ``step``), its ``checkpoints/`` folder,
+        or one checkpoint folder ``RUN/checkpoints/<step>``.
+      step: a saved step; default the latest.
+
+    Returns:
+      ``(variables, config)``: ``{'params', 'batch_stats'}`` as JAX arrays, and the config dict
+      (with ``step`` set to the loaded step).
+    """
+    run_dir, step = _resolve(path, step)
+    mngr = manager(run_dir, read_only=True)
+    try:
+        config = mngr.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))["config"]
+    except Exception as e:  # Orbax raises many types for unreadable metadata
+        raise CheckpointError(f"{run_dir}: cannot read the config of step {step}: {e}") from e
+    version = config.get("format_version") if isinstance(config, dict) else None
+    if version != FORMAT_VERSION:
+        raise CheckpointError(
+            f"{run_dir}: checkpoint format version {version!r}, this sand-jax reads version "
+            f"{FORMAT_VERSION}"
+        )
+    try:
+        restored = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))
+    except Exception as e:
+        raise CheckpointError(f"{run_dir}: cannot restore step {step}: {e}") from e
+    state = restored["state"]
+    if "variables" not in state:
+        raise CheckpointError(f"{run_dir}: step {step} holds no 'variables'")
+    variables = jax.tree.map(jax.numpy.asarray, state["variables"])
+    mngr.close()
+    return {"params": variables["params"], "batch_stats": variables["batch_stats"]}, {
+        **config,
+        "step": step,
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# The published PyTorch checkpoints
+
+
+def _conv_bn_keys(torch_conv: str, torch_bn: str | None, flax_path: tuple[str, ...]):
+    """(torch key, flax collection, flax path, kind) rows for one conv (+ BN)."""
+    rows = [(f"{torch_conv}.weight", "params", (*flax_path, "conv", "kernel"), "conv")]
+    if torch_bn is not None:
+        rows += [
+            (f"{torch_bn}.weight", "params", (*flax_path, "bn", "scale"), "vec"),
+            (f"{torch_bn}.bias", "params", (*flax_path, "bn", "bias"), "vec"),
+            (f"{torch_bn}.running_mean", "batch_stats", (*flax_path, "bn", "mean"), "vec"),
+            (f"{torch_bn}.running_var", "batch_stats", (*flax_path, "bn", "var"), "vec"),
+        ]
+    return rows
+
+
+def torch_key_map() -> list[tuple[str, str, tuple[str, ...], str]]:
+    """Every published tensor: ``(torch key, flax collection, flax path, kind)``.
+
+    ``kind`` is ``'conv'`` (OIHW -> HWIO) or ``'vec'``. ``num_batches_tracked`` buffers carry no
+    information for inference and are accepted but not mapped.
+    """
+    rows = []
+    for j in range(3):
+        rows += _conv_bn_keys(f"firstconv.{2 * j}.0", f"firstconv.{2 * j}.1", (f"firstconv_{j}",))
+    in_channels = 32
+    for stage, blocks, channels, stride, _ in STAGES:
+        for b in range(blocks):
+            block = (f"{stage}_{b}",)
+            rows += _conv_bn_keys(f"{stage}.{b}.conv1.0.0", f"{stage}.{b}.conv1.0.1", (*block, "conv1"))
+            rows += _conv_bn_keys(f"{stage}.{b}.conv2.0", f"{stage}.{b}.conv2.1", (*block, "conv2"))
+            if b == 0 and (stride != 1 or in_channels != channels):
+                rows += _conv_bn_keys(
+                    f"{stage}.0.downsample.0", f"{stage}.0.downsample.1", (*block, "downsample")
+                )
+            in_channels = channels
+    for name, _ in POOL_BRANCHES:
+        rows += _conv_bn_keys(f"{name}.1.0", f"{name}.1.1", (name,))
+    rows += _conv_bn_keys("lastconv.0.0", "lastconv.0.1", ("lastconv_0",))
+    rows.append(("lastconv.2.weight", "params", ("lastconv_1", "kernel"), "conv"))
+    rows.append(("final.weight", "params", ("final", "kernel"), "conv"))
+    return rows
+
+
+def _strip_prefix(key: str) -> str:
+    for prefix in ("module.", "branch."):
+        if key.startswith(prefix):
+            key = key[len(prefix) :]
+    return key
+
+
+def variables_from_state_dict(state_dict: dict[str, Any], *, source: str = "state dict") -> Variables:
+    """Maps a published SAND state dict (tensors or arrays, keys with or without ``branch.``)
+    to Flax variables. Raises :class:`CheckpointError` naming missing, unexpected or
+    mis-shaped keys."""
+    arrays = {_strip_prefix(k): np.asarray(v.detach().cpu().numpy() if hasattr(v, "detach") else v)
+              for k, v in state_dict.items()}
+    rows = torch_key_map()
+    expected = {r[0] for r in rows}
+    unexpected = sorted(
+        k for k in arrays if k not in expected and not k.endswith("num_batches_tracked")
+    )
+    missing = sorted(expected - set(arrays))
+    if missing or unexpected:
+        parts = []
+        if missing:
+            parts.append(f"missing keys {missing[:5]}{' ...' if len(missing) > 5 else ''}")
+        if unexpected:
+            parts.append(f"unexpected keys {unexpected[:5]}{' ...' if len(unexpected) > 5 else ''}")
+        raise CheckpointError(f"{source}: not a SAND branch: {'; '.join(parts)}")
+
+    # Expected shapes come from the Flax module itself, so the map cannot drift from it.
+    n_dims = int(arrays["final.weight"].shape[0]) if arrays["final.weight"].ndim == 4 else -1
+    if n_dims < 1:
+        raise CheckpointError(
+            f"{source}: final.weight must be a (n_dims, 32, 1, 1) conv weight; "
+            f"got shape {arrays['final.weight'].shape}"
+        )
+    from sand_jax._api import init  # deferred: sand_jax/__init__ imports this module first
+
+    reference = jax.eval_shape(lambda: init(jax.random.key(0), n_dims))
+    variables: Variables = {"params": {}, "batch_stats": {}}
+    for torch_key, collection, path, kind in rows:
+        value = arrays[torch_key].astype(np.float32)
+        if kind == "conv":
+            if value.ndim != 4:
+                raise CheckpointError(
+                    f"{source}: {torch_key} must be a 4-D OIHW conv weight; got shape {value.shape}"
+                )
+            value = np.transpose(value, (2, 3, 1, 0))  # OIHW -> HWIO
+        want = reference[collection]
+        for p in path:
+            want = want[p]
+        if value.shape != want.shape:
+            # Report both shapes in PyTorch's layout, as the user's file has them.
+            to_torch = (lambda s: (s[3], s[2], s[0], s[1])) if kind == "conv" else tuple
+            raise CheckpointError(
+                f"{source}: {torch_key} has shape {to_torch(value.shape)}, the network needs "
+                f"{to_torch(want.shape)}"
+            )
+        node = variables[collection]
+        for p in path[:-1]:
+            node = node.setdefault(p, {})
+        node[path[-1]] = jax.numpy.asarray(value)
+    return variables
+
+
+def load_torch(path: str | os.PathLike) -> Variables:
+    """Imports a published PyTorch SAND checkpoint.
+
+    The file is a dict whose key ``model`` is a state dict (keys with or without the
+    ``branch.`` prefix of the siamese wrapper); a bare state dict is accepted too. The file
+    is read with ``torch.load(weights_only=True)``, which never executes code from it.
+
+    Returns:
+      Flax variables ``{'params', 'batch_stats'}`` (n_dims from ``final.weight``).
+    """
+    try:
+        import torch
+    except ImportError as e:
+        raise CheckpointError(
+            "importing PyTorch checkpoints needs torch: pip install 'sand-jax[torch]'"
+        ) from e
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise CheckpointError(f"{path}: not a loadable PyTorch weights file: {e}") from e
+    if isinstance(obj, dict) and "model" in obj and isinstance(obj["model"], dict):
+        obj = obj["model"]
+    if not isinstance(obj, dict):
+        raise CheckpointError(f"{path}: expected a dict with a 'model' state dict; got {type(obj).__name__}")
+    return variables_from_state_dict(obj, source=str(path))

@@ -1,0 +1,161 @@
+"""The hierarchical pixel-wise contrastive loss (paper eq. 2, 6 and 8; ``method.md``).
+
+Descriptors are read at sub-pixel points by bilinear interpolation. The channels are split into
+one group per mining strategy; group ``i`` has margin ``m_i`` and its own negatives. With
+``d_i`` the Euclidean distance over group ``i``'s channels:
+
+- positive term: mean over valid positives of ``1/2 sum_i d_i(c1, c2)^2``;
+- negative term: mean over valid positives and their ``n`` negatives of
+  ``1/2 sum_i max(0, m_i - d_i(c1, c2'_i))^2``, with ``c2'_i`` drawn by strategy ``i``;
+- loss = positive term + negative term.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+
+from sand_jax._api import sample
+from sand_jax.strategies import split_channels
+
+
+def safe_norm(x: jax.Array, axis: int = -1) -> jax.Array:
+    """Euclidean norm whose gradient is 0 (not NaN) where the vector is exactly zero."""
+    sq = jnp.sum(jnp.square(x), axis=axis)
+    nonzero = sq > 0
+    return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 0.0)
+
+
+def _group_bounds(n_channels: int, n_groups: int, group_sizes: Sequence[int] | None):
+    sizes = split_channels(n_channels, n_groups) if group_sizes is None else tuple(group_sizes)
+    if len(sizes) != n_groups or sum(sizes) != n_channels or min(sizes) < 1:
+        raise ValueError(
+            f"group_sizes {sizes} must be {n_groups} positive sizes adding up to the "
+            f"{n_channels} descriptor channels"
+        )
+    starts = [sum(sizes[:i]) for i in range(n_groups)]
+    return [(s, s + k) for s, k in zip(starts, sizes)]
+
+
+def hierarchical_contrastive(
+    f1: jax.Array,
+    f2: jax.Array,
+    matches: jax.Array,
+    valid: jax.Array,
+    negatives: jax.Array,
+    *,
+    margins: jax.Array | Sequence[float],
+    group_sizes: Sequence[int] | None = None,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """The loss of one image pair.
+
+    Args:
+      f1: ``(H1, W1, C)`` dense descriptors of image 1.
+      f2: ``(H2, W2, C)`` dense descriptors of image 2.
+      matches: ``(N, 4)`` rows ``(x1, y1, x2, y2)``.
+      valid: ``(N,)`` bool; invalid rows (padding) contribute nothing.
+      negatives: ``(S, N, n, 2)`` points ``(x, y)`` in image 2; ``negatives[i]`` was drawn by
+        strategy ``i`` and is used only with channel group ``i``.
+      margins: ``(S,)`` per-group margins (traced: changing them does not recompile).
+      group_sizes: ``S`` channel counts (static); default: as even as possible, larger first.
+
+    Returns:
+      ``(loss, metrics)``: a scalar, and a dict with ``positive_term``, ``negative_term``,
+      ``num_valid``, ``positive_distance`` (mean full-descriptor distance of valid positives),
+      ``negative_distance`` ``(S,)`` (mean group distance to each group's negatives) and
+      ``positive_group_distance`` ``(S,)``. With no valid positive everything is 0 (loss and
+      gradients included).
+    """
+    if f1.ndim != 3 or f2.ndim != 3 or f1.shape[-1] != f2.shape[-1]:
+        raise ValueError(
+            f"f1 and f2 must be (H, W, C) with the same C; got {f1.shape} and {f2.shape}"
+        )
+    n_pos = matches.shape[0] if matches.ndim == 2 else -1
+    if matches.ndim != 2 or matches.shape[1] != 4:
+        raise ValueError(f"matches must be (N, 4) (x1, y1, x2, y2); got shape {matches.shape}")
+    if valid.shape != (n_pos,):
+        raise ValueError(f"valid must be ({n_pos},) to match matches; got shape {valid.shape}")
+    if negatives.ndim != 4 or negatives.shape[1] != n_pos or negatives.shape[3] != 2:
+        raise ValueError(
+            f"negatives must be (S, {n_pos}, n, 2); got shape {negatives.shape}"
+        )
+    n_groups = negatives.shape[0]
+    margins = jnp.asarray(margins, jnp.float32)
+    if margins.shape != (n_groups,):
+        raise ValueError(
+            f"margins must be ({n_groups},), one per negative strategy; got shape {margins.shape}"
+        )
+    bounds = _group_bounds(f1.shape[-1], n_groups, group_sizes)
+
+    d1 = sample(f1, matches[:, :2])  # (N, C)
+    d2 = sample(f2, matches[:, 2:])  # (N, C)
+    w = valid.astype(jnp.float32)
+    count = jnp.sum(w)
+    denom = jnp.maximum(count, 1.0)
+    n_neg = negatives.shape[2]
+
+    pos_sq = jnp.zeros_like(w)
+    hinge_sq = jnp.zeros(negatives.shape[1:3], jnp.float32)  # (N, n), summed over groups
+    neg_dists, pos_group_dists = [], []
+    for i, (lo, hi) in enumerate(bounds):
+        a = d1[:, lo:hi]
+        diff_pos = a - d2[:, lo:hi]
+        pos_sq = pos_sq + jnp.sum(jnp.square(diff_pos), axis=-1)
+        pos_group_dists.append(jnp.sum(safe_norm(diff_pos) * w) / denom)
+        neg = sample(f2[..., lo:hi], negatives[i])  # (N, n, Ci)
+        d_neg = safe_norm(a[:, None, :] - neg)  # (N, n)
+        hinge_sq = hinge_sq + jnp.square(jnp.maximum(0.0, margins[i] - d_neg))
+        neg_dists.append(jnp.sum(d_neg * w[:, None]) / (denom * n_neg))
+
+    positive_term = 0.5 * jnp.sum(pos_sq * w) / denom
+    negative_term = 0.5 * jnp.sum(hinge_sq * w[:, None]) / (denom * n_neg)
+    loss = positive_term + negative_term
+    metrics = {
+        "loss": loss,
+        "positive_term": positive_term,
+        "negative_term": negative_term,
+        "num_valid": count,
+        "positive_distance": jnp.sum(safe_norm(d1 - d2) * w) / denom,
+        "positive_group_distance": jnp.stack(pos_group_dists),
+        "negative_distance": jnp.stack(neg_dists),
+    }
+    return loss, metrics
+
+
+def batched_hierarchical_contrastive(
+    f1: jax.Array,
+    f2: jax.Array,
+    matches: jax.Array,
+    valid: jax.Array,
+    negatives: jax.Array,
+    *,
+    margins: jax.Array | Sequence[float],
+    group_sizes: Sequence[int] | None = None,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """:func:`hierarchical_contrastive` vmapped over a batch of pairs.
+
+    Shapes gain a leading ``B``: ``f1 (B, H, W, C)``, ``matches (B, N, 4)``, ``valid (B, N)``,
+    ``negatives (B, S, N, n, 2)``. The loss and metrics are averaged over the pairs that have at
+    least one valid positive (a pair without any would otherwise dilute the batch), and
+    ``num_valid`` is summed.
+    """
+    if f1.ndim != 4:
+        raise ValueError(f"batched f1 must be (B, H, W, C); got shape {f1.shape}")
+    per_pair = jax.vmap(
+        lambda a, b, m, v, n: hierarchical_contrastive(
+            a, b, m, v, n, margins=margins, group_sizes=group_sizes
+        )
+    )
+    losses, metrics = per_pair(f1, f2, matches, valid, negatives)
+    has_pos = (metrics["num_valid"] > 0).astype(jnp.float32)
+    pairs = jnp.maximum(jnp.sum(has_pos), 1.0)
+
+    def mean_over_pairs(x):
+        weights = has_pos.reshape((-1,) + (1,) * (x.ndim - 1))
+        return jnp.sum(x * weights, axis=0) / pairs
+
+    out = {k: mean_over_pairs(v) for k, v in metrics.items() if k != "num_valid"}
+    out["num_valid"] = jnp.sum(metrics["num_valid"])
+    return mean_over_pairs(losses), out

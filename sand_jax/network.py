@@ -1,0 +1,250 @@
+"""One SAND branch as a Flax Linen module, layer for layer as the published network.
+
+The layer sequence, the channel counts and the order of the pooling branches follow
+``shared/design/network.md`` (a PSMNet-style feature extractor). The details that decide
+parity with the published PyTorch weights are kept exactly:
+
+- convolutions use PyTorch arithmetic (explicit symmetric padding, ``bias=False``);
+- batch normalisation reproduces ``torch.nn.BatchNorm2d`` in both modes, including the
+  *unbiased* batch variance in the running-variance update (Flax's own BatchNorm uses the
+  biased one, which would make train-mode statistics drift from PyTorch's);
+- every bilinear resize has ``align_corners=True`` semantics (``jax.image.resize`` uses
+  half-pixel centres and does not match);
+- average pooling has window = stride and floors the output size.
+
+Inputs are NHWC float32 in [0, 1]; the module does not normalise or validate them (that is
+the job of :func:`sand_jax.features`).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+# PyTorch's BatchNorm2d defaults, as the published network was trained with.
+BN_EPSILON = 1e-5
+BN_MOMENTUM = 0.9  # Flax convention: new = momentum * old + (1 - momentum) * batch.
+
+# (name, blocks, channels, first stride, dilation) for the four residual stages.
+STAGES: tuple[tuple[str, int, int, int, int], ...] = (
+    ("layer1", 3, 32, 1, 1),
+    ("layer2", 16, 64, 2, 1),
+    ("layer3", 3, 128, 1, 1),
+    ("layer4", 3, 128, 1, 2),
+)
+# Pooling branches as named in the published checkpoint: branch1 has the largest window.
+POOL_BRANCHES: tuple[tuple[str, int], ...] = (
+    ("branch1", 64),
+    ("branch2", 32),
+    ("branch3", 16),
+    ("branch4", 8),
+)
+DEFAULT_PADDING = 50
+
+
+class BatchNorm(nn.Module):
+    """``torch.nn.BatchNorm2d`` over the last axis, in Flax variable layout.
+
+    Variables: ``params/{scale, bias}`` and ``batch_stats/{mean, var}``.
+    """
+
+    momentum: float = BN_MOMENTUM
+    epsilon: float = BN_EPSILON
+
+    @nn.compact
+    def __call__(self, x: jax.Array, train: bool) -> jax.Array:
+        features = x.shape[-1]
+        scale = self.param("scale", nn.initializers.ones, (features,), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (features,), jnp.float32)
+        ra_mean = self.variable("batch_stats", "mean", lambda: jnp.zeros((features,), jnp.float32))
+        ra_var = self.variable("batch_stats", "var", lambda: jnp.ones((features,), jnp.float32))
+        if train:
+            axes = tuple(range(x.ndim - 1))
+            mean = jnp.mean(x, axis=axes)
+            var = jnp.mean(jnp.square(x - mean), axis=axes)
+            if not self.is_initializing():
+                count = np.prod([x.shape[a] for a in axes])
+                unbiased = var * (count / max(count - 1, 1))
+                ra_mean.value = self.momentum * ra_mean.value + (1 - self.momentum) * mean
+                ra_var.value = self.momentum * ra_var.value + (1 - self.momentum) * unbiased
+        else:
+            mean, var = ra_mean.value, ra_var.value
+        inv = scale * jax.lax.rsqrt(var + self.epsilon)
+        return x * inv + (bias - mean * inv)
+
+
+def _conv(features: int, kernel: int, stride: int = 1, dilation: int = 1, name: str | None = None):
+    """A bias-free convolution with PyTorch's padding: ``dilation`` for 3x3 kernels, 0 for 1x1."""
+    pad = dilation * (kernel - 1) // 2
+    return nn.Conv(
+        features,
+        (kernel, kernel),
+        strides=(stride, stride),
+        padding=((pad, pad), (pad, pad)),
+        kernel_dilation=(dilation, dilation),
+        use_bias=False,
+        kernel_init=nn.initializers.variance_scaling(2.0, "fan_out", "normal"),
+        name=name,
+    )
+
+
+class ConvBN(nn.Module):
+    """Convolution, BatchNorm and optionally ReLU (PSMNet's ``convbn``)."""
+
+    features: int
+    kernel: int = 3
+    stride: int = 1
+    dilation: int = 1
+    relu: bool = True
+
+    @nn.compact
+    def __call__(self, x: jax.Array, train: bool) -> jax.Array:
+        x = _conv(self.features, self.kernel, self.stride, self.dilation, name="conv")(x)
+        x = BatchNorm(name="bn")(x, train)
+        return nn.relu(x) if self.relu else x
+
+
+class ResidualBlock(nn.Module):
+    """conv-BN-ReLU, conv-BN, plus the (optionally projected) shortcut; no ReLU after the sum."""
+
+    features: int
+    stride: int = 1
+    dilation: int = 1
+    project: bool = False
+
+    @nn.compact
+    def __call__(self, x: jax.Array, train: bool) -> jax.Array:
+        y = ConvBN(self.features, 3, self.stride, self.dilation, name="conv1")(x, train)
+        y = ConvBN(self.features, 3, 1, self.dilation, relu=False, name="conv2")(y, train)
+        if self.project:
+            x = ConvBN(self.features, 1, self.stride, relu=False, name="downsample")(x, train)
+        return y + x
+
+
+def _align_corners_taps(n_in: int, n_out: int, start: int = 0, stop: int | None = None):
+    """Source indices and weights of a 1-D align-corners linear resize, for outputs [start, stop).
+
+    Output pixel i samples input coordinate i * (n_in - 1) / (n_out - 1). Computed in float64
+    NumPy at trace time: the shapes are static, so the taps are constants of the program.
+    """
+    stop = n_out if stop is None else stop
+    i = np.arange(start, stop, dtype=np.float64)
+    coord = i * ((n_in - 1) / (n_out - 1)) if n_out > 1 else np.zeros_like(i)
+    lo = np.clip(np.floor(coord).astype(np.int64), 0, n_in - 1)
+    hi = np.minimum(lo + 1, n_in - 1)
+    frac = (coord - lo).astype(np.float32)
+    return lo, hi, frac
+
+
+def resize_axis_align_corners(
+    x: jax.Array, axis: int, n_out: int, start: int = 0, stop: int | None = None
+) -> jax.Array:
+    """Align-corners linear resize of one axis to ``n_out`` samples, keeping outputs [start, stop).
+
+    Keeping only a window lets the final upsample skip the padding border it would crop anyway.
+    """
+    n_in = x.shape[axis]
+    if n_in == n_out and start == 0 and stop in (None, n_out):
+        return x
+    lo, hi, frac = _align_corners_taps(n_in, n_out, start, stop)
+    shape = [1] * x.ndim
+    shape[axis] = frac.shape[0]
+    frac = jnp.asarray(frac).reshape(shape)
+    a = jnp.take(x, jnp.asarray(lo), axis=axis)
+    b = jnp.take(x, jnp.asarray(hi), axis=axis)
+    return a + (b - a) * frac
+
+
+def resize_align_corners(x: jax.Array, hw: Sequence[int]) -> jax.Array:
+    """Bilinear resize of NHWC ``x`` to ``hw`` with ``align_corners=True`` semantics."""
+    x = resize_axis_align_corners(x, 1, hw[0])
+    return resize_axis_align_corners(x, 2, hw[1])
+
+
+def avg_pool_floor(x: jax.Array, window: int) -> jax.Array:
+    """Average pooling with window = stride = ``window``, no padding, floored output size.
+
+    Where the window exceeds an axis (a 1/4-scale map under ``window`` pixels, i.e. inputs
+    under about 153 px on a side for the 64 window), that axis is pooled as a whole into one
+    cell instead of failing as the published network does. Sizes at least one window long are
+    exactly PyTorch's ``AvgPool2d(window, window)``.
+    """
+    b, h, w, c = x.shape
+    kh, kw = min(window, h), min(window, w)
+    oh, ow = h // kh, w // kw
+    x = x[:, : oh * kh, : ow * kw]
+    return x.reshape(b, oh, kh, ow, kw, c).mean(axis=(2, 4))
+
+
+class SandBranch(nn.Module):
+    """One branch of the siamese SAND network: NHWC image in [0, 1] -> dense descriptors.
+
+    Attributes:
+      n_dims: descriptor channels of the output.
+      padding: zero border added before and cropped after the network (50 for the published
+        weights, whose receptive field was trained with it).
+    """
+
+    n_dims: int = 32
+    padding: int = DEFAULT_PADDING
+
+    @nn.compact
+    def __call__(self, images: jax.Array, train: bool = False) -> jax.Array:
+        """``images (B, H, W, 3)`` -> ``(B, H, W, n_dims)`` float32."""
+        p = self.padding
+        _, h, w, _ = images.shape
+        x = jnp.pad(images, ((0, 0), (p, p), (p, p), (0, 0)))
+        padded_hw = (h + 2 * p, w + 2 * p)
+
+        x = ConvBN(32, 3, stride=2, name="firstconv_0")(x, train)
+        x = ConvBN(32, 3, name="firstconv_1")(x, train)
+        skip = ConvBN(32, 3, name="firstconv_2")(x, train)
+
+        x = skip
+        in_channels = 32
+        for stage, blocks, channels, stride, dilation in STAGES:
+            for b in range(blocks):
+                first = b == 0
+                project = first and (stride != 1 or in_channels != channels)
+                x = ResidualBlock(
+                    channels,
+                    stride=stride if first else 1,
+                    dilation=dilation,
+                    project=project,
+                    name=f"{stage}_{b}",
+                )(x, train)
+                in_channels = channels
+            if stage == "layer2":
+                raw = x
+        deep = x
+
+        deep_hw = deep.shape[1:3]
+        pooled = {}
+        for name, window in POOL_BRANCHES:
+            y = avg_pool_floor(deep, window)
+            y = ConvBN(32, 1, name=name)(y, train)
+            pooled[name] = resize_align_corners(y, deep_hw)
+        x = jnp.concatenate(
+            [raw, deep, pooled["branch4"], pooled["branch3"], pooled["branch2"], pooled["branch1"]],
+            axis=-1,
+        )
+        x = resize_align_corners(x, skip.shape[1:3])
+        x = ConvBN(128, 3, name="lastconv_0")(x, train)
+        x = _conv(32, 1, name="lastconv_1")(x)
+        x = x + skip
+
+        # The final 1x1 conv is per-pixel and linear, and so is the bilinear upsample: they
+        # commute exactly, so apply the conv first when it shrinks the channels. The upsample
+        # then produces only the un-padded window, not the border that is cropped anyway.
+        final = _conv(self.n_dims, 1, name="final")
+        if self.n_dims < x.shape[-1]:
+            x = final(x)
+        x = resize_axis_align_corners(x, 1, padded_hw[0], p, p + h)
+        x = resize_axis_align_corners(x, 2, padded_hw[1], p, p + w)
+        if self.n_dims >= 32:
+            x = final(x)
+        return x
