@@ -1,0 +1,117 @@
+"""Property tests of the annulus miner: bounds, area-uniformity, determinism."""
+
+import math
+
+import jax
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from sand_jax import mining, strategies
+
+# One compiled miner per static configuration, shared by all examples.
+_annulus = jax.jit(mining.annulus, static_argnames=("image_hw", "alpha", "beta", "n", "proposals"))
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    h=st.integers(2, 120),
+    w=st.integers(2, 120),
+    fx=st.floats(0, 1),
+    fy=st.floats(0, 1),
+    strategy=st.sampled_from([(0.0, math.inf), (0.0, 25.0), (0.0, 75.0), (3.0, 9.0)]),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_negatives_stay_in_the_clipped_annulus(h, w, fx, fy, strategy, seed):
+    alpha, beta = strategy
+    point = np.array([[fx * (w - 1), fy * (h - 1)]], np.float32)
+    neg = np.asarray(_annulus(jax.random.key(seed), point, (h, w), alpha=alpha, beta=beta, n=16))
+    assert neg.shape == (1, 16, 2)
+    assert np.all((neg[..., 0] >= 0) & (neg[..., 0] <= w - 1))
+    assert np.all((neg[..., 1] >= 0) & (neg[..., 1] <= h - 1))
+    r = np.linalg.norm(neg[0] - point[0], axis=-1)
+    # Whenever the clipped annulus has room, every negative lies in it; a tiny float slack.
+    far = math.hypot(max(point[0, 0], w - 1 - point[0, 0]), max(point[0, 1], h - 1 - point[0, 1]))
+    if far > max(alpha, 1.0) + 1.0:
+        assert np.all(r > max(alpha, 1.0) - 1e-4)
+        assert np.all(r < beta + 1e-4)
+
+
+def test_determinism_and_independence():
+    pts = np.array([[10.0, 12.0], [40.0, 3.0]], np.float32)
+    a = _annulus(jax.random.key(1), pts, (50, 60), alpha=0.0, beta=25.0, n=8)
+    b = _annulus(jax.random.key(1), pts, (50, 60), alpha=0.0, beta=25.0, n=8)
+    c = _annulus(jax.random.key(2), pts, (50, 60), alpha=0.0, beta=25.0, n=8)
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert not np.any(np.all(np.asarray(a) == np.asarray(c), axis=-1))
+
+
+def test_uniform_over_an_interior_annulus():
+    # Unclipped annulus: r^2 is uniform on [lo^2, hi^2] and the angle is uniform.
+    pt = np.array([[100.0, 100.0]], np.float32)
+    neg = np.asarray(_annulus(jax.random.key(3), pt, (201, 201), alpha=5.0, beta=25.0, n=20000))[0]
+    d = neg - pt[0]
+    r2 = np.sum(d**2, -1)
+    u = (r2 - 25.0) / (625.0 - 25.0)
+    counts, _ = np.histogram(u, bins=10, range=(0, 1))
+    chi2_r = np.sum((counts - 2000) ** 2 / 2000)
+    counts, _ = np.histogram(np.arctan2(d[:, 1], d[:, 0]), bins=12, range=(-np.pi, np.pi))
+    expect = 20000 / 12
+    chi2_t = np.sum((counts - expect) ** 2 / expect)
+    # 99.9 % quantiles of chi2 with 9 and 11 degrees of freedom.
+    assert chi2_r < 27.9 and chi2_t < 31.3
+
+
+@pytest.mark.parametrize("strategy", [(0.0, 25.0), (0.0, math.inf)])
+def test_area_uniform_when_clipped_by_the_image(strategy):
+    # Near a corner the annulus is clipped; cells of the grid must be hit in proportion to the
+    # area of the clipped annulus they contain (computed here by dense numerical integration).
+    alpha, beta = strategy
+    h, w = 40, 60
+    pt = np.array([[4.0, 6.0]], np.float32)
+    n = 30000
+    neg = np.asarray(_annulus(jax.random.key(4), pt, (h, w), alpha=alpha, beta=beta, n=n))[0]
+    edges_x = np.linspace(0, w - 1, 7)
+    edges_y = np.linspace(0, h - 1, 5)
+    counts, _, _ = np.histogram2d(neg[:, 0], neg[:, 1], bins=[edges_x, edges_y])
+    gx, gy = np.meshgrid(np.linspace(0, w - 1, 1200), np.linspace(0, h - 1, 800), indexing="ij")
+    r = np.hypot(gx - pt[0, 0], gy - pt[0, 1])
+    inside = (r > max(alpha, 1.0)) & (r < beta)
+    area, _, _ = np.histogram2d(gx[inside], gy[inside], bins=[edges_x, edges_y])
+    expect = area / area.sum() * n
+    keep = expect > 20
+    chi2 = np.sum((counts[keep] - expect[keep]) ** 2 / expect[keep])
+    dof = keep.sum() - 1
+    assert np.all(counts[expect == 0] == 0)
+    assert chi2 < dof + 5 * np.sqrt(2 * dof) + 10  # generous: grid integration error included
+
+
+def test_never_the_positive_itself():
+    pts = np.array([[0.0, 0.0], [2.0, 1.0]], np.float32)
+    neg = np.asarray(_annulus(jax.random.key(5), pts, (3, 3), alpha=0.0, beta=25.0, n=500))
+    assert np.all(np.linalg.norm(neg - pts[:, None], axis=-1) > 1.0)
+
+
+def test_mine_stacks_strategies_with_independent_keys():
+    preset = strategies.preset("32D-GIL")
+    pts = np.array([[30.0, 30.0]], np.float32)
+    neg = mining.mine(jax.random.key(6), pts, (64, 64),
+                      [(s.alpha, s.beta) for s in preset.strategies], n=5)
+    assert neg.shape == (3, 1, 5, 2)
+    r = np.linalg.norm(np.asarray(neg) - pts[0], axis=-1)
+    assert np.all(r[2] < 25.0)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(points=np.zeros((3, 3)), image_hw=(8, 8), alpha=0, beta=5, n=2), "points must be"),
+        (dict(points=np.zeros((3, 2)), image_hw=(0, 8), alpha=0, beta=5, n=2), "image_hw"),
+        (dict(points=np.zeros((3, 2)), image_hw=(8, 8), alpha=5, beta=5, n=2), "alpha < beta"),
+        (dict(points=np.zeros((3, 2)), image_hw=(8, 8), alpha=0, beta=5, n=0), "n and proposals"),
+    ],
+)
+def test_bad_arguments_are_named(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        mining.annulus(jax.random.key(0), **kwargs)
