@@ -205,8 +205,9 @@ def zbuffer_visible(
 ) -> np.ndarray:
     """Z-buffer occlusion test over a set of projected points.
 
-    A point is kept when no other projected point within ``radius`` pixels (a disc of pixel
-    centres around the point's nearest pixel) is nearer than ``depth * (1 - depth_tolerance)``.
+    Points are rounded to their nearest pixel. A point is kept when no projected point whose
+    pixel lies within the disc ``dx^2 + dy^2 <= radius^2`` around its own pixel is nearer than
+    ``depth * (1 - depth_tolerance)``.
     That is, it is the nearest surface there up to a relative tolerance, so neighbours on the
     same surface do not hide each other while a foreground object does. The radius should
     cover the gaps between projected samples (sparse lidar needs a few pixels, a dense depth
@@ -244,8 +245,9 @@ def zbuffer_visible(
     nearest = np.full((h, w), np.inf)
     np.minimum.at(nearest, (yi, xi), d)
     if radius > 0:
-        # A grey erosion is a min filter; the elliptical kernel makes the neighbourhood a disc.
-        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+        # A grey erosion is a min filter; the kernel is the disc dx^2 + dy^2 <= radius^2.
+        off = np.arange(-radius, radius + 1)
+        kernel = (off[:, None] ** 2 + off[None, :] ** 2 <= radius**2).astype(np.uint8)
         nearest = cv2.erode(
             nearest.astype(np.float32), kernel, borderType=cv2.BORDER_CONSTANT,
             borderValue=np.inf,

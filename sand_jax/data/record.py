@@ -62,3 +62,80 @@ def pad_matches(
     out[: matches.shape[0]] = matches
     valid[: matches.shape[0]] = True
     return out, valid, available
+
+
+class DataError(ValueError):
+    """Bad or missing input data; the message names the file, key or shape at fault."""
+
+
+def as_rgb_float(image: np.ndarray, name: str = "image") -> np.ndarray:
+    """Converts ``(H, W)``, ``(H, W, 1|3|4)`` uint8/uint16/bool/float images to float32 RGB.
+
+    Integer images are divided by their dtype's maximum; grey is replicated to three channels
+    and alpha is dropped. Float images are only clipped to [0, 1]. ``name`` goes into errors.
+    """
+    image = np.asarray(image)
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    if image.ndim == 2:
+        image = np.repeat(image[:, :, None], 3, axis=2)
+    if image.ndim != 3 or image.shape[2] not in (3, 4) or min(image.shape[:2]) < 1:
+        raise DataError(f"{name}: expected an (H, W), (H, W, 3) or (H, W, 4) image; got shape {image.shape}")
+    image = image[:, :, :3]
+    if image.dtype == bool:
+        return image.astype(np.float32)
+    if np.issubdtype(image.dtype, np.integer):
+        return (image.astype(np.float32) / np.float32(np.iinfo(image.dtype).max)).astype(np.float32)
+    if not np.issubdtype(image.dtype, np.floating):
+        raise DataError(f"{name}: unsupported image dtype {image.dtype}")
+    return np.clip(image.astype(np.float32), 0.0, 1.0)
+
+
+def random_crop(
+    rng: np.random.Generator,
+    image1: np.ndarray,
+    image2: np.ndarray,
+    matches: np.ndarray,
+    crop_hw: tuple[int, int],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Crops the same random ``crop_hw`` window from both ``(H, W, C)`` images.
+
+    ``matches (M, 4)`` are shifted into the window and those leaving either crop are dropped.
+    The same window is used in both images because the sources' pairs are near-aligned views,
+    so it keeps most matches. Raises :class:`DataError` if an image is smaller than the crop.
+    """
+    ch, cw = int(crop_hw[0]), int(crop_hw[1])
+    h, w = image1.shape[:2]
+    if image2.shape[:2] != (h, w):
+        raise DataError(f"pair images differ in size: {image1.shape} vs {image2.shape}")
+    if ch > h or cw > w or ch < 1 or cw < 1:
+        raise DataError(f"crop {ch}x{cw} does not fit an image of {h}x{w}")
+    y0 = int(rng.integers(0, h - ch + 1))
+    x0 = int(rng.integers(0, w - cw + 1))
+    m = np.asarray(matches, np.float64).reshape(-1, 4) - np.array([x0, y0, x0, y0], np.float64)
+    keep = (
+        (m[:, 0] >= 0) & (m[:, 0] <= cw - 1) & (m[:, 1] >= 0) & (m[:, 1] <= ch - 1)
+        & (m[:, 2] >= 0) & (m[:, 2] <= cw - 1) & (m[:, 3] >= 0) & (m[:, 3] <= ch - 1)
+    )
+    return image1[y0 : y0 + ch, x0 : x0 + cw], image2[y0 : y0 + ch, x0 : x0 + cw], m[keep]
+
+
+def make_record(
+    rng: np.random.Generator, image1: np.ndarray, image2: np.ndarray, matches: np.ndarray, n: int
+) -> PairRecord:
+    """Builds a :class:`PairRecord`, capping/padding ``matches (M, 4)`` to ``n`` rows.
+
+    Images must already be float32 ``(H, W, 3)`` of one size (see :func:`as_rgb_float`).
+    """
+    if image1.shape != image2.shape or image1.ndim != 3 or image1.shape[2] != 3:
+        raise DataError(f"pair images must both be (H, W, 3); got {image1.shape} and {image2.shape}")
+    if n < 1:
+        raise ValueError(f"n_positives must be >= 1; got {n}")
+    out, valid, available = pad_matches(rng, matches, n)
+    return PairRecord(
+        np.ascontiguousarray(image1, np.float32),
+        np.ascontiguousarray(image2, np.float32),
+        out,
+        valid,
+        int(available),
+    )
