@@ -102,3 +102,15 @@ def test_opencv_stereo_recovers_a_constant_shift(method):
     assert result.valid.mean() > 0.3
     assert np.all(np.isnan(result.disparity[~result.valid]))
     np.testing.assert_allclose(np.median(result.disparity[result.valid]), d, atol=0.25)
+
+
+def test_bilinear_matches_sand_jax_sample():
+    import sand_jax
+
+    rng = np.random.default_rng(5)
+    dense = rng.normal(size=(9, 13, 4)).astype(np.float32)
+    points = rng.uniform([-2, -2], [15, 11], size=(50, 2)).astype(np.float32)
+    points[:3] = [[0, 0], [12, 8], [12.0, 3.5]]
+    np.testing.assert_allclose(
+        baselines.bilinear(dense, points), np.asarray(sand_jax.sample(dense, points)), atol=1e-5
+    )
