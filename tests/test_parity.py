@@ -120,13 +120,14 @@ def _bn_buffers(model):
             if k.endswith(("running_mean", "running_var"))}
 
 
-@pytest.mark.parametrize("hw", [SMALL, LARGE], ids=["37x53", "161x197"])
-def test_train_mode_parity(tmp_path, hw):
+def test_train_mode_parity(tmp_path, hw=SMALL):
     """One training-mode forward: same outputs, same updated running mean / var.
 
     PyTorch updates the running variance with the *unbiased* batch variance (momentum 0.1);
-    at 37x53 the 64-px pyramid branch sees one pooled cell per image, so with a batch of 2
-    the correction is a factor 2 there and the comparison is sharp.
+    at 37x53 the 32- and 64-px pyramid branches see one pooled cell per image, so with a
+    batch of 2 the correction is a factor 2 there and the comparison is sharp. (One size only:
+    a training-mode compile costs ~10 s on 2 shared cores; the pooling of the published
+    network at larger sizes is covered by the inference tests.)
     """
     model = torch_twin.make(32, seed=7, pool_fallback=True)
     path = tmp_path / "sand.pt"
