@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sand_jax.network import DEFAULT_PADDING, SandBranch
+from sand_jax.network import BN_MOMENTUM, DEFAULT_PADDING, SandBranch
 
 Variables = dict[str, Any]
 
@@ -126,7 +126,11 @@ def features(variables: Variables, images: Any, *, padding: int = DEFAULT_PADDIN
 
 
 def apply_train(
-    variables: Variables, images: jax.Array, *, padding: int = DEFAULT_PADDING
+    variables: Variables,
+    images: jax.Array,
+    *,
+    padding: int = DEFAULT_PADDING,
+    bn_momentum: float = BN_MOMENTUM,
 ) -> tuple[jax.Array, Variables]:
     """Training-mode forward pass: BN uses batch statistics and updates the running ones.
 
@@ -134,13 +138,16 @@ def apply_train(
       variables: ``{'params', 'batch_stats'}``.
       images: float32 ``(B, H, W, 3)`` in [0, 1] (already prepared; no conversion here, so that
         the training step stays a single static program).
+      padding: the zero border (50 for the published weights).
+      bn_momentum: running-statistics momentum (Flax convention; 0.9 = PyTorch's 0.1).
 
     Returns:
       ``(dense (B, H, W, n_dims), new_batch_stats)``.
     """
     if images.ndim != 4 or images.shape[-1] != 3:
         raise ValueError(f"apply_train expects (B, H, W, 3) images; got shape {images.shape}")
-    dense, updates = _module(variables, padding).apply(
+    module = SandBranch(n_dims=n_dims_of(variables), padding=padding, bn_momentum=bn_momentum)
+    dense, updates = module.apply(
         variables, images, train=True, mutable=["batch_stats"]
     )
     return dense, updates["batch_stats"]

@@ -100,11 +100,12 @@ class ConvBN(nn.Module):
     stride: int = 1
     dilation: int = 1
     relu: bool = True
+    bn_momentum: float = BN_MOMENTUM
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool) -> jax.Array:
         x = _conv(self.features, self.kernel, self.stride, self.dilation, name="conv")(x)
-        x = BatchNorm(name="bn")(x, train)
+        x = BatchNorm(momentum=self.bn_momentum, name="bn")(x, train)
         return nn.relu(x) if self.relu else x
 
 
@@ -115,13 +116,15 @@ class ResidualBlock(nn.Module):
     stride: int = 1
     dilation: int = 1
     project: bool = False
+    bn_momentum: float = BN_MOMENTUM
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool) -> jax.Array:
-        y = ConvBN(self.features, 3, self.stride, self.dilation, name="conv1")(x, train)
-        y = ConvBN(self.features, 3, 1, self.dilation, relu=False, name="conv2")(y, train)
+        m = self.bn_momentum
+        y = ConvBN(self.features, 3, self.stride, self.dilation, bn_momentum=m, name="conv1")(x, train)
+        y = ConvBN(self.features, 3, 1, self.dilation, relu=False, bn_momentum=m, name="conv2")(y, train)
         if self.project:
-            x = ConvBN(self.features, 1, self.stride, relu=False, name="downsample")(x, train)
+            x = ConvBN(self.features, 1, self.stride, relu=False, bn_momentum=m, name="downsample")(x, train)
         return y + x
 
 
@@ -187,10 +190,13 @@ class SandBranch(nn.Module):
       n_dims: descriptor channels of the output.
       padding: zero border added before and cropped after the network (50 for the published
         weights, whose receptive field was trained with it).
+      bn_momentum: running-statistics momentum of every BatchNorm in training mode (Flax
+        convention; 0.9 is PyTorch's default 0.1).
     """
 
     n_dims: int = 32
     padding: int = DEFAULT_PADDING
+    bn_momentum: float = BN_MOMENTUM
 
     @nn.compact
     def __call__(self, images: jax.Array, train: bool = False) -> jax.Array:
@@ -200,9 +206,10 @@ class SandBranch(nn.Module):
         x = jnp.pad(images, ((0, 0), (p, p), (p, p), (0, 0)))
         padded_hw = (h + 2 * p, w + 2 * p)
 
-        x = ConvBN(32, 3, stride=2, name="firstconv_0")(x, train)
-        x = ConvBN(32, 3, name="firstconv_1")(x, train)
-        skip = ConvBN(32, 3, name="firstconv_2")(x, train)
+        m = self.bn_momentum
+        x = ConvBN(32, 3, stride=2, bn_momentum=m, name="firstconv_0")(x, train)
+        x = ConvBN(32, 3, bn_momentum=m, name="firstconv_1")(x, train)
+        skip = ConvBN(32, 3, bn_momentum=m, name="firstconv_2")(x, train)
 
         x = skip
         in_channels = 32
@@ -215,6 +222,7 @@ class SandBranch(nn.Module):
                     stride=stride if first else 1,
                     dilation=dilation,
                     project=project,
+                    bn_momentum=m,
                     name=f"{stage}_{b}",
                 )(x, train)
                 in_channels = channels
@@ -226,14 +234,14 @@ class SandBranch(nn.Module):
         pooled = {}
         for name, window in POOL_BRANCHES:
             y = avg_pool_floor(deep, window)
-            y = ConvBN(32, 1, name=name)(y, train)
+            y = ConvBN(32, 1, bn_momentum=m, name=name)(y, train)
             pooled[name] = resize_align_corners(y, deep_hw)
         x = jnp.concatenate(
             [raw, deep, pooled["branch4"], pooled["branch3"], pooled["branch2"], pooled["branch1"]],
             axis=-1,
         )
         x = resize_align_corners(x, skip.shape[1:3])
-        x = ConvBN(128, 3, name="lastconv_0")(x, train)
+        x = ConvBN(128, 3, bn_momentum=m, name="lastconv_0")(x, train)
         x = _conv(32, 1, name="lastconv_1")(x)
         x = x + skip
 

@@ -1,0 +1,180 @@
+"""Training end to end on tiny crops: real steps, checkpoints, exact resume, refusals, errors.
+
+All runs here share one config of the update step (only bookkeeping differs), so the step is
+compiled once for the whole module.
+"""
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import sand_jax
+from sand_jax.data.record import PairRecord
+from train import main as train_main
+from train.config import ConfigError, TrainConfig, resolve
+from train.trainer import TrainingError, train_and_evaluate
+
+TINY = dict(crop_hw=(48, 48), positives=64, min_positives=8, negatives=4, steps=4,
+            log_every=1, checkpoint_every=2, eval_points=0, warmup_steps=1)
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def tiny_config(**overrides) -> TrainConfig:
+    return resolve(TrainConfig(**{**TINY, **overrides}))
+
+
+def losses_of(run_dir: Path) -> list[float]:
+    lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+    return [json.loads(line)["loss"] for line in lines]
+
+
+@pytest.fixture(scope="module")
+def straight_run(tmp_path_factory):
+    run = tmp_path_factory.mktemp("runs") / "straight"
+    result = train_and_evaluate(tiny_config(), run, log=lambda s: None)
+    return run, result
+
+
+def test_training_writes_logs_config_and_checkpoints(straight_run):
+    run, result = straight_run
+    assert result["step"] == 4
+    logged = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [m["step"] for m in logged] == [1, 2, 3, 4]
+    for m in logged:
+        assert np.isfinite(m["loss"]) and m["positive_distance"] >= 0
+        assert len(m["negative_distance"]) == 2  # 32D-GL: two groups
+        assert m["data_seconds"] >= 0 and "skipped_few_positives" in m
+    assert json.loads((run / "config.json").read_text())["preset"] == "32D-GL"
+    steps = sorted(int(p.name) for p in (run / "checkpoints").iterdir() if p.name.isdigit())
+    assert steps == [2, 4]
+    variables, config = sand_jax.checkpoint.load(run)
+    assert config["step"] == 4 and config["n_dims"] == 32
+    dense = sand_jax.features(variables, np.zeros((20, 24, 3), np.float32))
+    assert dense.shape == (20, 24, 32)
+
+
+def test_training_changes_the_weights_and_bn_statistics(straight_run):
+    run, _ = straight_run
+    trained, _ = sand_jax.checkpoint.load(run)
+    early, _ = sand_jax.checkpoint.load(run, step=2)
+    diff = jax.tree.map(lambda a, b: float(np.max(np.abs(np.asarray(a) - np.asarray(b)))),
+                        trained, early)
+    assert max(jax.tree.leaves(diff["params"])) > 0
+    assert max(jax.tree.leaves(diff["batch_stats"])) > 0
+
+
+def test_resume_continues_exactly(straight_run, tmp_path):
+    run, _ = straight_run
+    resumed = tmp_path / "resumed"
+    config = tiny_config()
+    first = train_and_evaluate(config, resumed, log=lambda s: None, stop_after=2)
+    assert first["step"] == 2
+    messages = []
+    second = train_and_evaluate(config, resumed, log=messages.append)
+    assert second["step"] == 4
+    assert any("resumed" in m and "step 2" in m for m in messages)
+    np.testing.assert_allclose(losses_of(resumed), losses_of(run), rtol=1e-6)
+    a, _ = sand_jax.checkpoint.load(run)
+    b, _ = sand_jax.checkpoint.load(resumed)
+    jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6), a, b)
+
+
+def test_a_different_config_is_refused_and_nothing_is_touched(straight_run):
+    run, _ = straight_run
+    before = {p: p.stat().st_mtime_ns for p in run.rglob("*")}
+    with pytest.raises(ConfigError, match="different config.*learning_rate"):
+        train_and_evaluate(tiny_config(learning_rate=5e-4), run, log=lambda s: None)
+    assert {p: p.stat().st_mtime_ns for p in run.rglob("*")} == before
+
+
+def test_a_foreign_non_empty_directory_is_refused(tmp_path):
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(ConfigError, match="not empty"):
+        train_and_evaluate(tiny_config(), tmp_path, log=lambda s: None)
+    assert (tmp_path / "notes.txt").read_text() == "mine"
+
+
+class NanSource:
+    """Valid pairs whose images contain NaN: the loss becomes NaN at the first step."""
+
+    def __len__(self):
+        return 1
+
+    def get(self, seed, index):
+        image = np.full((48, 48, 3), np.nan, np.float32)
+        matches = np.tile(np.array([[10.0, 10.0, 12.0, 11.0]], np.float32), (64, 1))
+        return PairRecord(image, image, matches, np.ones(64, bool), 64)
+
+
+def test_non_finite_loss_stops_with_the_step_named(tmp_path):
+    with pytest.raises(TrainingError, match="non-finite loss.*at step 0"):
+        train_and_evaluate(tiny_config(), tmp_path / "nan", log=lambda s: None,
+                           source=NanSource())
+    assert not (tmp_path / "nan" / "checkpoints" / "1").exists()
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--preset", "64D-X"], "preset"),
+        (["--n-dims", "2", "--strategies", "G,I,L"], "more channel groups"),
+        (["--strategies", "30:20"], "alpha < beta"),
+        (["--steps", "0"], "steps"),
+        (["--crop-hw", "4000,4000"], "crop"),
+        (["--data", "kitti", "--kitti-root", "/nonexistent/kitti"], "/nonexistent/kitti"),
+        (["--margins", "0.5"], "margins"),
+    ],
+)
+def test_bad_settings_exit_2_with_one_line_and_write_nothing(argv, message, tmp_path, capsys):
+    workdir = tmp_path / "run"
+    code = train_main.main([*argv, "--workdir", str(workdir)])
+    err = capsys.readouterr().err.strip()
+    assert code == 2
+    assert message in err and len(err.splitlines()) == 1, err
+    assert not workdir.exists()
+
+
+def test_every_preset_resolves():
+    for name, spec in sand_jax.PRESETS.items():
+        config = resolve(TrainConfig(preset=name))
+        assert config.n_dims == spec.n_dims
+        assert sum(config.group_sizes) == config.n_dims
+    assert resolve(TrainConfig(preset="3D-GL")).n_dims == 6
+    assert resolve(TrainConfig(preset="32D-GIL")).group_sizes == (11, 11, 10)
+
+
+def test_two_devices_give_the_same_trajectory_as_one():
+    script = textwrap.dedent(
+        """
+        import json, sys, tempfile
+        from train.config import TrainConfig, resolve
+        from train.trainer import train_and_evaluate
+        import jax
+        assert jax.device_count() == 2, jax.devices()
+        out = {}
+        for devices in (1, 2):
+            cfg = resolve(TrainConfig(crop_hw=(32, 32), positives=32, min_positives=8,
+                                      negatives=2, steps=2, batch_size=2, devices=devices,
+                                      log_every=1, checkpoint_every=2, eval_points=0))
+            with tempfile.TemporaryDirectory() as d:
+                train_and_evaluate(cfg, d + "/run", log=lambda s: None)
+                out[devices] = [json.loads(l)["loss"]
+                                for l in open(d + "/run/metrics.jsonl").read().splitlines()]
+        print(json.dumps(out))
+        """
+    )
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               PYTHONPATH=str(ROOT))
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          env=env, cwd=ROOT, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    np.testing.assert_allclose(out["2"], out["1"], rtol=1e-4)

@@ -1,0 +1,1 @@
+"""Training programs on top of the sand_jax library (``python -m train.main``)."""

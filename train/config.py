@@ -1,0 +1,236 @@
+"""The training configuration: one typed dataclass, the paper's presets, command-line overrides.
+
+Every field can be set from the command line as ``--field-name VALUE`` (tuples as
+comma-separated lists, e.g. ``--crop-hw 192,256 --strategies G,L --margins 0.5,0.3``).
+``--preset`` fills ``n_dims``, ``strategies`` and ``margins`` from the paper's variant; explicit
+flags override it. The config is validated as a whole before anything is written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import typing
+from typing import Any
+
+from sand_jax import strategies as strategies_lib
+
+DEFAULT_PRESET = "32D-GL"
+
+
+class ConfigError(ValueError):
+    """An impossible or unknown setting; the message names it."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Every knob of a training run (defaults: the embedded 15-CPU-minute 32D-GL run)."""
+
+    # The model variant of the paper; n_dims/strategies/margins default to the preset's.
+    preset: str = DEFAULT_PRESET
+    n_dims: int = 0  # 0: the preset's
+    strategies: tuple[str, ...] = ()  # names in sand_jax.strategies.STRATEGIES, or "alpha:beta"
+    margins: tuple[float, ...] = ()
+    l2_normalize: bool = False  # unit-length descriptors per group (off: as the published net)
+
+    # Data.
+    data: str = "photos"  # photos | kitti | disparity | flow | depth
+    data_root: str = ""  # root folder for the disparity / flow / depth sources
+    kitti_root: str = ""
+    sequences: tuple[str, ...] = ("00",)
+    crop_hw: tuple[int, int] = (160, 160)
+    positives: int = 1024  # positives per pair (a random subset when more are available)
+    min_positives: int = 32  # pairs with fewer are skipped (and counted)
+    negatives: int = 10  # negatives per positive and strategy
+    augment: float = 1.0  # strength of the homography and photometric augmentation
+
+    # Optimisation.
+    batch_size: int = 1  # image pairs per step
+    devices: int = 0  # data-parallel devices; 0: as many local devices as divide the batch
+    steps: int = 240
+    learning_rate: float = 1e-3
+    warmup_steps: int = 20
+    schedule: str = "cosine"  # cosine | constant
+    final_lr_fraction: float = 0.1
+    grad_clip: float = 1.0  # global-norm clipping; 0 disables
+    weight_decay: float = 0.0
+    bn_momentum: float = 0.9  # Flax convention (PyTorch 0.1); the published network's
+
+    # Bookkeeping.
+    seed: int = 0
+    log_every: int = 10
+    checkpoint_every: int = 100
+    keep_checkpoints: int = 3
+    eval_points: int = 2000  # positives per held-out pair in the closing evaluation (0: skip)
+    tensorboard: bool = False
+    distributed: bool = False  # call jax.distributed.initialize() (multi-host)
+
+    @property
+    def preset_spec(self) -> strategies_lib.Preset:
+        return strategies_lib.preset(self.preset)
+
+    @property
+    def strategy_list(self) -> tuple[strategies_lib.Strategy, ...]:
+        return tuple(parse_strategy(s) for s in self.strategies)
+
+    @property
+    def group_sizes(self) -> tuple[int, ...]:
+        return strategies_lib.split_channels(self.n_dims, len(self.strategies))
+
+    def to_json(self) -> dict[str, Any]:
+        return {f.name: _jsonable(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+
+def _jsonable(v):
+    if isinstance(v, tuple):
+        return list(v)
+    if isinstance(v, float) and math.isinf(v):
+        return "inf"
+    return v
+
+
+def parse_strategy(text: str) -> strategies_lib.Strategy:
+    """``'G'``, ``'I'``, ``'L'`` or ``'alpha:beta'`` (``beta`` may be ``inf``)."""
+    if text in strategies_lib.STRATEGIES:
+        return strategies_lib.STRATEGIES[text]
+    try:
+        a, b = text.split(":")
+        return strategies_lib.Strategy(text, float(a), float(b))
+    except ValueError as e:
+        raise ConfigError(
+            f"strategies: {text!r} is neither one of {sorted(strategies_lib.STRATEGIES)} nor "
+            f"'alpha:beta' with 0 <= alpha < beta ({e})"
+        ) from None
+
+
+def resolve(config: TrainConfig) -> TrainConfig:
+    """Fills the preset's values into unset fields and validates the whole config."""
+    try:
+        spec = config.preset_spec
+    except ValueError as e:
+        raise ConfigError(f"preset: {e}") from None
+    updates: dict[str, Any] = {}
+    if config.n_dims == 0:
+        updates["n_dims"] = spec.n_dims
+    if not config.strategies:
+        updates["strategies"] = tuple(s.name for s in spec.strategies)
+    config = dataclasses.replace(config, **updates)
+    if not config.margins:
+        config = dataclasses.replace(
+            config, margins=(strategies_lib.PAPER_MARGIN,) * len(config.strategies)
+        )
+    validate(config)
+    return config
+
+
+def validate(c: TrainConfig) -> None:
+    """Raises :class:`ConfigError` naming the first impossible setting."""
+
+    def need(ok: bool, field: str, why: str):
+        if not ok:
+            raise ConfigError(f"{field.replace('_', '-')}: {why} (got {getattr(c, field)!r})")
+
+    need(c.n_dims >= 1, "n_dims", "must be at least 1")
+    strategies = c.strategy_list  # raises on unparsable or alpha >= beta
+    need(len(strategies) >= 1, "strategies", "at least one strategy is needed")
+    need(
+        len(strategies) <= c.n_dims,
+        "strategies",
+        f"more channel groups than the {c.n_dims} descriptor channels",
+    )
+    need(len(c.margins) == len(strategies), "margins", f"needs one margin per strategy ({len(strategies)})")
+    need(all(m > 0 for m in c.margins), "margins", "must be positive")
+    need(c.data in ("photos", "kitti", "disparity", "flow", "depth"), "data",
+         "must be one of photos, kitti, disparity, flow, depth")
+    if c.data == "kitti":
+        need(bool(c.kitti_root), "kitti_root", "--data kitti needs --kitti-root DIR")
+        need(len(c.sequences) >= 1, "sequences", "name at least one sequence")
+    if c.data in ("disparity", "flow", "depth"):
+        need(bool(c.data_root), "data_root", f"--data {c.data} needs --data-root DIR")
+    need(len(c.crop_hw) == 2 and min(c.crop_hw) >= 16, "crop_hw", "must be H,W of at least 16 px")
+    need(c.positives >= 1, "positives", "must be at least 1")
+    need(0 <= c.min_positives <= c.positives, "min_positives", "must be in [0, positives]")
+    need(c.negatives >= 1, "negatives", "must be at least 1")
+    need(c.augment >= 0, "augment", "must be non-negative")
+    need(c.batch_size >= 1, "batch_size", "must be at least 1")
+    need(c.devices >= 0 and (c.devices == 0 or c.batch_size % c.devices == 0), "devices",
+         f"must be 0 (automatic) or divide the batch size {c.batch_size}")
+    need(c.steps >= 1, "steps", "must be at least 1")
+    need(c.learning_rate > 0, "learning_rate", "must be positive")
+    need(0 <= c.warmup_steps, "warmup_steps", "must be non-negative")
+    need(c.schedule in ("cosine", "constant"), "schedule", "must be cosine or constant")
+    need(0 <= c.final_lr_fraction <= 1, "final_lr_fraction", "must be in [0, 1]")
+    need(c.grad_clip >= 0, "grad_clip", "must be non-negative (0 disables)")
+    need(c.weight_decay >= 0, "weight_decay", "must be non-negative")
+    need(0 <= c.bn_momentum < 1, "bn_momentum", "must be in [0, 1)")
+    need(c.log_every >= 1, "log_every", "must be at least 1")
+    need(c.checkpoint_every >= 1, "checkpoint_every", "must be at least 1")
+    need(c.keep_checkpoints >= 1, "keep_checkpoints", "must be at least 1")
+    need(c.eval_points >= 0, "eval_points", "must be non-negative")
+
+
+# --------------------------------------------------------------------------------------------
+# Command line
+
+
+def _field_parser(tp) -> Any:
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        (inner, *rest) = typing.get_args(tp)
+        conv = _field_parser(inner)
+        return lambda s: tuple(conv(x) for x in s.split(",") if x != "")
+    if tp is bool:
+        def parse_bool(s: str) -> bool:
+            if s.lower() in ("1", "true", "yes", "on"):
+                return True
+            if s.lower() in ("0", "false", "no", "off"):
+                return False
+            raise argparse.ArgumentTypeError(f"expected true/false, got {s!r}")
+        return parse_bool
+    return tp
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m train.main",
+        description="Train a SAND feature network (default: 32D-GL on the bundled photos).",
+    )
+    parser.add_argument("--workdir", default=None,
+                        help="run directory (default: runs/<preset>-<time>); an existing run "
+                             "with the same config is resumed")
+    hints = typing.get_type_hints(TrainConfig)
+    for f in dataclasses.fields(TrainConfig):
+        tp = hints[f.name]
+        flag = "--" + f.name.replace("_", "-")
+        default = f.default
+        shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
+        parser.add_argument(flag, dest=f.name, type=_field_parser(tp), default=None,
+                            metavar=f.name.upper(), help=f"(default: {shown or 'from preset'})")
+    return parser
+
+
+def parse_args(argv: list[str] | None) -> tuple[TrainConfig, str | None]:
+    """Parses flags into a resolved, validated config and the workdir (None: default)."""
+    parser = build_parser()
+    ns = parser.parse_args(argv)
+    values = {k: v for k, v in vars(ns).items() if k != "workdir" and v is not None}
+    config = resolve(TrainConfig(**values))
+    return config, ns.workdir
+
+
+def from_json(data: dict[str, Any]) -> TrainConfig:
+    """The config saved by :meth:`TrainConfig.to_json` (extra keys, e.g. checkpoint markers,
+    are ignored)."""
+    hints = typing.get_type_hints(TrainConfig)
+    values = {}
+    for f in dataclasses.fields(TrainConfig):
+        if f.name in data:
+            v = data[f.name]
+            values[f.name] = tuple(v) if typing.get_origin(hints[f.name]) is tuple else v
+    return TrainConfig(**values)
+
+
+def dumps(config: TrainConfig) -> str:
+    return json.dumps(config.to_json(), indent=2, sort_keys=True)

@@ -1,0 +1,163 @@
+"""The training state, the optimiser and the pure update step ``train_step(state, batch, key)``."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+import sand_jax
+from sand_jax import losses, mining
+from train.config import TrainConfig
+
+State = dict[str, Any]  # {'step': int32 scalar, 'variables': {...}, 'opt_state': ...}
+Batch = dict[str, jax.Array]  # image1/image2 (B, H, W, 3), matches (B, N, 4), valid (B, N)
+
+DATA_AXIS = "data"
+
+
+def learning_rate_schedule(config: TrainConfig) -> optax.Schedule:
+    """Linear warm-up, then constant or cosine decay to ``final_lr_fraction`` of the peak."""
+    peak = config.learning_rate
+    warmup = min(config.warmup_steps, config.steps - 1)
+    if config.schedule == "constant":
+        after = optax.constant_schedule(peak)
+    else:
+        after = optax.cosine_decay_schedule(
+            peak, max(config.steps - warmup, 1), alpha=config.final_lr_fraction
+        )
+    if warmup <= 0:
+        return after
+    return optax.join_schedules(
+        [optax.linear_schedule(peak / max(warmup, 1), peak, warmup), after], [warmup]
+    )
+
+
+def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
+    """Adam (AdamW when weight decay is set) on the schedule, after global-norm clipping."""
+    parts = []
+    if config.grad_clip > 0:
+        parts.append(optax.clip_by_global_norm(config.grad_clip))
+    schedule = learning_rate_schedule(config)
+    if config.weight_decay > 0:
+        parts.append(optax.adamw(schedule, weight_decay=config.weight_decay))
+    else:
+        parts.append(optax.adam(schedule))
+    return optax.chain(*parts)
+
+
+def initial_state(config: TrainConfig, key: jax.Array) -> State:
+    variables = sand_jax.init(key, config.n_dims)
+    return {
+        "step": jnp.zeros((), jnp.int32),
+        "variables": variables,
+        "opt_state": make_optimizer(config).init(variables["params"]),
+    }
+
+
+def _normalize_groups(dense: jax.Array, group_sizes: tuple[int, ...]) -> jax.Array:
+    """Unit length per channel group (each group's distances then lie in [0, 2])."""
+    parts, start = [], 0
+    for size in group_sizes:
+        g = dense[..., start : start + size]
+        parts.append(g / jnp.sqrt(jnp.sum(g * g, axis=-1, keepdims=True) + 1e-12))
+        start += size
+    return jnp.concatenate(parts, axis=-1)
+
+
+def _step_fn(config: TrainConfig) -> Callable[[State, Batch, jax.Array], tuple[State, dict]]:
+    tx = make_optimizer(config)
+    strategies = [(s.alpha, s.beta) for s in config.strategy_list]
+    margins = jnp.asarray(config.margins, jnp.float32)
+    group_sizes = config.group_sizes
+    schedule = learning_rate_schedule(config)
+
+    def train_step(state: State, batch: Batch, key: jax.Array) -> tuple[State, dict]:
+        step = state["step"]
+        key = jax.random.fold_in(key, step)
+        image1, image2 = batch["image1"], batch["image2"]
+        b, h, w, _ = image2.shape
+        pair_keys = jax.random.split(key, b)
+        negatives = jax.vmap(
+            lambda k, pts: mining.mine(k, pts, (h, w), strategies, n=config.negatives)
+        )(pair_keys, batch["matches"][..., 2:])
+        params = state["variables"]["params"]
+        batch_stats = state["variables"]["batch_stats"]
+
+        def loss_fn(params):
+            # Both images of every pair go through the branch as one batch, so the
+            # batch-norm statistics are those of all images of the step.
+            dense, new_stats = sand_jax.apply_train(
+                {"params": params, "batch_stats": batch_stats},
+                jnp.concatenate([image1, image2], axis=0),
+                bn_momentum=config.bn_momentum,
+            )
+            if config.l2_normalize:
+                dense = _normalize_groups(dense, group_sizes)
+            loss, metrics = losses.batched_hierarchical_contrastive(
+                dense[:b], dense[b:], batch["matches"], batch["valid"], negatives,
+                margins=margins, group_sizes=group_sizes,
+            )
+            return loss, (metrics, new_stats)
+
+        (loss, (metrics, new_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+        updates, opt_state = tx.update(grads, state["opt_state"], params)
+        new_state = {
+            "step": step + 1,
+            "variables": {"params": optax.apply_updates(params, updates), "batch_stats": new_stats},
+            "opt_state": opt_state,
+        }
+        metrics = dict(metrics, grad_norm=optax.global_norm(grads), learning_rate=schedule(step))
+        return new_state, metrics
+
+    return train_step
+
+
+def make_mesh(n_devices: int) -> Mesh:
+    """A 1-D ``data`` mesh over the first ``n_devices`` devices (all processes' devices)."""
+    devices = jax.devices()[:n_devices]
+    return Mesh(devices, (DATA_AXIS,))
+
+
+def state_sharding(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, P())  # parameters and optimiser state replicated
+
+
+def batch_sharding(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, P(DATA_AXIS))  # pairs split over the data axis
+
+
+# Config fields that do not change the update step; they are left out of the cache key.
+_NOT_IN_STEP = (
+    "seed", "log_every", "checkpoint_every", "keep_checkpoints", "eval_points", "tensorboard",
+    "distributed", "data", "data_root", "kitti_root", "sequences", "min_positives", "augment",
+    "devices",
+)
+
+
+def jitted_train_step(config: TrainConfig, mesh: Mesh):
+    """The compiled ``train_step(state, batch, key) -> (state, metrics)`` for ``config``.
+
+    Runs in one process whose configs differ only in bookkeeping or data (tests, resumed
+    runs, sweeps over seeds) share one compiled program. The state is donated: its buffers
+    are reused for the new state.
+    """
+    defaults = TrainConfig()
+    key = dataclasses.replace(config, **{f: getattr(defaults, f) for f in _NOT_IN_STEP})
+    return _jitted_train_step(key, mesh)
+
+
+@functools.lru_cache(maxsize=8)
+def _jitted_train_step(config: TrainConfig, mesh: Mesh):
+    replicated = state_sharding(mesh)
+    return jax.jit(
+        _step_fn(config),
+        in_shardings=(replicated, batch_sharding(mesh), replicated),
+        out_shardings=(replicated, replicated),
+        donate_argnums=0,
+    )

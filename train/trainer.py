@@ -1,0 +1,307 @@
+"""``train_and_evaluate(config, workdir)``: the training loop as a library function.
+
+Data order and PRNG keys depend only on ``(seed, step)``: the batch of step ``s`` is built from
+global sample indices ``s * batch_size + b`` and the step's key is the seed key with ``s``
+folded in. Resuming from a checkpoint of step ``k`` therefore continues exactly as the
+uninterrupted run would have.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+
+from sand_jax import checkpoint as ckpt
+from sand_jax.data.loader import Loader
+from train import step as step_lib
+from train.config import ConfigError, TrainConfig, dumps, from_json
+
+CONFIG_FILE = "config.json"
+METRICS_FILE = "metrics.jsonl"
+
+
+class TrainingError(RuntimeError):
+    """The run cannot go on (for instance a non-finite loss); the message names the step."""
+
+
+def default_workdir(config: TrainConfig) -> Path:
+    return Path("runs") / f"{config.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def prepare_workdir(config: TrainConfig, workdir: Path) -> bool:
+    """Creates or checks the run directory; returns True when it resumes an existing run.
+
+    A non-empty directory is only reused when it holds a run with exactly this config; anything
+    else is refused (never overwritten).
+    """
+    config_path = workdir / CONFIG_FILE
+    if workdir.exists() and not workdir.is_dir():
+        raise ConfigError(f"workdir: {workdir} exists and is not a directory")
+    if workdir.is_dir() and any(workdir.iterdir()):
+        if not config_path.is_file():
+            raise ConfigError(
+                f"workdir: {workdir} is not empty and holds no {CONFIG_FILE}; refusing to write into it"
+            )
+        try:
+            saved = from_json(json.loads(config_path.read_text()))
+        except (ValueError, TypeError) as e:
+            raise ConfigError(f"workdir: {config_path} is not a sand-jax training config ({e})") from None
+        if saved != config:
+            differ = [
+                f.name for f in dataclasses.fields(TrainConfig)
+                if getattr(saved, f.name) != getattr(config, f.name)
+            ]
+            raise ConfigError(
+                f"workdir: {workdir} holds a run with a different config (differs in: "
+                f"{', '.join(differ)}); refusing to overwrite it — use another --workdir"
+            )
+        return True
+    workdir.mkdir(parents=True, exist_ok=True)
+    tmp = config_path.with_suffix(".json.tmp")
+    tmp.write_text(dumps(config))
+    os.replace(tmp, config_path)  # atomic: a reader never sees half a config
+    return False
+
+
+def choose_devices(config: TrainConfig) -> int:
+    """``config.devices``, or the most devices that divide the batch (split evenly over them)."""
+    available = jax.device_count()
+    if config.devices:
+        if config.devices > available:
+            raise ConfigError(f"devices: {config.devices} requested, {available} available")
+        return config.devices
+    n = available
+    while config.batch_size % n:
+        n -= 1
+    return n
+
+
+def _host_metrics(metrics: dict[str, jax.Array]) -> dict[str, Any]:
+    out = {}
+    for k, v in jax.device_get(metrics).items():
+        v = np.asarray(v)
+        out[k] = float(v) if v.ndim == 0 else [float(x) for x in v.ravel()]
+    return out
+
+
+class Progress:
+    """A one-line progress bar on a terminal, plain lines every ``log_every`` steps otherwise."""
+
+    def __init__(self, total: int, start: int, stream=sys.stderr):
+        self.total, self.start, self.stream = total, start, stream
+        self.t0 = time.perf_counter()
+        self.tty = stream.isatty()
+
+    def update(self, step: int, m: dict[str, Any], force_line: bool) -> None:
+        done = step - self.start
+        elapsed = time.perf_counter() - self.t0
+        rate = done / elapsed if elapsed > 0 else 0.0
+        eta = (self.total - step) / rate if rate > 0 else math.inf
+        width = 24
+        filled = int(width * step / self.total)
+        neg = "/".join(f"{x:.3f}" for x in m["negative_distance"])
+        text = (
+            f"[{'#' * filled}{'.' * (width - filled)}] {step}/{self.total} "
+            f"loss {m['loss']:.4f} pos {m['positive_distance']:.3f} neg {neg} "
+            f"{rate:.2f} steps/s ETA {_fmt_time(eta)}"
+        )
+        if self.tty:
+            self.stream.write("\r" + text + ("\n" if force_line and step == self.total else ""))
+        elif force_line:
+            self.stream.write(text + "\n")
+        self.stream.flush()
+
+
+def _fmt_time(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "--:--"
+    seconds = int(seconds)
+    return f"{seconds // 60:d}:{seconds % 60:02d}" if seconds < 3600 else f"{seconds // 3600}h{seconds // 60 % 60:02d}"
+
+
+def build_training_source(config: TrainConfig):
+    """The ``PairSource`` that ``config.data`` names (it checks its paths on construction)."""
+    from sand_jax.data.sources import build_source
+
+    options: dict[str, Any] = {"crop_hw": tuple(config.crop_hw), "n_positives": config.positives}
+    if config.data == "photos":
+        options["strength"] = config.augment
+    elif config.data == "kitti":
+        options.update(root=config.kitti_root, sequences=tuple(config.sequences))
+    else:
+        options["root"] = config.data_root
+    return build_source(config.data, **options)
+
+
+def train_and_evaluate(
+    config: TrainConfig,
+    workdir: str | os.PathLike | None = None,
+    *,
+    log: Callable[[str], None] = lambda s: print(s, file=sys.stderr),
+    stop_after: int | None = None,
+    source: Any = None,
+) -> dict[str, Any]:
+    """Trains (or resumes) a run and closes with a short held-out evaluation.
+
+    Args:
+      config: a resolved config (:func:`train.config.resolve`).
+      workdir: the run directory (default ``runs/<preset>-<time>``).
+      log: where progress messages go.
+      stop_after: stop (with a checkpoint) after this global step, as if interrupted; for
+        testing exact resume.
+      source: a ``PairSource`` to train on instead of the one ``config.data`` names.
+
+    Returns:
+      ``{'workdir', 'step', 'metrics' (last logged), 'evaluation' (or None)}``.
+    """
+    if config.distributed:
+        jax.distributed.initialize()
+    workdir = Path(workdir) if workdir is not None else default_workdir(config)
+    if source is None:
+        source = build_training_source(config)  # validates data paths before anything is written
+    resumed = prepare_workdir(config, workdir)
+
+    n_devices = choose_devices(config)
+    mesh = step_lib.make_mesh(n_devices)
+    train_step = step_lib.jitted_train_step(config, mesh)
+    replicated = step_lib.state_sharding(mesh)
+    batch_sharding = step_lib.batch_sharding(mesh)
+
+    seed_key = jax.random.key(config.seed)
+    init_key, step_key = jax.random.split(seed_key)
+    make_state = lambda: step_lib.initial_state(config, init_key)  # noqa: E731
+    mngr = ckpt.manager(workdir, keep=config.keep_checkpoints)
+    start = 0
+    if resumed and mngr.latest_step() is not None:
+        start = int(mngr.latest_step())
+        abstract = jax.eval_shape(make_state)
+        abstract = jax.tree.map(
+            lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=replicated), abstract
+        )
+        restored = mngr.restore(start, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
+        state = restored["state"]
+        log(f"resumed {workdir} from step {start}")
+    else:
+        state = jax.device_put(jax.jit(make_state)(), replicated)
+    step_key = jax.device_put(step_key, replicated)
+
+    checkpoint_config = ckpt.checkpoint_config(config.to_json(), state["variables"])
+
+    def save(state_to_save, at_step: int) -> None:
+        if at_step in mngr.all_steps():
+            return
+        mngr.save(
+            at_step,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(state_to_save),
+                config=ocp.args.JsonSave(checkpoint_config),
+            ),
+        )
+        mngr.wait_until_finished()
+
+    writer = _tensorboard_writer(workdir) if config.tensorboard else None
+    metrics_path = workdir / METRICS_FILE
+    end = config.steps if stop_after is None else min(config.steps, stop_after)
+    log(
+        f"training {config.preset} ({config.n_dims}D, strategies {','.join(config.strategies)}) "
+        f"on '{config.data}' for steps {start}..{config.steps} on {n_devices} device(s); run: {workdir}"
+    )
+    last: dict[str, Any] = {}
+    if start < end:
+        loader = Loader(
+            source, seed=config.seed, batch_size=config.batch_size, start_step=start,
+            min_positives=config.min_positives, num_steps=end - start,
+        )
+        progress = Progress(config.steps, start)
+        window_t0, window_steps = time.perf_counter(), 0
+        skipped = {"skipped_corrupt": 0, "skipped_few_positives": 0}
+        data_time = {"data_seconds": 0.0, "wait_seconds": 0.0}
+        try:
+            for step, batch, stats in loader:
+                for k in skipped:
+                    skipped[k] += int(stats.get(k, 0))
+                for k in data_time:
+                    data_time[k] += float(stats.get(k, 0.0))
+                for message in stats.get("errors", ()):
+                    log(f"step {step}: skipped a pair: {message}")
+                arrays = {
+                    k: jax.device_put(np.asarray(batch[k]), batch_sharding)
+                    for k in ("image1", "image2", "matches", "valid")
+                }
+                new_state, metrics = train_step(state, arrays, step_key)
+                host = _host_metrics(metrics)
+                if not math.isfinite(host["loss"]):
+                    latest = mngr.latest_step()
+                    raise TrainingError(
+                        f"non-finite loss ({host['loss']}) at step {step}; stopped without saving "
+                        f"it. The last good checkpoint is step {latest} in {workdir}"
+                    )
+                state = new_state
+                done = step + 1
+                window_steps += 1
+                is_log = done % config.log_every == 0 or done == end
+                if is_log:
+                    now = time.perf_counter()
+                    host["steps_per_second"] = window_steps / max(now - window_t0, 1e-9)
+                    # Per-step data preparation (in the background thread) and the time the
+                    # step actually waited for it, averaged over the logging window.
+                    host.update({k: v / window_steps for k, v in data_time.items()})
+                    host.update(skipped)  # totals since this process started
+                    host["available_positives"] = float(np.mean(batch["num_available"]))
+                    host["step"] = done
+                    window_t0, window_steps = now, 0
+                    data_time = dict.fromkeys(data_time, 0.0)
+                    with metrics_path.open("a") as f:
+                        f.write(json.dumps(host) + "\n")
+                    if writer is not None:
+                        _tensorboard_log(writer, done, host)
+                    last = host
+                progress.update(done, host, force_line=is_log)
+                if done % config.checkpoint_every == 0 or done == end:
+                    save(state, done)
+        finally:
+            loader.close()
+            if writer is not None:
+                writer.close()
+    mngr.close()
+    final_step = int(jax.device_get(state["step"]))
+    log(f"saved step {final_step} to {workdir / ckpt.CHECKPOINT_SUBDIR}")
+
+    evaluation = None
+    if final_step >= config.steps and config.eval_points > 0:
+        from train.heldout import evaluate_heldout
+
+        evaluation = evaluate_heldout(jax.device_get(state["variables"]), config, log=log)
+        (workdir / "evaluation.json").write_text(json.dumps(evaluation, indent=2))
+    log(f"run directory: {workdir}")
+    return {"workdir": str(workdir), "step": final_step, "metrics": last, "evaluation": evaluation}
+
+
+def _tensorboard_writer(workdir: Path):
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError:
+        raise ConfigError(
+            "tensorboard: event files need tensorboardX: pip install 'sand-jax[tensorboard]'"
+        ) from None
+    return SummaryWriter(str(workdir / "tensorboard"))
+
+
+def _tensorboard_log(writer, step: int, metrics: dict[str, Any]) -> None:
+    for k, v in metrics.items():
+        if isinstance(v, list):
+            for i, x in enumerate(v):
+                writer.add_scalar(f"{k}/{i}", x, step)
+        elif isinstance(v, (int, float)):
+            writer.add_scalar(k, v, step)
