@@ -150,3 +150,89 @@ def test_middlebury_pairs_are_consistent_with_the_ground_truth():
     np.testing.assert_array_equal(bwd.matches, fwd.matches[:, [2, 3, 0, 1]])
     np.testing.assert_array_equal(bwd.image1, fwd.image2)
     np.testing.assert_array_equal(bwd.image2, fwd.image1)
+
+
+# --- dense maps -------------------------------------------------------------------------------
+
+from sand_jax.data import formats  # noqa: E402
+from sand_jax.data.dense_maps import DisparityPairs, FlowPairs  # noqa: E402
+
+
+def _rows(rec):
+    return {tuple(np.round(r, 4)) for r in rec.matches[rec.valid].astype(np.float64)}
+
+
+def _write_pair(root, dir1, name1, dir2, name2, hw=(6, 8)):
+    rng = np.random.default_rng(0)
+    formats.write_image(root / dir1 / name1, rng.uniform(size=(*hw, 3)))
+    formats.write_image(root / dir2 / name2, rng.uniform(size=(*hw, 3)))
+
+
+def test_disparity_pairs_png_and_pfm(tmp_path):
+    h, w = 6, 8
+    disp = np.full((h, w), 2.5)
+    disp[:, 0] = 0  # Invalid in the PNG.
+    disp[0, 5] = 7.0  # Lands at -2: outside the right image.
+    _write_pair(tmp_path, "image_2", "000000_10.png", "image_3", "000000_10.png")
+    formats.write_kitti_disparity(tmp_path / "disp_noc_0" / "000000_10.png", disp)
+    pfm = disp.copy()
+    pfm[:, 0] = np.inf  # Middlebury marks unknown with inf.
+    _write_pair(tmp_path, "left", "a.png", "right", "a.png")
+    formats.write_pfm(tmp_path / "disparity" / "a.pfm", pfm)
+    expected = {
+        (x, y, x - 2.5, y) for y in range(h) for x in range(1, w) if x - 2.5 >= 0 and (x, y) != (5, 0)
+    }
+    kitti = DisparityPairs(tmp_path, n_positives=100, occlusion_radius=None).get(0, 0)
+    assert _rows(kitti) == expected
+    own = DisparityPairs(tmp_path, left_dir="left", right_dir="right", disparity_dir="disparity",
+                         n_positives=100, occlusion_radius=None).get(0, 0)
+    assert _rows(own) == expected
+    # Occlusion: x = 7 with d = 4.5 (nearer) lands at 2.5, exactly on the match of the far
+    # background pixel x = 5 (d = 2.5), which is hidden in the right image and dropped.
+    disp2 = disp.copy()
+    disp2[2, 7] = 4.5
+    formats.write_kitti_disparity(tmp_path / "disp_noc_0" / "000000_10.png", disp2)
+    occ = DisparityPairs(tmp_path, n_positives=100).get(0, 0)
+    assert (5, 2, 2.5, 2) not in _rows(occ) and (7, 2, 2.5, 2) in _rows(occ)
+
+
+def test_flow_pairs_kitti_png_and_flo(tmp_path):
+    h, w = 6, 8
+    flow = np.zeros((h, w, 2))
+    flow[..., 0], flow[..., 1] = 1.25, -0.5
+    valid = np.ones((h, w), bool)
+    valid[3, 3] = False
+    _write_pair(tmp_path, "image_2", "000007_10.png", "image_2", "000007_11.png")
+    formats.write_kitti_flow(tmp_path / "flow_noc" / "000007_10.png", flow, valid)
+    _write_pair(tmp_path, "image1", "f.png", "image2", "f.png")
+    formats.write_flo(tmp_path / "flow" / "f.flo", flow, valid)
+    expected = {
+        (x, y, x + 1.25, y - 0.5) for y in range(1, h) for x in range(w - 2) if (x, y) != (3, 3)
+    }
+    src = FlowPairs(tmp_path, n_positives=100)
+    assert src.paths(0)[1].endswith("000007_11.png")
+    assert _rows(src.get(0, 0)) == expected
+    own = FlowPairs(tmp_path, image1_dir="image1", image2_dir="image2", flow_dir="flow",
+                    image2_rename=None, n_positives=100)
+    assert _rows(own.get(0, 0)) == expected
+
+
+def test_dense_maps_crop_scale_and_errors(tmp_path):
+    hw = (20, 30)
+    _write_pair(tmp_path, "image_2", "x_10.png", "image_3", "x_10.png", hw=hw)
+    formats.write_kitti_disparity(tmp_path / "disp_noc_0" / "x_10.png", np.full(hw, 3.0))
+    rec = DisparityPairs(tmp_path, scale=0.5, crop_hw=(8, 12), n_positives=50).get(1, 0)
+    assert rec.image1.shape == (8, 12, 3)
+    m = rec.matches[rec.valid]
+    np.testing.assert_allclose(m[:, 0] - m[:, 2], 1.5)  # Disparity scales with the image.
+    with pytest.raises(DataError, match="does not fit"):
+        DisparityPairs(tmp_path, crop_hw=(40, 12)).get(0, 0)
+    formats.write_kitti_disparity(tmp_path / "disp_noc_0" / "y_10.png", np.full(hw, 3.0))
+    with pytest.raises(DataError, match=r"y_10.png has no image .*image_2/y_10"):
+        DisparityPairs(tmp_path)
+    formats.write_kitti_disparity(tmp_path / "disp_noc_0" / "y_10.png", np.full((5, 5), 3.0))
+    _write_pair(tmp_path, "image_2", "y_10.png", "image_3", "y_10.png", hw=hw)
+    with pytest.raises(DataError, match=r"y_10.png: map of size \(5, 5\)"):
+        DisparityPairs(tmp_path).get(0, 1)
+    with pytest.raises(DataError, match="missing folder.*flow_noc"):
+        FlowPairs(tmp_path)

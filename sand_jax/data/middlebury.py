@@ -24,11 +24,10 @@ from __future__ import annotations
 
 import functools
 
-import cv2
 import numpy as np
 
-from sand_jax.data.record import PairRecord, as_rgb_float, make_record
-from sand_jax.geometry import disparity_correspondences, in_image_mask, scale_points
+from sand_jax.data.record import PairRecord, as_rgb_float, make_record, rescale_pair
+from sand_jax.geometry import disparity_correspondences
 
 __all__ = ["MIDDLEBURY_DOFFS", "MiddleburySource", "middlebury_pairs"]
 
@@ -48,14 +47,6 @@ def _load() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     for a in (left, right, matches):
         a.setflags(write=False)
     return left, right, matches
-
-
-def _resize(image: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
-    if image.shape[:2] == hw:
-        return image.copy()
-    shrink = hw[0] < image.shape[0]
-    interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
-    return cv2.resize(image, (hw[1], hw[0]), interpolation=interp)
 
 
 class MiddleburySource:
@@ -83,15 +74,8 @@ class MiddleburySource:
         return 2
 
     def get(self, seed: int, index: int) -> PairRecord:
-        left, right, matches = _load()
-        h, w = left.shape[:2]
-        hw = (max(1, round(h * self.scale)), max(1, round(w * self.scale)))
-        c1 = scale_points(matches[:, :2], (h, w), hw)
-        c2 = scale_points(matches[:, 2:], (h, w), hw)
-        keep = in_image_mask(c1, hw) & in_image_mask(c2, hw)
-        scaled = np.concatenate([c1[keep], c2[keep]], axis=1)
+        image1, image2, scaled = rescale_pair(*_load(), self.scale)
         rng = np.random.default_rng([seed, index // 2])
-        image1, image2 = _resize(left, hw), _resize(right, hw)
         if index % 2 == 1:
             image1, image2 = image2, image1
             scaled = scaled[:, [2, 3, 0, 1]]

@@ -132,10 +132,44 @@ def make_record(
     if n < 1:
         raise ValueError(f"n_positives must be >= 1; got {n}")
     out, valid, available = pad_matches(rng, matches, n)
+
+    def own(image: np.ndarray) -> np.ndarray:
+        # Records are the caller's to modify: never hand out a cached, read-only array.
+        image = np.ascontiguousarray(image, np.float32)
+        return image if image.flags.writeable else image.copy()
+
     return PairRecord(
-        np.ascontiguousarray(image1, np.float32),
-        np.ascontiguousarray(image2, np.float32),
+        own(image1),
+        own(image2),
         out,
         valid,
         int(available),
     )
+
+
+def rescale_pair(
+    image1: np.ndarray, image2: np.ndarray, matches: np.ndarray, scale: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Resizes both images by ``scale`` and maps ``matches (M, 4)`` consistently.
+
+    The new size is ``round(H * scale) x round(W * scale)``; points map with the pixel-centre
+    rule ``x' = (x + 0.5) * W' / W - 0.5`` (:func:`sand_jax.geometry.scale_points`), and
+    matches that leave either resized image are dropped. Shrinking uses ``cv2.INTER_AREA``.
+    """
+    import cv2  # Local: the record module itself stays numpy-only.
+
+    from sand_jax.geometry import in_image_mask, scale_points
+
+    if not scale > 0:
+        raise ValueError(f"scale must be > 0; got {scale}")
+    h, w = image1.shape[:2]
+    hw = (max(1, round(h * scale)), max(1, round(w * scale)))
+    if hw == (h, w):
+        return image1, image2, np.asarray(matches, np.float64).reshape(-1, 4)
+    interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
+    resized = [cv2.resize(im, (hw[1], hw[0]), interpolation=interp) for im in (image1, image2)]
+    matches = np.asarray(matches, np.float64).reshape(-1, 4)
+    c1 = scale_points(matches[:, :2], (h, w), hw)
+    c2 = scale_points(matches[:, 2:], (h, w), hw)
+    keep = in_image_mask(c1, hw) & in_image_mask(c2, hw)
+    return resized[0], resized[1], np.concatenate([c1[keep], c2[keep]], axis=1)
