@@ -20,6 +20,7 @@ import numpy as np
 __all__ = [
     "apply_homography",
     "backproject_depth",
+    "depth_map_visible",
     "disparity_correspondences",
     "flow_correspondences",
     "in_image_mask",
@@ -244,18 +245,71 @@ def zbuffer_visible(
     d = depth[testable]
     nearest = np.full((h, w), np.inf)
     np.minimum.at(nearest, (yi, xi), d)
-    if radius > 0:
-        # A grey erosion is a min filter; the kernel is the disc dx^2 + dy^2 <= radius^2.
-        off = np.arange(-radius, radius + 1)
-        kernel = (off[:, None] ** 2 + off[None, :] ** 2 <= radius**2).astype(np.uint8)
-        nearest = cv2.erode(
-            nearest.astype(np.float32), kernel, borderType=cv2.BORDER_CONSTANT,
-            borderValue=np.inf,
-        ).astype(np.float64)
+    nearest = _min_filter_disc(nearest, radius)
     # float32 buffer rounding is far below any useful tolerance; the tiny slack keeps a point
     # from being hidden by its own rounded depth.
     visible[testable] = nearest[yi, xi] >= d * (1.0 - depth_tolerance) * (1.0 - 1e-6)
     return visible
+
+
+def _min_filter_disc(buffer: np.ndarray, radius: int) -> np.ndarray:
+    """Minimum over the disc ``dx^2 + dy^2 <= radius^2`` around each pixel (inf outside)."""
+    if radius == 0:
+        return buffer
+    # A grey erosion is a min filter with the kernel as its neighbourhood.
+    off = np.arange(-radius, radius + 1)
+    kernel = (off[:, None] ** 2 + off[None, :] ** 2 <= radius**2).astype(np.uint8)
+    return cv2.erode(
+        buffer.astype(np.float32), kernel, borderType=cv2.BORDER_CONSTANT, borderValue=np.inf
+    ).astype(np.float64)
+
+
+def depth_map_visible(
+    uv: np.ndarray,
+    depth: np.ndarray,
+    depth_map: np.ndarray,
+    *,
+    radius: int = 1,
+    depth_tolerance: float = 0.03,
+) -> np.ndarray:
+    """Tests projected points against the target view's own depth map.
+
+    A point (rounded to its nearest pixel) is kept when (a) no known depth-map pixel within
+    the disc ``dx^2 + dy^2 <= radius^2`` is nearer than ``depth * (1 - depth_tolerance)``
+    (nothing in front of it, also just beside it, so points at an occluder's edge go), and
+    (b) where the depth map is known at its own pixel, it is not farther than
+    ``depth * (1 + depth_tolerance)`` either (a point floating in front of the observed
+    surface means inconsistent data). Unknown depth (non-finite or <= 0) tests nothing.
+
+    Args:
+      uv: ``(N, 2)`` projected points; depth: ``(N,)`` their z-depths.
+      depth_map: ``(H, W)`` z-depth of the target view.
+
+    Returns:
+      ``(N,)`` bool; points outside the image or with non-positive depth are False.
+    """
+    uv = _points(uv, 2, "uv")
+    depth = np.asarray(depth, dtype=np.float64)
+    depth_map = np.asarray(depth_map, dtype=np.float64)
+    if depth.shape != (uv.shape[0],):
+        raise ValueError(f"depth must have shape ({uv.shape[0]},); got {depth.shape}")
+    if depth_map.ndim != 2:
+        raise ValueError(f"depth_map must have shape (H, W); got {depth_map.shape}")
+    if int(radius) != radius or radius < 0:
+        raise ValueError(f"radius must be a non-negative integer; got {radius}")
+    h, w = depth_map.shape
+    known = np.isfinite(depth_map) & (depth_map > 0)
+    buffer = np.where(known, depth_map, np.inf)
+    ok = positive_depth_mask(depth) & in_image_mask(uv, (h, w), margin=-0.5 + 1e-9)
+    out = np.zeros(uv.shape[0], bool)
+    xi = np.clip(np.floor(uv[ok, 0] + 0.5).astype(np.int64), 0, w - 1)
+    yi = np.clip(np.floor(uv[ok, 1] + 0.5).astype(np.int64), 0, h - 1)
+    d = depth[ok]
+    nothing_in_front = _min_filter_disc(buffer, int(radius))[yi, xi] >= d * (1.0 - depth_tolerance)
+    own = buffer[yi, xi]
+    not_floating = ~np.isfinite(own) | (own <= d * (1.0 + depth_tolerance))
+    out[ok] = nothing_in_front & not_floating
+    return out
 
 
 def scale_points(

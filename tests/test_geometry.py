@@ -187,3 +187,18 @@ def test_bad_shapes_raise_clear_errors():
         g.zbuffer_visible(np.zeros((1, 2)), np.ones(1), (4, 4), radius=1.5)
     with pytest.raises(ValueError, match="non-finite"):
         g.invert_rigid(np.full((4, 4), math.nan))
+
+
+def test_depth_map_visible_hand_cases():
+    depth_map = np.full((8, 8), 10.0)
+    depth_map[:, 5:] = 4.0  # A near object on the right.
+    depth_map[0, 0] = 0.0  # Unknown.
+    uv = np.array([[1.0, 3], [3.6, 3], [2.2, 3], [6.0, 3], [6.0, 5], [0, 0], [1, 6]])
+    depth = np.array([10.1, 10.0, 10.0, 4.0, 10.0, 3.0, 5.0])
+    got = g.depth_map_visible(uv, depth, depth_map, radius=1, depth_tolerance=0.03)
+    # 0: on the far surface; 1: rounds to x = 4, beside the near object (x = 5): dropped;
+    # 2: far surface two pixels away from it: kept; 3: on the near object; 4: behind it;
+    # 5: unknown depth there, nothing nearer beside it; 6: floats in front of the surface.
+    np.testing.assert_array_equal(got, [True, False, True, True, False, True, False])
+    got0 = g.depth_map_visible(uv, depth, depth_map, radius=0, depth_tolerance=0.03)
+    assert got0[1]  # Radius 0 looks at the own pixel only.

@@ -262,12 +262,8 @@ class KittiOdometry:
         )
         rng = np.random.default_rng([seed, index])
         if self.crop_hw is not None:
-            h, w = image1.shape[:2]
-            if self.crop_hw[0] > h or self.crop_hw[1] > w:
-                raise DataError(f"crop {self.crop_hw} does not fit {seq.images[i]} ({h}x{w})")
-            for _ in range(self.max_tries):
-                crop = random_crop(rng, image1, image2, matches, self.crop_hw)
-                if crop[2].shape[0] >= self.min_positives:
-                    break
-            image1, image2, matches = crop
+            image1, image2, matches = random_crop(
+                rng, image1, image2, matches, self.crop_hw, min_positives=self.min_positives,
+                max_tries=self.max_tries, name=seq.images[i],
+            )
         return make_record(rng, image1, image2, matches, self.n_positives)

@@ -97,26 +97,36 @@ def random_crop(
     image2: np.ndarray,
     matches: np.ndarray,
     crop_hw: tuple[int, int],
+    *,
+    min_positives: int = 0,
+    max_tries: int = 1,
+    name: str = "image",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Crops the same random ``crop_hw`` window from both ``(H, W, C)`` images.
 
     ``matches (M, 4)`` are shifted into the window and those leaving either crop are dropped.
     The same window is used in both images because the sources' pairs are near-aligned views,
-    so it keeps most matches. Raises :class:`DataError` if an image is smaller than the crop.
+    so it keeps most matches. A window keeping fewer than ``min_positives`` matches is redrawn,
+    up to ``max_tries`` draws in all (the last is returned). Raises :class:`DataError` naming
+    ``name`` if the images are smaller than the crop.
     """
     ch, cw = int(crop_hw[0]), int(crop_hw[1])
     h, w = image1.shape[:2]
     if image2.shape[:2] != (h, w):
-        raise DataError(f"pair images differ in size: {image1.shape} vs {image2.shape}")
+        raise DataError(f"{name}: pair images differ in size: {image1.shape} vs {image2.shape}")
     if ch > h or cw > w or ch < 1 or cw < 1:
-        raise DataError(f"crop {ch}x{cw} does not fit an image of {h}x{w}")
-    y0 = int(rng.integers(0, h - ch + 1))
-    x0 = int(rng.integers(0, w - cw + 1))
-    m = np.asarray(matches, np.float64).reshape(-1, 4) - np.array([x0, y0, x0, y0], np.float64)
-    keep = (
-        (m[:, 0] >= 0) & (m[:, 0] <= cw - 1) & (m[:, 1] >= 0) & (m[:, 1] <= ch - 1)
-        & (m[:, 2] >= 0) & (m[:, 2] <= cw - 1) & (m[:, 3] >= 0) & (m[:, 3] <= ch - 1)
-    )
+        raise DataError(f"crop {ch}x{cw} does not fit {name} ({h}x{w})")
+    matches = np.asarray(matches, np.float64).reshape(-1, 4)
+    for _ in range(max(1, max_tries)):
+        y0 = int(rng.integers(0, h - ch + 1))
+        x0 = int(rng.integers(0, w - cw + 1))
+        m = matches - np.array([x0, y0, x0, y0], np.float64)
+        keep = (
+            (m[:, 0] >= 0) & (m[:, 0] <= cw - 1) & (m[:, 1] >= 0) & (m[:, 1] <= ch - 1)
+            & (m[:, 2] >= 0) & (m[:, 2] <= cw - 1) & (m[:, 3] >= 0) & (m[:, 3] <= ch - 1)
+        )
+        if keep.sum() >= min_positives:
+            break
     return image1[y0 : y0 + ch, x0 : x0 + cw], image2[y0 : y0 + ch, x0 : x0 + cw], m[keep]
 
 

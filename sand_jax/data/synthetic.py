@@ -23,7 +23,14 @@ import numpy as np
 from sand_jax.data import formats
 from sand_jax.data.photos import load_photo
 
-__all__ = ["Plane", "SyntheticKitti", "SyntheticScene", "write_synthetic_kitti"]
+__all__ = [
+    "Plane",
+    "SyntheticDepthPose",
+    "SyntheticKitti",
+    "SyntheticScene",
+    "write_synthetic_depth_pose",
+    "write_synthetic_kitti",
+]
 
 SKY = np.array([0.6, 0.75, 0.95], np.float32)
 CAMERA_HEIGHT = 1.65
@@ -235,3 +242,70 @@ def write_synthetic_kitti(
     formats.write_kitti_times(os.path.join(seq_dir, "times.txt"), 0.1036 * np.arange(n_frames))
     formats.write_kitti_poses(os.path.join(os.fspath(root), "poses", f"{sequence}.txt"), poses)
     return SyntheticKitti(os.fspath(root), sequence, scene, poses, projections, velo_to_cam0, (h, w))
+
+
+class SyntheticDepthPose(NamedTuple):
+    """What :func:`write_synthetic_depth_pose` wrote, with its ground truth."""
+
+    root: str
+    scene: SyntheticScene
+    poses: np.ndarray  # (N, 4, 4) camera-to-world
+    intrinsics: np.ndarray  # (N, 3, 3)
+    image_hw: tuple[int, int]
+
+
+def write_synthetic_depth_pose(
+    root: str | os.PathLike,
+    *,
+    n_frames: int = 4,
+    image_hw: tuple[int, int] = (64, 160),
+    seed: int = 0,
+    depth_format: str = "png",
+    depth_scale: float = 500.0,
+    supersample: int = 2,
+) -> SyntheticDepthPose:
+    """Writes the corridor scene in the :mod:`sand_jax.data.depth_pose` layout.
+
+    ``rgb/NNNNNN.png``, ``depth/NNNNNN.{png,npy}`` (z-depth at pixel centres; PNG stores
+    ``depth * depth_scale`` as uint16, 0 where nothing is hit or out of range),
+    ``intrinsics.txt`` (one K per frame: the focal length changes a little per frame so that a
+    reader must use each frame's own K) and ``poses.txt`` (camera-to-world, 4x4 per line).
+    """
+    if depth_format not in ("png", "npy"):
+        raise ValueError(f"depth_format must be 'png' or 'npy'; got {depth_format!r}")
+    if n_frames < 2:
+        raise ValueError(f"n_frames must be >= 2; got {n_frames}")
+    h, w = int(image_hw[0]), int(image_hw[1])
+    rng = np.random.default_rng([seed, 20190617])
+    scene = _build_scene(rng, with_occluders=True)
+    poses = np.tile(np.eye(4), (n_frames, 1, 1))
+    ks = np.zeros((n_frames, 3, 3))
+    for i in range(n_frames):
+        poses[i, :3, :3] = cv2.Rodrigues(np.array([0.01 * i, -0.02 * i, 0.005 * i]))[0]
+        poses[i, :3, 3] = [0.2 * i, -0.05 * i, 1.0 * i + 0.5]
+        f = 0.6 * w * (1 + 0.02 * i)
+        ks[i] = [[f, 0, (w - 1) / 2 + 0.4 * i], [0, f * 1.01, (h - 1) / 2 - 0.3 * i], [0, 0, 1]]
+    root = os.fspath(root)
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    pix = np.stack([xs.ravel(), ys.ravel(), np.ones(h * w)], axis=1)
+    for i in range(n_frames):
+        k_inv, rot, centre = np.linalg.inv(ks[i]), poses[i, :3, :3], poses[i, :3, 3]
+        formats.write_image(os.path.join(root, "rgb", f"{i:06d}.png"),
+                            _render(scene, k_inv, centre, rot, (h, w), supersample))
+        # Unnormalised rays K^-1 (x, y, 1) have camera z = 1, so the hit parameter is z-depth.
+        z, _, _ = scene.cast(centre, pix @ k_inv.T @ rot.T)
+        z = np.where(np.isfinite(z), z, 0.0).reshape(h, w)
+        os.makedirs(os.path.join(root, "depth"), exist_ok=True)
+        if depth_format == "png":
+            raw = np.round(z * depth_scale)
+            raw[(raw > 65535) | (raw < 0)] = 0
+            cv2.imwrite(os.path.join(root, "depth", f"{i:06d}.png"), raw.astype(np.uint16))
+        else:
+            np.save(os.path.join(root, "depth", f"{i:06d}.npy"), z.astype(np.float32))
+    with open(os.path.join(root, "intrinsics.txt"), "w") as f:
+        f.write("# K row-major, one line per frame\n")
+        f.writelines(" ".join(f"{v:.12e}" for v in k.ravel()) + "\n" for k in ks)
+    with open(os.path.join(root, "poses.txt"), "w") as f:
+        f.write("# camera-to-world 4x4 row-major, one line per frame\n")
+        f.writelines(" ".join(f"{v:.12e}" for v in m.ravel()) + "\n" for m in poses)
+    return SyntheticDepthPose(root, scene, poses, ks, (h, w))
