@@ -43,8 +43,37 @@ def time_it(fn: Callable[[], object], *, warmup: int, runs: int) -> tuple[float,
     return statistics.median(times), times
 
 
-def jax_matmul_gflops(n: int = 4096, runs: int = 3) -> float:
-    """float32 ``n x n @ n x n`` rate through JAX (2 n^3 FLOP per product), median of ``runs``."""
+def time_interleaved(
+    fns: dict[str, Callable[[], object]], *, warmup: int, runs: int
+) -> dict[str, list[float]]:
+    """Wall times of each ``fn()`` (which must block), the functions taking turns run by run,
+    so that load from other processes falls on all of them alike. ``warmup`` calls each first."""
+    for fn in fns.values():
+        for _ in range(warmup):
+            fn()
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(runs):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t0)
+    return times
+
+
+def torch_matmul_gflops(n: int = 4096, runs: int = 5) -> float:
+    """The same float32 product through PyTorch (its BLAS), best of ``runs``, for reference."""
+    import torch
+
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(n, n, generator=g)
+    b = torch.randn(n, n, generator=g)
+    _, times = time_it(lambda: a @ b, warmup=1, runs=runs)
+    return 2 * n**3 / min(times) / 1e9
+
+
+def jax_matmul_gflops(n: int = 4096, runs: int = 5) -> float:
+    """float32 ``n x n @ n x n`` rate through JAX (2 n^3 FLOP per product): the best of ``runs``
+    after a warm-up (a peak reference; other processes only ever slow a run down)."""
     import jax
     import jax.numpy as jnp
 
@@ -52,8 +81,8 @@ def jax_matmul_gflops(n: int = 4096, runs: int = 3) -> float:
     a = jax.random.normal(ka, (n, n), jnp.float32)
     b = jax.random.normal(kb, (n, n), jnp.float32)
     mm = jax.jit(lambda x, y: x @ y)
-    med, _ = time_it(lambda: mm(a, b).block_until_ready(), warmup=1, runs=runs)
-    return 2 * n**3 / med / 1e9
+    _, times = time_it(lambda: mm(a, b).block_until_ready(), warmup=1, runs=runs)
+    return 2 * n**3 / min(times) / 1e9
 
 
 def machine_line() -> str:
