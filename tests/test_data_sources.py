@@ -236,3 +236,62 @@ def test_dense_maps_crop_scale_and_errors(tmp_path):
         DisparityPairs(tmp_path).get(0, 1)
     with pytest.raises(DataError, match="missing folder.*flow_noc"):
         FlowPairs(tmp_path)
+
+
+# --- registry ---------------------------------------------------------------------------------
+
+from sand_jax.data.depth_pose import DepthPoseSource  # noqa: E402
+from sand_jax.data.sources import build_source, parse_source_spec  # noqa: E402
+from sand_jax.data.synthetic import write_synthetic_depth_pose  # noqa: E402
+
+
+def test_build_source_defaults_to_training_photos():
+    source = build_source("photos", crop_hw=(32, 32), n_positives=16)
+    assert isinstance(source, HomographyPairs) and source.photo_names == list(TRAIN_PHOTOS)
+    assert source.get(0, 0).image1.shape == (32, 32, 3)
+
+
+@pytest.mark.parametrize("photos", [["chelsea"], ["astronaut", "coffee"], ["cat"], ["stereo_motorcycle"]])
+def test_build_source_refuses_held_out_photo_names(photos):
+    with pytest.raises(ValueError, match="held-out evaluation data"):
+        build_source("photos", photos=photos)
+
+
+def test_build_source_refuses_evaluation_arrays_and_middlebury():
+    import skimage.data
+
+    with pytest.raises(ValueError, match=r"photos\[0\] is held-out"):
+        build_source("photos", photos=[load_photo("coffee")])
+    with pytest.raises(ValueError, match=r"photos\[1\] is held-out"):
+        build_source("photos", photos=[load_photo("rocket"), skimage.data.stereo_motorcycle()[1]])
+    for name in ("middlebury", "stereo_motorcycle"):
+        with pytest.raises(ValueError, match="evaluation-only"):
+            build_source(name)
+
+
+def test_build_source_errors():
+    with pytest.raises(ValueError, match=r"unknown data source 'nope'.*'kitti'"):
+        build_source("nope")
+    with pytest.raises(ValueError, match=r"unknown option\(s\) \['crop'\].*crop_hw"):
+        build_source("photos", crop=(3, 3))
+    with pytest.raises(ValueError, match="needs root"):
+        build_source("kitti")
+    with pytest.raises(ValueError, match="crop_hw='big'"):
+        build_source("photos", crop_hw="big")
+    with pytest.raises(ValueError, match="not key=value"):
+        parse_source_spec("kitti:root")
+
+
+def test_string_options_from_a_command_line(tmp_path):
+    write_synthetic_depth_pose(tmp_path, n_frames=3, image_hw=(40, 80), supersample=1)
+    name, options = parse_source_spec(
+        f"depth:root={tmp_path},depth_scale=500,crop_hw=32x64,frame_gap=1+1,"
+        "check_target_depth=false,occlusion_radius=none,n_positives=64"
+    )
+    source = build_source(name, **options)
+    assert isinstance(source, DepthPoseSource) and len(source) == 2
+    assert source.crop_hw == (32, 64) and source.check_target_depth is False
+    assert source.geometry["occlusion_radius"] is None and source.n_positives == 64
+    photos = build_source("photos", photos="astronaut+rocket", scale_range="0.9+1.1", crop_hw="16x16")
+    assert photos.photo_names == ["astronaut", "rocket"] and photos.crop_hw == (16, 16)
+    np.testing.assert_allclose(photos.scale_range, (0.9, 1.1))

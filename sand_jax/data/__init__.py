@@ -1,5 +1,40 @@
-"""Correspondence sources: every source yields the same :class:`PairRecord`."""
+"""Correspondence sources: every source yields the same :class:`PairRecord`.
 
-from sand_jax.data.record import PairRecord, PairSource, pad_matches
+Training sources (build them by name with :func:`build_source`): :class:`HomographyPairs`
+(default, bundled photos), :class:`KittiOdometry`, :class:`DisparityPairs`,
+:class:`FlowPairs`, :class:`DepthPoseSource`. Evaluation only: :class:`MiddleburySource` /
+:func:`middlebury_pairs` and the ``HELDOUT_PHOTOS``. :class:`Loader` batches any source.
+"""
 
-__all__ = ["PairRecord", "PairSource", "pad_matches"]
+from sand_jax.data.dense_maps import DisparityPairs, FlowPairs
+from sand_jax.data.depth_pose import DepthPoseSource
+from sand_jax.data.homography import HomographyPairs
+from sand_jax.data.kitti import KittiOdometry
+from sand_jax.data.loader import Loader
+from sand_jax.data.middlebury import MiddleburySource, middlebury_pairs
+from sand_jax.data.photos import HELDOUT_PHOTOS, TRAIN_PHOTOS, load_photo
+from sand_jax.data.record import DataError, PairRecord, PairSource, pad_matches
+from sand_jax.data.sources import build_source, parse_source_spec
+from sand_jax.data.synthetic import write_synthetic_depth_pose, write_synthetic_kitti
+
+__all__ = [
+    "DataError",
+    "DepthPoseSource",
+    "DisparityPairs",
+    "FlowPairs",
+    "HELDOUT_PHOTOS",
+    "HomographyPairs",
+    "KittiOdometry",
+    "Loader",
+    "MiddleburySource",
+    "PairRecord",
+    "PairSource",
+    "TRAIN_PHOTOS",
+    "build_source",
+    "load_photo",
+    "middlebury_pairs",
+    "pad_matches",
+    "parse_source_spec",
+    "write_synthetic_depth_pose",
+    "write_synthetic_kitti",
+]

@@ -1,0 +1,148 @@
+"""Training-source registry for the trainer's ``--data`` flag.
+
+``build_source(name, **options)`` builds one of:
+
+- ``photos`` (default): :class:`~sand_jax.data.homography.HomographyPairs` on ``TRAIN_PHOTOS``.
+  Options: ``photos`` (names, default ``TRAIN_PHOTOS``), ``crop_hw``, ``n_positives``,
+  ``source_scale_range``, ``scale_range``, ``max_rotation_deg``, ``perspective``,
+  ``max_translation``, ``brightness``, ``contrast``, ``noise_std``, ``blur_sigma_max``,
+  ``strength``, ``min_positives``, ``max_tries``.
+- ``kitti``: :class:`~sand_jax.data.kitti.KittiOdometry`. Options: ``root`` (required),
+  ``sequences``, ``camera``, ``frame_gap``, ``n_positives``, ``crop_hw``, ``min_positives``,
+  ``occlusion_radius``, ``depth_tolerance``, ``min_depth``, ``max_tries``.
+- ``disparity``: :class:`~sand_jax.data.dense_maps.DisparityPairs`. Options: ``root``
+  (required), ``left_dir``, ``right_dir``, ``disparity_dir``, ``n_positives``, ``crop_hw``,
+  ``scale``, ``occlusion_radius``, ``depth_tolerance``, ``min_positives``, ``max_tries``.
+- ``flow``: :class:`~sand_jax.data.dense_maps.FlowPairs`. Options: ``root`` (required),
+  ``image1_dir``, ``image2_dir``, ``flow_dir``, ``image2_rename``, ``n_positives``,
+  ``crop_hw``, ``scale``, ``min_positives``, ``max_tries``.
+- ``depth``: :class:`~sand_jax.data.depth_pose.DepthPoseSource`. Options: ``root``
+  (required), ``frame_gap``, ``depth_scale``, ``n_positives``, ``crop_hw``, ``pixel_stride``,
+  ``occlusion_radius``, ``depth_tolerance``, ``min_depth``, ``check_target_depth``,
+  ``min_positives``, ``max_tries``.
+
+Each option means what the class documents. Options may also be given as strings (from a
+command line), converted by the option's declared type: ``none`` -> None; ``true``/``false``;
+numbers; tuples separated by ``+`` (``sequences=00+01``, ``image2_rename=_10+_11``) or, for
+numeric tuples, also ``x`` (``crop_hw=160x320``). :func:`parse_source_spec` splits a whole
+``name:key=value,key=value`` flag.
+
+Batches need one image size: give ``crop_hw`` for sources whose images vary in size (KITTI
+sequences differ; ``photos`` always crops).
+
+The Middlebury pair (``skimage.data.stereo_motorcycle``) and the held-out photos are
+evaluation data: this registry refuses to make a training source from them.
+"""
+
+from __future__ import annotations
+
+import inspect
+import os
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from sand_jax.data.dense_maps import DisparityPairs, FlowPairs
+from sand_jax.data.depth_pose import DepthPoseSource
+from sand_jax.data.homography import HomographyPairs
+from sand_jax.data.kitti import KittiOdometry
+from sand_jax.data.photos import EVALUATION_ONLY, HELDOUT_PHOTOS, TRAIN_PHOTOS, load_photo
+from sand_jax.data.record import PairSource, as_rgb_float
+
+__all__ = ["SOURCES", "build_source", "parse_source_spec"]
+
+SOURCES: dict[str, Callable[..., PairSource]] = {
+    "photos": HomographyPairs,
+    "kitti": KittiOdometry,
+    "disparity": DisparityPairs,
+    "flow": FlowPairs,
+    "depth": DepthPoseSource,
+}
+_EVALUATION_NAMES = ("middlebury", "stereo_motorcycle", "motorcycle")
+
+
+def parse_source_spec(spec: str) -> tuple[str, dict[str, str]]:
+    """``'kitti:root=/data/kitti,crop_hw=160x320'`` -> ``('kitti', {'root': ..., ...})``."""
+    name, _, rest = spec.partition(":")
+    options: dict[str, str] = {}
+    for item in filter(None, (s.strip() for s in rest.split(","))):
+        key, eq, value = item.partition("=")
+        if not eq or not key.strip():
+            raise ValueError(f"data option {item!r} in {spec!r} is not key=value")
+        options[key.strip()] = value.strip()
+    return name.strip(), options
+
+
+def _coerce(key: str, value: str, param: inspect.Parameter) -> Any:
+    annotation = str(param.annotation)
+    default = param.default
+    if value.lower() == "none":
+        return None
+    if isinstance(default, bool) or annotation == "bool":
+        if value.lower() in ("true", "1", "yes"):
+            return True
+        if value.lower() in ("false", "0", "no"):
+            return False
+        raise ValueError(f"option {key}={value!r}: expected true or false")
+    try:
+        if annotation.startswith(("tuple", "Sequence")) or isinstance(default, tuple):
+            if "str" in annotation:
+                return tuple(value.split("+"))
+            kind = float if "float" in annotation else int
+            return tuple(kind(v) for v in value.replace("x", "+").split("+"))
+        if annotation.startswith("int") or (isinstance(default, int) and "float" not in annotation):
+            return int(value)
+        if annotation.startswith("float") or "float" in annotation:
+            return float(value)
+    except ValueError:
+        raise ValueError(f"option {key}={value!r} does not parse as {annotation}") from None
+    return value
+
+
+def _refuse_evaluation_photos(photos: Any) -> None:
+    import skimage.data  # Only when arrays are passed: the comparison needs the originals.
+
+    held = [load_photo(n) for n in HELDOUT_PHOTOS]
+    left, right, _ = skimage.data.stereo_motorcycle()
+    held += [as_rgb_float(left), as_rgb_float(right)]
+    for i, photo in enumerate(photos):
+        if isinstance(photo, str):
+            continue
+        photo = as_rgb_float(photo, f"photos[{i}]")
+        if any(h.shape == photo.shape and np.allclose(h, photo, atol=1 / 255) for h in held):
+            raise ValueError(f"photos[{i}] is held-out evaluation data; it cannot be trained on")
+
+
+def build_source(name: str = "photos", **options: Any) -> PairSource:
+    """Builds the training source ``name`` with ``options`` (see the module docstring)."""
+    key = name.strip().lower()
+    if key in _EVALUATION_NAMES:
+        raise ValueError(
+            f"{name!r} (Middlebury stereo_motorcycle) is evaluation-only data; train on "
+            f"one of {sorted(SOURCES)}"
+        )
+    if key not in SOURCES:
+        raise ValueError(f"unknown data source {name!r}; choose from {sorted(SOURCES)}")
+    cls = SOURCES[key]
+    params = dict(inspect.signature(cls.__init__).parameters)
+    params.pop("self")
+    unknown = sorted(set(options) - set(params))
+    if unknown:
+        raise ValueError(f"unknown option(s) {unknown} for data source {key!r}; valid: {sorted(params)}")
+    kwargs = {
+        k: _coerce(k, v, params[k]) if isinstance(v, str) and k != "root" else v
+        for k, v in options.items()
+    }
+    if key == "photos":
+        photos = kwargs.pop("photos", TRAIN_PHOTOS)
+        banned = [p for p in photos if isinstance(p, str) and p in EVALUATION_ONLY]
+        if banned:
+            raise ValueError(f"photos {banned} are held-out evaluation data; train on {TRAIN_PHOTOS}")
+        if any(not isinstance(p, str) for p in photos):
+            _refuse_evaluation_photos(photos)
+        return HomographyPairs(photos, **kwargs)
+    if "root" not in kwargs:
+        raise ValueError(f"data source {key!r} needs root=<folder>")
+    kwargs["root"] = os.fspath(kwargs["root"])
+    return cls(**kwargs)
