@@ -208,9 +208,9 @@ def zbuffer_visible(
 
     Points are rounded to their nearest pixel. A point is kept when no projected point whose
     pixel lies within the disc ``dx^2 + dy^2 <= radius^2`` around its own pixel is nearer than
-    ``depth * (1 - depth_tolerance)``.
-    That is, it is the nearest surface there up to a relative tolerance, so neighbours on the
-    same surface do not hide each other while a foreground object does. The radius should
+    ``depth * (1 - depth_tolerance)``: it is the nearest surface there up to a relative
+    tolerance, so neighbours on the same surface do not hide each other while a foreground
+    object does. The radius should
     cover the gaps between projected samples (sparse lidar needs a few pixels, a dense depth
     map one); points on steep surfaces far away may be dropped too, which is the safe side.
 
@@ -297,6 +297,8 @@ def depth_map_visible(
         raise ValueError(f"depth_map must have shape (H, W); got {depth_map.shape}")
     if int(radius) != radius or radius < 0:
         raise ValueError(f"radius must be a non-negative integer; got {radius}")
+    if not 0.0 <= depth_tolerance < 1.0:
+        raise ValueError(f"depth_tolerance must be in [0, 1); got {depth_tolerance}")
     h, w = depth_map.shape
     known = np.isfinite(depth_map) & (depth_map > 0)
     buffer = np.where(known, depth_map, np.inf)
