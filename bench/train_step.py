@@ -1,0 +1,356 @@
+"""Training-step benchmark: the JAX step against the same step in PyTorch, same weights.
+
+    python -m bench.train_step [--sizes 160x160,256x512] [--steps 3] [--warmup 1]
+
+One step = one image pair (a batch of 2 images through the branch in training mode: batch
+statistics, running-stat updates), the hierarchical contrastive loss of the 32D-GL preset
+(1024 positives, 10 negatives per positive and strategy, G = (0, inf) on channels 0-15 and
+L = (0, 25) on channels 16-31, margins 0.5), backward, Adam (lr 1e-4).
+
+- JAX: ``sand_jax.apply_train`` + ``sand_jax.mining.mine`` (inside the step) +
+  ``sand_jax.losses.batched_hierarchical_contrastive`` + ``optax.adam``, one ``jax.jit``.
+- PyTorch: the twin (``tests/torch_twin.py``) in train mode, the same loss written in torch
+  (bilinear sampling by ``grid_sample(align_corners=True, padding_mode='border')`` on pixel
+  coordinates), ``torch.optim.Adam``. Negatives are drawn in torch too, inside the step
+  (uniform over the image for G, polar over the disc and clamped to the image for L: the same
+  cost as JAX's rejection sampler, not bit-identical draws).
+
+Each implementation runs in a fresh subprocess, so its peak RSS (``ru_maxrss``, which includes
+JAX's compilation) is its own; the JAX process never imports torch. The parent first checks
+that the two losses agree on the same descriptors and negatives.
+
+GFLOP/s uses the usual estimate: a training step costs 3x the forward pass (backward ~ 2x
+forward), with the forward counted exactly from the convolution shapes for both images.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+from bench._common import machine_line, parse_sizes, print_table, twin_module
+
+DEFAULT_SIZES = "160x160,256x512"
+N_POS = 1024
+N_NEG = 10
+N_DIMS = 32
+STRATEGIES = ((0.0, float("inf")), (0.0, 25.0))  # 32D-GL: G then L
+GROUPS = (16, 16)
+MARGINS = (0.5, 0.5)
+LR = 1e-4
+
+
+def _data(h: int, w: int, seed: int = 0):
+    """A pair of images (2, H, W, 3) and N_POS matches (x1, y1, x2, y2), as numpy."""
+    rng = np.random.default_rng(seed)
+    images = rng.random((2, h, w, 3), dtype=np.float32)
+    p1 = rng.uniform([0, 0], [w - 1, h - 1], (N_POS, 2))
+    p2 = np.clip(p1 + rng.normal(0, 3, (N_POS, 2)), 0, [w - 1, h - 1])
+    matches = np.concatenate([p1, p2], axis=1).astype(np.float32)
+    return images, matches
+
+
+def _rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
+
+
+# ---------------------------------------------------------------------------------------------
+# JAX
+
+
+def _jax_parts():
+    import jax
+    import jax.numpy as jnp
+    import optax
+
+    import sand_jax
+    from sand_jax.losses import batched_hierarchical_contrastive
+    from sand_jax.mining import mine
+
+    opt = optax.adam(LR)
+
+    def loss_fn(params, batch_stats, images, matches, negatives):
+        dense, new_stats = sand_jax.apply_train({"params": params, "batch_stats": batch_stats}, images)
+        loss, _ = batched_hierarchical_contrastive(
+            dense[0:1], dense[1:2], matches[None], jnp.ones((1, N_POS), bool), negatives[None],
+            margins=MARGINS, group_sizes=GROUPS,
+        )
+        return loss, new_stats
+
+    def make_step(hw):
+        @jax.jit
+        def step(params, batch_stats, opt_state, images, matches, key):
+            negatives = mine(key, matches[:, 2:], hw, STRATEGIES, n=N_NEG)
+            (loss, new_stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+                params, batch_stats, images, matches, negatives
+            )
+            updates, opt_state = opt.update(grads, opt_state, params)
+            return optax.apply_updates(params, updates), new_stats, opt_state, loss
+
+        return step
+
+    return jax, opt, make_step
+
+
+def _child_jax(weights: str, h: int, w: int, steps: int, warmup: int) -> dict:
+    jax, opt, make_step = _jax_parts()
+    flat = dict(np.load(weights))
+    variables = jax.tree_util.tree_map(jax.numpy.asarray, _unflatten(flat))
+    params, batch_stats = variables["params"], variables["batch_stats"]
+    opt_state = opt.init(params)
+    images, matches = _data(h, w)
+    images, matches = jax.numpy.asarray(images), jax.numpy.asarray(matches)
+    step = make_step((h, w))
+    key = jax.random.key(0)
+    rss_ready = _rss_mib()
+    times, losses = [], []
+    t_compile = None
+    for i in range(warmup + steps):
+        key, sub = jax.random.split(key)
+        t0 = time.perf_counter()
+        params, batch_stats, opt_state, loss = step(params, batch_stats, opt_state, images, matches, sub)
+        loss = float(loss)  # blocks
+        dt = time.perf_counter() - t0
+        if i == 0:
+            t_compile = dt
+        if i >= warmup:
+            times.append(dt)
+        losses.append(loss)
+    return {"times": times, "first_call_s": t_compile, "losses": losses,
+            "rss_ready_mib": rss_ready, "peak_rss_mib": _rss_mib()}
+
+
+def _flatten(tree, prefix=""):
+    out = {}
+    for k, v in tree.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}/"))
+        else:
+            out[f"{prefix}{k}"] = np.asarray(v)
+    return out
+
+
+def _unflatten(flat):
+    tree: dict = {}
+    for key, v in flat.items():
+        node = tree
+        *parents, leaf = key.split("/")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = v
+    return tree
+
+
+# ---------------------------------------------------------------------------------------------
+# PyTorch
+
+
+def _torch_sample(dense, points):
+    """Bilinear samples of ``dense (C, H, W)`` at pixel points ``(..., 2)`` (x, y), clamped to
+    the border: ``grid_sample(align_corners=True)``. Returns ``(..., C)``."""
+    import torch.nn.functional as F
+
+    c, h, w = dense.shape
+    lead = points.shape[:-1]
+    pts = points.reshape(1, 1, -1, 2)
+    scale = pts.new_tensor([2.0 / max(w - 1, 1), 2.0 / max(h - 1, 1)])
+    grid = pts * scale - 1.0
+    out = F.grid_sample(dense[None], grid, mode="bilinear", padding_mode="border", align_corners=True)
+    return out[0, :, 0].T.reshape(*lead, c)
+
+
+def torch_loss(f1, f2, matches, negatives):
+    """The hierarchical contrastive loss of one pair in torch (all positives valid).
+
+    ``f1, f2 (C, H, W)``; ``matches (N, 4)``; ``negatives (S, N, n, 2)`` in image 2.
+    """
+    import torch
+
+    d1 = _torch_sample(f1, matches[:, :2])
+    d2 = _torch_sample(f2, matches[:, 2:])
+    pos_sq = torch.zeros((), dtype=f1.dtype)
+    hinge_sq = torch.zeros((), dtype=f1.dtype)
+    lo = 0
+    for i, size in enumerate(GROUPS):
+        hi = lo + size
+        a = d1[:, lo:hi]
+        pos_sq = pos_sq + ((a - d2[:, lo:hi]) ** 2).sum()
+        neg = _torch_sample(f2[lo:hi], negatives[i])  # (N, n, Ci)
+        d_neg = torch.linalg.vector_norm(a[:, None, :] - neg, dim=-1)
+        hinge_sq = hinge_sq + (torch.clamp(MARGINS[i] - d_neg, min=0.0) ** 2).sum()
+        lo = hi
+    n, k = negatives.shape[1], negatives.shape[2]
+    return 0.5 * pos_sq / n + 0.5 * hinge_sq / (n * k)
+
+
+def _torch_mine(points, h, w, generator):
+    """Negatives (S, N, n, 2): G uniform over the image; L polar in 1 < r < 25, clamped."""
+    import math
+
+    import torch
+
+    n_pos = points.shape[0]
+    out = []
+    for alpha, beta in STRATEGIES:
+        if math.isinf(beta):
+            u = torch.rand(n_pos, N_NEG, 2, generator=generator)
+            out.append(u * points.new_tensor([w - 1, h - 1]))
+        else:
+            r_lo = max(alpha, 1.0)
+            u = torch.rand(2, n_pos, N_NEG, generator=generator)
+            r = torch.sqrt(r_lo**2 + u[0] * (beta**2 - r_lo**2))
+            t = 2 * math.pi * u[1]
+            p = points[:, None, :] + torch.stack([r * torch.cos(t), r * torch.sin(t)], -1)
+            out.append(torch.stack([p[..., 0].clamp(0, w - 1), p[..., 1].clamp(0, h - 1)], -1))
+    return torch.stack(out)
+
+
+def _child_torch(weights: str, h: int, w: int, steps: int, warmup: int) -> dict:
+    import torch
+
+    tt = twin_module()
+    model = tt.make(N_DIMS, seed=None, pool_fallback=True)
+    model.load_state_dict(torch.load(weights, weights_only=True)["model"])
+    model.train()
+    opt = torch.optim.Adam(model.parameters(), lr=LR)
+    images, matches = _data(h, w)
+    x = tt.to_nchw(images)
+    m = torch.from_numpy(matches)
+    g = torch.Generator().manual_seed(0)
+    rss_ready = _rss_mib()
+    times, losses = [], []
+    first = None
+    for i in range(warmup + steps):
+        t0 = time.perf_counter()
+        negatives = _torch_mine(m[:, 2:], h, w, g)
+        opt.zero_grad(set_to_none=True)
+        dense = model(x)
+        loss = torch_loss(dense[0], dense[1], m, negatives)
+        loss.backward()
+        opt.step()
+        loss = float(loss.detach())
+        dt = time.perf_counter() - t0
+        if i == 0:
+            first = dt
+        if i >= warmup:
+            times.append(dt)
+        losses.append(loss)
+    return {"times": times, "first_call_s": first, "losses": losses,
+            "rss_ready_mib": rss_ready, "peak_rss_mib": _rss_mib()}
+
+
+# ---------------------------------------------------------------------------------------------
+# Parent
+
+
+def _check_losses_agree() -> float:
+    """The torch loss equals sand_jax's on the same descriptors and negatives (relative error)."""
+    import jax.numpy as jnp
+    import torch
+
+    from sand_jax.losses import hierarchical_contrastive
+
+    rng = np.random.default_rng(1)
+    h, w = 23, 31
+    f1 = rng.standard_normal((h, w, N_DIMS)).astype(np.float32) * 0.1
+    f2 = rng.standard_normal((h, w, N_DIMS)).astype(np.float32) * 0.1
+    p1 = rng.uniform([-2, -2], [w + 1, h + 1], (200, 2))  # some outside: border clamping
+    p2 = rng.uniform([0, 0], [w - 1, h - 1], (200, 2))
+    matches = np.concatenate([p1, p2], 1).astype(np.float32)
+    negatives = rng.uniform([0, 0], [w - 1, h - 1], (2, 200, N_NEG, 2)).astype(np.float32)
+    ref, _ = hierarchical_contrastive(
+        jnp.asarray(f1), jnp.asarray(f2), jnp.asarray(matches), jnp.ones(200, bool),
+        jnp.asarray(negatives), margins=MARGINS, group_sizes=GROUPS,
+    )
+    got = torch_loss(
+        torch.from_numpy(f1).permute(2, 0, 1), torch.from_numpy(f2).permute(2, 0, 1),
+        torch.from_numpy(matches), torch.from_numpy(negatives),
+    )
+    return abs(float(got) - float(ref)) / abs(float(ref))
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", default=DEFAULT_SIZES, help="comma-separated HxW (default %(default)s)")
+    ap.add_argument("--steps", type=int, default=3, help="timed steps after the warm-up")
+    ap.add_argument("--warmup", type=int, default=1, help="untimed first steps (JAX compiles)")
+    ap.add_argument("--impls", default="jax,torch")
+    ap.add_argument("--child", choices=["jax", "torch"], help=argparse.SUPPRESS)
+    ap.add_argument("--weights", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    sizes = parse_sizes(args.sizes)
+
+    if args.child:
+        (h, w), = sizes
+        fn = _child_jax if args.child == "jax" else _child_torch
+        print("RESULT " + json.dumps(fn(args.weights, h, w, args.steps, max(args.warmup, 1))))
+        return
+
+    import torch
+
+    from sand_jax.checkpoint import load_torch
+
+    tt = twin_module()
+    print(machine_line())
+    rel = _check_losses_agree()
+    print(f"torch loss vs sand_jax loss on the same descriptors and negatives: rel. diff {rel:.1e}")
+    assert rel < 1e-5, "the torch loss is not the sand_jax loss"
+    print(
+        "(the CPU may be shared with other processes: figures are noisy; median of "
+        f"{args.steps} steps after {max(args.warmup, 1)} warm-up, one fresh process per row)\n"
+    )
+    t_all = time.perf_counter()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        model = tt.make(N_DIMS, seed=0, pool_fallback=True)
+        pt = os.path.join(tmp, "sand.pt")
+        tt.save_published(model, pt, prefix="")
+        npz = os.path.join(tmp, "sand.npz")
+        np.savez(npz, **_flatten(jax_tree_to_numpy(load_torch(pt))))
+        del model
+        for h, w in sizes:
+            fwd = 2 * tt.conv_flops(h, w, N_DIMS) / 1e9  # both images of the pair
+            for impl in args.impls.split(","):
+                cmd = [sys.executable, "-m", "bench.train_step", "--child", impl, "--sizes", f"{h}x{w}",
+                       "--steps", str(args.steps), "--warmup", str(args.warmup),
+                       "--weights", npz if impl == "jax" else pt]
+                proc = subprocess.run(cmd, capture_output=True, text=True, cwd=_repo_root())
+                line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+                if proc.returncode != 0 or not line:
+                    print(f"{impl} {h}x{w} failed:\n{proc.stderr[-3000:]}")
+                    continue
+                r = json.loads(line[-1][len("RESULT "):])
+                t = statistics.median(r["times"])
+                rows.append([
+                    f"{h}x{w}", impl, f"{t:.2f}", f"{1 / t:.3f}", f"{3 * fwd:.0f}",
+                    f"{3 * fwd / t:.1f}", f"{r['peak_rss_mib']:.0f}",
+                    f"{r['peak_rss_mib'] - r['rss_ready_mib']:.0f}", f"{r['first_call_s']:.1f}",
+                    " ".join(f"{v:.4f}" for v in r["losses"]),
+                ])
+    print_table(
+        ["size", "impl", "s/step", "steps/s", "GFLOP/step (3x fwd)", "GFLOP/s", "peak RSS MiB",
+         "RSS growth in steps MiB", "first step s", "losses"],
+        rows,
+    )
+    print(f"\n(total {time.perf_counter() - t_all:.0f} s; 'first step' includes JAX's compilation)")
+
+
+def jax_tree_to_numpy(tree):
+    return {k: jax_tree_to_numpy(v) if isinstance(v, dict) else np.asarray(v) for k, v in tree.items()}
+
+
+def _repo_root() -> str:
+    return os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+if __name__ == "__main__":
+    main()
