@@ -164,13 +164,18 @@ def draw_points(
         if c2.shape[0] == 0:
             negs = {n: np.zeros((0, n_negatives, 2), np.float32) for n in names}
         else:
+            # Padded to a bucket size (a function of N only) so that records with different
+            # numbers of positives share one compiled miner; the padding rows are discarded.
+            bucket = max(256, 1 << (c2.shape[0] - 1).bit_length())
+            padded = np.zeros((bucket, 2), np.float32)
+            padded[: c2.shape[0]] = c2
             drawn = np.asarray(
                 _mine(
-                    jax.random.fold_in(key, i), c2, tuple(hw),
+                    jax.random.fold_in(key, i), padded, tuple(hw),
                     tuple((float(a), float(b)) for a, b in (strategies[n] for n in names)),
                     n=int(n_negatives),
                 )
-            )
+            )[:, : c2.shape[0]]
             negs = {n: drawn[s] for s, n in enumerate(names)}
         out.append(EvalPoints(c1, c2, negs))
     return out

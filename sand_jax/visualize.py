@@ -252,7 +252,7 @@ def _nice_ticks(lo: float, hi: float, n: int = 5) -> np.ndarray:
 class _Axes:
     """A blank plot with axes, ticks and labels; maps data coordinates to pixels."""
 
-    def __init__(self, size, xlim, ylim, *, title, xlabel, ylabel, legend_width=170):
+    def __init__(self, size, xlim, ylim, *, title, xlabel, ylabel, legend_width=200):
         self.h, self.w = size
         self.left, self.right, self.top, self.bottom = 62, legend_width, 34, 46
         self.xlim, self.ylim = xlim, ylim
@@ -264,12 +264,12 @@ class _Axes:
             px = int(round(self.px(t, ylim[0])[0]))
             cv2.line(self.img, (px, y1), (px, y1 + 4), (0, 0, 0), 1)
             cv2.line(self.img, (px, y0), (px, y1), (225, 225, 225), 1)
-            self.text(f"{t:g}", (px - 10, y1 + 18), 0.4)
+            self.text(f"{t:.3g}", (px - 10, y1 + 18), 0.4)
         for t in _nice_ticks(*ylim):
             py = int(round(self.px(xlim[0], t)[1]))
             cv2.line(self.img, (x0 - 4, py), (x0, py), (0, 0, 0), 1)
             cv2.line(self.img, (x0, py), (x1, py), (225, 225, 225), 1)
-            self.text(f"{t:g}", (4, py + 4), 0.4)
+            self.text(f"{t:.3g}", (4, py + 4), 0.4)
         cv2.rectangle(self.img, (x0, y0), (x1, y1), (0, 0, 0), 1)
         self.text(title, (x0, 22), 0.55)
         self.text(xlabel, ((x0 + x1) // 2 - 4 * len(xlabel), self.h - 10), 0.45)
@@ -301,7 +301,7 @@ class _Axes:
         x = self.w - self.right + 10
         y = self.top + 14 + 18 * self.n_legend
         cv2.line(self.img, (x, y - 4), (x + 18, y - 4), color, 3)
-        self.text(label[:22], (x + 24, y), 0.42)
+        self.text(label[:26], (x + 24, y), 0.42)
         self.n_legend += 1
 
 

@@ -14,7 +14,7 @@ def _texture(rng, h, w):
     return np.clip(cv2.GaussianBlur(noise, (0, 0), 1.0) * 2.5 - 0.75, 0, 1)
 
 
-def _shift_record(rng, h=40, w=56, shift=(3, 2), n=60, margin=6):
+def _shift_record(rng, h=50, w=74, shift=(3, 2), n=60, margin=6):
     """image2(x, y) = image1(x - sx, y - sy): the match of c1 is c1 + shift."""
     sx, sy = shift
     big = _texture(rng, h + sy, w + sx)
@@ -40,11 +40,11 @@ class Constant:
 def test_draw_points_is_deterministic_and_respects_the_annuli():
     rng = np.random.default_rng(0)
     records = [_shift_record(rng), _shift_record(rng)]
-    a = evaluation.draw_points(jax.random.key(3), records, n_negatives=4)
-    b = evaluation.draw_points(jax.random.key(3), records, n_negatives=4)
-    c = evaluation.draw_points(jax.random.key(4), records, n_negatives=4)
+    a = evaluation.draw_points(jax.random.key(3), records, n_negatives=10)
+    b = evaluation.draw_points(jax.random.key(3), records, n_negatives=10)
+    c = evaluation.draw_points(jax.random.key(4), records, n_negatives=10)
     for pa, pb, pc, r in zip(a, b, c, records):
-        assert pa.c1.shape == (55, 2) and pa.negatives["local"].shape == (55, 4, 2)
+        assert pa.c1.shape == (55, 2) and pa.negatives["local"].shape == (55, 10, 2)
         np.testing.assert_array_equal(pa.negatives["global"], pb.negatives["global"])
         assert not np.array_equal(pa.negatives["global"], pc.negatives["global"])
         r_loc = np.linalg.norm(pa.negatives["local"] - pa.c2[:, None], axis=-1)
@@ -63,14 +63,14 @@ def test_distance_table_on_a_perfect_and_a_constant_descriptor():
         def describe(self, image, points):
             return np.asarray(points, np.float32), np.ones(len(points), bool)
 
-    table = evaluation.distance_table([Perfect(), Constant()], records, key=key, n_negatives=5)
-    points = evaluation.draw_points(key, records, n_negatives=5)[0]
+    table = evaluation.distance_table([Perfect(), Constant()], records, key=key)
+    points = evaluation.draw_points(key, records)[0]
     perfect = table["perfect"]
     assert perfect["mu_pos"] == pytest.approx(0.0)
     assert perfect["global_auc"] == 100.0 and perfect["local_auc"] == 100.0
     expected = np.linalg.norm(points.negatives["local"] - points.c1[:, None], axis=-1).mean()
     assert perfect["local_mu_neg"] == pytest.approx(expected, rel=1e-6)
-    assert perfect["n_pos"] == 55 and perfect["global_n_neg"] == 275
+    assert perfect["n_pos"] == 55 and perfect["global_n_neg"] == 550
     # all distances tie: every negative scores 1/2
     assert table["constant"]["global_auc"] == 50.0
     assert table["constant"]["local_mu_neg"] == 0.0
@@ -111,7 +111,7 @@ def test_evaluate_distances_with_a_dense_function():
         ys, xs = np.mgrid[0:h, 0:w]
         return np.stack([xs, ys], axis=-1).astype(np.float32) * 0.1
 
-    row = evaluation.evaluate_distances(coords, records, key=jax.random.key(0), n_negatives=3)
+    row = evaluation.evaluate_distances(coords, records, key=jax.random.key(0))
     assert set(row) >= {"mu_pos", "global_mu_neg", "global_auc", "local_mu_neg", "local_auc"}
     assert row["mu_pos"] == pytest.approx(0.0, abs=1e-6)
     assert row["global_auc"] == 100.0 and row["local_auc"] == 100.0

@@ -1,0 +1,337 @@
+"""What every evaluation script shares: loading models, held-out data, errors, tables.
+
+Model arguments (``MODEL`` on every command line), optionally prefixed by ``LABEL=`` to name
+the row (e.g. ``G=runs/g L=runs/l``):
+
+* a training run directory (its latest checkpoint), its ``checkpoints/`` folder or one step
+  folder ``RUN/checkpoints/<step>`` (Orbax, written by ``python -m train.main``);
+* a published PyTorch checkpoint file (``.pth``/``.pt``; needs ``torch``);
+* ``random:N``: the network with random weights and N descriptor channels (``random:N:SEED``
+  for another seed), the "random-init" baseline.
+
+Bad input (a path that is neither a run nor a checkpoint, a checkpoint of another format
+version, an unreadable image, an unknown photo or source) ends the script with a one-line
+``<prog>: error: ...`` on stderr and exit status 2, like an argparse usage error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import json
+import logging
+import math
+import os
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+import sand_jax
+from sand_jax import checkpoint, evaluation, strategies
+from sand_jax.data.record import DataError, PairRecord
+
+# Orbax logs a warning for every read-only checkpoint manager; the scripts only read.
+logging.getLogger("absl").setLevel(logging.ERROR)
+
+# The same fixed seed as the closing evaluation of training (train/heldout.py), so that the
+# held-out pairs, points and negatives are the same in every report.
+EVAL_SEED = 20190616
+DEFAULT_CROP_HW = (240, 320)
+
+
+class EvalError(Exception):
+    """A user-facing problem with the command line or its inputs (exit status 2)."""
+
+
+def cli(prog: str) -> Callable[[Callable[..., int]], Callable[[Sequence[str] | None], int]]:
+    """Decorates ``main(argv) -> int`` so that the known input errors become one line on stderr
+    (``python -m <prog>: error: ...``) and exit status 2."""
+
+    def decorate(main: Callable[..., int]) -> Callable[[Sequence[str] | None], int]:
+        @functools.wraps(main)
+        def wrapped(argv: Sequence[str] | None = None) -> int:
+            try:
+                return main(argv)
+            except (EvalError, checkpoint.CheckpointError, DataError) as e:
+                message = " ".join(str(e).split())  # one line
+                print(f"python -m {prog}: error: {message}", file=sys.stderr)
+                return 2
+
+        return wrapped
+
+    return decorate
+
+
+# --------------------------------------------------------------------------------- models
+
+
+@dataclasses.dataclass
+class Model:
+    """A loaded network.
+
+    Attributes:
+      label: row label.
+      spec: the command-line argument it came from.
+      variables: Flax variables.
+      config: the checkpoint's config (``{}``-like for PyTorch files and random weights).
+      group_sizes: channels per mining strategy (one group unless the config says otherwise).
+      group_names: the strategies' names, e.g. ``('G', 'L')``.
+    """
+
+    label: str
+    spec: str
+    variables: Any
+    config: dict[str, Any]
+    group_sizes: tuple[int, ...]
+    group_names: tuple[str, ...]
+
+    @property
+    def n_dims(self) -> int:
+        return sum(self.group_sizes)
+
+    @property
+    def mining(self) -> str:
+        return "+".join(self.group_names) if self.group_names else "-"
+
+    def dense(self, image: np.ndarray) -> np.ndarray:
+        """``image (H, W, 3)`` -> float32 ``(H, W, n_dims)`` (per-group unit length when the run
+        was trained with ``l2_normalize``)."""
+        d = np.asarray(sand_jax.features(self.variables, image), np.float32)
+        if self.config.get("l2_normalize"):
+            bounds = np.cumsum([0, *self.group_sizes])
+            for a, b in zip(bounds[:-1], bounds[1:]):
+                g = d[..., a:b]
+                d[..., a:b] = g / np.sqrt(np.sum(g * g, axis=-1, keepdims=True) + 1e-12)
+        return d
+
+    def method(self) -> evaluation.DenseModel:
+        return evaluation.DenseModel(self.dense, name=self.label)
+
+
+def _groups_of(config: dict[str, Any], n_dims: int) -> tuple[tuple[int, ...], tuple[str, ...]]:
+    names = tuple(str(s) for s in config.get("strategies") or ())
+    if not names or len(names) > n_dims:
+        return (n_dims,), ()
+    return strategies.split_channels(n_dims, len(names)), names
+
+
+@functools.lru_cache(maxsize=None)
+def random_variables(n_dims: int, seed: int = 0):
+    """Random-init variables (cached: initialising compiles the network once per n_dims)."""
+    return sand_jax.init(jax.random.key(seed), n_dims)
+
+
+def load_model(arg: str) -> Model:
+    """Loads one model argument (see the module docstring)."""
+    label, sep, spec = arg.partition("=")
+    if not sep:
+        label, spec = "", arg
+    if spec.startswith("random:"):
+        parts = spec.split(":")
+        try:
+            n_dims = int(parts[1])
+            seed = int(parts[2]) if len(parts) > 2 else 0
+            if n_dims < 1 or len(parts) > 3:
+                raise ValueError
+        except (ValueError, IndexError):
+            raise EvalError(f"{spec!r}: expected random:N or random:N:SEED with N >= 1") from None
+        variables = random_variables(n_dims, seed)
+        return Model(label or f"random-init {n_dims}D", spec, variables, {"n_dims": n_dims}, (n_dims,), ())
+    path = Path(spec)
+    if not path.exists():
+        raise EvalError(f"{spec}: no such run directory, checkpoint or file")
+    if path.is_file():
+        variables = checkpoint.load_torch(path)
+        n_dims = sand_jax.n_dims_of(variables)
+        config = {"n_dims": n_dims, "source": str(path)}
+        return Model(label or path.stem, spec, variables, config, (n_dims,), ())
+    variables, config = checkpoint.load(path)
+    n_dims = sand_jax.n_dims_of(variables)
+    sizes, names = _groups_of(config, n_dims)
+    if not label:
+        run = path.absolute()
+        label = f"{run.parent.parent.name}@{run.name}" if run.parent.name == checkpoint.CHECKPOINT_SUBDIR else run.name
+    return Model(label, spec, variables, config, sizes, names)
+
+
+def load_models(args: Sequence[str]) -> list[Model]:
+    """Loads every model argument; labels are made unique by a ``#k`` suffix."""
+    models = [load_model(a) for a in args]
+    seen: dict[str, int] = {}
+    for m in models:
+        if m.label in seen:
+            seen[m.label] += 1
+            m.label = f"{m.label}#{seen[m.label]}"
+        else:
+            seen[m.label] = 1
+    return models
+
+
+def random_init_models(models: Sequence[Model]) -> list[Model]:
+    """One random-weight network per distinct descriptor size among ``models``."""
+    dims = sorted({m.n_dims for m in models})
+    return [load_model(f"random:{n}") for n in dims]
+
+
+# ----------------------------------------------------------------------------------- data
+
+
+def add_data_arguments(parser: argparse.ArgumentParser, *, homography_only: bool = False) -> None:
+    """The held-out data options shared by the scripts."""
+    g = parser.add_argument_group("held-out data")
+    if not homography_only:
+        g.add_argument("--middlebury-scale", type=float, default=0.5,
+                       help="resize factor of the Middlebury motorcycle pair (default 0.5: 250x370)")
+        g.add_argument("--no-middlebury", action="store_true", help="skip the Middlebury pairs")
+    g.add_argument("--photos", nargs="+", default=None, metavar="PHOTO",
+                   help="held-out photos for homography pairs: skimage names or image files "
+                        f"(default: {' '.join(sand_jax_heldout())})")
+    g.add_argument("--pairs-per-photo", type=int, default=1, help="homography pairs per photo (default 1)")
+    g.add_argument("--crop", type=int, nargs=2, default=DEFAULT_CROP_HW, metavar=("H", "W"),
+                   help="homography pair size (default %(default)s)")
+    g.add_argument("--no-homography", action="store_true", help="skip the homography pairs")
+    if not homography_only:
+        g.add_argument("--source", default=None,
+                       help="also evaluate on a data source of sand_jax.data.sources by name "
+                            "(e.g. kitti, disparity, flow, depth)")
+        g.add_argument("--source-root", default=None, help="root folder of --source")
+        g.add_argument("--source-pairs", type=int, default=4, help="records drawn from --source")
+    g.add_argument("--points", type=int, default=2000, help="ground-truth points per pair (default 2000)")
+    g.add_argument("--seed", type=int, default=EVAL_SEED, help="seed of pairs, points and negatives")
+
+
+def sand_jax_heldout() -> tuple[str, ...]:
+    from sand_jax.data.photos import HELDOUT_PHOTOS
+
+    return HELDOUT_PHOTOS
+
+
+def _photo(arg: str):
+    """A held-out photo name, or an image file read as float RGB."""
+    from sand_jax.data import photos
+    from sand_jax.data.formats import read_image
+
+    if arg in photos.TRAIN_PHOTOS:
+        raise EvalError(f"{arg!r} is a training photo; evaluate on held-out photos only "
+                        f"({', '.join(photos.HELDOUT_PHOTOS)}) or on your own image files")
+    if arg in photos.HELDOUT_PHOTOS:
+        return arg
+    if not os.path.exists(arg):
+        raise EvalError(f"{arg}: neither a held-out photo ({', '.join(photos.HELDOUT_PHOTOS)}) nor an image file")
+    return read_image(arg)
+
+
+def positive_int(name: str, value: int) -> int:
+    if value < 1:
+        raise EvalError(f"{name} must be at least 1, got {value}")
+    return value
+
+
+def heldout_records(args: argparse.Namespace) -> dict[str, list[PairRecord]]:
+    """Named lists of held-out records, as the data options select."""
+    from sand_jax.data.homography import HomographyPairs
+    from sand_jax.data.middlebury import middlebury_pairs
+
+    positive_int("--points", args.points)
+    sets: dict[str, list[PairRecord]] = {}
+    if not getattr(args, "no_middlebury", True):
+        if not 0 < args.middlebury_scale <= 1:
+            raise EvalError(f"--middlebury-scale must be in (0, 1], got {args.middlebury_scale}")
+        sets["middlebury"] = middlebury_pairs(
+            scale=args.middlebury_scale, n_positives=args.points, seed=args.seed
+        )
+    if not args.no_homography:
+        positive_int("--pairs-per-photo", args.pairs_per_photo)
+        if min(args.crop) < 16:
+            raise EvalError(f"--crop must be at least 16 x 16, got {args.crop}")
+        photos = [_photo(p) for p in (args.photos or sand_jax_heldout())]
+        source = HomographyPairs(photos, crop_hw=tuple(args.crop), n_positives=args.points)
+        sets["homography"] = [source.get(args.seed, i) for i in range(len(photos) * args.pairs_per_photo)]
+    if getattr(args, "source", None):
+        try:
+            from sand_jax.data.sources import build_source
+        except ImportError as e:
+            raise EvalError(f"--source needs sand_jax.data.sources ({e})") from None
+        options: dict[str, Any] = {"n_positives": args.points, "crop_hw": tuple(args.crop)}
+        if args.source_root:
+            options["root"] = args.source_root
+        try:
+            source = build_source(args.source, **options)
+        except TypeError as e:
+            raise EvalError(f"--source {args.source}: {e}") from None
+        sets[args.source] = [source.get(args.seed, i) for i in range(positive_int("--source-pairs", args.source_pairs))]
+    if not sets:
+        raise EvalError("no held-out data selected (all sets were switched off)")
+    return sets
+
+
+def eval_key(seed: int) -> jax.Array:
+    return jax.random.key(seed)
+
+
+# --------------------------------------------------------------------------------- output
+
+
+def fmt(value: Any, digits: int = 3) -> str:
+    if value is None:
+        return "NA"
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            return str(value)
+        return f"{value:.4g}" if abs(value) >= 1e4 else f"{value:.{digits}f}"
+    return str(value)
+
+
+def text_table(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    """A plain aligned table for the terminal."""
+    widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(headers)]
+    line = lambda cells: "  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(cells, widths)))  # noqa: E731
+    return "\n".join([line(headers), line(["-" * w for w in widths])] + [line(r) for r in rows])
+
+
+def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    out = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
+    out += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(out)
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        x = float(x)
+        return x if math.isfinite(x) else str(x)  # JSON has no inf / nan
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    return x
+
+
+def write_outputs(out_dir: str | None, stem: str, results: dict[str, Any], markdown: str) -> list[str]:
+    """Writes ``<stem>.json`` and ``<stem>.md`` into ``out_dir`` (created); returns the paths."""
+    if not out_dir:
+        return []
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / f"{stem}.json").write_text(json.dumps(_jsonable(results), indent=2) + "\n")
+        (out / f"{stem}.md").write_text(markdown + "\n")
+    except OSError as e:
+        raise EvalError(f"cannot write to --out {out_dir}: {e}") from None
+    return [str(out / f"{stem}.json"), str(out / f"{stem}.md")]
+
+
+def model_info(models: Sequence[Model]) -> list[dict[str, Any]]:
+    return [
+        {"label": m.label, "spec": m.spec, "n_dims": m.n_dims, "mining": m.mining,
+         "step": m.config.get("step"), "preset": m.config.get("preset")}
+        for m in models
+    ]
