@@ -196,11 +196,11 @@ def add_data_arguments(parser: argparse.ArgumentParser, *, homography_only: bool
                    help="homography pair size (default %(default)s)")
     g.add_argument("--no-homography", action="store_true", help="skip the homography pairs")
     if not homography_only:
-        g.add_argument("--source", default=None,
-                       help="also evaluate on a data source of sand_jax.data.sources by name "
-                            "(e.g. kitti, disparity, flow, depth)")
-        g.add_argument("--source-root", default=None, help="root folder of --source")
-        g.add_argument("--source-pairs", type=int, default=4, help="records drawn from --source")
+        g.add_argument("--source", action="append", default=None, metavar="SPEC",
+                       help="also evaluate on a data source of sand_jax.data.sources, as "
+                            "NAME:key=value,... (e.g. kitti:root=/data/kitti,sequences=08); "
+                            "repeatable. crop_hw and n_positives default to --crop and --points")
+        g.add_argument("--source-pairs", type=int, default=4, help="records drawn per --source")
     g.add_argument("--points", type=int, default=2000, help="ground-truth points per pair (default 2000)")
     g.add_argument("--seed", type=int, default=EVAL_SEED, help="seed of pairs, points and negatives")
 
@@ -252,19 +252,18 @@ def heldout_records(args: argparse.Namespace) -> dict[str, list[PairRecord]]:
         photos = [_photo(p) for p in (args.photos or sand_jax_heldout())]
         source = HomographyPairs(photos, crop_hw=tuple(args.crop), n_positives=args.points)
         sets["homography"] = [source.get(args.seed, i) for i in range(len(photos) * args.pairs_per_photo)]
-    if getattr(args, "source", None):
+    for spec in getattr(args, "source", None) or ():
+        from sand_jax.data.sources import build_source, parse_source_spec
+
         try:
-            from sand_jax.data.sources import build_source
-        except ImportError as e:
-            raise EvalError(f"--source needs sand_jax.data.sources ({e})") from None
-        options: dict[str, Any] = {"n_positives": args.points, "crop_hw": tuple(args.crop)}
-        if args.source_root:
-            options["root"] = args.source_root
-        try:
-            source = build_source(args.source, **options)
-        except TypeError as e:
-            raise EvalError(f"--source {args.source}: {e}") from None
-        sets[args.source] = [source.get(args.seed, i) for i in range(positive_int("--source-pairs", args.source_pairs))]
+            name, options = parse_source_spec(spec)
+            options.setdefault("n_positives", str(args.points))
+            options.setdefault("crop_hw", f"{args.crop[0]}x{args.crop[1]}")
+            source = build_source(name, **options)
+            count = positive_int("--source-pairs", args.source_pairs)
+            sets[spec] = [source.get(args.seed, i) for i in range(count)]
+        except ValueError as e:  # DataError included
+            raise EvalError(f"--source {spec}: {e}") from None
     if not sets:
         raise EvalError("no held-out data selected (all sets were switched off)")
     return sets

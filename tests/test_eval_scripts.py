@@ -41,13 +41,15 @@ def _png(path):
 
 def test_distances(run_dir, tmp_path, capsys):
     out = tmp_path / "out"
-    rc = distances_script.main([f"GL={run_dir}", *DATA, "--out", str(out)])
+    rc = distances_script.main([f"GL={run_dir}", *DATA, "--source", "photos", "--source-pairs", "1",
+                                "--out", str(out)])
     assert rc == 0
     printed = capsys.readouterr().out
     for label in ("GL", "random-init 8D", "ORB", "SIFT", "patches"):
         assert label in printed
     result = json.loads((out / "distances.json").read_text())
-    assert set(result["sets"]) == {"middlebury", "homography"}
+    assert set(result["sets"]) == {"middlebury", "homography", "photos"}
+    assert result["sets"]["photos"]["image_hw"] == [50, 74]
     rows = result["sets"]["middlebury"]["rows"]
     assert rows["GL"] == rows["random-init 8D"]  # same weights, same points and negatives
     assert rows["GL"]["n_pos"] == 160 and rows["GL"]["global_n_neg"] == 1600
@@ -113,6 +115,7 @@ def test_bad_inputs_exit_with_status_2(run_dir, tmp_path, capsys, monkeypatch):
         (matching_script, [str(not_a_run)]),
         (stereo_script, [str(garbage)]),  # a file that is no PyTorch checkpoint
         (distances_script, ["random:x"]),
+        (distances_script, [str(run_dir), "--source", "nosuch"]),
         (distances_script, [str(run_dir), "--photos", str(garbage)]),
         (visualize_script, [str(run_dir), "--out", str(tmp_path / "v"), "--image", str(garbage)]),
     ]
