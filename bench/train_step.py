@@ -295,8 +295,6 @@ def main(argv=None) -> None:
         print("RESULT " + json.dumps(fn(args.weights, h, w, args.steps, max(args.warmup, 1))))
         return
 
-    import torch
-
     from sand_jax.checkpoint import load_torch
 
     tt = twin_module()
