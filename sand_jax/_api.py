@@ -47,10 +47,15 @@ def init(key: jax.Array, n_dims: int = 32, *, padding: int = DEFAULT_PADDING) ->
     """
     if int(n_dims) < 1:
         raise ValueError(f"n_dims must be positive, got {n_dims}")
-    module = SandBranch(n_dims=int(n_dims), padding=padding)
+    return dict(_jitted_init(int(n_dims), int(padding))(key))
+
+
+@functools.lru_cache(maxsize=16)
+def _jitted_init(n_dims: int, padding: int):
+    """One compiled initialiser per architecture (a fresh ``jax.jit`` per call recompiles)."""
+    module = SandBranch(n_dims=n_dims, padding=padding)
     dummy = jnp.zeros((1, *_INIT_HW, 3), jnp.float32)
-    variables = jax.jit(functools.partial(module.init, train=False))(key, dummy)
-    return {k: dict(v) for k, v in variables.items()}
+    return jax.jit(lambda key: module.init(key, dummy, train=False))
 
 
 def prepare_images(images: Any) -> tuple[jax.Array, bool]:

@@ -22,7 +22,7 @@ from train import main as train_main
 from train.config import ConfigError, TrainConfig, resolve
 from train.trainer import TrainingError, train_and_evaluate
 
-TINY = dict(crop_hw=(48, 48), positives=64, min_positives=8, negatives=4, steps=4,
+TINY = dict(crop_hw=(32, 32), positives=64, min_positives=8, negatives=4, steps=4,
             log_every=1, checkpoint_every=2, eval_points=0, warmup_steps=1)
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -109,7 +109,7 @@ class NanSource:
         return 1
 
     def get(self, seed, index):
-        image = np.full((48, 48, 3), np.nan, np.float32)
+        image = np.full((32, 32, 3), np.nan, np.float32)
         matches = np.tile(np.array([[10.0, 10.0, 12.0, 11.0]], np.float32), (64, 1))
         return PairRecord(image, image, matches, np.ones(64, bool), 64)
 

@@ -49,7 +49,7 @@ class TrainConfig:
     # Optimisation.
     batch_size: int = 1  # image pairs per step
     devices: int = 0  # data-parallel devices; 0: as many local devices as divide the batch
-    steps: int = 240
+    steps: int = 200
     learning_rate: float = 1e-3
     warmup_steps: int = 20
     schedule: str = "cosine"  # cosine | constant

@@ -112,7 +112,7 @@ def _step_fn(config: TrainConfig) -> Callable[[State, Batch, jax.Array], tuple[S
             "variables": {"params": optax.apply_updates(params, updates), "batch_stats": new_stats},
             "opt_state": opt_state,
         }
-        metrics = dict(metrics, grad_norm=optax.global_norm(grads), learning_rate=schedule(step))
+        metrics = dict(metrics, grad_norm=optax.tree.norm(grads), learning_rate=schedule(step))
         return new_state, metrics
 
     return train_step

@@ -130,18 +130,37 @@ def _fmt_time(seconds: float) -> str:
     return f"{seconds // 60:d}:{seconds % 60:02d}" if seconds < 3600 else f"{seconds // 3600}h{seconds // 60 % 60:02d}"
 
 
+def _check_crop_fits_photos(crop_hw) -> None:
+    from sand_jax.data.photos import TRAIN_PHOTOS, load_photo
+
+    sizes = [load_photo(name).shape[:2] for name in TRAIN_PHOTOS]
+    if not any(h >= crop_hw[0] and w >= crop_hw[1] for h, w in sizes):
+        raise ConfigError(
+            f"crop-hw: {tuple(crop_hw)} is larger than every training photo "
+            f"(largest {max(sizes)})"
+        )
+
+
 def build_training_source(config: TrainConfig):
-    """The ``PairSource`` that ``config.data`` names (it checks its paths on construction)."""
+    """The ``PairSource`` that ``config.data`` names; bad paths or sizes are a ConfigError."""
     from sand_jax.data.sources import build_source
 
-    options: dict[str, Any] = {"crop_hw": tuple(config.crop_hw), "n_positives": config.positives}
+    options: dict[str, Any] = {
+        "crop_hw": tuple(config.crop_hw),
+        "n_positives": config.positives,
+        "min_positives": config.min_positives,
+    }
     if config.data == "photos":
         options["strength"] = config.augment
+        _check_crop_fits_photos(config.crop_hw)
     elif config.data == "kitti":
         options.update(root=config.kitti_root, sequences=tuple(config.sequences))
     else:
         options["root"] = config.data_root
-    return build_source(config.data, **options)
+    try:
+        return build_source(config.data, **options)
+    except ValueError as e:  # DataError included: the sources name the file or setting
+        raise ConfigError(f"data ({config.data}): {e}") from None
 
 
 def train_and_evaluate(
@@ -193,7 +212,7 @@ def train_and_evaluate(
         state = restored["state"]
         log(f"resumed {workdir} from step {start}")
     else:
-        state = jax.device_put(jax.jit(make_state)(), replicated)
+        state = jax.device_put(make_state(), replicated)
     step_key = jax.device_put(step_key, replicated)
 
     checkpoint_config = ckpt.checkpoint_config(config.to_json(), state["variables"])
