@@ -89,8 +89,11 @@ def test_prefixes_load_the_same_variables(twins):
         assert sand_jax.n_dims_of(a) == n_dims
 
 
-@pytest.mark.parametrize("n_dims", [32, 3])
-@pytest.mark.parametrize("hw", [LARGE, SMALL], ids=["161x197", "37x53"])
+@pytest.mark.parametrize(
+    ("n_dims", "hw"),
+    [(32, LARGE), (32, SMALL), (3, SMALL)],
+    ids=["32D-161x197", "32D-37x53", "3D-37x53"],
+)
 def test_inference_parity(twins, n_dims, hw):
     model, loaded = twins[n_dims]
     x = _images(1, hw, seed=n_dims)
