@@ -338,7 +338,8 @@ def nearest_neighbours(
       candidates: ``(M, D)`` descriptors.
       binary: Hamming distance on packed bits instead of Euclidean.
       candidate_valid: optional ``(M,)`` bool; invalid candidates are never chosen.
-      max_elements: at most this many distances are held at once (at least one query row).
+      max_elements: at most about this many floats (distances, or converted candidates) are
+        held at once.
 
     Returns:
       ``(index (N,) int64, distance (N,) float64)``: Euclidean distance, or Hamming bits when
@@ -352,23 +353,33 @@ def nearest_neighbours(
             f"nearest_neighbours: queries (N, D) and candidates (M, D) must share D, got "
             f"{q.shape} and {c.shape}"
         )
-    qf, cf = _as_float(q, binary), _as_float(c, binary)
-    m = cf.shape[0]
+    m = c.shape[0]
     ok = np.ones(m, bool) if candidate_valid is None else np.asarray(candidate_valid, bool)
     if ok.shape != (m,):
         raise ValueError(f"nearest_neighbours: candidate_valid must be ({m},), got {ok.shape}")
     index = np.full(q.shape[0], -1, np.int64)
     if m == 0 or not ok.any() or q.shape[0] == 0:
         return index, np.full(q.shape[0], np.inf)
-    cn = np.einsum("md,md->m", cf, cf)
-    cn = np.where(ok, cn, np.inf).astype(np.float32)
-    rows = max(1, int(max_elements) // m)
-    for s in range(0, qf.shape[0], rows):
-        # ||q - c||^2 - ||q||^2: the query's own norm does not change its argmin.
-        d2 = cn[None, :] - 2.0 * (qf[s : s + rows] @ cf.T)
-        index[s : s + rows] = np.argmin(d2, axis=1)
+    qf = _as_float(q, binary)
+    dim = qf.shape[1]
+    # Candidates in blocks (converted to floats block by block: packed bits expand 32x), queries
+    # in blocks, so that no more than about max_elements floats are held for either.
+    cols = max(1, min(m, int(max_elements) // dim))
+    rows = max(1, int(max_elements) // cols)
+    best = np.full(q.shape[0], np.inf, np.float32)
+    for c0 in range(0, m, cols):
+        cf = _as_float(c[c0 : c0 + cols], binary)
+        cn = np.where(ok[c0 : c0 + cols], np.einsum("md,md->m", cf, cf), np.inf).astype(np.float32)
+        for s in range(0, q.shape[0], rows):
+            # ||q - c||^2 - ||q||^2: the query's own norm does not change its argmin.
+            d2 = cn[None, :] - 2.0 * (qf[s : s + rows] @ cf.T)
+            j = np.argmin(d2, axis=1)
+            v = d2[np.arange(j.size), j]
+            better = v < best[s : s + rows]  # strict: ties keep the lower index
+            best[s : s + rows] = np.where(better, v, best[s : s + rows])
+            index[s : s + rows] = np.where(better, c0 + j, index[s : s + rows])
     # The winners' distances, computed directly (the expansion loses precision near zero).
-    exact = np.sum((qf - cf[index]) ** 2, axis=1, dtype=np.float64)
+    exact = np.sum((qf - _as_float(c[index], binary)) ** 2, axis=1, dtype=np.float64)
     dist = exact if binary else np.sqrt(exact)
     return index, dist
 
@@ -421,13 +432,13 @@ def nearest_in_window(
     if not radius >= 0:
         raise ValueError(f"nearest_in_window: radius must be >= 0, got {radius}")
     h, w, _ = dense.shape
-    flat = _as_float(dense.reshape(h * w, -1), binary)
+    flat = dense.reshape(h * w, -1)  # converted per chunk: packed bits expand 32x
     qf = _as_float(q, binary)
     ok = np.ones(h * w, bool) if dense_valid is None else np.asarray(dense_valid, bool).reshape(-1)
     if ok.shape != (h * w,):
         raise ValueError(f"nearest_in_window: dense_valid must be ({h}, {w})")
     offsets = _disc_offsets(float(radius))
-    k, dim = offsets.shape[0], flat.shape[1]
+    k, dim = offsets.shape[0], qf.shape[1]
     points = np.full((q.shape[0], 2), np.nan, np.float32)
     dist = np.full(q.shape[0], np.inf)
     rows = max(1, int(max_elements) // (k * dim))
@@ -437,7 +448,7 @@ def nearest_in_window(
         inside = (cand[..., 0] >= 0) & (cand[..., 0] < w) & (cand[..., 1] >= 0) & (cand[..., 1] < h)
         lin = np.where(inside, cand[..., 1] * w + cand[..., 0], 0)
         usable = inside & ok[lin]
-        diff = flat[lin] - qf[s : s + rows, None, :]
+        diff = _as_float(flat[lin], binary) - qf[s : s + rows, None, :]
         d2 = np.where(usable, np.einsum("nkd,nkd->nk", diff, diff), np.inf)
         best = np.argmin(d2, axis=1)
         bd = d2[np.arange(best.size), best]
