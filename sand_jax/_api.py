@@ -67,22 +67,24 @@ def prepare_images(images: Any) -> tuple[jax.Array, bool]:
     Returns:
       ``(batch, was_batched)``.
     """
-    shape = tuple(images.shape)
+    if not hasattr(images, "shape"):
+        images = np.asarray(images)
+    shape = tuple(images.shape)  # as the user passed it: every message names this one
     dtype = np.dtype(images.dtype)
-    if len(shape) == 2:
-        images = images[..., None]
-        shape = tuple(images.shape)
-    if len(shape) not in (3, 4):
+    if len(shape) not in (2, 3, 4):
         raise ValueError(
             f"images must be (H, W), (H, W, C) or (B, H, W, C) with C in (1, 3, 4); got shape {shape}"
         )
-    if shape[-1] not in (1, 3, 4):
+    if len(shape) > 2 and shape[-1] not in (1, 3, 4):
         raise ValueError(
             f"images must have 1 (grey), 3 (RGB) or 4 (RGBA) channels; got shape {shape}"
         )
     if any(s == 0 for s in shape):
         raise ValueError(f"images must not be empty; got shape {shape}")
+    if len(shape) == 2:
+        images = images[..., None]
     batched = len(shape) == 4
+    channels = images.shape[-1]
     x = jnp.asarray(images)
     if dtype == np.uint8:
         x = x.astype(jnp.float32) / 255.0
@@ -92,9 +94,9 @@ def prepare_images(images: Any) -> tuple[jax.Array, bool]:
         raise ValueError(f"images must be uint8 or floating point; got dtype {dtype}")
     if not batched:
         x = x[None]
-    if shape[-1] == 1:
+    if channels == 1:
         x = jnp.broadcast_to(x, (*x.shape[:-1], 3))
-    elif shape[-1] == 4:
+    elif channels == 4:
         x = x[..., :3]
     return x, batched
 

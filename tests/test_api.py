@@ -126,13 +126,7 @@ def test_other_float_dtypes_are_accepted(variables, rgb, ref):
         (7,),
         (1, 2, 9, 11, 3),
         (0, 11, 3),
-        pytest.param(
-            (9, 0),
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="prepare_images reports the grey image after adding a channel: (9, 0, 1)",
-            ),
-        ),
+        (9, 0),
         (2, 0, 11, 3),
         (9, 11, 2),
         (9, 11, 5),

@@ -178,3 +178,22 @@ def test_two_devices_give_the_same_trajectory_as_one():
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     np.testing.assert_allclose(out["2"], out["1"], rtol=1e-4)
+
+
+def test_the_command_line_trains_on_a_synthetic_kitti_sequence(tmp_path, capsys):
+    from sand_jax.data import write_synthetic_kitti
+
+    root = tmp_path / "kitti"
+    write_synthetic_kitti(root, n_frames=4)
+    flags = []
+    for name, value in {**TINY, "steps": 2}.items():
+        text = ",".join(map(str, value)) if isinstance(value, tuple) else str(value)
+        flags += ["--" + name.replace("_", "-"), text]
+    workdir = tmp_path / "run"
+    code = train_main.main([*flags, "--data", "kitti", "--kitti-root", str(root),
+                            "--sequences", "00", "--workdir", str(workdir)])
+    assert code == 0, capsys.readouterr().err
+    logged = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+    assert [m["step"] for m in logged] == [1, 2]
+    assert all(np.isfinite(m["loss"]) for m in logged)
+    assert json.loads((workdir / "config.json").read_text())["data"] == "kitti"

@@ -34,6 +34,10 @@ class TrainConfig:
     strategies: tuple[str, ...] = ()  # names in sand_jax.strategies.STRATEGIES, or "alpha:beta"
     margins: tuple[float, ...] = ()
     l2_normalize: bool = False  # unit-length descriptors per group (off: as the published net)
+    # Multiplies the randomly initialised final 1x1 kernel: the He-initialised network emits
+    # descriptors whose distances are ~20-40, far above the margins; a smaller scale starts
+    # the loss with both of its terms active. (Scaling all descriptors leaves AUC unchanged.)
+    descriptor_init_scale: float = 1.0
 
     # Data.
     data: str = "photos"  # photos | kitti | disparity | flow | depth
@@ -154,6 +158,7 @@ def validate(c: TrainConfig) -> None:
     need(0 <= c.min_positives <= c.positives, "min_positives", "must be in [0, positives]")
     need(c.negatives >= 1, "negatives", "must be at least 1")
     need(c.augment >= 0, "augment", "must be non-negative")
+    need(c.descriptor_init_scale > 0, "descriptor_init_scale", "must be positive")
     need(c.batch_size >= 1, "batch_size", "must be at least 1")
     need(c.devices >= 0 and (c.devices == 0 or c.batch_size % c.devices == 0), "devices",
          f"must be 0 (automatic) or divide the batch size {c.batch_size}")

@@ -53,6 +53,12 @@ def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
 
 def initial_state(config: TrainConfig, key: jax.Array) -> State:
     variables = sand_jax.init(key, config.n_dims)
+    if config.descriptor_init_scale != 1.0:
+        final = variables["params"]["final"]
+        variables["params"] = {
+            **variables["params"],
+            "final": {"kernel": final["kernel"] * config.descriptor_init_scale},
+        }
     return {
         "step": jnp.zeros((), jnp.int32),
         "variables": variables,

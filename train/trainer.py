@@ -87,6 +87,12 @@ def choose_devices(config: TrainConfig) -> int:
     return n
 
 
+def _global_array(value: np.ndarray, sharding) -> jax.Array:
+    """A sharded global array from the host copy of the whole batch (every process holds it,
+    so this also works across hosts: each fills only its addressable shards)."""
+    return jax.make_array_from_callback(value.shape, sharding, lambda index: value[index])
+
+
 def _host_metrics(metrics: dict[str, jax.Array]) -> dict[str, Any]:
     out = {}
     for k, v in jax.device_get(metrics).items():
@@ -255,7 +261,7 @@ def train_and_evaluate(
                 for message in stats.get("errors", ()):
                     log(f"step {step}: skipped a pair: {message}")
                 arrays = {
-                    k: jax.device_put(np.asarray(batch[k]), batch_sharding)
+                    k: _global_array(np.asarray(batch[k]), batch_sharding)
                     for k in ("image1", "image2", "matches", "valid")
                 }
                 new_state, metrics = train_step(state, arrays, step_key)
