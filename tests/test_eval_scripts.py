@@ -140,3 +140,24 @@ def test_command_line_entry_point_reports_bad_paths(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.strip().startswith("python -m eval.distances: error:")
     assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_pytorch_checkpoint_loads_as_the_same_network(run_dir, tmp_path):
+    torch = pytest.importorskip("torch")
+    variables = common.random_variables(N_DIMS, 0)
+    state = {}
+    for key, collection, path, kind in checkpoint.torch_key_map():
+        value = variables[collection]
+        for p in path:
+            value = value[p]
+        value = np.array(value)  # a writable copy for torch
+        state[f"branch.{key}"] = torch.from_numpy(
+            np.ascontiguousarray(value.transpose(3, 2, 0, 1) if kind == "conv" else value)
+        )
+    pth = tmp_path / "published_8D.pth"
+    torch.save({"model": state}, pth)
+    published = common.load_model(f"pub={pth}")
+    trained = common.load_model(str(run_dir))
+    assert (published.label, published.n_dims, trained.group_names) == ("pub", N_DIMS, ("G", "L"))
+    image = np.random.default_rng(0).uniform(size=(50, 74, 3)).astype(np.float32)
+    np.testing.assert_allclose(published.dense(image), trained.dense(image), rtol=1e-5, atol=1e-5)
