@@ -159,10 +159,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         results = {m.name: evaluation.dense_matching(m, recs, radius=args.radius, thresholds=t,
                                                      max_queries=args.max_queries, seed=args.seed)
                    for m in methods}
-        for scope, title in (("global", "whole image"), ("local", f"within {args.radius:g} px")):
+        for scope, title in (("global", "over the whole image"), ("local", f"within {args.radius:g} px")):
             plots.append(visualize.line_plot(
                 {k: (t, r[f"{scope}_pck"]) for k, r in results.items()},
-                title=f"{name}: PCK, NN over {title}", xlabel="threshold (px)", ylabel="PCK %",
+                title=f"{name}: PCK, NN {title}", xlabel="threshold (px)", ylabel="PCK %",
                 ylim=(0, 100),
             ))
     save("pck.png", visualize.mosaic(plots, columns=2))
