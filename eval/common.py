@@ -101,13 +101,10 @@ class Model:
     def dense(self, image: np.ndarray) -> np.ndarray:
         """``image (H, W, 3)`` -> float32 ``(H, W, n_dims)`` (per-group unit length when the run
         was trained with ``l2_normalize``)."""
-        d = np.asarray(sand_jax.features(self.variables, image), np.float32)
+        d = sand_jax.features(self.variables, image)
         if self.config.get("l2_normalize"):
-            bounds = np.cumsum([0, *self.group_sizes])
-            for a, b in zip(bounds[:-1], bounds[1:]):
-                g = d[..., a:b]
-                d[..., a:b] = g / np.sqrt(np.sum(g * g, axis=-1, keepdims=True) + 1e-12)
-        return d
+            d = sand_jax.normalize_groups(d, self.group_sizes)
+        return np.asarray(d, np.float32)
 
     def method(self) -> evaluation.DenseModel:
         return evaluation.DenseModel(self.dense, name=self.label)

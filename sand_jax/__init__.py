@@ -3,26 +3,54 @@
 The public surface is re-exported here; implementations live in the submodules.
 """
 
-from sand_jax import checkpoint, losses, mining, strategies
-from sand_jax._api import apply_train, features, init, n_dims_of, prepare_images, sample
+from sand_jax import (
+    baselines,
+    checkpoint,
+    data,
+    evaluation,
+    geometry,
+    losses,
+    metrics,
+    mining,
+    stereo,
+    strategies,
+    visualize,
+)
+from sand_jax._api import (
+    apply_train,
+    features,
+    init,
+    n_dims_of,
+    normalize_groups,
+    prepare_images,
+    sample,
+)
 from sand_jax.network import SandBranch
 from sand_jax.strategies import PRESETS, STRATEGIES, Preset, Strategy, preset
 
 __all__ = [
     "PRESETS",
-    "STRATEGIES",
     "Preset",
+    "STRATEGIES",
     "SandBranch",
     "Strategy",
     "apply_train",
+    "baselines",
     "checkpoint",
+    "data",
+    "evaluation",
     "features",
+    "geometry",
     "init",
     "losses",
+    "metrics",
     "mining",
     "n_dims_of",
+    "normalize_groups",
     "prepare_images",
     "preset",
     "sample",
+    "stereo",
     "strategies",
+    "visualize",
 ]

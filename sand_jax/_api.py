@@ -215,3 +215,27 @@ def _sample_one(dense: jax.Array, points: jax.Array) -> jax.Array:
     bottom = v10 * (1 - fx) + v11 * fx
     out = top * (1 - fy) + bottom * fy
     return out.reshape(*lead, c).astype(dense.dtype)
+
+
+def normalize_groups(dense: jax.Array, group_sizes: tuple[int, ...]) -> jax.Array:
+    """Scales every channel group of every descriptor to unit length.
+
+    Args:
+      dense: ``(..., C)`` descriptors.
+      group_sizes: channel counts adding up to ``C`` (one group: the whole descriptor).
+
+    Returns:
+      ``(..., C)`` float32; each group's distances then lie in [0, 2]. A zero group stays zero.
+    """
+    dense = jnp.asarray(dense, jnp.float32)
+    if sum(group_sizes) != dense.shape[-1] or min(group_sizes) < 1:
+        raise ValueError(
+            f"group_sizes {tuple(group_sizes)} must be positive and add up to the "
+            f"{dense.shape[-1]} channels of dense {dense.shape}"
+        )
+    parts, start = [], 0
+    for size in group_sizes:
+        g = dense[..., start : start + size]
+        parts.append(g / jnp.sqrt(jnp.sum(g * g, axis=-1, keepdims=True) + 1e-12))
+        start += size
+    return jnp.concatenate(parts, axis=-1)

@@ -326,3 +326,14 @@ def test_sample_jit_and_grad(dense):
     expect[1, 2, 0] += 0.25 * 0.5
     expect[1, 2, 0] += 1.0
     _same(g, expect)
+
+
+def test_normalize_groups_against_numpy():
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(4, 5, 7)).astype(np.float32)
+    out = np.asarray(sand_jax.normalize_groups(d, (3, 4)))
+    want = np.concatenate([d[..., :3] / np.linalg.norm(d[..., :3], axis=-1, keepdims=True),
+                           d[..., 3:] / np.linalg.norm(d[..., 3:], axis=-1, keepdims=True)], -1)
+    np.testing.assert_allclose(out, want, rtol=1e-5)
+    with pytest.raises(ValueError, match="group_sizes"):
+        sand_jax.normalize_groups(d, (3, 3))

@@ -36,7 +36,11 @@ def evaluate_heldout(
     variables: dict[str, Any], config: TrainConfig, *, log: Callable[[str], None] = print
 ) -> dict[str, Any]:
     """Distance statistics of the trained model on the held-out sets, logged and returned."""
-    dense_fn = lambda images: sand_jax.features(variables, images)  # noqa: E731
+    def dense_fn(image):
+        dense = sand_jax.features(variables, image)
+        # Score what the loss saw: per-group unit descriptors when trained with them.
+        return sand_jax.normalize_groups(dense, config.group_sizes) if config.l2_normalize else dense
+
     results = {}
     for name, records in heldout_sets(config.eval_points).items():
         stats = evaluate_distances(

@@ -66,16 +66,6 @@ def initial_state(config: TrainConfig, key: jax.Array) -> State:
     }
 
 
-def _normalize_groups(dense: jax.Array, group_sizes: tuple[int, ...]) -> jax.Array:
-    """Unit length per channel group (each group's distances then lie in [0, 2])."""
-    parts, start = [], 0
-    for size in group_sizes:
-        g = dense[..., start : start + size]
-        parts.append(g / jnp.sqrt(jnp.sum(g * g, axis=-1, keepdims=True) + 1e-12))
-        start += size
-    return jnp.concatenate(parts, axis=-1)
-
-
 def _step_fn(config: TrainConfig) -> Callable[[State, Batch, jax.Array], tuple[State, dict]]:
     tx = make_optimizer(config)
     strategies = [(s.alpha, s.beta) for s in config.strategy_list]
@@ -104,7 +94,7 @@ def _step_fn(config: TrainConfig) -> Callable[[State, Batch, jax.Array], tuple[S
                 bn_momentum=config.bn_momentum,
             )
             if config.l2_normalize:
-                dense = _normalize_groups(dense, group_sizes)
+                dense = sand_jax.normalize_groups(dense, group_sizes)
             loss, metrics = losses.batched_hierarchical_contrastive(
                 dense[:b], dense[b:], batch["matches"], batch["valid"], negatives,
                 margins=margins, group_sizes=group_sizes,
