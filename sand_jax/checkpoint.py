@@ -44,11 +44,13 @@ def manager(
     run_dir: str | os.PathLike, *, keep: int | None = 3, read_only: bool = False
 ) -> ocp.CheckpointManager:
     """The Orbax ``CheckpointManager`` of a run directory (keeps the latest ``keep`` steps)."""
+    # Reading uses a manager without a preservation policy (which keeps everything) rather
+    # than Orbax's read_only mode, which only adds warnings.
     policy = None
     if keep is not None and not read_only:
         policy = ocp.checkpoint_managers.LatestN(n=int(keep))
     options = ocp.CheckpointManagerOptions(
-        preservation_policy=policy, create=not read_only, read_only=read_only
+        preservation_policy=policy, create=not read_only, enable_async_checkpointing=False
     )
     return ocp.CheckpointManager(
         Path(run_dir).absolute() / CHECKPOINT_SUBDIR,

@@ -37,7 +37,8 @@ class TrainConfig:
     # Multiplies the randomly initialised final 1x1 kernel: the He-initialised network emits
     # descriptors whose distances are ~20-40, far above the margins; a smaller scale starts
     # the loss with both of its terms active. (Scaling all descriptors leaves AUC unchanged.)
-    descriptor_init_scale: float = 1.0
+    # Measured (README, Results): 0.03 gives lower mu+ and higher global AUC than 1.0.
+    descriptor_init_scale: float = 0.03
 
     # Data.
     data: str = "photos"  # photos | kitti | disparity | flow | depth
