@@ -54,8 +54,11 @@ def init(key: jax.Array, n_dims: int = 32, *, padding: int = DEFAULT_PADDING) ->
 def _jitted_init(n_dims: int, padding: int):
     """One compiled initialiser per architecture (a fresh ``jax.jit`` per call recompiles)."""
     module = SandBranch(n_dims=n_dims, padding=padding)
-    dummy = jnp.zeros((1, *_INIT_HW, 3), jnp.float32)
-    return jax.jit(lambda key: module.init(key, dummy, train=False))
+    # The dummy image is made inside the traced function: built outside, it would be a tracer
+    # when the first call happens under a transformation (e.g. jax.eval_shape) and be cached.
+    return jax.jit(
+        lambda key: module.init(key, jnp.zeros((1, *_INIT_HW, 3), jnp.float32), train=False)
+    )
 
 
 def prepare_images(images: Any) -> tuple[jax.Array, bool]:
