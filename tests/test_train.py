@@ -186,7 +186,7 @@ def test_the_command_line_trains_on_a_synthetic_kitti_sequence(tmp_path, capsys)
     root = tmp_path / "kitti"
     write_synthetic_kitti(root, n_frames=4)
     flags = []
-    for name, value in {**TINY, "steps": 2}.items():
+    for name, value in TINY.items():  # the module's config: the compiled step is reused
         text = ",".join(map(str, value)) if isinstance(value, tuple) else str(value)
         flags += ["--" + name.replace("_", "-"), text]
     workdir = tmp_path / "run"
@@ -194,6 +194,6 @@ def test_the_command_line_trains_on_a_synthetic_kitti_sequence(tmp_path, capsys)
                             "--sequences", "00", "--workdir", str(workdir)])
     assert code == 0, capsys.readouterr().err
     logged = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
-    assert [m["step"] for m in logged] == [1, 2]
+    assert [m["step"] for m in logged] == [1, 2, 3, 4]
     assert all(np.isfinite(m["loss"]) for m in logged)
     assert json.loads((workdir / "config.json").read_text())["data"] == "kitti"
