@@ -178,6 +178,17 @@ def random_init_models(models: Sequence[Model]) -> list[Model]:
 # ----------------------------------------------------------------------------------- data
 
 
+def add_model_arguments(parser: argparse.ArgumentParser, *, rows: bool = True) -> None:
+    """The positional MODEL arguments, and (``rows``) the random-init and baseline switches."""
+    parser.add_argument("models", nargs="+", metavar="MODEL",
+                        help="[LABEL=]run directory, checkpoint step folder, .pth file or random:N")
+    if rows:
+        parser.add_argument("--random-init", action=argparse.BooleanOptionalAction, default=True,
+                            help="add the network with random weights (default on)")
+        parser.add_argument("--baselines", action=argparse.BooleanOptionalAction, default=True,
+                            help="add ORB, SIFT and raw-patch rows (default on)")
+
+
 def add_data_arguments(parser: argparse.ArgumentParser, *, homography_only: bool = False) -> None:
     """The held-out data options shared by the scripts."""
     g = parser.add_argument_group("held-out data")

@@ -36,12 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m eval.distances",
         description="Table 1 of the SAND paper (distance distributions) on held-out pairs.",
     )
-    p.add_argument("models", nargs="+", metavar="MODEL",
-                   help="[LABEL=]run directory, checkpoint step folder, .pth file or random:N")
-    p.add_argument("--random-init", action=argparse.BooleanOptionalAction, default=True,
-                   help="add the network with random weights (default on)")
-    p.add_argument("--baselines", action=argparse.BooleanOptionalAction, default=True,
-                   help="add ORB, SIFT and raw-patch rows (default on)")
+    common.add_model_arguments(p)
     p.add_argument("--negatives", type=int, default=10, help="negatives per positive and strategy")
     p.add_argument("--local-radius", type=float, default=25.0, help="local strategy radius (px)")
     p.add_argument("--sift-size", type=float, default=5.0, help="SIFT keypoint diameter (px)")

@@ -36,12 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m eval.matching",
         description="Dense NN matching PCK, keypoint MMA and homography accuracy on held-out pairs.",
     )
-    p.add_argument("models", nargs="+", metavar="MODEL",
-                   help="[LABEL=]run directory, checkpoint step folder, .pth file or random:N")
-    p.add_argument("--random-init", action=argparse.BooleanOptionalAction, default=True,
-                   help="add the network with random weights (default on)")
-    p.add_argument("--baselines", action=argparse.BooleanOptionalAction, default=True,
-                   help="add ORB, SIFT and raw-patch rows (default on)")
+    common.add_model_arguments(p)
     p.add_argument("--radius", type=float, default=25.0, help="local search radius (px)")
     p.add_argument("--max-queries", type=int, default=1000,
                    help="ground-truth points matched per pair (default 1000)")

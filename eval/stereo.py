@@ -46,8 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m eval.stereo",
         description="WTA stereo with dense descriptors on the Middlebury motorcycle pair vs OpenCV.",
     )
-    p.add_argument("models", nargs="+", metavar="MODEL",
-                   help="[LABEL=]run directory, checkpoint step folder, .pth file or random:N")
+    common.add_model_arguments(p, rows=False)
     p.add_argument("--scale", type=float, default=0.5, help="image resize factor (default 0.5)")
     p.add_argument("--max-disparity", type=int, default=0,
                    help="disparity levels D (0: from the ground truth, a multiple of 16)")

@@ -37,8 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m eval.visualize",
         description="Feature images (PCA / per-group), distance histograms and PCK curves as PNGs.",
     )
-    p.add_argument("models", nargs="+", metavar="MODEL",
-                   help="[LABEL=]run directory, checkpoint step folder, .pth file or random:N")
+    common.add_model_arguments(p, rows=False)
     p.add_argument("--out", required=True, help="folder for the PNGs (created)")
     p.add_argument("--image", action="append", default=None, metavar="PATH",
                    help="source image for the feature figure (repeatable)")

@@ -25,6 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sand_jax.conv import conv2d
+
 # PyTorch's BatchNorm2d defaults, as the published network was trained with.
 BN_EPSILON = 1e-5
 BN_MOMENTUM = 0.9  # Flax convention: new = momentum * old + (1 - momentum) * batch.
@@ -77,19 +79,35 @@ class BatchNorm(nn.Module):
         return x * inv + (bias - mean * inv)
 
 
+class Conv(nn.Module):
+    """A bias-free square convolution with PyTorch's padding (``dilation * (k - 1) // 2``).
+
+    Same variables as ``nn.Conv(use_bias=False)``: ``params/kernel`` of shape HWIO. The
+    convolution is :func:`sand_jax.conv.conv2d` (``lax.conv_general_dilated`` forward, a
+    weight gradient reformulated for XLA:CPU; ``SAND_JAX_CONV=xla`` selects XLA's own).
+    """
+
+    features: int
+    kernel: int
+    stride: int = 1
+    dilation: int = 1
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        k = self.kernel
+        w = self.param(
+            "kernel",
+            nn.initializers.variance_scaling(2.0, "fan_out", "normal"),
+            (k, k, x.shape[-1], self.features),
+            jnp.float32,
+        )
+        dtype = jnp.result_type(x.dtype, w.dtype)
+        return conv2d(x.astype(dtype), w.astype(dtype), self.stride, self.dilation)
+
+
 def _conv(features: int, kernel: int, stride: int = 1, dilation: int = 1, name: str | None = None):
     """A bias-free convolution with PyTorch's padding: ``dilation`` for 3x3 kernels, 0 for 1x1."""
-    pad = dilation * (kernel - 1) // 2
-    return nn.Conv(
-        features,
-        (kernel, kernel),
-        strides=(stride, stride),
-        padding=((pad, pad), (pad, pad)),
-        kernel_dilation=(dilation, dilation),
-        use_bias=False,
-        kernel_init=nn.initializers.variance_scaling(2.0, "fan_out", "normal"),
-        name=name,
-    )
+    return Conv(features, kernel, stride, dilation, name=name)
 
 
 class ConvBN(nn.Module):
