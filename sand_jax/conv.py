@@ -1,0 +1,150 @@
+"""A bias-free NHWC/HWIO convolution whose weight gradient runs fast on XLA:CPU.
+
+Forward and input gradient are exactly what ``lax.conv_general_dilated`` and its autodiff
+give. Only the *weight* gradient is reformulated (``jax.custom_vjp``). On XLA:CPU the default
+weight gradient of a 3x3 conv transposes the activation to (Ci, H, W, B) and the output
+gradient to (H, W, B, Co) with XLA's loop-emitted transposes (~10 ns per element on a shared
+2-core machine, 2-3x the time of the convolution itself), then runs a convolution with
+batch and feature roles swapped. Here:
+
+- the activation is moved to channel-major (Ci, B, Hp, Wp) by a product with the identity,
+  which XLA:CPU hands to its matmul library (several times faster than its transpose; exact:
+  every output is one input times 1 plus zeros);
+- the batch is stacked along the rows, (Ci, B*Hq, Wp, 1), so the output gradient needs no
+  transpose at all: it is only zero-padded onto the same grid and used as the (huge) kernel
+  ``(rows, Wo, 1, Co)`` of a forward convolution whose output is the (Ci, k, k, Co) weight
+  gradient (window strides = dilation, kernel dilation = stride);
+- strided k x k convolutions (two in the network) keep XLA's weight gradient, which measured
+  faster than the grid form with a dilated kernel;
+- 1x1 convolutions are a matmul ``x^T g`` over pixels: the operand with fewer channels is
+  moved to channel-major by the same identity product, and the product is then a plain
+  (M, P) @ (P, N) matmul.
+
+``conv2d(..., impl="xla")`` is the plain ``lax.conv_general_dilated`` (XLA's own gradient),
+kept for A/B benchmarks; the default comes from ``SAND_JAX_CONV`` (``custom`` or ``xla``)
+or :func:`set_default_impl`.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+_DN = ("NHWC", "HWIO", "NHWC")
+_IMPLS = ("custom", "xla")
+_default_impl = os.environ.get("SAND_JAX_CONV", "custom")
+if _default_impl not in _IMPLS:
+    raise ValueError(f"SAND_JAX_CONV must be one of {_IMPLS}, got {_default_impl!r}")
+
+
+def set_default_impl(impl: str) -> None:
+    """``'custom'`` (fast weight gradient) or ``'xla'``; read when a function is traced."""
+    global _default_impl
+    if impl not in _IMPLS:
+        raise ValueError(f"conv impl must be one of {_IMPLS}, got {impl!r}")
+    _default_impl = impl
+
+
+def default_impl() -> str:
+    return _default_impl
+
+
+def _fwd_conv(x, w, stride, dilation, padding):
+    return lax.conv_general_dilated(
+        x, w, (stride, stride), padding, rhs_dilation=(dilation, dilation), dimension_numbers=_DN
+    )
+
+
+def _channel_major(a: jax.Array) -> jax.Array:
+    """``(..., C)`` -> ``(C, ...)`` as ``eye(C) @ a^T`` (a matmul, not an XLA transpose)."""
+    c = a.shape[-1]
+    flat = a.reshape(-1, c)
+    eye = jnp.eye(c, dtype=a.dtype)
+    out = lax.dot_general(eye, flat, (((1,), (1,)), ((), ())), precision=lax.Precision.HIGHEST)
+    return out.reshape(c, *a.shape[:-1])
+
+
+def _weight_grad_1x1(x, g, stride):
+    if stride > 1:
+        x = x[:, ::stride, ::stride]
+    ci, co = x.shape[-1], g.shape[-1]
+    hp = lax.Precision.HIGHEST
+    if ci <= co:
+        xt = _channel_major(x).reshape(ci, -1)  # (Ci, P)
+        dw = lax.dot_general(xt, g.reshape(-1, co), (((1,), (0,)), ((), ())), precision=hp)
+    else:
+        gt = _channel_major(g).reshape(co, -1)  # (Co, P)
+        dw = lax.dot_general(gt, x.reshape(-1, ci), (((1,), (0,)), ((), ())), precision=hp).T
+    return dw.reshape(1, 1, ci, co)
+
+
+def _weight_grad_grid(x, g, k, stride, dilation, padding):
+    """dW[kh, kw] = sum_{b,y,x} xpad[b, y*s + kh*d, x*s + kw*d] g[b, y, x] as one forward conv."""
+    b, h, w, ci = x.shape
+    _, ho, wo, co = g.shape
+    s, d = stride, dilation
+    (pt, pb), (pl, pr) = padding
+    hp = h + pt + pb
+    hq = -(-hp // s) * s  # rows per image on the stacked grid, a multiple of the stride
+    xp = jnp.pad(x, ((0, 0), (pt, pb + hq - hp), (pl, pr), (0, 0)))
+    wp = w + pl + pr
+    # Kernel rows: image i's output rows sit at i * hq / s + y (y < ho), zeros in between.
+    rows = (b - 1) * (hq // s) + ho
+    gk = jnp.pad(g, ((0, 0), (0, hq // s - ho), (0, 0), (0, 0))).reshape(b * (hq // s), wo, 1, co)[:rows]
+    need_h = (k - 1) * d + (rows - 1) * s + 1
+    need_w = (k - 1) * d + (wo - 1) * s + 1
+    lhs = _channel_major(xp).reshape(ci, b * hq, wp, 1)[:, :need_h, :need_w]
+    out = lax.conv_general_dilated(
+        lhs, gk, (d, d), "VALID", rhs_dilation=(s, s), dimension_numbers=_DN,
+        precision=lax.Precision.HIGHEST,
+    )  # (Ci, k, k, Co)
+    return jnp.transpose(out, (1, 2, 0, 3))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def _conv_custom(x, w, stride, dilation, padding):
+    return _fwd_conv(x, w, stride, dilation, padding)
+
+
+def _conv_custom_fwd(x, w, stride, dilation, padding):
+    return _fwd_conv(x, w, stride, dilation, padding), (x, w)
+
+
+def _conv_custom_bwd(stride, dilation, padding, res, g):
+    x, w = res
+    _, vjp_x = jax.vjp(lambda x_: _fwd_conv(x_, w, stride, dilation, padding), x)
+    (dx,) = vjp_x(g)
+    k = w.shape[0]
+    if k == 1 and padding == ((0, 0), (0, 0)):
+        dw = _weight_grad_1x1(x, g, stride)
+    elif stride == 1:
+        dw = _weight_grad_grid(x, g, k, stride, dilation, padding)
+    else:
+        # Strided k x k: the grid formulation needs a dilated kernel there, which measured
+        # slower than XLA's own weight gradient; keep XLA's.
+        _, vjp_w = jax.vjp(lambda w_: _fwd_conv(x, w_, stride, dilation, padding), w)
+        (dw,) = vjp_w(g)
+    return dx, dw.astype(w.dtype)
+
+
+_conv_custom.defvjp(_conv_custom_fwd, _conv_custom_bwd)
+
+
+def conv2d(x, w, stride: int = 1, dilation: int = 1, padding=None, impl: str | None = None):
+    """NHWC ``x`` * HWIO ``w``, square ``stride`` / ``dilation``, explicit ``padding``
+    ``((top, bottom), (left, right))`` (default: PyTorch's ``dilation * (k - 1) // 2``)."""
+    k = w.shape[0]
+    if padding is None:
+        p = dilation * (k - 1) // 2
+        padding = ((p, p), (p, p))
+    padding = tuple(tuple(int(v) for v in pair) for pair in padding)
+    impl = impl or _default_impl
+    if impl == "xla":
+        return _fwd_conv(x, w, stride, dilation, padding)
+    if impl != "custom":
+        raise ValueError(f"conv impl must be one of {_IMPLS}, got {impl!r}")
+    return _conv_custom(x, w, int(stride), int(dilation), padding)
