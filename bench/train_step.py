@@ -1,6 +1,7 @@
 """Training-step benchmark: the JAX step against the same step in PyTorch, same weights.
 
     python -m bench.train_step [--sizes 160x160,256x512] [--steps 3] [--warmup 1]
+                               [--jax-variants custom:dot,xla:default]
 
 One step = one image pair (a batch of 2 images through the branch in training mode: batch
 statistics, running-stat updates), the hierarchical contrastive loss of the 32D-GL preset
@@ -18,6 +19,13 @@ L = (0, 25) on channels 16-31, margins 0.5), backward, Adam (lr 1e-4).
 Each implementation runs in a fresh subprocess, so its peak RSS (``ru_maxrss``, which includes
 JAX's compilation) is its own; the JAX process never imports torch. The parent first checks
 that the two losses agree on the same descriptors and negatives.
+
+JAX variants (``--jax-variants``, one row each) are ``CONV:LIBS``: CONV is the convolution's
+weight gradient (``custom``: ``sand_jax.conv``'s reformulation, the default; ``xla``: XLA's
+own autodiff of ``lax.conv_general_dilated``); LIBS is what XLA:CPU hands to YNNPACK, passed
+to this step's compile only (``compiler_options``, nothing process-wide): ``default`` (dots
+and convolutions), ``dot`` (dots only: convolutions and their gradients go to Eigen, much
+faster for the backward convolutions) or ``none``.
 
 GFLOP/s uses the usual estimate: a training step costs 3x the forward pass (backward ~ 2x
 forward), with the forward counted exactly from the convolution shapes for both images.
@@ -86,7 +94,7 @@ def _jax_parts():
         )
         return loss, new_stats
 
-    def make_step(hw):
+    def make_step(hw, libs="default"):
         @jax.jit
         def step(params, batch_stats, opt_state, images, matches, key):
             negatives = mine(key, matches[:, 2:], hw, STRATEGIES, n=N_NEG)
@@ -96,12 +104,42 @@ def _jax_parts():
             updates, opt_state = opt.update(grads, opt_state, params)
             return optax.apply_updates(params, updates), new_stats, opt_state, loss
 
-        return step
+        return _with_compiler_options(step, YNN_OPTIONS[libs])
 
     return jax, opt, make_step
 
 
-def _child_jax(weights: str, h: int, w: int, steps: int, warmup: int) -> dict:
+# What XLA:CPU gives to YNNPACK (``xla_cpu_experimental_ynn_fusion_type``), per compile.
+YNN_OPTIONS = {
+    "default": {},
+    "dot": {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"},
+    "none": {"xla_cpu_experimental_ynn_fusion_type": ""},
+}
+
+
+def _with_compiler_options(jitted, options):
+    """``jitted(*args)`` compiled once per argument shapes with XLA ``options``."""
+    if not options:
+        return jitted
+    cache = {}
+
+    def call(*args):
+        import jax
+
+        key = tuple((getattr(a, "shape", None), str(getattr(a, "dtype", type(a))))
+                    for a in jax.tree_util.tree_leaves(args))
+        if key not in cache:
+            cache[key] = jitted.lower(*args).compile(compiler_options=options)
+        return cache[key](*args)
+
+    return call
+
+
+def _child_jax(weights: str, h: int, w: int, steps: int, warmup: int, variant: str = "custom:dot") -> dict:
+    conv_impl, libs = variant.split(":")
+    import sand_jax.conv
+
+    sand_jax.conv.set_default_impl(conv_impl)
     jax, opt, make_step = _jax_parts()
     flat = dict(np.load(weights))
     variables = jax.tree_util.tree_map(jax.numpy.asarray, _unflatten(flat))
@@ -109,7 +147,7 @@ def _child_jax(weights: str, h: int, w: int, steps: int, warmup: int) -> dict:
     opt_state = opt.init(params)
     images, matches = _data(h, w)
     images, matches = jax.numpy.asarray(images), jax.numpy.asarray(matches)
-    step = make_step((h, w))
+    step = make_step((h, w), libs)
     key = jax.random.key(0)
     rss_ready = _rss_mib()
     times, losses = [], []
@@ -284,16 +322,31 @@ def main(argv=None) -> None:
     ap.add_argument("--steps", type=int, default=3, help="timed steps after the warm-up")
     ap.add_argument("--warmup", type=int, default=1, help="untimed first steps (JAX compiles)")
     ap.add_argument("--impls", default="jax,torch")
+    ap.add_argument(
+        "--jax-variants",
+        default="xla:default,custom:dot",
+        help="JAX rows as CONV:LIBS, CONV in {custom, xla}, LIBS in {default, dot, none} "
+        "(default %(default)s; see the module doc)",
+    )
     ap.add_argument("--child", choices=["jax", "torch"], help=argparse.SUPPRESS)
+    ap.add_argument("--variant", default="custom:dot", help=argparse.SUPPRESS)
     ap.add_argument("--weights", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     sizes = parse_sizes(args.sizes)
 
     if args.child:
         (h, w), = sizes
-        fn = _child_jax if args.child == "jax" else _child_torch
-        print("RESULT " + json.dumps(fn(args.weights, h, w, args.steps, max(args.warmup, 1))))
+        if args.child == "jax":
+            r = _child_jax(args.weights, h, w, args.steps, max(args.warmup, 1), args.variant)
+        else:
+            r = _child_torch(args.weights, h, w, args.steps, max(args.warmup, 1))
+        print("RESULT " + json.dumps(r))
         return
+    for v in args.jax_variants.split(","):
+        conv_impl, _, libs = v.partition(":")
+        if conv_impl not in ("custom", "xla") or libs not in YNN_OPTIONS:
+            ap.error(f"--jax-variants: {v!r} is not CONV:LIBS with CONV in custom/xla, LIBS in "
+                     f"{'/'.join(YNN_OPTIONS)}")
 
     from sand_jax.checkpoint import load_torch
 
@@ -317,23 +370,36 @@ def main(argv=None) -> None:
         del model
         for h, w in sizes:
             fwd = 2 * tt.conv_flops(h, w, N_DIMS) / 1e9  # both images of the pair
+            runs = []
             for impl in args.impls.split(","):
+                for v in args.jax_variants.split(",") if impl == "jax" else [None]:
+                    runs.append((impl, v))
+            t_ref = {}
+            for impl, v in runs:
                 cmd = [sys.executable, "-m", "bench.train_step", "--child", impl, "--sizes", f"{h}x{w}",
                        "--steps", str(args.steps), "--warmup", str(args.warmup),
                        "--weights", npz if impl == "jax" else pt]
+                if v:
+                    cmd += ["--variant", v]
+                label = f"jax {v}" if v else impl
                 proc = subprocess.run(cmd, capture_output=True, text=True, cwd=_repo_root())
                 line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
                 if proc.returncode != 0 or not line:
-                    print(f"{impl} {h}x{w} failed:\n{proc.stderr[-3000:]}")
+                    print(f"{label} {h}x{w} failed:\n{proc.stderr[-3000:]}")
                     continue
                 r = json.loads(line[-1][len("RESULT "):])
                 t = statistics.median(r["times"])
+                t_ref.setdefault((h, w), {})[label] = t
                 rows.append([
-                    f"{h}x{w}", impl, f"{t:.2f}", f"{1 / t:.3f}", f"{3 * fwd:.0f}",
+                    f"{h}x{w}", label, f"{t:.2f}", f"{1 / t:.3f}", f"{3 * fwd:.0f}",
                     f"{3 * fwd / t:.1f}", f"{r['peak_rss_mib']:.0f}",
                     f"{r['peak_rss_mib'] - r['rss_ready_mib']:.0f}", f"{r['first_call_s']:.1f}",
-                    " ".join(f"{v:.4f}" for v in r["losses"]),
+                    " ".join(f"{x:.4f}" for x in r["losses"]),
                 ])
+            if "torch" in t_ref.get((h, w), {}):
+                t_t = t_ref[(h, w)]["torch"]
+                print(f"{h}x{w} step time / torch's: " + ", ".join(
+                    f"{k} {t / t_t:.2f}" for k, t in t_ref[(h, w)].items() if k != "torch"))
     print_table(
         ["size", "impl", "s/step", "steps/s", "GFLOP/step (3x fwd)", "GFLOP/s", "peak RSS MiB",
          "RSS growth in steps MiB", "first step s", "losses"],

@@ -37,11 +37,17 @@ def test_custom_vjp_matches_autodiff(k, s, d, ci, co, h, w):
     kx, kw, kg = jax.random.split(jax.random.key(k * 100 + s * 10 + d + ci), 3)
     x = jax.random.normal(kx, (2, h, w, ci), jnp.float32)
     wt = jax.random.normal(kw, (k, k, ci, co), jnp.float32)
-    out_ref, vjp_ref = jax.vjp(lambda a, b: _ref(a, b, s, d), x, wt)
-    out, vjp = jax.vjp(lambda a, b: conv2d(a, b, s, d, impl="custom"), x, wt)
+
+    @jax.jit  # one compile per case: both formulations and both gradients
+    def both(x, wt, key):
+        out_ref, vjp_ref = jax.vjp(lambda a, b: _ref(a, b, s, d), x, wt)
+        out, vjp = jax.vjp(lambda a, b: conv2d(a, b, s, d, impl="custom"), x, wt)
+        g = jax.random.normal(key, out_ref.shape, jnp.float32)
+        return out, out_ref, vjp(g), vjp_ref(g)
+
+    out, out_ref, grads, grads_ref = both(x, wt, kg)
     np.testing.assert_allclose(np.asarray(out), np.asarray(out_ref), rtol=1e-5, atol=1e-4)
-    g = jax.random.normal(kg, out_ref.shape, jnp.float32)
-    for got, ref, name in zip(vjp(g), vjp_ref(g), ("dx", "dw")):
+    for got, ref, name in zip(grads, grads_ref, ("dx", "dw")):
         scale = float(np.max(np.abs(np.asarray(ref))))
         err = float(np.max(np.abs(np.asarray(got) - np.asarray(ref))))
         assert got.shape == ref.shape and got.dtype == ref.dtype, name
