@@ -148,12 +148,23 @@ def jitted_train_step(config: TrainConfig, mesh: Mesh):
     return _jitted_train_step(key, mesh)
 
 
+# On XLA:CPU, YNNPACK's backward convolutions are slow; giving it only the matmuls sends the
+# convolutions to Eigen, which with the custom weight gradient of sand_jax.conv makes the
+# training step ~1.4x faster (README, Performance). Forward-only programs (features) keep the
+# default: there YNNPACK's forward convolutions are as fast or faster.
+CPU_TRAIN_COMPILER_OPTIONS = {
+    "xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"
+}
+
+
 @functools.lru_cache(maxsize=8)
 def _jitted_train_step(config: TrainConfig, mesh: Mesh):
     replicated = state_sharding(mesh)
+    on_cpu = mesh.devices.flat[0].platform == "cpu"
     return jax.jit(
         _step_fn(config),
         in_shardings=(replicated, batch_sharding(mesh), replicated),
         out_shardings=(replicated, replicated),
         donate_argnums=0,
+        compiler_options=CPU_TRAIN_COMPILER_OPTIONS if on_cpu else None,
     )
