@@ -49,13 +49,13 @@ class TrainConfig:
     positives: int = 1024  # positives per pair (a random subset when more are available)
     min_positives: int = 32  # pairs with fewer are skipped (and counted)
     negatives: int = 10  # negatives per positive and strategy
-    augment: float = 1.0  # strength of the homography and photometric augmentation
+    augment: float = 0.5  # strength of the homography and photometric augmentation
 
     # Optimisation.
     batch_size: int = 1  # image pairs per step
     devices: int = 0  # data-parallel devices; 0: as many local devices as divide the batch
     steps: int = 200
-    learning_rate: float = 1e-3
+    learning_rate: float = 3e-4
     warmup_steps: int = 20
     schedule: str = "cosine"  # cosine | constant
     final_lr_fraction: float = 0.1
