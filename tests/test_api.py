@@ -11,6 +11,8 @@ import pytest
 import sand_jax
 from sand_jax import _api
 
+import numpy_reference  # tests/ is on sys.path under pytest
+
 N_DIMS = 4
 HW = (9, 11)
 
@@ -222,20 +224,7 @@ def dense():
     return np.random.default_rng(4).standard_normal((3, 4, 2)).astype(np.float32)
 
 
-def _bilinear(d, x, y):
-    """Hand-written reference with clamping to the border."""
-    h, w, _ = d.shape
-    x = min(max(x, 0.0), w - 1.0)
-    y = min(max(y, 0.0), h - 1.0)
-    x0, y0 = int(np.floor(x)), int(np.floor(y))
-    x1, y1 = min(x0 + 1, w - 1), min(y0 + 1, h - 1)
-    fx, fy = x - x0, y - y0
-    return (
-        d[y0, x0] * (1 - fx) * (1 - fy)
-        + d[y0, x1] * fx * (1 - fy)
-        + d[y1, x0] * (1 - fx) * fy
-        + d[y1, x1] * fx * fy
-    )
+_bilinear = numpy_reference.bilinear
 
 
 def test_sample_at_integers_is_exact(dense):

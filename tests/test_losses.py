@@ -8,17 +8,10 @@ import pytest
 
 from sand_jax import losses
 
+import numpy_reference  # tests/ is on sys.path under pytest
 
-def np_bilinear(dense, x, y):
-    """Plain-loop bilinear sample with border clamping (reference for the loss test)."""
-    h, w, _ = dense.shape
-    x = min(max(x, 0.0), w - 1)
-    y = min(max(y, 0.0), h - 1)
-    x0, y0 = int(np.floor(x)), int(np.floor(y))
-    x1, y1 = min(x0 + 1, w - 1), min(y0 + 1, h - 1)
-    fx, fy = x - x0, y - y0
-    return ((1 - fx) * (1 - fy) * dense[y0, x0] + fx * (1 - fy) * dense[y0, x1]
-            + (1 - fx) * fy * dense[y1, x0] + fx * fy * dense[y1, x1])
+
+np_bilinear = numpy_reference.bilinear
 
 
 def np_loss(f1, f2, matches, valid, negatives, margins, sizes):
