@@ -104,7 +104,12 @@ def _jax_parts():
             updates, opt_state = opt.update(grads, opt_state, params)
             return optax.apply_updates(params, updates), new_stats, opt_state, loss
 
-        return _with_compiler_options(step, YNN_OPTIONS[libs])
+        options = YNN_OPTIONS[libs]
+        if options == "train":
+            # The very options train.main compiles its CPU step with. Imported here, in the
+            # JAX child process only, so the torch process never loads JAX.
+            from train.step import CPU_TRAIN_COMPILER_OPTIONS as options
+        return _with_compiler_options(step, options)
 
     return jax, opt, make_step
 
@@ -112,7 +117,7 @@ def _jax_parts():
 # What XLA:CPU gives to YNNPACK (``xla_cpu_experimental_ynn_fusion_type``), per compile.
 YNN_OPTIONS = {
     "default": {},
-    "dot": {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"},
+    "dot": "train",  # train.step.CPU_TRAIN_COMPILER_OPTIONS, looked up in the JAX process
     "none": {"xla_cpu_experimental_ynn_fusion_type": ""},
 }
 

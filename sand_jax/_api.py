@@ -17,9 +17,11 @@ Variables = dict[str, Any]
 _INIT_HW = (64, 64)
 
 
-def _module(variables: Variables, padding: int = DEFAULT_PADDING) -> SandBranch:
+def _module(
+    variables: Variables, padding: int = DEFAULT_PADDING, bn_momentum: float = BN_MOMENTUM
+) -> SandBranch:
     """The module that matches ``variables`` (n_dims is read off the final kernel)."""
-    return SandBranch(n_dims=n_dims_of(variables), padding=padding)
+    return SandBranch(n_dims=n_dims_of(variables), padding=padding, bn_momentum=bn_momentum)
 
 
 def n_dims_of(variables: Variables) -> int:
@@ -156,8 +158,7 @@ def apply_train(
     """
     if images.ndim != 4 or images.shape[-1] != 3:
         raise ValueError(f"apply_train expects (B, H, W, 3) images; got shape {images.shape}")
-    module = SandBranch(n_dims=n_dims_of(variables), padding=padding, bn_momentum=bn_momentum)
-    dense, updates = module.apply(
+    dense, updates = _module(variables, padding, bn_momentum).apply(
         variables, images, train=True, mutable=["batch_stats"]
     )
     return dense, updates["batch_stats"]

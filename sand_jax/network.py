@@ -267,10 +267,11 @@ class SandBranch(nn.Module):
         # commute exactly, so apply the conv first when it shrinks the channels. The upsample
         # then produces only the un-padded window, not the border that is cropped anyway.
         final = _conv(self.n_dims, 1, name="final")
-        if self.n_dims < x.shape[-1]:
+        conv_first = self.n_dims < x.shape[-1]
+        if conv_first:
             x = final(x)
         x = resize_axis_align_corners(x, 1, padded_hw[0], p, p + h)
         x = resize_axis_align_corners(x, 2, padded_hw[1], p, p + w)
-        if self.n_dims >= 32:
+        if not conv_first:
             x = final(x)
         return x

@@ -184,8 +184,7 @@ def validate(c: TrainConfig) -> None:
 def _field_parser(tp) -> Any:
     origin = typing.get_origin(tp)
     if origin is tuple:
-        (inner, *rest) = typing.get_args(tp)
-        conv = _field_parser(inner)
+        conv = _field_parser(typing.get_args(tp)[0])  # tuple[int, int] and tuple[str, ...]
         return lambda s: tuple(conv(x) for x in s.split(",") if x != "")
     if tp is bool:
         def parse_bool(s: str) -> bool:
