@@ -61,7 +61,13 @@ def manager(
 
 def checkpoint_config(config: dict[str, Any], variables: Variables) -> dict[str, Any]:
     """The config as stored with a checkpoint: marked with the format version and n_dims."""
-    n_dims = int(variables["params"]["final"]["kernel"].shape[-1])
+    try:
+        n_dims = int(variables["params"]["final"]["kernel"].shape[-1])
+    except (KeyError, TypeError, AttributeError, IndexError):
+        raise CheckpointError(
+            "variables: not SAND network variables (no params['final']['kernel'] to read "
+            "n_dims from)"
+        ) from None
     return {**config, "format_version": FORMAT_VERSION, "n_dims": n_dims}
 
 
@@ -79,19 +85,23 @@ def save(
     Returns:
       The checkpoint's folder.
     """
-    mngr = manager(run_dir, keep=None)
-    if step in mngr.all_steps():
-        raise CheckpointError(f"{run_dir}: step {step} already exists; refusing to overwrite it")
+    # Everything is checked before the manager creates RUN_DIR/checkpoints/.
+    stored_config = checkpoint_config(config, variables)
     tree = {"variables": jax.tree.map(np.asarray, variables)}
-    mngr.save(
-        step,
-        args=ocp.args.Composite(
-            state=ocp.args.StandardSave(tree),
-            config=ocp.args.JsonSave(checkpoint_config(config, variables)),
-        ),
-    )
-    mngr.wait_until_finished()
-    mngr.close()
+    mngr = manager(run_dir, keep=None)
+    try:
+        if step in mngr.all_steps():
+            raise CheckpointError(f"{run_dir}: step {step} already exists; refusing to overwrite it")
+        mngr.save(
+            step,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(tree),
+                config=ocp.args.JsonSave(stored_config),
+            ),
+        )
+        mngr.wait_until_finished()
+    finally:
+        mngr.close()
     return Path(run_dir).absolute() / CHECKPOINT_SUBDIR / str(step)
 
 
@@ -110,7 +120,11 @@ def _resolve(path: str | os.PathLike, step: int | None) -> tuple[Path, int]:
         raise CheckpointError(
             f"{path}: not a run directory (no {CHECKPOINT_SUBDIR}/ folder) or checkpoint step folder"
         )
-    steps = manager(path, read_only=True).all_steps()
+    mngr = manager(path, read_only=True)
+    try:
+        steps = mngr.all_steps()
+    finally:
+        mngr.close()
     if not steps:
         raise CheckpointError(f"{path}: the run has no complete checkpoint yet")
     if step is None:
@@ -135,6 +149,26 @@ def load(path: str | os.PathLike, step: int | None = None) -> tuple[Variables, d
     run_dir, step = _resolve(path, step)
     mngr = manager(run_dir, read_only=True)
     try:
+        state, config = _restore(mngr, run_dir, step)
+    finally:
+        mngr.close()
+    if not isinstance(state.get("variables"), dict):
+        raise CheckpointError(f"{run_dir}: step {step} holds no 'variables'")
+    missing = [k for k in ("params", "batch_stats") if k not in state["variables"]]
+    if missing:
+        raise CheckpointError(
+            f"{run_dir}: the variables of step {step} have no {' or '.join(map(repr, missing))}"
+        )
+    variables = jax.tree.map(jax.numpy.asarray, state["variables"])
+    return {"params": variables["params"], "batch_stats": variables["batch_stats"]}, {
+        **config,
+        "step": step,
+    }
+
+
+def _restore(mngr: ocp.CheckpointManager, run_dir: Path, step: int) -> tuple[Any, dict[str, Any]]:
+    """(state, config) of one step; the config's format version is checked first."""
+    try:
         config = mngr.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))["config"]
     except Exception as e:  # Orbax raises many types for unreadable metadata
         raise CheckpointError(f"{run_dir}: cannot read the config of step {step}: {e}") from e
@@ -149,14 +183,7 @@ def load(path: str | os.PathLike, step: int | None = None) -> tuple[Variables, d
     except Exception as e:
         raise CheckpointError(f"{run_dir}: cannot restore step {step}: {e}") from e
     state = restored["state"]
-    if "variables" not in state:
-        raise CheckpointError(f"{run_dir}: step {step} holds no 'variables'")
-    variables = jax.tree.map(jax.numpy.asarray, state["variables"])
-    mngr.close()
-    return {"params": variables["params"], "batch_stats": variables["batch_stats"]}, {
-        **config,
-        "step": step,
-    }
+    return (state if isinstance(state, dict) else {}), config
 
 
 # --------------------------------------------------------------------------------------------

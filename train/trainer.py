@@ -195,9 +195,8 @@ def train_and_evaluate(
     workdir = Path(workdir) if workdir is not None else default_workdir(config)
     if source is None:
         source = build_training_source(config)  # validates data paths before anything is written
+    n_devices = choose_devices(config)  # a config error: checked before anything is written
     resumed = prepare_workdir(config, workdir)
-
-    n_devices = choose_devices(config)
     mesh = step_lib.make_mesh(n_devices)
     train_step = step_lib.jitted_train_step(config, mesh)
     replicated = step_lib.state_sharding(mesh)
