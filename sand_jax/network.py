@@ -18,7 +18,6 @@ the job of :func:`sand_jax.features`).
 
 from __future__ import annotations
 
-from typing import Sequence
 
 import flax.linen as nn
 import jax
@@ -26,6 +25,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from sand_jax.conv import conv2d
+from sand_jax.resample import (  # noqa: F401  (resize_align_corners: re-exported)
+    resize_align_corners,
+    resize_axis_align_corners,
+    upsample_conv3x3,
+)
 
 # PyTorch's BatchNorm2d defaults, as the published network was trained with.
 BN_EPSILON = 1e-5
@@ -91,6 +95,9 @@ class Conv(nn.Module):
     kernel: int
     stride: int = 1
     dilation: int = 1
+    # (H, W): first resize the input to (H, W) (align corners), fused exactly into a 3x3,
+    # stride-1 convolution by sand_jax.resample.upsample_conv3x3.
+    upsample_to: tuple[int, int] | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -102,12 +109,24 @@ class Conv(nn.Module):
             jnp.float32,
         )
         dtype = jnp.result_type(x.dtype, w.dtype)
-        return conv2d(x.astype(dtype), w.astype(dtype), self.stride, self.dilation)
+        x, w = x.astype(dtype), w.astype(dtype)
+        if self.upsample_to is not None:
+            return upsample_conv3x3(x, w, self.upsample_to)
+        return conv2d(x, w, self.stride, self.dilation)
 
 
-def _conv(features: int, kernel: int, stride: int = 1, dilation: int = 1, name: str | None = None):
+def _conv(
+    features: int,
+    kernel: int,
+    stride: int = 1,
+    dilation: int = 1,
+    upsample_to: tuple[int, int] | None = None,
+    name: str | None = None,
+):
     """A bias-free convolution with PyTorch's padding: ``dilation`` for 3x3 kernels, 0 for 1x1."""
-    return Conv(features, kernel, stride, dilation, name=name)
+    if upsample_to is not None and (kernel, stride, dilation) != (3, 1, 1):
+        raise ValueError("upsample_to is only fused into 3x3, stride-1, undilated convolutions")
+    return Conv(features, kernel, stride, dilation, upsample_to, name=name)
 
 
 class ConvBN(nn.Module):
@@ -119,10 +138,13 @@ class ConvBN(nn.Module):
     dilation: int = 1
     relu: bool = True
     bn_momentum: float = BN_MOMENTUM
+    upsample_to: tuple[int, int] | None = None  # resize the input first (see Conv)
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool) -> jax.Array:
-        x = _conv(self.features, self.kernel, self.stride, self.dilation, name="conv")(x)
+        x = _conv(
+            self.features, self.kernel, self.stride, self.dilation, self.upsample_to, name="conv"
+        )(x)
         x = BatchNorm(momentum=self.bn_momentum, name="bn")(x, train)
         return nn.relu(x) if self.relu else x
 
@@ -144,46 +166,6 @@ class ResidualBlock(nn.Module):
         if self.project:
             x = ConvBN(self.features, 1, self.stride, relu=False, bn_momentum=m, name="downsample")(x, train)
         return y + x
-
-
-def _align_corners_taps(n_in: int, n_out: int, start: int = 0, stop: int | None = None):
-    """Source indices and weights of a 1-D align-corners linear resize, for outputs [start, stop).
-
-    Output pixel i samples input coordinate i * (n_in - 1) / (n_out - 1). Computed in float64
-    NumPy at trace time: the shapes are static, so the taps are constants of the program.
-    """
-    stop = n_out if stop is None else stop
-    i = np.arange(start, stop, dtype=np.float64)
-    coord = i * ((n_in - 1) / (n_out - 1)) if n_out > 1 else np.zeros_like(i)
-    lo = np.clip(np.floor(coord).astype(np.int64), 0, n_in - 1)
-    hi = np.minimum(lo + 1, n_in - 1)
-    frac = (coord - lo).astype(np.float32)
-    return lo, hi, frac
-
-
-def resize_axis_align_corners(
-    x: jax.Array, axis: int, n_out: int, start: int = 0, stop: int | None = None
-) -> jax.Array:
-    """Align-corners linear resize of one axis to ``n_out`` samples, keeping outputs [start, stop).
-
-    Keeping only a window lets the final upsample skip the padding border it would crop anyway.
-    """
-    n_in = x.shape[axis]
-    if n_in == n_out and start == 0 and stop in (None, n_out):
-        return x
-    lo, hi, frac = _align_corners_taps(n_in, n_out, start, stop)
-    shape = [1] * x.ndim
-    shape[axis] = frac.shape[0]
-    frac = jnp.asarray(frac).reshape(shape)
-    a = jnp.take(x, jnp.asarray(lo), axis=axis)
-    b = jnp.take(x, jnp.asarray(hi), axis=axis)
-    return a + (b - a) * frac
-
-
-def resize_align_corners(x: jax.Array, hw: Sequence[int]) -> jax.Array:
-    """Bilinear resize of NHWC ``x`` to ``hw`` with ``align_corners=True`` semantics."""
-    x = resize_axis_align_corners(x, 1, hw[0])
-    return resize_axis_align_corners(x, 2, hw[1])
 
 
 def avg_pool_floor(x: jax.Array, window: int) -> jax.Array:
@@ -258,8 +240,9 @@ class SandBranch(nn.Module):
             [raw, deep, pooled["branch4"], pooled["branch3"], pooled["branch2"], pooled["branch1"]],
             axis=-1,
         )
-        x = resize_align_corners(x, skip.shape[1:3])
-        x = ConvBN(128, 3, bn_momentum=m, name="lastconv_0")(x, train)
+        # The upsample to 1/2 scale and the 3x3 conv run fused (sand_jax.resample): the
+        # 320-channel upsampled map, the largest activation of the network, is never formed.
+        x = ConvBN(128, 3, bn_momentum=m, upsample_to=skip.shape[1:3], name="lastconv_0")(x, train)
         x = _conv(32, 1, name="lastconv_1")(x)
         x = x + skip
 
