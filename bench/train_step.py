@@ -25,7 +25,9 @@ weight gradient (``custom``: ``sand_jax.conv``'s reformulation, the default; ``x
 own autodiff of ``lax.conv_general_dilated``); LIBS is what XLA:CPU hands to YNNPACK, passed
 to this step's compile only (``compiler_options``, nothing process-wide): ``default`` (dots
 and convolutions), ``dot`` (dots only: convolutions and their gradients go to Eigen, much
-faster for the backward convolutions) or ``none``.
+faster for the backward convolutions), ``train`` (what ``train.main`` uses:
+``train.step.cpu_compiler_options``, i.e. ``dot`` up to ``EIGEN_CONV_MAX_PIXELS`` padded
+pixels and ``default`` above, where Eigen's convolution buffers cost more memory) or ``none``.
 
 GFLOP/s uses the usual estimate: a training step costs 3x the forward pass (backward ~ 2x
 forward), with the forward counted exactly from the convolution shapes for both images.
@@ -105,10 +107,14 @@ def _jax_parts():
             return optax.apply_updates(params, updates), new_stats, opt_state, loss
 
         options = YNN_OPTIONS[libs]
-        if options == "train":
-            # The very options train.main compiles its CPU step with. Imported here, in the
-            # JAX child process only, so the torch process never loads JAX.
+        # The options train.main compiles its CPU step with. Imported here, in the JAX child
+        # process only, so the torch process never loads JAX.
+        if options == "dot":
             from train.step import CPU_TRAIN_COMPILER_OPTIONS as options
+        elif options == "train":
+            from train.step import cpu_compiler_options
+
+            options = cpu_compiler_options(hw)
         return _with_compiler_options(step, options)
 
     return jax, opt, make_step
@@ -117,7 +123,8 @@ def _jax_parts():
 # What XLA:CPU gives to YNNPACK (``xla_cpu_experimental_ynn_fusion_type``), per compile.
 YNN_OPTIONS = {
     "default": {},
-    "dot": "train",  # train.step.CPU_TRAIN_COMPILER_OPTIONS, looked up in the JAX process
+    "dot": "dot",  # train.step.CPU_TRAIN_COMPILER_OPTIONS, looked up in the JAX process
+    "train": "train",  # train.step.cpu_compiler_options(size): dot, or default for big crops
     "none": {"xla_cpu_experimental_ynn_fusion_type": ""},
 }
 
@@ -140,7 +147,7 @@ def _with_compiler_options(jitted, options):
     return call
 
 
-def _child_jax(weights: str, h: int, w: int, steps: int, warmup: int, variant: str = "custom:dot") -> dict:
+def _child_jax(weights: str, h: int, w: int, steps: int, warmup: int, variant: str = "custom:train") -> dict:
     conv_impl, libs = variant.split(":")
     import sand_jax.conv
 
@@ -329,12 +336,12 @@ def main(argv=None) -> None:
     ap.add_argument("--impls", default="jax,torch")
     ap.add_argument(
         "--jax-variants",
-        default="xla:default,custom:dot",
-        help="JAX rows as CONV:LIBS, CONV in {custom, xla}, LIBS in {default, dot, none} "
+        default="xla:default,custom:train",
+        help="JAX rows as CONV:LIBS, CONV in {custom, xla}, LIBS in {default, dot, train, none} "
         "(default %(default)s; see the module doc)",
     )
     ap.add_argument("--child", choices=["jax", "torch"], help=argparse.SUPPRESS)
-    ap.add_argument("--variant", default="custom:dot", help=argparse.SUPPRESS)
+    ap.add_argument("--variant", default="custom:train", help=argparse.SUPPRESS)
     ap.add_argument("--weights", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     sizes = parse_sizes(args.sizes)

@@ -202,3 +202,13 @@ def test_the_command_line_trains_on_a_synthetic_kitti_sequence(tmp_path, capsys)
     assert [m["step"] for m in logged] == [1, 2, 3, 4]
     assert all(np.isfinite(m["loss"]) for m in logged)
     assert json.loads((workdir / "config.json").read_text())["data"] == "kitti"
+
+
+def test_cpu_compiler_options_keep_ynnpack_convolutions_for_large_crops():
+    from train.step import CPU_TRAIN_COMPILER_OPTIONS, cpu_compiler_options
+
+    # Padded by 50 on each side: 260*260 and 356*612 pixels go to Eigen, 476*1348 does not.
+    assert cpu_compiler_options((160, 160)) == CPU_TRAIN_COMPILER_OPTIONS
+    assert cpu_compiler_options((256, 512)) == CPU_TRAIN_COMPILER_OPTIONS
+    assert cpu_compiler_options((376, 1248)) == {}
+    assert cpu_compiler_options((300, 1248), padding=0) == CPU_TRAIN_COMPILER_OPTIONS  # 374k

@@ -13,6 +13,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 import sand_jax
 from sand_jax import losses, mining
+from sand_jax.network import DEFAULT_PADDING
 from train.config import TrainConfig
 
 State = dict[str, Any]  # {'step': int32 scalar, 'variables': {...}, 'opt_state': ...}
@@ -149,12 +150,22 @@ def jitted_train_step(config: TrainConfig, mesh: Mesh):
 
 
 # On XLA:CPU, YNNPACK's backward convolutions are slow; giving it only the matmuls sends the
-# convolutions to Eigen, which with the custom weight gradient of sand_jax.conv makes the
-# training step ~1.4x faster (README, Performance). Forward-only programs (features) keep the
-# default: there YNNPACK's forward convolutions are as fast or faster.
+# convolutions and their gradients to Eigen, which makes the training step ~1.4x faster
+# (README, Performance). But Eigen's convolutions hold large transient buffers: at 376x1248
+# they raise the step's peak memory by ~750 MiB, above PyTorch's (bench.train_step: 6328 vs
+# 5575 MiB with YNNPACK convolutions; torch 5954). So crops whose padded size exceeds
+# EIGEN_CONV_MAX_PIXELS keep YNNPACK's convolutions (slower, lighter). Forward-only programs
+# (features) always keep XLA's default: there YNNPACK's forward convolutions are as fast.
 CPU_TRAIN_COMPILER_OPTIONS = {
     "xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"
 }
+EIGEN_CONV_MAX_PIXELS = 400_000  # 256x512 pads to 218k pixels, 376x1248 to 642k
+
+
+def cpu_compiler_options(crop_hw: tuple[int, int], padding: int = DEFAULT_PADDING) -> dict:
+    """The XLA:CPU options a training step on ``crop_hw`` images is compiled with."""
+    padded = (crop_hw[0] + 2 * padding) * (crop_hw[1] + 2 * padding)
+    return CPU_TRAIN_COMPILER_OPTIONS if padded <= EIGEN_CONV_MAX_PIXELS else {}
 
 
 @functools.lru_cache(maxsize=8)
@@ -166,5 +177,5 @@ def _jitted_train_step(config: TrainConfig, mesh: Mesh):
         in_shardings=(replicated, batch_sharding(mesh), replicated),
         out_shardings=(replicated, replicated),
         donate_argnums=0,
-        compiler_options=CPU_TRAIN_COMPILER_OPTIONS if on_cpu else None,
+        compiler_options=cpu_compiler_options(config.crop_hw) if on_cpu else None,
     )
