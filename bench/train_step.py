@@ -29,6 +29,9 @@ faster for the backward convolutions), ``train`` (what ``train.main`` uses:
 ``train.step.cpu_compiler_options``, i.e. ``dot`` up to ``EIGEN_CONV_MAX_PIXELS`` padded
 pixels and ``default`` above, where Eigen's convolution buffers cost more memory) or ``none``.
 
+The JAX child also times the miner + loss (+ its gradient w.r.t. the dense maps) alone, as
+one jitted function on the same matches, and reports it as a percentage of its step.
+
 GFLOP/s uses the usual estimate: a training step costs 3x the forward pass (backward ~ 2x
 forward), with the forward counted exactly from the convolution shapes for both images.
 """
@@ -117,7 +120,25 @@ def _jax_parts():
             options = cpu_compiler_options(hw)
         return _with_compiler_options(step, options)
 
-    return jax, opt, make_step
+    def make_miner_loss(hw):
+        """Only the step's miner + loss + the loss gradient w.r.t. the dense maps."""
+
+        @jax.jit
+        def miner_loss(dense, matches, key):
+            negatives = mine(key, matches[:, 2:], hw, STRATEGIES, n=N_NEG)
+
+            def loss(d):
+                value, _ = batched_hierarchical_contrastive(
+                    d[0:1], d[1:2], matches[None], jnp.ones((1, N_POS), bool), negatives[None],
+                    margins=MARGINS, group_sizes=GROUPS,
+                )
+                return value
+
+            return jax.value_and_grad(loss)(dense)
+
+        return miner_loss
+
+    return jax, opt, make_step, make_miner_loss
 
 
 # What XLA:CPU gives to YNNPACK (``xla_cpu_experimental_ynn_fusion_type``), per compile.
@@ -152,7 +173,7 @@ def _child_jax(weights: str, h: int, w: int, steps: int, warmup: int, variant: s
     import sand_jax.conv
 
     sand_jax.conv.set_default_impl(conv_impl)
-    jax, opt, make_step = _jax_parts()
+    jax, opt, make_step, make_miner_loss = _jax_parts()
     flat = dict(np.load(weights))
     variables = jax.tree_util.tree_map(jax.numpy.asarray, _unflatten(flat))
     params, batch_stats = variables["params"], variables["batch_stats"]
@@ -175,8 +196,19 @@ def _child_jax(weights: str, h: int, w: int, steps: int, warmup: int, variant: s
         if i >= warmup:
             times.append(dt)
         losses.append(loss)
+    peak = _rss_mib()
+    # The miner + loss part of the step on its own (after the peak RSS was read).
+    miner_loss = make_miner_loss((h, w))
+    dense = jax.numpy.asarray(np.random.default_rng(1).random((2, h, w, N_DIMS), dtype=np.float32))
+    ml_times = []
+    for i in range(1 + max(steps, 3)):
+        key, sub = jax.random.split(key)
+        t0 = time.perf_counter()
+        jax.block_until_ready(miner_loss(dense, matches, sub))
+        if i > 0:
+            ml_times.append(time.perf_counter() - t0)
     return {"times": times, "first_call_s": t_compile, "losses": losses,
-            "rss_ready_mib": rss_ready, "peak_rss_mib": _rss_mib()}
+            "rss_ready_mib": rss_ready, "peak_rss_mib": peak, "miner_loss_times": ml_times}
 
 
 def _flatten(tree, prefix=""):
@@ -406,6 +438,8 @@ def main(argv=None) -> None:
                     f"{h}x{w}", label, f"{t:.2f}", f"{1 / t:.3f}", f"{3 * fwd:.0f}",
                     f"{3 * fwd / t:.1f}", f"{r['peak_rss_mib']:.0f}",
                     f"{r['peak_rss_mib'] - r['rss_ready_mib']:.0f}", f"{r['first_call_s']:.1f}",
+                    (f"{100 * statistics.median(r['miner_loss_times']) / t:.2f}"
+                     if "miner_loss_times" in r else "-"),
                     " ".join(f"{x:.4f}" for x in r["losses"]),
                 ])
             if "torch" in t_ref.get((h, w), {}):
@@ -414,7 +448,7 @@ def main(argv=None) -> None:
                     f"{k} {t / t_t:.2f}" for k, t in t_ref[(h, w)].items() if k != "torch"))
     print_table(
         ["size", "impl", "s/step", "steps/s", "GFLOP/step (3x fwd)", "GFLOP/s", "peak RSS MiB",
-         "RSS growth in steps MiB", "first step s", "losses"],
+         "RSS growth in steps MiB", "first step s", "miner+loss % of step", "losses"],
         rows,
     )
     print(f"\n(total {time.perf_counter() - t_all:.0f} s; 'first step' includes JAX's compilation)")
