@@ -212,3 +212,17 @@ def test_cpu_compiler_options_keep_ynnpack_convolutions_for_large_crops():
     assert cpu_compiler_options((256, 512)) == CPU_TRAIN_COMPILER_OPTIONS
     assert cpu_compiler_options((376, 1248)) == {}
     assert cpu_compiler_options((300, 1248), padding=0) == CPU_TRAIN_COMPILER_OPTIONS  # 374k
+
+
+def test_photos_option_expands_groups_and_refuses_unknown_or_held_out_names():
+    from sand_jax.data.photos import GREY_PHOTOS, TRAIN_PHOTOS
+    from train.trainer import build_training_source, training_photos
+
+    assert training_photos(TrainConfig()) == TRAIN_PHOTOS
+    both = TrainConfig(photos=("train", "grey", "brick"))
+    assert training_photos(both) == TRAIN_PHOTOS + GREY_PHOTOS  # no duplicates
+    assert training_photos(TrainConfig(photos=("moon", "astronaut"))) == ("moon", "astronaut")
+    with pytest.raises(ConfigError, match=r"^photos: unknown photo 'nope'"):
+        build_training_source(resolve(TrainConfig(photos=("nope",))))
+    with pytest.raises(ConfigError, match=r"\['coffee'\] are held-out evaluation data"):
+        build_training_source(resolve(TrainConfig(photos=("moon", "coffee"))))

@@ -43,6 +43,9 @@ class TrainConfig:
     # Data.
     data: str = "photos"  # photos | kitti | disparity | flow | depth
     data_root: str = ""  # root folder for the disparity / flow / depth sources
+    # --data photos: the photos to train on; () is sand_jax.data.photos.TRAIN_PHOTOS. "grey"
+    # stands for all of GREY_PHOTOS, "train" for TRAIN_PHOTOS (e.g. --photos train,grey).
+    photos: tuple[str, ...] = ()
     kitti_root: str = ""
     sequences: tuple[str, ...] = ("00",)
     crop_hw: tuple[int, int] = (160, 160)

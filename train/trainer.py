@@ -136,10 +136,27 @@ def _fmt_time(seconds: float) -> str:
     return f"{seconds // 60:d}:{seconds % 60:02d}" if seconds < 3600 else f"{seconds // 3600}h{seconds // 60 % 60:02d}"
 
 
-def _check_crop_fits_photos(crop_hw) -> None:
-    from sand_jax.data.photos import TRAIN_PHOTOS, load_photo
+def training_photos(config: TrainConfig) -> tuple[str, ...]:
+    """The photo names ``config.photos`` stands for (groups ``train`` and ``grey`` expanded)."""
+    from sand_jax.data.photos import GREY_PHOTOS, TRAIN_PHOTOS
 
-    sizes = [load_photo(name).shape[:2] for name in TRAIN_PHOTOS]
+    groups = {"train": TRAIN_PHOTOS, "grey": GREY_PHOTOS}
+    names: list[str] = []
+    for name in config.photos or ("train",):
+        for n in groups.get(name, (name,)):
+            if n not in names:
+                names.append(n)
+    return tuple(names)
+
+
+def _check_crop_fits_photos(crop_hw, photos) -> None:
+    from sand_jax.data.photos import load_photo
+    from sand_jax.data.record import DataError
+
+    try:
+        sizes = [load_photo(name).shape[:2] for name in photos]
+    except DataError as e:
+        raise ConfigError(f"photos: {e}") from None
     if not any(h >= crop_hw[0] and w >= crop_hw[1] for h, w in sizes):
         raise ConfigError(
             f"crop-hw: {tuple(crop_hw)} is larger than every training photo "
@@ -158,7 +175,8 @@ def build_training_source(config: TrainConfig):
     }
     if config.data == "photos":
         options["strength"] = config.augment
-        _check_crop_fits_photos(config.crop_hw)
+        options["photos"] = training_photos(config)
+        _check_crop_fits_photos(config.crop_hw, options["photos"])
     elif config.data == "kitti":
         options.update(root=config.kitti_root, sequences=tuple(config.sequences))
     else:

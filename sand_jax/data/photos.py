@@ -7,9 +7,14 @@ The split is fixed so that evaluation on held-out photos means the same thing in
   gradients, a hard case for a descriptor).
 - ``HELDOUT_PHOTOS``: chelsea and coffee, two natural photos never trained on.
 
+- ``GREY_PHOTOS``: the bundled greyscale photos (replicated to RGB): brick, grass, gravel
+  (textures), camera, coins, moon, clock (scenes and objects), page and text (print). Not in
+  the default training set; ``--photos`` can add them (``train.config``).
+
 Excluded on purpose: ``cat`` (the very same image as ``chelsea``, so it would leak the held-out
-set), ``logo`` (a flat graphic), greyscale images, images that need the optional ``pooch``
-download, and ``stereo_motorcycle``, which is the project's held-out Middlebury evaluation pair.
+set), ``logo`` (a flat graphic), binary or synthetic images (horse, checkerboards), images that
+need the optional ``pooch`` download, and ``stereo_motorcycle``, which is the project's held-out
+Middlebury evaluation pair.
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ import numpy as np
 
 from sand_jax.data.record import DataError, as_rgb_float
 
-__all__ = ["HELDOUT_PHOTOS", "TRAIN_PHOTOS", "EVALUATION_ONLY", "load_photo"]
+__all__ = ["GREY_PHOTOS", "HELDOUT_PHOTOS", "TRAIN_PHOTOS", "EVALUATION_ONLY", "load_photo"]
 
 TRAIN_PHOTOS: tuple[str, ...] = (
     "astronaut",
@@ -29,6 +34,9 @@ TRAIN_PHOTOS: tuple[str, ...] = (
     "retina",
     "hubble_deep_field",
     "colorwheel",
+)
+GREY_PHOTOS: tuple[str, ...] = (
+    "brick", "grass", "gravel", "camera", "coins", "moon", "clock", "page", "text",
 )
 HELDOUT_PHOTOS: tuple[str, ...] = ("chelsea", "coffee")
 # Names that must never become training data (cat is chelsea under another name).
@@ -45,12 +53,12 @@ def _load(name: str) -> np.ndarray:
 
 
 def load_photo(name: str) -> np.ndarray:
-    """Loads one of ``TRAIN_PHOTOS + HELDOUT_PHOTOS`` as float32 ``(H, W, 3)`` in [0, 1].
+    """Loads one of ``TRAIN_PHOTOS + GREY_PHOTOS + HELDOUT_PHOTOS`` as float32 ``(H, W, 3)``
+    in [0, 1] (grey replicated to three channels).
 
     The array is cached and read-only; copy it before changing it.
     """
-    if name not in TRAIN_PHOTOS + HELDOUT_PHOTOS:
-        raise DataError(
-            f"unknown photo {name!r}; choose from {TRAIN_PHOTOS + HELDOUT_PHOTOS}"
-        )
+    known = TRAIN_PHOTOS + GREY_PHOTOS + HELDOUT_PHOTOS
+    if name not in known:
+        raise DataError(f"unknown photo {name!r}; choose from {known}")
     return _load(name)
