@@ -149,15 +149,19 @@ def jitted_train_step(config: TrainConfig, mesh: Mesh):
     return _jitted_train_step(key, mesh)
 
 
-# On XLA:CPU, YNNPACK's backward convolutions are slow; giving it only the matmuls sends the
-# convolutions and their gradients to Eigen, which makes the training step ~1.4x faster
-# (README, Performance). But Eigen's convolutions hold large transient buffers: at 376x1248
-# they raise the step's peak memory by ~750 MiB, above PyTorch's (bench.train_step: 6328 vs
-# 5575 MiB with YNNPACK convolutions; torch 5954). So crops whose padded size exceeds
-# EIGEN_CONV_MAX_PIXELS keep YNNPACK's convolutions (slower, lighter). Forward-only programs
-# (features) always keep XLA's default: there YNNPACK's forward convolutions are as fast.
+# On XLA:CPU, YNNPACK's backward convolutions are slow; giving it only the matmuls and the
+# reductions sends the convolutions and their gradients to Eigen, which makes the training step
+# ~1.4x faster (README, Performance). Reductions stay with YNNPACK: without it XLA rewrites each
+# BatchNorm reduction into a tree of reduce-windows (~280 per step), 15 % of the step. Eigen's
+# convolutions hold large transient buffers, though: at 376x1248 they raise the step's peak
+# memory by ~750 MiB, above PyTorch's (bench.train_step: 6387 vs 5548 MiB with YNNPACK
+# convolutions; torch 5876). So crops whose padded size exceeds EIGEN_CONV_MAX_PIXELS keep
+# YNNPACK's convolutions (slower, lighter). Forward-only programs (features) keep XLA's default:
+# there YNNPACK's forward convolutions are as fast.
 CPU_TRAIN_COMPILER_OPTIONS = {
-    "xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"
+    "xla_cpu_experimental_ynn_fusion_type": (
+        "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT,LIBRARY_FUSION_TYPE_REDUCE"
+    )
 }
 EIGEN_CONV_MAX_PIXELS = 400_000  # 256x512 pads to 218k pixels, 376x1248 to 642k
 
