@@ -226,3 +226,28 @@ def test_photos_option_expands_groups_and_refuses_unknown_or_held_out_names():
         build_training_source(resolve(TrainConfig(photos=("nope",))))
     with pytest.raises(ConfigError, match=r"\['coffee'\] are held-out evaluation data"):
         build_training_source(resolve(TrainConfig(photos=("moon", "coffee"))))
+
+
+def test_closing_evaluation_scores_the_trained_and_the_initial_network(tmp_path, monkeypatch):
+    import train.heldout
+    import train.step
+
+    seen = []
+
+    def fake_evaluate(variables, config, *, log=print):  # records which network was scored
+        kernel = np.asarray(variables["params"]["final"]["kernel"])
+        seen.append(kernel)
+        return {"middlebury": {"kernel_sum": float(kernel.sum())}}
+
+    monkeypatch.setattr(train.heldout, "evaluate_heldout", fake_evaluate)
+    config = tiny_config(eval_points=8)
+    run = tmp_path / "run"
+    result = train_and_evaluate(config, run, log=lambda s: None)
+    assert json.loads((run / "evaluation.json").read_text()) == result["evaluation"]
+    assert set(result["evaluation"]) == {"middlebury", "initial"}
+    trained, _ = sand_jax.checkpoint.load(run)
+    np.testing.assert_array_equal(seen[0], trained["params"]["final"]["kernel"])
+    # The run's own step-0 network: the trainer's init key is the first half of its seed key.
+    init = train.step.initial_state(config, jax.random.split(jax.random.key(config.seed))[0])
+    np.testing.assert_array_equal(seen[1], init["variables"]["params"]["final"]["kernel"])
+    assert not np.allclose(seen[0], seen[1])

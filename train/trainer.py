@@ -206,7 +206,9 @@ def train_and_evaluate(
       source: a ``PairSource`` to train on instead of the one ``config.data`` names.
 
     Returns:
-      ``{'workdir', 'step', 'metrics' (last logged), 'evaluation' (or None)}``.
+      ``{'workdir', 'step', 'metrics' (last logged), 'evaluation' (or None)}``; the evaluation
+      holds the held-out scores per set and, under ``'initial'``, those of the run's step-0
+      network.
     """
     if config.distributed:
         jax.distributed.initialize()
@@ -325,6 +327,12 @@ def train_and_evaluate(
         from train.heldout import evaluate_heldout
 
         evaluation = evaluate_heldout(jax.device_get(state["variables"]), config, log=log)
+        # The same scores for this run's own random initialisation (step 0), the baseline a
+        # recipe has to beat: the random SAND network already separates matches well.
+        log("the initial (random) network of this run:")
+        evaluation["initial"] = evaluate_heldout(
+            jax.device_get(make_state()["variables"]), config, log=log
+        )
         (workdir / "evaluation.json").write_text(json.dumps(evaluation, indent=2))
     log(f"run directory: {workdir}")
     return {"workdir": str(workdir), "step": final_step, "metrics": last, "evaluation": evaluation}
