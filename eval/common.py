@@ -7,7 +7,9 @@ the row (e.g. ``G=runs/g L=runs/l``):
   folder ``RUN/checkpoints/<step>`` (Orbax, written by ``python -m train.main``);
 * a published PyTorch checkpoint file (``.pth``/``.pt``; needs ``torch``);
 * ``random:N``: the network with random weights and N descriptor channels (``random:N:SEED``
-  for another seed), the "random-init" baseline.
+  for another seed), the "random-init" baseline;
+* ``init:RUN``: the step-0 network of the training run ``RUN``, rebuilt from its config and
+  seed exactly as ``train.main`` initialised it: the run's *own* random initialisation.
 
 Bad input (a path that is neither a run nor a checkpoint, a checkpoint of another format
 version, an unreadable image, an unknown photo or source) ends the script with a one-line
@@ -139,6 +141,8 @@ def load_model(arg: str) -> Model:
             raise EvalError(f"{spec!r}: expected random:N or random:N:SEED with N >= 1") from None
         variables = random_variables(n_dims, seed)
         return Model(label or f"random-init {n_dims}D", spec, variables, {"n_dims": n_dims}, (n_dims,), ())
+    if spec.startswith("init:"):
+        return _initial_model(label, spec)
     path = Path(spec)
     if not path.exists():
         raise EvalError(f"{spec}: no such run directory, checkpoint or file")
@@ -154,6 +158,24 @@ def load_model(arg: str) -> Model:
         run = path.absolute()
         label = f"{run.parent.parent.name}@{run.name}" if run.parent.name == checkpoint.CHECKPOINT_SUBDIR else run.name
     return Model(label, spec, variables, config, sizes, names)
+
+
+def _initial_model(label: str, spec: str) -> Model:
+    """``init:RUN``: the run's step-0 variables, from the config of its latest checkpoint."""
+    from train import config as train_config, step as train_step
+
+    run = Path(spec[len("init:"):])
+    if not run.exists():
+        raise EvalError(f"{spec}: no such run directory {run}")
+    _, stored = checkpoint.load(run)
+    try:
+        config = train_config.resolve(train_config.from_json(stored))
+    except (ValueError, TypeError) as e:
+        raise EvalError(f"{spec}: the run's config cannot be rebuilt ({e})") from None
+    init_key, _ = train_step.seed_keys(config)
+    variables = train_step.initial_state(config, init_key)["variables"]
+    sizes, names = _groups_of(stored, config.n_dims)
+    return Model(label or f"init of {run.absolute().name}", spec, variables, stored, sizes, names)
 
 
 def load_models(args: Sequence[str]) -> list[Model]:

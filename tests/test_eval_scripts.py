@@ -161,3 +161,28 @@ def test_pytorch_checkpoint_loads_as_the_same_network(run_dir, tmp_path):
     assert (published.label, published.n_dims, trained.group_names) == ("pub", N_DIMS, ("G", "L"))
     image = np.random.default_rng(0).uniform(size=(50, 74, 3)).astype(np.float32)
     np.testing.assert_allclose(published.dense(image), trained.dense(image), rtol=1e-5, atol=1e-5)
+
+
+def test_init_spec_rebuilds_the_runs_own_step0_network(tmp_path, capsys):
+    import jax
+
+    import sand_jax
+    from train.config import TrainConfig, resolve
+
+    config = resolve(TrainConfig(n_dims=N_DIMS, strategies=("G", "L"), seed=3))
+    trained = common.random_variables(N_DIMS, 0)  # stands in for trained weights
+    run = tmp_path / "run"
+    checkpoint.save(run, trained, config.to_json(), step=5)
+    model = common.load_model(f"init:{run}")
+    # Independently: train.main initialises from the first half of the split seed key and
+    # scales the final kernel by descriptor_init_scale.
+    expected = sand_jax.init(jax.random.split(jax.random.key(3))[0], N_DIMS)
+    for path, value in jax.tree_util.tree_leaves_with_path(expected):
+        got = model.variables
+        for k in path:
+            got = got[k.key]
+        scale = config.descriptor_init_scale if "final" in str(path) else 1.0
+        np.testing.assert_allclose(got, np.asarray(value) * scale, rtol=1e-6, err_msg=str(path))
+    assert model.label == "init of run" and model.group_sizes == (4, 4)
+    assert distances_script.main([f"init:{tmp_path / 'nosuch'}"]) == 2
+    assert "no such run directory" in capsys.readouterr().err

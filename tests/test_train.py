@@ -22,7 +22,7 @@ from train import main as train_main
 from train.config import ConfigError, TrainConfig, resolve
 from train.trainer import TrainingError, train_and_evaluate
 
-TINY = dict(crop_hw=(32, 32), positives=64, min_positives=8, negatives=4, steps=4,
+TINY = dict(preset="32D-GL", crop_hw=(32, 32), positives=64, min_positives=8, negatives=4, steps=4,
             log_every=1, checkpoint_every=2, eval_points=0, warmup_steps=1)
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -247,7 +247,7 @@ def test_closing_evaluation_scores_the_trained_and_the_initial_network(tmp_path,
     assert set(result["evaluation"]) == {"middlebury", "initial"}
     trained, _ = sand_jax.checkpoint.load(run)
     np.testing.assert_array_equal(seen[0], trained["params"]["final"]["kernel"])
-    # The run's own step-0 network: the trainer's init key is the first half of its seed key.
+    # The run's own step-0 network: the init key is the first half of the split seed key.
     init = train.step.initial_state(config, jax.random.split(jax.random.key(config.seed))[0])
     np.testing.assert_array_equal(seen[1], init["variables"]["params"]["final"]["kernel"])
     assert not np.allclose(seen[0], seen[1])

@@ -17,7 +17,7 @@ from typing import Any
 
 from sand_jax import strategies as strategies_lib
 
-DEFAULT_PRESET = "32D-GL"
+DEFAULT_PRESET = "32D-G"  # the recipe that beats its own initialisation (README, Results)
 
 
 class ConfigError(ValueError):
@@ -26,7 +26,7 @@ class ConfigError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    """Every knob of a training run (defaults: the embedded 15-CPU-minute 32D-GL run)."""
+    """Every knob of a training run (defaults: the embedded ~10-CPU-minute 32D-G run)."""
 
     # The model variant of the paper; n_dims/strategies/margins default to the preset's.
     preset: str = DEFAULT_PRESET
@@ -203,7 +203,7 @@ def _field_parser(tp) -> Any:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m train.main",
-        description="Train a SAND feature network (default: 32D-GL on the bundled photos).",
+        description="Train a SAND feature network (default: 32D-G on the bundled photos).",
     )
     parser.add_argument("--workdir", default=None,
                         help="run directory (default: runs/<preset>-<time>); an existing run "

@@ -1,6 +1,6 @@
-"""``python -m train.main [--preset 32D-GL] [--workdir DIR] [--steps N] [--seed N] [--data SOURCE]``
+"""``python -m train.main [--preset 32D-G] [--workdir DIR] [--steps N] [--seed N] [--data SOURCE]``
 
-Trains a SAND feature network. With no arguments: the default 32D-GL preset for about 15
+Trains a SAND feature network. With no arguments: the default 32D-G preset for about 10
 minutes on a 2-core CPU, on self-supervised homography pairs of scikit-image's bundled photos,
 then a short held-out evaluation. Every config field is a flag (``--help`` lists them). Running
 the same command with the same ``--workdir`` resumes the run exactly.

@@ -52,6 +52,13 @@ def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
     return optax.chain(*parts)
 
 
+def seed_keys(config: TrainConfig) -> tuple[jax.Array, jax.Array]:
+    """``(init_key, step_key)`` of a run, both from its seed (the step key is folded with the
+    step number inside the step)."""
+    init_key, step_key = jax.random.split(jax.random.key(config.seed))
+    return init_key, step_key
+
+
 def initial_state(config: TrainConfig, key: jax.Array) -> State:
     variables = sand_jax.init(key, config.n_dims)
     if config.descriptor_init_scale != 1.0:

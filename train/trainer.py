@@ -222,8 +222,7 @@ def train_and_evaluate(
     replicated = step_lib.state_sharding(mesh)
     batch_sharding = step_lib.batch_sharding(mesh)
 
-    seed_key = jax.random.key(config.seed)
-    init_key, step_key = jax.random.split(seed_key)
+    init_key, step_key = step_lib.seed_keys(config)
     make_state = lambda: step_lib.initial_state(config, init_key)  # noqa: E731
     mngr = ckpt.manager(workdir, keep=config.keep_checkpoints)
     start = 0
