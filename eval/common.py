@@ -203,7 +203,7 @@ def random_init_models(models: Sequence[Model]) -> list[Model]:
 def add_model_arguments(parser: argparse.ArgumentParser, *, rows: bool = True) -> None:
     """The positional MODEL arguments, and (``rows``) the random-init and baseline switches."""
     parser.add_argument("models", nargs="+", metavar="MODEL",
-                        help="[LABEL=]run directory, checkpoint step folder, .pth file or random:N")
+                        help="[LABEL=]run directory, checkpoint step folder, .pth file, random:N or init:RUN")
     if rows:
         parser.add_argument("--random-init", action=argparse.BooleanOptionalAction, default=True,
                             help="add the network with random weights (default on)")

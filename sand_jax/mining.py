@@ -23,6 +23,7 @@ import jax.numpy as jnp
 
 MIN_RADIUS = 1.0
 DEFAULT_PROPOSALS = 64
+PROPOSALS_PER_ROUND = 8
 
 
 def annulus(
@@ -44,7 +45,8 @@ def annulus(
       alpha: inner radius in pixels (raised to 1 px when smaller).
       beta: outer radius in pixels; ``math.inf`` draws from the whole image.
       n: negatives per point (static).
-      proposals: rejection-sampling proposals per negative (static). With the paper's
+      proposals: rejection-sampling proposals per negative at most (static), drawn in rounds
+        of ``PROPOSALS_PER_ROUND`` until every negative has one accepted. With the paper's
         strategies (alpha = 0) at least about 3/4 of the proposals are accepted anywhere in
         an image, so a draw fails with probability far below 1e-30. For thin annuli near
         corners acceptance can fall to a few percent; a negative whose proposals are all
@@ -83,29 +85,46 @@ def annulus(
     ring_area = math.pi * jnp.maximum(r_hi**2 - r_lo**2, 0.0)
     use_ring = ring_area < box_area
 
-    shape = (points.shape[0], int(n), int(proposals))
-    u1, u2 = jax.random.uniform(key, (2, *shape), jnp.float32)
-    radius = jnp.sqrt(r_lo**2 + u1 * jnp.maximum(r_hi**2 - r_lo**2, 0.0))
-    theta = (2.0 * math.pi) * u2
-    px = jnp.where(use_ring, cx + radius * jnp.cos(theta), bx0 + u1 * bw)
-    py = jnp.where(use_ring, cy + radius * jnp.sin(theta), by0 + u2 * bh)
+    # Proposals come in rounds of `block`; a round runs only while some negative has no
+    # accepted proposal yet, so the usual cost is one round instead of the whole budget (the
+    # random bits of the proposals are most of the miner's time). The first accepted proposal
+    # in proposal order is kept: the same exact rejection sampler as drawing all at once.
+    total = int(proposals)
+    block = math.gcd(total, PROPOSALS_PER_ROUND)
+    rounds = total // block
+    shape = (points.shape[0], int(n), block)
+    beta2 = jnp.asarray(beta, jnp.float32) ** 2
 
-    dist2 = (px - cx) ** 2 + (py - cy) ** 2
-    accepted = (
-        (px >= 0.0)
-        & (px <= x_max)
-        & (py >= 0.0)
-        & (py <= y_max)
-        & (dist2 > r_lo**2)
-        & (dist2 < jnp.asarray(beta, jnp.float32) ** 2)
-    )
-    first = jnp.argmax(accepted, axis=-1)  # the first accepted proposal (0 if none)
-    any_accepted = jnp.any(accepted, axis=-1)
-    take = lambda a: jnp.take_along_axis(a, first[..., None], axis=-1)[..., 0]  # noqa: E731
-    fx = jnp.where(cx > x_max - cx, 0.0, x_max)[..., 0]
-    fy = jnp.where(cy > y_max - cy, 0.0, y_max)[..., 0]
-    nx = jnp.where(any_accepted, take(px), fx)
-    ny = jnp.where(any_accepted, take(py), fy)
+    def propose(round_key):
+        u1, u2 = jax.random.uniform(round_key, (2, *shape), jnp.float32)
+        radius = jnp.sqrt(r_lo**2 + u1 * jnp.maximum(r_hi**2 - r_lo**2, 0.0))
+        theta = (2.0 * math.pi) * u2
+        px = jnp.where(use_ring, cx + radius * jnp.cos(theta), bx0 + u1 * bw)
+        py = jnp.where(use_ring, cy + radius * jnp.sin(theta), by0 + u2 * bh)
+        dist2 = (px - cx) ** 2 + (py - cy) ** 2
+        accepted = (
+            (px >= 0.0) & (px <= x_max) & (py >= 0.0) & (py <= y_max)
+            & (dist2 > r_lo**2) & (dist2 < beta2)
+        )
+        first = jnp.argmax(accepted, axis=-1)  # the first accepted proposal (0 if none)
+        take = lambda a: jnp.take_along_axis(a, first[..., None], axis=-1)[..., 0]  # noqa: E731
+        return take(px), take(py), jnp.any(accepted, axis=-1)
+
+    def body(carry):
+        i, nx, ny, done = carry
+        px, py, ok = propose(jax.random.fold_in(key, i))
+        new = ok & ~done
+        return i + 1, jnp.where(new, px, nx), jnp.where(new, py, ny), done | ok
+
+    def more(carry):
+        i, _, _, done = carry
+        return (i < rounds) & ~jnp.all(done)
+
+    # Fallback where every proposal was rejected: the image corner farthest from the match.
+    fx = jnp.broadcast_to(jnp.where(cx > x_max - cx, 0.0, x_max)[..., 0], shape[:2])
+    fy = jnp.broadcast_to(jnp.where(cy > y_max - cy, 0.0, y_max)[..., 0], shape[:2])
+    start = (jnp.int32(0), fx, fy, jnp.zeros(shape[:2], bool))
+    _, nx, ny, _ = jax.lax.while_loop(more, body, start)
     return jnp.stack([nx, ny], axis=-1)
 
 

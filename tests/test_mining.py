@@ -115,3 +115,22 @@ def test_mine_stacks_strategies_with_independent_keys():
 def test_bad_arguments_are_named(kwargs, message):
     with pytest.raises(ValueError, match=message):
         mining.annulus(jax.random.key(0), **kwargs)
+
+
+@pytest.mark.parametrize("proposals", [8, 16, 64])
+def test_later_rounds_fill_only_the_rejected_and_the_rest_falls_back(proposals):
+    # A ring (10, 12) around the image corner: a quarter of it lies inside, so each polar
+    # proposal is accepted with probability 1/4 and a negative is still unplaced after k
+    # proposals with probability 0.75**k (8: 0.100, 16: 0.010, 64: 1e-8).
+    n = 4000
+    neg = mining.annulus(jax.random.key(3), np.zeros((1, 2), np.float32), (50, 50), alpha=10.0, beta=12.0,
+                         n=n, proposals=proposals)[0]
+    at_corner = np.all(np.asarray(neg) == 49.0, axis=1)  # the fallback: the farthest corner
+    expected = 0.75**proposals
+    assert abs(at_corner.mean() - expected) <= 4 * np.sqrt(expected * (1 - expected) / n) + 1e-4
+    placed = np.asarray(neg)[~at_corner]
+    r2 = (placed**2).sum(1)
+    assert np.all((r2 > 100) & (r2 < 144)) and np.all(placed >= 0)
+    # Uniform over the quarter ring's area: E[r^2] = (10^2 + 12^2) / 2, mean angle pi/4.
+    assert abs(r2.mean() - 122.0) < 0.5
+    assert abs(np.arctan2(placed[:, 1], placed[:, 0]).mean() - np.pi / 4) < 0.03
