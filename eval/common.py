@@ -175,7 +175,8 @@ def _initial_model(label: str, spec: str) -> Model:
     init_key, _ = train_step.seed_keys(config)
     variables = train_step.initial_state(config, init_key)["variables"]
     sizes, names = _groups_of(stored, config.n_dims)
-    return Model(label or f"init of {run.absolute().name}", spec, variables, stored, sizes, names)
+    config_row = {**stored, "step": 0}  # the network before its first update
+    return Model(label or f"init of {run.absolute().name}", spec, variables, config_row, sizes, names)
 
 
 def load_models(args: Sequence[str]) -> list[Model]:

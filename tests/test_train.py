@@ -130,7 +130,7 @@ def test_non_finite_loss_stops_with_the_step_named(tmp_path):
         (["--steps", "0"], "steps"),
         (["--crop-hw", "4000,4000"], "crop"),
         (["--data", "kitti", "--kitti-root", "/nonexistent/kitti"], "/nonexistent/kitti"),
-        (["--margins", "0.5"], "margins"),
+        (["--preset", "32D-GL", "--margins", "0.5"], "margins"),
     ],
 )
 def test_bad_settings_exit_2_with_one_line_and_write_nothing(argv, message, tmp_path, capsys):
