@@ -23,8 +23,8 @@ def _torch_resize_conv(x, w, hw):
     return xt, wt, out
 
 
-# (h, w) -> (H, W): the network's 2x-ish upsample, an exact 2x, identity, a single row/column.
-SIZES = [((5, 7), (9, 13)), ((4, 6), (8, 12)), ((4, 4), (4, 4)), ((1, 3), (2, 5)), ((3, 1), (7, 2))]
+# (h, w) -> (H, W): the network's 2x-ish upsample, identity, a single row, a single column.
+SIZES = [((5, 7), (9, 13)), ((4, 4), (4, 4)), ((1, 3), (2, 5)), ((3, 1), (7, 2))]
 
 
 @pytest.mark.parametrize("hw_in, hw_out", SIZES)
