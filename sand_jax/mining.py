@@ -8,10 +8,9 @@ rectangle ``[0, W - 1] x [0, H - 1]`` (pixel centres at integers). The inner rad
 Sampling is exact rejection sampling with a static budget of proposals, drawn in rounds until
 every negative has one, so the output shape is static and the function is jit-safe. Each point
 proposes from whichever of two uniform envelopes of its clipped annulus has less area: the
-annulus itself (polar sampling) or the
-annulus' bounding box clipped to the image. Either way an accepted proposal is uniform over the
-clipped annulus; the smaller envelope keeps the acceptance rate high for both a global
-strategy (the box is the image) and a local one (the disc).
+annulus itself (polar sampling) or the annulus' bounding box clipped to the image. Either way an
+accepted proposal is uniform over the clipped annulus; the smaller envelope keeps the acceptance
+rate high for both a global strategy (the box is the image) and a local one (the disc).
 """
 
 from __future__ import annotations
