@@ -91,13 +91,17 @@ def _jax_parts():
 
     opt = optax.adam(LR)
 
-    def loss_fn(params, batch_stats, images, matches, negatives):
-        dense, new_stats = sand_jax.apply_train({"params": params, "batch_stats": batch_stats}, images)
+    def dense_loss(dense, matches, negatives):
+        """The 32D-GL loss of the pair ``dense (2, H, W, 32)``."""
         loss, _ = batched_hierarchical_contrastive(
             dense[0:1], dense[1:2], matches[None], jnp.ones((1, N_POS), bool), negatives[None],
             margins=MARGINS, group_sizes=GROUPS,
         )
-        return loss, new_stats
+        return loss
+
+    def loss_fn(params, batch_stats, images, matches, negatives):
+        dense, new_stats = sand_jax.apply_train({"params": params, "batch_stats": batch_stats}, images)
+        return dense_loss(dense, matches, negatives), new_stats
 
     def make_step(hw, libs="default"):
         @jax.jit
@@ -109,16 +113,7 @@ def _jax_parts():
             updates, opt_state = opt.update(grads, opt_state, params)
             return optax.apply_updates(params, updates), new_stats, opt_state, loss
 
-        options = YNN_OPTIONS[libs]
-        # The options train.main compiles its CPU step with. Imported here, in the JAX child
-        # process only, so the torch process never loads JAX.
-        if options == "dot":
-            from train.step import CPU_TRAIN_COMPILER_OPTIONS as options
-        elif options == "train":
-            from train.step import cpu_compiler_options
-
-            options = cpu_compiler_options(hw)
-        return _with_compiler_options(step, options)
+        return _with_compiler_options(step, ynn_options(libs, hw))
 
     def make_miner_loss(hw):
         """Only the step's miner + loss + the loss gradient w.r.t. the dense maps."""
@@ -126,15 +121,7 @@ def _jax_parts():
         @jax.jit
         def miner_loss(dense, matches, key):
             negatives = mine(key, matches[:, 2:], hw, STRATEGIES, n=N_NEG)
-
-            def loss(d):
-                value, _ = batched_hierarchical_contrastive(
-                    d[0:1], d[1:2], matches[None], jnp.ones((1, N_POS), bool), negatives[None],
-                    margins=MARGINS, group_sizes=GROUPS,
-                )
-                return value
-
-            return jax.value_and_grad(loss)(dense)
+            return jax.value_and_grad(dense_loss)(dense, matches, negatives)
 
         return miner_loss
 
@@ -142,12 +129,20 @@ def _jax_parts():
 
 
 # What XLA:CPU gives to YNNPACK (``xla_cpu_experimental_ynn_fusion_type``), per compile.
-YNN_OPTIONS = {
-    "default": {},
-    "dot": "dot",  # train.step.CPU_TRAIN_COMPILER_OPTIONS, looked up in the JAX process
-    "train": "train",  # train.step.cpu_compiler_options(size): dot, or default for big crops
-    "none": {"xla_cpu_experimental_ynn_fusion_type": ""},
-}
+YNN_LIBS = ("default", "dot", "train", "none")
+
+
+def ynn_options(libs: str, hw: tuple[int, int]) -> dict:
+    """The compiler options of a LIBS name (module doc) for a step on ``hw`` images."""
+    if libs == "default":
+        return {}
+    if libs == "none":
+        return {"xla_cpu_experimental_ynn_fusion_type": ""}
+    # What train.main compiles its CPU step with. Imported here, in the JAX child process only,
+    # so the torch process never loads JAX.
+    from train.step import CPU_TRAIN_COMPILER_OPTIONS, cpu_compiler_options
+
+    return CPU_TRAIN_COMPILER_OPTIONS if libs == "dot" else cpu_compiler_options(hw)
 
 
 def _with_compiler_options(jitted, options):
@@ -388,9 +383,9 @@ def main(argv=None) -> None:
         return
     for v in args.jax_variants.split(","):
         conv_impl, _, libs = v.partition(":")
-        if conv_impl not in ("custom", "xla") or libs not in YNN_OPTIONS:
+        if conv_impl not in ("custom", "xla") or libs not in YNN_LIBS:
             ap.error(f"--jax-variants: {v!r} is not CONV:LIBS with CONV in custom/xla, LIBS in "
-                     f"{'/'.join(YNN_OPTIONS)}")
+                     f"{'/'.join(YNN_LIBS)}")
 
     from sand_jax.checkpoint import load_torch
 

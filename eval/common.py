@@ -172,8 +172,7 @@ def _initial_model(label: str, spec: str) -> Model:
         config = train_config.resolve(train_config.from_json(stored))
     except (ValueError, TypeError) as e:
         raise EvalError(f"{spec}: the run's config cannot be rebuilt ({e})") from None
-    init_key, _ = train_step.seed_keys(config)
-    variables = train_step.initial_state(config, init_key)["variables"]
+    variables = train_step.initial_variables(config)
     sizes, names = _groups_of(stored, config.n_dims)
     config_row = {**stored, "step": 0}  # the network before its first update
     return Model(label or f"init of {run.absolute().name}", spec, variables, config_row, sizes, names)

@@ -92,17 +92,23 @@ def save(
     try:
         if step in mngr.all_steps():
             raise CheckpointError(f"{run_dir}: step {step} already exists; refusing to overwrite it")
-        mngr.save(
-            step,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardSave(tree),
-                config=ocp.args.JsonSave(stored_config),
-            ),
-        )
-        mngr.wait_until_finished()
+        write_step(mngr, step, tree, stored_config)
     finally:
         mngr.close()
     return Path(run_dir).absolute() / CHECKPOINT_SUBDIR / str(step)
+
+
+def write_step(
+    mngr: ocp.CheckpointManager, step: int, state: Any, stored_config: dict[str, Any]
+) -> None:
+    """Writes one step (``state`` pytree + the :func:`checkpoint_config`) and waits for it."""
+    mngr.save(
+        step,
+        args=ocp.args.Composite(
+            state=ocp.args.StandardSave(state), config=ocp.args.JsonSave(stored_config)
+        ),
+    )
+    mngr.wait_until_finished()
 
 
 def _resolve(path: str | os.PathLike, step: int | None) -> tuple[Path, int]:

@@ -18,18 +18,13 @@ the job of :func:`sand_jax.features`).
 
 from __future__ import annotations
 
-
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from sand_jax.conv import conv2d
-from sand_jax.resample import (  # noqa: F401  (resize_align_corners: re-exported)
-    resize_align_corners,
-    resize_axis_align_corners,
-    upsample_conv3x3,
-)
+from sand_jax.resample import resize_align_corners, resize_axis_align_corners, upsample_conv3x3
 
 # PyTorch's BatchNorm2d defaults, as the published network was trained with.
 BN_EPSILON = 1e-5

@@ -85,3 +85,12 @@ def test_bad_shapes_name_the_problem():
     op = resample.resize_operator(4, 8)
     with pytest.raises(ValueError, match=r"expected 4 samples on axis 1, got shape \(1, 5, 4, 1\)"):
         op(jnp.zeros((1, 5, 4, 1)), 1)
+
+
+def test_upsample_is_fused_only_into_3x3_stride_1_convolutions():
+    from sand_jax import network
+
+    with pytest.raises(ValueError, match=r"upsample_to is only fused into 3x3, stride-1"):
+        network._conv(8, 1, upsample_to=(4, 4))
+    with pytest.raises(ValueError, match=r"upsample_to is only fused into 3x3, stride-1"):
+        network._conv(8, 3, stride=2, upsample_to=(4, 4))

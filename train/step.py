@@ -59,7 +59,10 @@ def seed_keys(config: TrainConfig) -> tuple[jax.Array, jax.Array]:
     return init_key, step_key
 
 
-def initial_state(config: TrainConfig, key: jax.Array) -> State:
+def initial_variables(config: TrainConfig, key: jax.Array | None = None) -> dict[str, Any]:
+    """The network a run starts from (``key``: the run's init key by default)."""
+    if key is None:
+        key, _ = seed_keys(config)
     variables = sand_jax.init(key, config.n_dims)
     if config.descriptor_init_scale != 1.0:
         final = variables["params"]["final"]
@@ -67,6 +70,11 @@ def initial_state(config: TrainConfig, key: jax.Array) -> State:
             **variables["params"],
             "final": {"kernel": final["kernel"] * config.descriptor_init_scale},
         }
+    return variables
+
+
+def initial_state(config: TrainConfig, key: jax.Array) -> State:
+    variables = initial_variables(config, key)
     return {
         "step": jnp.zeros((), jnp.int32),
         "variables": variables,

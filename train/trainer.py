@@ -242,16 +242,8 @@ def train_and_evaluate(
     checkpoint_config = ckpt.checkpoint_config(config.to_json(), state["variables"])
 
     def save(state_to_save, at_step: int) -> None:
-        if at_step in mngr.all_steps():
-            return
-        mngr.save(
-            at_step,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardSave(state_to_save),
-                config=ocp.args.JsonSave(checkpoint_config),
-            ),
-        )
-        mngr.wait_until_finished()
+        if at_step not in mngr.all_steps():
+            ckpt.write_step(mngr, at_step, state_to_save, checkpoint_config)
 
     writer = _tensorboard_writer(workdir) if config.tensorboard else None
     metrics_path = workdir / METRICS_FILE
@@ -330,7 +322,7 @@ def train_and_evaluate(
         # recipe has to beat: the random SAND network already separates matches well.
         log("the initial (random) network of this run:")
         evaluation["initial"] = evaluate_heldout(
-            jax.device_get(make_state()["variables"]), config, log=log
+            jax.device_get(step_lib.initial_variables(config, init_key)), config, log=log
         )
         (workdir / "evaluation.json").write_text(json.dumps(evaluation, indent=2))
     log(f"run directory: {workdir}")
