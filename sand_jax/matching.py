@@ -245,6 +245,8 @@ def _as_float(desc: jax.Array, binary: bool) -> jax.Array:
 def _two_nearest(
     desc1: jax.Array,
     desc2: jax.Array,
+    valid1: jax.Array,
+    valid2: jax.Array,
     points1: jax.Array | None,
     points2: jax.Array | None,
     window: jax.Array | None,
@@ -259,7 +261,7 @@ def _two_nearest(
     n_chunks = -(-n1 // chunk_rows)
     pad = n_chunks * chunk_rows - n1
     f1p = jnp.pad(f1, ((0, pad), (0, 0)))
-    valid1 = jnp.arange(n_chunks * chunk_rows) < n1
+    valid1 = jnp.pad(valid1, (0, pad))
     norms2 = jnp.sum(f2 * f2, axis=1)
     p1p = jnp.pad(points1, ((0, pad), (0, 0))) if points1 is not None else jnp.zeros((n1 + pad, 2))
     cols = jnp.arange(n2)
@@ -273,7 +275,7 @@ def _two_nearest(
             - 2.0 * jnp.dot(rows, f2.T, precision=jax.lax.Precision.HIGHEST)
         )
         d = jnp.maximum(d, 0.0)  # the expansion can dip below zero for near-equal vectors
-        allowed = ok[:, None]
+        allowed = ok[:, None] & valid2[None, :]
         if window is not None:
             delta = points2[None, :, :] - p[:, None, :]
             allowed = allowed & (
@@ -317,8 +319,10 @@ def _ratio(first: jax.Array, second: jax.Array, binary: bool) -> jax.Array:
 
 
 @functools.partial(jax.jit, static_argnames=("mode", "binary", "chunk_rows"))
-def _match_masked(desc1, desc2, points1, points2, window, th, *, mode, binary, chunk_rows):
-    nb = _two_nearest(desc1, desc2, points1, points2, window, binary=binary, chunk_rows=chunk_rows)
+def _match_masked(desc1, desc2, valid1, valid2, points1, points2, window, th, *, mode, binary, chunk_rows):
+    nb = _two_nearest(
+        desc1, desc2, valid1, valid2, points1, points2, window, binary=binary, chunk_rows=chunk_rows
+    )
     n1 = desc1.shape[0]
     j = nb.index12
     found = jnp.isfinite(nb.first12)
@@ -362,6 +366,8 @@ def match_masked(
     mode: Mode = "nn",
     th: float = 0.8,
     binary: bool = False,
+    mask1: jax.Array | np.ndarray | None = None,
+    mask2: jax.Array | np.ndarray | None = None,
     points1: jax.Array | np.ndarray | None = None,
     points2: jax.Array | np.ndarray | None = None,
     window: Window | None = None,
@@ -377,6 +383,8 @@ def match_masked(
       mode: ``'nn'``, ``'mnn'``, ``'snn'`` or ``'smnn'`` (kornia's ``match_<mode>``).
       th: ratio threshold of ``snn``/``smnn`` (kept when ``ratio <= th``).
       binary: Hamming distance on packed bits.
+      mask1, mask2: optional ``(N1,)``, ``(N2,)`` bool: rows that are False do not exist
+        (padding; kornia's ``match_smnn_batched`` masks).
       points1, points2: ``(N1, 2)``, ``(N2, 2)`` keypoint positions, needed with ``window``.
       window: allowed displacements ``points2[j] - points1[i]`` (:class:`Window`).
       chunk_rows: rows of desc1 per distance chunk; default ``max_elements // N2``.
@@ -404,16 +412,44 @@ def match_masked(
             raise ValueError(f"match_masked: window must be (dx_lo, dx_hi, dy_lo, dy_hi), got {window.shape}")
     else:
         points1 = points2 = None
+    valid1 = jnp.ones((n1,), bool) if mask1 is None else jnp.asarray(mask1, bool)
+    valid2 = jnp.ones((n2,), bool) if mask2 is None else jnp.asarray(mask2, bool)
+    if valid1.shape != (n1,) or valid2.shape != (n2,):
+        raise ValueError(
+            f"match_masked: mask1 must be ({n1},) and mask2 ({n2},), got {valid1.shape} and {valid2.shape}"
+        )
+    if not np.isfinite(th):
+        raise ValueError(f"match_masked: th must be finite, got {th}")
     if n1 == 0 or n2 == 0:
         return jnp.zeros((n1, 1), jnp.float32), jnp.zeros((n1, 2), jnp.int32), jnp.zeros((n1,), bool)
+    # Sizes are padded up to a few buckets per octave (masked rows), so that keypoint sets whose
+    # counts change every frame share a handful of compiled matchers.
+    m1, m2 = _bucket(n1), _bucket(n2)
+    desc1, valid1 = _pad_rows(desc1, m1), _pad_rows(valid1, m1)
+    desc2, valid2 = _pad_rows(desc2, m2), _pad_rows(valid2, m2)
+    if points1 is not None:
+        points1, points2 = _pad_rows(points1, m1), _pad_rows(points2, m2)
     if chunk_rows is None:
-        chunk_rows = max(1, min(n1, int(max_elements) // max(n2, 1)))
+        chunk_rows = max(1, min(m1, int(max_elements) // m2))
     elif chunk_rows < 1:
         raise ValueError(f"match_masked: chunk_rows must be >= 1, got {chunk_rows}")
-    return _match_masked(
-        desc1, desc2, points1, points2, window, jnp.float32(th),
+    scores, indices, valid = _match_masked(
+        desc1, desc2, valid1, valid2, points1, points2, window, jnp.float32(th),
         mode=mode, binary=bool(binary), chunk_rows=int(chunk_rows),
     )
+    return scores[:n1], indices[:n1], valid[:n1]
+
+
+def _bucket(n: int) -> int:
+    """``n`` rounded up to a multiple of a quarter of its octave (at most 25 % padding), >= 16."""
+    if n <= 16:
+        return 16
+    step = 1 << max(int(n - 1).bit_length() - 3, 0)
+    return -(-n // step) * step
+
+
+def _pad_rows(x: jax.Array, n: int) -> jax.Array:
+    return jnp.pad(x, ((0, n - x.shape[0]),) + ((0, 0),) * (x.ndim - 1))
 
 
 def _compact(scores, indices, valid, *, by_second: bool = False) -> tuple[np.ndarray, np.ndarray]:

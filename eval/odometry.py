@@ -1,0 +1,307 @@
+"""Stereo visual odometry on KITTI odometry sequences: SAND models against ORB and SIFT
+(paper section 5.4, table 5, with a VO front end in place of S-PTAM).
+
+    python -m eval.odometry [MODEL ...] --kitti-root DIR [--sequences 00 02] [--out DIR]
+        [--frames N] [--detector orb|gftt] [--max-keypoints 1000] [--window 1]
+        [--segment-lengths 100,200,...,800] [--no-random-init] [--no-baselines]
+
+Every method runs the same pipeline (:func:`sand_jax.odometry.run`) on the same keypoints:
+only the descriptor differs (ORB and SIFT from :mod:`sand_jax.baselines`, compared by Hamming
+and Euclidean distance; SAND models sampled bilinearly from their dense maps). Cameras 2 and 3
+(colour) are used, or the grey 0 and 1 where the colour folders do not exist (``--cameras``).
+
+Metrics against ``poses/XX.txt`` (cam0; the left camera's estimate is carried into cam0 by the
+calibration), computed with the ``evo`` package: APE, the RMSE of the position error after an
+SE(3) Umeyama alignment (no scale: stereo has metric scale), and RPE over consecutive frames
+(RMSE of the relative translation error, m, and rotation angle, degrees). KITTI's devkit errors
+(:func:`sand_jax.odometry.kitti_errors`, translation % and rotation deg / 100 m over segments of
+100..800 m; ``--segment-lengths`` for sequences shorter than 100 m, and the lengths are written
+next to the numbers). A sequence without a poses file gives trajectories without metrics (said
+on stderr and in the outputs).
+
+Writes into ``--out``: ``odometry.json`` (per method and sequence: ``ape_rmse_m``,
+``rpe_trans_m``, ``rpe_rot_deg``, ``kitti_t_err_pct``, ``kitti_r_err_deg_per_100m``,
+``tracked_frames``, ``frames``, frames/s and the time shares), ``odometry.md`` (the table),
+``odometry_<seq>.png`` (top view, x-z, of every trajectory and the ground truth) and
+``trajectories/<method>_<seq>.txt`` (KITTI format, cam0, for ``evo_ape kitti`` and the devkit).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import copy
+import os
+import re
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from eval import common
+from sand_jax import baselines, odometry
+from sand_jax.data import formats
+
+HEADERS = ["method", "seq", "frames", "tracked", "APE m", "RPE m", "RPE deg", "KITTI t %",
+           "KITTI r deg/100m", "frames/s", "descriptor share"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m eval.odometry",
+        description="Stereo visual odometry on KITTI sequences: SAND models vs ORB and SIFT.",
+    )
+    p.add_argument("models", nargs="*", metavar="MODEL",
+                   help="[LABEL=]run directory, checkpoint step folder, .pth file, random:N or init:RUN")
+    p.add_argument("--kitti-root", required=True, help="KITTI odometry root (sequences/, poses/)")
+    p.add_argument("--sequences", nargs="+", default=["00"], help="sequence names (default 00)")
+    p.add_argument("--cameras", default="auto",
+                   help="left,right camera numbers, e.g. 2,3 (default auto: 2,3, else 0,1)")
+    p.add_argument("--frames", type=int, default=0, help="first N frames of each sequence (0: all)")
+    p.add_argument("--detector", choices=("orb", "gftt"), default="orb",
+                   help="keypoints of every method (default orb: oriented FAST)")
+    p.add_argument("--max-keypoints", type=int, default=1000, help="keypoints per image (default 1000)")
+    p.add_argument("--window", type=int, default=1, help="frames of the local refinement (default 1: none)")
+    p.add_argument("--ransac-threshold", type=float, default=2.0, help="PnP inlier threshold, px (default 2)")
+    p.add_argument("--segment-lengths", default=None,
+                   help="KITTI error segment lengths in m, comma-separated (default the devkit's 100..800)")
+    p.add_argument("--random-init", action=argparse.BooleanOptionalAction, default=True,
+                   help="add the network with random weights (default on, when models are given)")
+    p.add_argument("--baselines", action=argparse.BooleanOptionalAction, default=True,
+                   help="add ORB and SIFT (default on)")
+    p.add_argument("--out", default=None, help="write odometry.json/.md, PNGs and trajectories here")
+    return p
+
+
+class _Sequence:
+    def __init__(self, name: str, left: list[str], right: list[str], rig: odometry.StereoRig,
+                 gt: np.ndarray | None, cameras: tuple[int, int]):
+        self.name, self.left, self.right, self.rig, self.gt, self.cameras = name, left, right, rig, gt, cameras
+
+    def frames(self):
+        for a, b in zip(self.left, self.right):
+            yield formats.read_image(a), formats.read_image(b)
+
+
+def _pngs(folder: str) -> list[str]:
+    return sorted(os.path.join(folder, n) for n in os.listdir(folder) if n.lower().endswith(".png"))
+
+
+def _open_sequence(root: str, name: str, cameras: str, n_frames: int) -> _Sequence:
+    """Checks one sequence's layout (before anything is run or written)."""
+    seq_dir = os.path.join(root, "sequences", name)
+    if not os.path.isdir(seq_dir):
+        raise common.EvalError(f"missing sequence folder: {seq_dir}")
+    if cameras == "auto":
+        pair = next(((l, r) for l, r in ((2, 3), (0, 1))
+                     if all(os.path.isdir(os.path.join(seq_dir, f"image_{c}")) for c in (l, r))), None)
+        if pair is None:
+            raise common.EvalError(f"missing camera folders in {seq_dir}: need image_2 and image_3, or image_0 and image_1")
+    else:
+        try:
+            pair = tuple(int(c) for c in cameras.split(","))
+            if len(pair) != 2 or not all(0 <= c <= 3 for c in pair) or pair[0] == pair[1]:
+                raise ValueError
+        except ValueError:
+            raise common.EvalError(f"--cameras must be two different numbers 0-3 like 2,3, got {cameras!r}") from None
+        for c in pair:
+            if not os.path.isdir(os.path.join(seq_dir, f"image_{c}")):
+                raise common.EvalError(f"missing camera folder: {os.path.join(seq_dir, f'image_{c}')}")
+    left, right = (_pngs(os.path.join(seq_dir, f"image_{c}")) for c in pair)
+    if not left:
+        raise common.EvalError(f"no PNG images in {os.path.join(seq_dir, f'image_{pair[0]}')}")
+    if len(left) != len(right):
+        raise common.EvalError(
+            f"sequence {name}: image_{pair[0]} has {len(left)} images but image_{pair[1]} has {len(right)}"
+        )
+    if [os.path.basename(p) for p in left] != [os.path.basename(p) for p in right]:
+        raise common.EvalError(f"sequence {name}: image_{pair[0]} and image_{pair[1]} disagree on frame names")
+    calib = formats.read_kitti_calib(os.path.join(seq_dir, "calib.txt"))
+    try:
+        rig = odometry.StereoRig.from_projections(calib[f"P{pair[0]}"], calib[f"P{pair[1]}"])
+    except ValueError as e:
+        raise common.EvalError(f"{os.path.join(seq_dir, 'calib.txt')}: {e}") from None
+    pose_path = os.path.join(root, "poses", f"{name}.txt")
+    gt = None
+    if os.path.isfile(pose_path):
+        gt = formats.read_kitti_poses(pose_path)
+        if len(gt) != len(left):
+            raise common.EvalError(f"{pose_path} has {len(gt)} poses for {len(left)} frames of sequence {name}")
+    if n_frames:
+        left, right = left[:n_frames], right[:n_frames]
+        gt = None if gt is None else gt[:n_frames]
+    if len(left) < 2:
+        raise common.EvalError(f"sequence {name}: need at least 2 frames, got {len(left)}")
+    return _Sequence(name, left, right, rig, gt, pair)
+
+
+def _lengths(arg: str | None) -> tuple[float, ...]:
+    if arg is None:
+        return odometry.KITTI_LENGTHS
+    try:
+        values = tuple(float(v) for v in arg.split(","))
+        if not values or min(values) <= 0:
+            raise ValueError
+    except ValueError:
+        raise common.EvalError(f"--segment-lengths must be positive numbers like 100,200, got {arg!r}") from None
+    return values
+
+
+def evo_errors(gt: np.ndarray, est: np.ndarray) -> dict[str, float]:
+    """APE (SE(3)-aligned position RMSE, m) and RPE over consecutive frames (RMSE of the
+    translation, m, and of the rotation angle, degrees), computed by ``evo``.
+
+    Args:
+      gt, est: ``(N, 4, 4)`` poses ``t -> 0``.
+    """
+    try:
+        from evo.core import metrics
+        from evo.core.trajectory import PosePath3D
+    except ImportError:
+        raise common.EvalError("the metrics need the evo package: pip install -e '.[odometry]'") from None
+    ref = PosePath3D(poses_se3=list(np.asarray(gt, np.float64)))
+    traj = PosePath3D(poses_se3=list(np.asarray(est, np.float64)))
+    aligned = copy.deepcopy(traj)
+    aligned.align(ref, correct_scale=False)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref, aligned))
+    out = {"ape_rmse_m": float(ape.get_statistic(metrics.StatisticsType.rmse))}
+    # RPE compares relative motions, which a global rigid alignment does not change.
+    for key, relation in (("rpe_trans_m", metrics.PoseRelation.translation_part),
+                          ("rpe_rot_deg", metrics.PoseRelation.rotation_angle_deg)):
+        rpe = metrics.RPE(relation, delta=1, delta_unit=metrics.Unit.frames, all_pairs=False)
+        rpe.process_data((ref, traj))
+        out[key] = float(rpe.get_statistic(metrics.StatisticsType.rmse))
+    return out
+
+
+def _top_view(path: str, title: str, gt: np.ndarray | None, trajectories: dict[str, np.ndarray]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 6), dpi=110)
+    if gt is not None:
+        ax.plot(gt[:, 0, 3], gt[:, 2, 3], color="black", lw=2.0, label="ground truth")
+    for label, poses in trajectories.items():
+        ax.plot(poses[:, 0, 3], poses[:, 2, 3], lw=1.2, label=label)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("z (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def _describers(args, models) -> list[odometry.Describer]:
+    out: list[odometry.Describer] = []
+    for m in models:
+        out.append(odometry.DenseDescriber(m.dense, name=m.label))
+    if args.baselines:
+        out += [baselines.ORB(), baselines.SIFT()]
+    return out
+
+
+@common.cli("eval.odometry")
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.frames < 0 or args.frames == 1:
+        raise common.EvalError(f"--frames must be 0 (all) or >= 2, got {args.frames}")
+    if args.max_keypoints < 8:
+        raise common.EvalError(f"--max-keypoints must be >= 8, got {args.max_keypoints}")
+    if args.window < 1:
+        raise common.EvalError(f"--window must be >= 1, got {args.window}")
+    if not args.ransac_threshold > 0:
+        raise common.EvalError(f"--ransac-threshold must be > 0, got {args.ransac_threshold}")
+    lengths = _lengths(args.segment_lengths)
+    if not os.path.isdir(args.kitti_root):
+        raise common.EvalError(f"--kitti-root: no such folder {args.kitti_root}")
+    if args.out and os.path.exists(args.out) and not os.path.isdir(args.out):
+        raise common.EvalError(f"--out {args.out} exists and is not a folder")
+    sequences = [_open_sequence(args.kitti_root, s, args.cameras, args.frames) for s in args.sequences]
+    models = common.load_models(args.models)
+    extra = common.random_init_models(models) if (args.random_init and models) else []
+    describers = _describers(args, models + extra)
+    if not describers:
+        raise common.EvalError("nothing to evaluate: give a MODEL or leave --baselines on")
+    config = odometry.VOConfig(
+        detector=args.detector, max_keypoints=args.max_keypoints, window=args.window,
+        ransac_threshold=args.ransac_threshold,
+    )
+    for s in sequences:
+        if s.gt is None:
+            print(f"note: sequence {s.name} has no poses file ({os.path.join(args.kitti_root, 'poses', s.name + '.txt')}): "
+                  "trajectories are written without metrics", file=sys.stderr)
+
+    results: dict[str, dict[str, Any]] = {}
+    estimates: dict[str, dict[str, np.ndarray]] = {s.name: {} for s in sequences}
+    rows = []
+    for d in describers:
+        results[d.name] = {}
+        for s in sequences:
+            traj = odometry.run(s.frames(), s.rig, d, config)
+            est = odometry.change_frame(traj.poses, s.rig.left_from_reference)  # left camera -> cam0
+            estimates[s.name][d.name] = est
+            n = len(est)
+            t = traj.timings
+            row: dict[str, Any] = {
+                "frames": n, "tracked_frames": int(traj.tracked.sum()),
+                "ape_rmse_m": None, "rpe_trans_m": None, "rpe_rot_deg": None,
+                "kitti_t_err_pct": None, "kitti_r_err_deg_per_100m": None, "kitti_segments": 0,
+                "mean_inliers": float(traj.inliers[1:].mean()), "mean_stereo_points": float(traj.stereo_points.mean()),
+                "frames_per_s": n / t["total"], "seconds": t,
+                "descriptor_share": t["describe"] / t["total"],
+            }
+            if s.gt is not None:
+                row.update(evo_errors(s.gt, est))
+                k = odometry.kitti_errors(s.gt, est, lengths=lengths)
+                if k is not None:
+                    row.update(kitti_t_err_pct=k["t_err_pct"], kitti_r_err_deg_per_100m=k["r_err_deg_per_100m"],
+                               kitti_segments=k["segments"])
+            results[d.name][s.name] = row
+            f = lambda v, digits=3: common.fmt(v, digits)  # noqa: E731
+            rows.append([d.name, s.name, str(n), str(row["tracked_frames"]), f(row["ape_rmse_m"]),
+                         f(row["rpe_trans_m"]), f(row["rpe_rot_deg"]), f(row["kitti_t_err_pct"], 2),
+                         f(row["kitti_r_err_deg_per_100m"], 2), f(row["frames_per_s"], 2),
+                         f"{100 * row['descriptor_share']:.0f} %"])
+            print(f"{d.name} {s.name}: {row['tracked_frames']}/{n} frames tracked", file=sys.stderr)
+
+    seg = ",".join(f"{v:g}" for v in lengths)
+    title = (f"stereo VO, {args.detector} keypoints ({args.max_keypoints} per image), window {args.window}; "
+             f"APE after SE(3) alignment and RPE (1 frame) by evo; KITTI errors over {seg} m segments "
+             "(NA: no segment that long, or no poses)")
+    print(title)
+    print(common.text_table(HEADERS, rows))
+    info = {"kitti_root": args.kitti_root, "segment_lengths_m": list(lengths), "config": dataclasses.asdict(config),
+            "sequences": {s.name: {"frames": len(s.left), "cameras": list(s.cameras), "poses": s.gt is not None,
+                                   "baseline_m": s.rig.baseline} for s in sequences},
+            "models": common.model_info(models + extra), "results": results}
+    md = ["# Stereo visual odometry", "", title, "", common.markdown_table(HEADERS, rows), ""]
+    missing = [s.name for s in sequences if s.gt is None]
+    if missing:
+        md += [f"Sequences without poses (no metrics): {', '.join(missing)}.", ""]
+    written = common.write_outputs(args.out, "odometry", info, "\n".join(md))
+    if args.out:
+        traj_dir = os.path.join(args.out, "trajectories")
+        os.makedirs(traj_dir, exist_ok=True)
+        for s in sequences:
+            png = os.path.join(args.out, f"odometry_{s.name}.png")
+            _top_view(png, f"sequence {s.name} (top view)", s.gt, estimates[s.name])
+            written.append(png)
+            for label, est in estimates[s.name].items():
+                safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", label)
+                path = os.path.join(traj_dir, f"{safe}_{s.name}.txt")
+                formats.write_kitti_poses(path, est)
+                written.append(path)
+    for path in written:
+        print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
