@@ -1,0 +1,228 @@
+"""The 3-D stacked hourglass of paper section 4 (after PSMNet) and soft-argmin disparity.
+
+The regulariser follows PSMNet's ``stackhourglass`` model (Chang and Chen, CVPR 2018), written
+here in Flax Linen (no code copied), with the width as a parameter (PSMNet: 32):
+
+- ``dres0``: two 3x3x3 conv-BN-ReLU from the ``2C``-channel cost volume to ``width``; ``dres1``:
+  conv-BN-ReLU, conv-BN, plus its input (residual);
+- three :class:`Hourglass` modules, each: a stride-2 conv-BN-ReLU to ``2 width`` (1/8 scale
+  for a 1/4-scale volume), conv-BN (``pre``), a stride-2 conv-BN-ReLU (1/16), conv-BN-ReLU, a
+  stride-2 transposed conv-BN back to 1/8 (``post``), a transposed conv-BN back to the volume's
+  scale. The skips between consecutive hourglasses are PSMNet's: hourglass ``k > 1`` adds the
+  previous hourglass's ``post`` to its own ``pre``; hourglasses 2 and 3 add hourglass 1's
+  ``pre`` to their ``post`` (hourglass 1 adds its own ``pre``); every hourglass output adds the
+  trunk's ``cost0``;
+- three classifiers (conv-BN-ReLU, then a 3x3x3 conv to ``out_channels``), one per hourglass
+  output: the **intermediate outputs**, accumulated as PSMNet does (``cost2 += cost1``,
+  ``cost3 += cost2``).
+
+Where the paper is silent:
+
+- **Skips from the early feature layers** (the paper's "additional skip connections ... before
+  the final upsampling and regression"): the published SAND branch exposes only its final
+  descriptors (whose decoder already carries a skip from its first, 1/2-scale layers), so the
+  skip here is any 2-D map at the volume's resolution (the left SAND features as pooled for
+  the volume, in ``train.disparity``), projected by a learned 1x1 layer to ``width`` and added,
+  broadcast over disparity, to each hourglass output before its classifier. Without it
+  (``skip=None``) the network is PSMNet's.
+- **Upsampling and regression** as PSMNet: each output is upsampled trilinearly (align
+  corners, as ``F.upsample`` did in PSMNet's PyTorch) to ``(D, H, W)`` and the disparity is
+  ``sum_d d * softmax_d(s)`` of the network's score ``s`` (PSMNet's ``softmax(c)``, which the
+  network learns as a similarity; :func:`soft_argmin` is the same of ``-cost``).
+- Initialisation as PSMNet: conv kernels normal with std ``sqrt(2 / (27 * out_channels))``,
+  BN scale 1 and bias 0. Batch norm is :class:`sand_jax.network.BatchNorm` (PyTorch's).
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from sand_jax.heads.cost_volume import POOLINGS, cost_volume
+from sand_jax.network import BatchNorm
+from sand_jax.resample import resize_axis_align_corners
+
+__all__ = [
+    "DisparityNet", "Hourglass", "StackedHourglass", "check_sizes", "disparity_regression",
+    "init_net", "soft_argmin", "upsample_volume",
+]
+
+# PSMNet's Conv3d initialisation: normal(0, sqrt(2 / n)), n = k^3 * out_channels (fan-out).
+_KERNEL_INIT = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
+
+
+class ConvBN3d(nn.Module):
+    """3x3x3 convolution (no bias, zero padding 1) then batch norm, optionally ReLU."""
+
+    features: int
+    stride: int = 1
+    relu: bool = True
+
+    @nn.compact
+    def __call__(self, x: jax.Array, train: bool) -> jax.Array:
+        x = nn.Conv(self.features, (3, 3, 3), strides=(self.stride,) * 3, padding=((1, 1),) * 3,
+                    use_bias=False, kernel_init=_KERNEL_INIT, name="conv")(x)
+        x = BatchNorm(name="bn")(x, train)
+        return nn.relu(x) if self.relu else x
+
+
+class DeconvBN3d(nn.Module):
+    """Stride-2 3x3x3 transposed convolution that doubles each axis, then batch norm.
+
+    The padding ``(1, 2)`` of the dilated input is PyTorch's ``padding=1, output_padding=1``.
+    """
+
+    features: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array, train: bool) -> jax.Array:
+        x = nn.ConvTranspose(self.features, (3, 3, 3), strides=(2, 2, 2), padding=((1, 2),) * 3,
+                             use_bias=False, kernel_init=_KERNEL_INIT, name="conv")(x)
+        return BatchNorm(name="bn")(x, train)
+
+
+class Hourglass(nn.Module):
+    """One PSMNet hourglass: ``(x, presqu, postsqu) -> (out, pre, post)`` (module docstring)."""
+
+    width: int
+
+    @nn.compact
+    def __call__(self, x, presqu, postsqu, train: bool):
+        out = ConvBN3d(2 * self.width, stride=2, name="conv1")(x, train)
+        pre = ConvBN3d(2 * self.width, relu=False, name="conv2")(out, train)
+        pre = nn.relu(pre + postsqu if postsqu is not None else pre)
+        out = ConvBN3d(2 * self.width, stride=2, name="conv3")(pre, train)
+        out = ConvBN3d(2 * self.width, name="conv4")(out, train)
+        up = DeconvBN3d(2 * self.width, name="conv5")(out, train)
+        post = nn.relu(up + (presqu if presqu is not None else pre))
+        out = DeconvBN3d(self.width, name="conv6")(post, train)
+        return out, pre, post
+
+
+class StackedHourglass(nn.Module):
+    """Cost volume ``(B, D', H', W', 2C)`` -> three accumulated outputs ``(B, D', H', W', out_channels)``.
+
+    ``D'``, ``H'`` and ``W'`` must be multiples of 4 (two stride-2 levels); ``skip``, when given,
+    is ``(B, H', W', Cs)``. Returns a tuple of the three intermediate outputs, the last one the
+    final output.
+    """
+
+    width: int = 32
+    out_channels: int = 1
+
+    @nn.compact
+    def __call__(self, volume: jax.Array, skip: jax.Array | None = None, train: bool = False):
+        if volume.ndim != 5 or any(n % 4 for n in volume.shape[1:4]):
+            raise ValueError(f"StackedHourglass: volume must be (B, D', H', W', C) with D', H', W' multiples of 4; got {volume.shape}")
+        if skip is not None and (skip.ndim != 4 or skip.shape[:3] != (volume.shape[0], *volume.shape[2:4])):
+            raise ValueError(f"StackedHourglass: skip must be (B, H', W', Cs) = {(volume.shape[0], *volume.shape[2:4])} + (Cs,); got {skip.shape}")
+        w = self.width
+        cost0 = ConvBN3d(w, name="dres0_0")(volume, train)
+        cost0 = ConvBN3d(w, name="dres0_1")(cost0, train)
+        res = ConvBN3d(w, name="dres1_0")(cost0, train)
+        cost0 = ConvBN3d(w, relu=False, name="dres1_1")(res, train) + cost0
+        out1, pre1, post1 = Hourglass(w, name="dres2")(cost0, None, None, train)
+        out1 = out1 + cost0
+        out2, _, post2 = Hourglass(w, name="dres3")(out1, pre1, post1, train)
+        out2 = out2 + cost0
+        out3, _, _ = Hourglass(w, name="dres4")(out2, pre1, post2, train)
+        out3 = out3 + cost0
+        if skip is not None:
+            early = nn.Dense(w, use_bias=False, name="skip")(skip)[:, None]  # broadcast over D'
+            out1, out2, out3 = out1 + early, out2 + early, out3 + early
+        outputs, previous = [], None
+        for k, out in enumerate((out1, out2, out3), start=1):
+            h = ConvBN3d(w, name=f"classif{k}_0")(out, train)
+            c = nn.Conv(self.out_channels, (3, 3, 3), padding=((1, 1),) * 3, use_bias=False,
+                        kernel_init=_KERNEL_INIT, name=f"classif{k}_1")(h)
+            previous = c if previous is None else c + previous
+            outputs.append(previous)
+        return tuple(outputs)
+
+
+def upsample_volume(x: jax.Array, dhw: tuple[int, int, int]) -> jax.Array:
+    """Trilinear (align-corners) resize of ``(B, D', H', W')`` to ``(B, D, H, W)``."""
+    if x.ndim != 4:
+        raise ValueError(f"upsample_volume: expected (B, D', H', W'); got shape {x.shape}")
+    for axis, n in zip((1, 2, 3), dhw):
+        x = resize_axis_align_corners(x, axis, int(n))
+    return x
+
+
+def disparity_regression(scores: jax.Array, axis: int = 1) -> jax.Array:
+    """``sum_d d * softmax(scores)_d`` along ``axis`` (PSMNet's ``disparityregression`` of
+    ``softmax(c)``): the expected disparity under the scores' distribution over levels
+    ``0 .. D - 1``. ``scores (..., D, ...)`` -> the same shape without ``axis``."""
+    p = jax.nn.softmax(scores, axis=axis)
+    d = jnp.arange(scores.shape[axis], dtype=p.dtype)
+    shape = [1] * scores.ndim
+    shape[axis] = -1
+    return jnp.sum(p * d.reshape(shape), axis=axis)
+
+
+def soft_argmin(cost: jax.Array, axis: int = 1) -> jax.Array:
+    """The soft argmin of a matching cost (GC-Net, Kendall et al. 2017):
+    ``sum_d d * softmax(-cost)_d`` along ``axis``."""
+    return disparity_regression(-cost, axis=axis)
+
+
+def check_sizes(image_hw: tuple[int, int], max_disparity: int, downsample: int) -> None:
+    """Raises ValueError unless ``H``, ``W`` and ``max_disparity`` are multiples of
+    ``4 * downsample`` (the volume's axes must halve twice in the hourglass)."""
+    unit = 4 * int(downsample)
+    h, w = image_hw
+    if h % unit or w % unit or max_disparity % unit or max_disparity < unit:
+        raise ValueError(
+            f"image H, W = {h}, {w} and max_disparity {max_disparity} must be positive multiples "
+            f"of 4 * downsample = {unit}"
+        )
+
+
+class DisparityNet(nn.Module):
+    """Features of a rectified pair -> disparity: volume, stacked hourglass, soft argmin.
+
+    Attributes:
+      max_disparity: ``D`` (full resolution), a multiple of ``4 * downsample``.
+      width: the hourglass width (PSMNet: 32).
+      downsample: the volume's resolution factor (PSMNet: 4).
+      pooling: how the features are reduced for the volume (``POOLINGS``).
+
+    ``__call__(f1, f2, skip=None, train=False)``: ``f1``, ``f2`` ``(B, H, W, C)``, ``skip``
+    ``(B, H / downsample, W / downsample, Cs)`` or None. Returns ``(3, B, H, W)`` float32
+    disparities, the three intermediate outputs (the last is the prediction).
+    """
+
+    max_disparity: int = 192
+    width: int = 32
+    downsample: int = 4
+    pooling: str = "average"
+
+    @nn.compact
+    def __call__(self, f1: jax.Array, f2: jax.Array, skip: jax.Array | None = None, train: bool = False) -> jax.Array:
+        if f1.ndim != 4 or f1.shape != f2.shape:
+            raise ValueError(f"DisparityNet: f1, f2 must be equal (B, H, W, C); got {f1.shape} and {f2.shape}")
+        if self.pooling not in POOLINGS:
+            raise ValueError(f"DisparityNet: pooling {self.pooling!r} is not one of {POOLINGS}")
+        b, h, w, _ = f1.shape
+        check_sizes((h, w), self.max_disparity, self.downsample)
+        volume = cost_volume(f1, f2, self.max_disparity, downsample=self.downsample, pooling=self.pooling)
+        outputs = StackedHourglass(self.width, 1, name="hourglass")(volume, skip, train)
+        preds = [disparity_regression(upsample_volume(o[..., 0], (self.max_disparity, h, w)), axis=1)
+                 for o in outputs]
+        return jnp.stack(preds)
+
+
+def init_net(key: jax.Array, net: nn.Module, *inputs: jax.Array) -> dict:
+    """``net.init`` for a head (``DisparityNet`` / ``SegmentationNet``) on example ``inputs``
+    (``f1, f2[, skip]``), drawing the parameters from an RBG-PRNG key derived from ``key``.
+
+    Why: Flax draws each parameter with its own threefry call, and XLA:CPU takes about 0.2 s to
+    compile each (some 20 s for the ~80 tensors of the hourglass); ``RngBitGenerator`` compiles
+    in a fraction of that. The result is a deterministic function of ``key``.
+
+    Returns:
+      ``{'params', 'batch_stats'}``.
+    """
+    rbg = jax.random.wrap_key_data(jax.random.bits(key, (4,), jnp.uint32), impl="rbg")
+    return jax.jit(net.init)(rbg, *inputs)

@@ -1,0 +1,246 @@
+"""sand_jax.heads: the cost volume against a NumPy loop, the regression and the losses against
+hand-computed / NumPy references, and the hourglass nets' shapes and gradients on tiny inputs."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sand_jax import heads
+
+H, W, C, D = 32, 64, 3, 16
+# On tiny inputs compiling dominates: XLA:CPU's cheaper backend passes halve it.
+FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
+def _numpy_volume(f1, f2, max_disparity, factor, pooling):
+    """The volume by explicit loops over pixels and levels (independent of the vectorised one)."""
+    b, h, w, c = f1.shape
+    hs, ws = h // factor, w // factor
+
+    def reduce(f):
+        out = np.zeros((b, hs, ws, c))
+        for i in range(hs):
+            for j in range(ws):
+                block = f[:, i * factor:(i + 1) * factor, j * factor:(j + 1) * factor]
+                out[:, i, j] = block.mean(axis=(1, 2)) if pooling == "average" else block[:, 0, 0]
+        return out
+
+    g1, g2 = reduce(f1), reduce(f2)
+    vol = np.zeros((b, max_disparity // factor, hs, ws, 2 * c))
+    for n in range(b):
+        for d in range(max_disparity // factor):
+            for y in range(hs):
+                for x in range(ws):
+                    if x - d >= 0:
+                        vol[n, d, y, x, :c] = g1[n, y, x]
+                        vol[n, d, y, x, c:] = g2[n, y, x - d]
+    return vol
+
+
+@pytest.mark.parametrize("factor,pooling", [(4, "average"), (4, "strided"), (1, "average")])
+def test_cost_volume_matches_numpy_loop(factor, pooling):
+    rng = np.random.default_rng(0)
+    hw = (8, 20) if factor == 1 else (16, 24)
+    f1 = rng.standard_normal((2, *hw, C)).astype(np.float32)
+    f2 = rng.standard_normal((2, *hw, C)).astype(np.float32)
+    max_d = 8
+    fn = jax.jit(lambda a, b: heads.cost_volume(a, b, max_d, downsample=factor, pooling=pooling))
+    got = np.asarray(fn(f1, f2))
+    want = _numpy_volume(f1, f2, max_d, factor, pooling)
+    assert got.shape == want.shape
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    # Unbatched input gives the first pair's volume.
+    np.testing.assert_allclose(np.asarray(heads.cost_volume(f1[0], f2[0], max_d, downsample=factor, pooling=pooling)), want[0], atol=1e-6)
+
+
+def test_cost_volume_levels_beyond_width_are_zero():
+    f = np.ones((1, 4, 8, 2), np.float32)
+    vol = np.asarray(heads.cost_volume(f, f, 16, downsample=4))  # 2 x 2 map, 4 levels
+    assert vol.shape == (1, 4, 1, 2, 4)
+    assert (vol[0, 0] == 1).all() and (vol[0, 1, :, 0] == 0).all() and (vol[0, 1, :, 1] == 1).all()
+    assert (vol[0, 2:] == 0).all()
+
+
+@pytest.mark.parametrize("call,match", [
+    (lambda: heads.cost_volume(np.zeros((8, 8, 2)), np.zeros((8, 4, 2)), 4), "equal"),
+    (lambda: heads.cost_volume(np.zeros((8, 8, 2)), np.zeros((8, 8, 2)), 6), "multiple"),
+    (lambda: heads.cost_volume(np.zeros((6, 8, 2)), np.zeros((6, 8, 2)), 8), "multiples"),
+    (lambda: heads.cost_volume(np.zeros((8, 8, 2)), np.zeros((8, 8, 2)), 8, pooling="max"), "pooling"),
+    (lambda: heads.check_sizes((32, 40), 16, 4), "multiples"),
+])
+def test_bad_inputs_raise_one_line(call, match):
+    with pytest.raises(ValueError, match=match):
+        call()
+
+
+def test_disparity_regression_hand_computed():
+    # scores (0, log 3) -> p = (1/4, 3/4) -> 0.75; along axis 1 of a (1, 2, 1) map.
+    scores = jnp.array([[[0.0], [np.log(3.0)]]])
+    np.testing.assert_allclose(np.asarray(heads.disparity_regression(scores, axis=1)), [[0.75]], rtol=1e-6)
+    # The soft argmin prefers low cost: costs (log 3, 0) give the same 0.75.
+    np.testing.assert_allclose(np.asarray(heads.soft_argmin(-scores, axis=1)), [[0.75]], rtol=1e-6)
+
+
+def test_soft_argmin_matches_numpy():
+    rng = np.random.default_rng(1)
+    cost = rng.standard_normal((2, 7, 3, 5)).astype(np.float32) * 3
+    e = np.exp(-cost - (-cost).max(axis=1, keepdims=True))
+    p = e / e.sum(axis=1, keepdims=True)
+    want = (p * np.arange(7)[None, :, None, None]).sum(axis=1)
+    np.testing.assert_allclose(np.asarray(jax.jit(heads.soft_argmin)(cost)), want, rtol=1e-5, atol=1e-6)
+
+
+def test_upsample_volume_matches_numpy_interp():
+    rng = np.random.default_rng(2)
+    x = rng.standard_normal((1, 3, 4, 5))
+    out = (6, 7, 9)
+    want = x
+    for axis, n in zip((1, 2, 3), out):
+        coords = np.linspace(0, want.shape[axis] - 1, n)  # align corners
+        want = np.apply_along_axis(lambda v: np.interp(coords, np.arange(len(v)), v), axis, want)
+    got = np.asarray(heads.upsample_volume(jnp.asarray(x, jnp.float32), out))
+    np.testing.assert_allclose(got, want, atol=1e-5)
+
+
+def test_smooth_l1_with_mask_hand_computed():
+    pred = jnp.array([0.0, 1.0, 5.0, 2.0])
+    target = jnp.array([0.5, 3.0, 5.0, jnp.nan])  # errors 0.5 (quadratic), 2 (linear), 0, invalid
+    valid = jnp.array([True, True, True, False])
+    # (0.5 * 0.25 + (2 - 0.5) + 0) / 3
+    np.testing.assert_allclose(float(heads.smooth_l1(pred, target, valid)), (0.125 + 1.5) / 3, rtol=1e-6)
+    grad = jax.grad(lambda p: heads.smooth_l1(p, target, valid))(pred)
+    np.testing.assert_allclose(np.asarray(grad), [-0.5 / 3, -1 / 3, 0.0, 0.0], atol=1e-7)
+    assert float(heads.smooth_l1(pred, target, jnp.zeros(4, bool))) == 0.0
+
+
+def test_disparity_loss_uses_psmnet_weights():
+    rng = np.random.default_rng(3)
+    preds = rng.uniform(0, 10, (3, 2, 4, 5)).astype(np.float32)
+    target = rng.uniform(0, 10, (2, 4, 5)).astype(np.float32)
+    valid = rng.uniform(size=(2, 4, 5)) < 0.6
+
+    def huber(p):
+        e = np.abs(p - target)[valid]
+        return np.where(e < 1, 0.5 * e**2, e - 0.5).mean()
+
+    want = 0.5 * huber(preds[0]) + 0.7 * huber(preds[1]) + 1.0 * huber(preds[2])
+    got = float(jax.jit(heads.disparity_loss)(preds, target, valid))
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+    with pytest.raises(ValueError, match="weight"):
+        heads.disparity_loss(preds, target, valid, weights=(1.0, 1.0))
+
+
+def test_cross_entropy_with_ignore_matches_numpy():
+    rng = np.random.default_rng(4)
+    logits = rng.standard_normal((3, 4, 5)).astype(np.float32)
+    labels = rng.integers(0, 5, (3, 4))
+    labels[0, :2] = 255
+    labels[2, 3] = 255
+    keep = labels != 255
+    lse = np.log(np.exp(logits).sum(-1))
+    picked = np.take_along_axis(logits, np.where(keep, labels, 0)[..., None], -1)[..., 0]
+    want = (lse - picked)[keep].mean()
+    np.testing.assert_allclose(float(jax.jit(heads.cross_entropy)(logits, labels)), want, rtol=1e-5)
+    assert float(heads.cross_entropy(logits, np.full((3, 4), 255))) == 0.0
+    seg = heads.segmentation_loss(np.stack([logits] * 3)[:, None], labels[None])
+    np.testing.assert_allclose(float(seg), 2.2 * want, rtol=1e-5)
+
+
+def test_confusion_and_iou_hand_computed():
+    labels = np.array([0, 0, 1, 1, 2, 255])
+    pred = np.array([0, 1, 1, 1, 0, 2])
+    c = heads.confusion_matrix(pred, labels, 3)
+    np.testing.assert_array_equal(c, [[1, 1, 0], [0, 2, 0], [1, 0, 0]])
+    per_class, miou = heads.iou(c)
+    # class 0: TP 1, FP 1, FN 1 -> 1/3; class 1: 2 / 3; class 2: 0 / 1.
+    np.testing.assert_allclose(per_class, [100 / 3, 200 / 3, 0.0])
+    assert miou == pytest.approx(100 / 3)
+    with pytest.raises(ValueError, match="predictions"):
+        heads.confusion_matrix(np.array([3]), np.array([0]), 3)
+
+
+def _random_variables(net, *inputs, seed):
+    """Random variables of the net's shapes, from NumPy (the tests need generic weights, not the
+    initialiser's; skipping Flax's per-parameter RNG compiles saves seconds)."""
+    rng = np.random.default_rng(seed)
+    abstract = jax.eval_shape(net.init, jax.random.key(0), *inputs)
+
+    def fill(path, leaf):
+        if jax.tree_util.keystr(path).endswith("['var']"):
+            return jnp.ones(leaf.shape, leaf.dtype)
+        return jnp.asarray(0.3 * rng.standard_normal(leaf.shape), leaf.dtype)
+
+    return jax.tree_util.tree_map_with_path(fill, abstract)
+
+
+@pytest.fixture(scope="module")
+def tiny_nets():
+    """Both nets at 32x64, D = 16, width 4, each with one jitted train-mode loss and gradient
+    (shared by the tests: one compile per net)."""
+    rng = np.random.default_rng(5)
+    f1 = jnp.asarray(rng.standard_normal((2, H, W, C)), jnp.float32)
+    f2 = jnp.asarray(rng.standard_normal((2, H, W, C)), jnp.float32)
+    skip = f1[:, ::4, ::4]
+    target = jnp.full((2, H, W), 3.0)
+    valid = jnp.ones((2, H, W), bool)
+    labels = jnp.asarray(rng.integers(0, 5, (2, H, W)).astype(np.int32)).at[:, :4].set(255)
+    disp = heads.DisparityNet(max_disparity=D, width=4)
+    seg = heads.SegmentationNet(n_classes=5, max_disparity=D, width=4)
+    disp_vars = _random_variables(disp, f1, f2, skip, seed=0)
+    seg_vars = _random_variables(seg, f1, f2, skip, seed=1)
+
+    def disp_loss(params, f1):
+        out, _ = disp.apply({**disp_vars, "params": params}, f1, f2, skip, train=True, mutable=["batch_stats"])
+        return heads.disparity_loss(out, target, valid), out
+
+    def seg_loss(params):
+        out, _ = seg.apply({**seg_vars, "params": params}, f1, f2, skip, train=True, mutable=["batch_stats"])
+        return heads.segmentation_loss(out, labels), out
+
+    return {"f": (f1, f2, skip), "disp_vars": disp_vars, "seg_vars": seg_vars,
+            "disp_fn": jax.jit(jax.value_and_grad(disp_loss, argnums=(0, 1), has_aux=True),
+                               compiler_options=FAST_COMPILE),
+            "seg_fn": jax.jit(jax.value_and_grad(seg_loss, has_aux=True), compiler_options=FAST_COMPILE)}
+
+
+def test_disparity_net_shapes_and_finite_gradients(tiny_nets):
+    f1 = tiny_nets["f"][0]
+    params = tiny_nets["disp_vars"]["params"]
+    (value, out), (g_params, g_f1) = tiny_nets["disp_fn"](params, f1)
+    assert out.shape == (3, 2, H, W)
+    assert np.isfinite(float(value))
+    leaves = jax.tree.leaves(g_params)
+    assert all(np.isfinite(np.asarray(g)).all() for g in leaves)
+    assert sum(float(jnp.abs(g).sum()) for g in leaves) > 0
+    assert np.isfinite(np.asarray(g_f1)).all() and float(jnp.abs(g_f1).sum()) > 0  # reaches the features
+    assert float(jnp.abs(g_params["hourglass"]["skip"]["kernel"]).sum()) > 0  # the early skip is used
+    # Disparities are expectations over levels 0 .. D - 1.
+    assert float(out.min()) >= 0 and float(out.max()) <= D - 1
+
+
+def test_intermediate_outputs_accumulate_like_psmnet(tiny_nets):
+    """With classifiers 2 and 3 zeroed, cost2 = cost1 and cost3 = cost2: all three outputs agree,
+    and with classifier 1 zeroed too the scores are flat (the regression gives (D - 1) / 2)."""
+    f1 = tiny_nets["f"][0]
+    hg = dict(tiny_nets["disp_vars"]["params"]["hourglass"])
+    for k in (2, 3):
+        hg[f"classif{k}_1"] = {"kernel": jnp.zeros_like(hg[f"classif{k}_1"]["kernel"])}
+    (_, out), _ = tiny_nets["disp_fn"]({"hourglass": hg}, f1)
+    out = np.asarray(out)
+    np.testing.assert_allclose(out[0], out[2], atol=1e-5)
+    np.testing.assert_allclose(out[1], out[2], atol=1e-5)
+    assert np.abs(out[2] - (D - 1) / 2).max() > 0.01
+    hg["classif1_1"] = {"kernel": jnp.zeros_like(hg["classif1_1"]["kernel"])}
+    (_, flat), _ = tiny_nets["disp_fn"]({"hourglass": hg}, f1)
+    np.testing.assert_allclose(np.asarray(flat), (D - 1) / 2, atol=1e-4)
+
+
+def test_segmentation_net_shapes_and_finite_gradients(tiny_nets):
+    (value, out), grads = tiny_nets["seg_fn"](tiny_nets["seg_vars"]["params"])
+    assert out.shape == (3, 2, H, W, 5)
+    assert np.isfinite(float(value)) and all(np.isfinite(np.asarray(g)).all() for g in jax.tree.leaves(grads))
+    assert float(jnp.abs(grads["hourglass"]["classif3_1"]["kernel"]).sum()) > 0
+    f1, f2, _ = tiny_nets["f"]
+    with pytest.raises(ValueError, match="n_classes"):
+        jax.eval_shape(heads.SegmentationNet(n_classes=1, max_disparity=D).init, jax.random.key(0), f1, f2)
