@@ -314,38 +314,49 @@ def _two_nearest(
 def _ratio(first: jax.Array, second: jax.Array, binary: bool) -> jax.Array:
     if not binary:
         first, second = jnp.sqrt(first), jnp.sqrt(second)
-    # second = inf (a single candidate) gives 0 here, so it is failed explicitly by the caller.
-    return first / second
+    return first / second  # 0 / 0 (two identical candidates at distance 0) is NaN: rejected
 
 
-@functools.partial(jax.jit, static_argnames=("mode", "binary", "chunk_rows"))
-def _match_masked(desc1, desc2, valid1, valid2, points1, points2, window, th, *, mode, binary, chunk_rows):
+class _Candidates(NamedTuple):
+    index: jax.Array  # (N1,) nearest row of desc2
+    distance: jax.Array  # (N1,) its distance (Hamming bits when binary)
+    found: jax.Array  # (N1,) a candidate exists
+    mutual: jax.Array  # (N1,) desc1's row is also the nearest of that desc2 row
+    ratio12: jax.Array  # (N1,) nearest / second-nearest, inf without a second candidate
+    ratio21: jax.Array  # (N1,) the same for the desc2 row, back to desc1
+
+
+@functools.partial(jax.jit, static_argnames=("binary", "chunk_rows"))
+def _candidates(desc1, desc2, valid1, valid2, points1, points2, window, *, binary, chunk_rows):
+    # One compiled function serves every mode: the modes differ only in cheap selections.
     nb = _two_nearest(
         desc1, desc2, valid1, valid2, points1, points2, window, binary=binary, chunk_rows=chunk_rows
     )
     n1 = desc1.shape[0]
     j = nb.index12
-    found = jnp.isfinite(nb.first12)
     # The matched pair's distance computed directly: the expansion loses precision near zero.
     diff = _as_float(desc1, binary) - _as_float(desc2, binary)[j]
     sq = jnp.sum(diff * diff, axis=1)
-    distance = sq if binary else jnp.sqrt(sq)
-    mutual = nb.index21[j] == jnp.arange(n1, dtype=jnp.int32)
-    ratio12 = _ratio(nb.first12, nb.second12, binary)
-    has_second12 = jnp.isfinite(nb.second12)
-    ratio21 = _ratio(nb.first21, nb.second21, binary)[j]
-    has_second21 = jnp.isfinite(nb.second21)[j]
+    inf = jnp.float32(jnp.inf)
+    # Without a second candidate the ratio is undefined: inf fails every threshold.
+    ratio12 = jnp.where(jnp.isfinite(nb.second12), _ratio(nb.first12, nb.second12, binary), inf)
+    ratio21 = jnp.where(jnp.isfinite(nb.second21), _ratio(nb.first21, nb.second21, binary), inf)[j]
+    return _Candidates(
+        j, sq if binary else jnp.sqrt(sq), jnp.isfinite(nb.first12),
+        nb.index21[j] == jnp.arange(n1, dtype=jnp.int32), ratio12, ratio21,
+    )
+
+
+def _select(c: _Candidates, mode: str, th) -> tuple[jax.Array, jax.Array]:
+    """``(score, valid)`` of each row under ``mode`` (kornia's rules; NaN ratios fail)."""
     if mode == "nn":
-        valid, score = found, distance
-    elif mode == "mnn":
-        valid, score = found & mutual, distance
-    elif mode == "snn":
-        valid, score = found & has_second12 & (ratio12 <= th), ratio12
-    else:  # smnn
-        valid = found & mutual & has_second12 & has_second21 & (ratio12 <= th) & (ratio21 <= th)
-        score = jnp.maximum(ratio12, ratio21)
-    indices = jnp.stack([jnp.arange(n1, dtype=jnp.int32), j], axis=1)
-    return score[:, None].astype(jnp.float32), indices, valid
+        return c.distance, c.found
+    if mode == "mnn":
+        return c.distance, c.found & c.mutual
+    if mode == "snn":
+        return c.ratio12, c.found & (c.ratio12 <= th)
+    return (jnp.maximum(c.ratio12, c.ratio21),
+            c.found & c.mutual & (c.ratio12 <= th) & (c.ratio21 <= th))
 
 
 def _check_descriptors(name: str, desc1, desc2, binary: bool) -> tuple[jax.Array, jax.Array]:
@@ -433,11 +444,13 @@ def match_masked(
         chunk_rows = max(1, min(m1, int(max_elements) // m2))
     elif chunk_rows < 1:
         raise ValueError(f"match_masked: chunk_rows must be >= 1, got {chunk_rows}")
-    scores, indices, valid = _match_masked(
-        desc1, desc2, valid1, valid2, points1, points2, window, jnp.float32(th),
-        mode=mode, binary=bool(binary), chunk_rows=int(chunk_rows),
+    c = _candidates(
+        desc1, desc2, valid1, valid2, points1, points2, window,
+        binary=bool(binary), chunk_rows=int(chunk_rows),
     )
-    return scores[:n1], indices[:n1], valid[:n1]
+    score, valid = _select(c, mode, jnp.float32(th))
+    indices = jnp.stack([jnp.arange(m1, dtype=jnp.int32), c.index], axis=1)
+    return score[:n1, None].astype(jnp.float32), indices[:n1], valid[:n1]
 
 
 def _bucket(n: int) -> int:
