@@ -25,8 +25,8 @@ Built on the rendered scenes of :mod:`sand_jax.data.scenes` (layouts, textures, 
    ``box``, ``sphere``, ``cylinder``, and thin rectangles ``strip`` (wires, rails: aspect ratio
    8 or more) or ``panel`` (signs, boards). Pixels whose ray hits nothing get
    :data:`IGNORE_LABEL`.
-5. **Images**: both views under the same light (a stereo pair is exposed at one instant), each
-   with auto-exposure, then a per-view gain and sensor noise scaled by ``strength``.
+5. **Images**: both views under the same light and one auto-exposure gain (a synchronised rig
+   exposes both at one instant), then a per-view gain and sensor noise scaled by ``strength``.
 
 How primitives map to roles follows how :func:`~sand_jax.data.scenes.random_scene` builds
 layouts (it exposes no roles): primitive 0 is the outdoor ground (a ``rect``) or the indoor
@@ -156,11 +156,10 @@ def _light(rng: np.random.Generator) -> np.ndarray:
                      math.cos(elevation) * math.cos(azimuth)])
 
 
-def _expose(rng: np.random.Generator, image: np.ndarray, strength: float) -> np.ndarray:
-    """Auto-exposure to a mean of about 0.45 (bounded gain), a per-view gain of up to
-    +-2^(0.3 strength) and Gaussian noise of std up to 0.02 strength; every draw is made
-    whatever ``strength`` is, so the random stream does not depend on it."""
-    gain = float(np.clip(0.45 / max(float(image.mean()), 1e-6), 0.7, 3.0))
+def _expose(rng: np.random.Generator, image: np.ndarray, gain: float, strength: float) -> np.ndarray:
+    """The rig's exposure ``gain``, a per-view gain of up to +-2^(0.3 strength) and Gaussian
+    noise of std up to 0.02 strength; every draw is made whatever ``strength`` is, so the random
+    stream does not depend on it."""
     jitter = 2.0 ** (rng.uniform(-0.3, 0.3) * strength)
     noise = rng.standard_normal(image.shape).astype(np.float32) * np.float32(rng.uniform(0, 0.02) * strength)
     return np.clip(image * np.float32(gain * jitter) + noise, 0.0, 1.0).astype(np.float32)
@@ -267,8 +266,10 @@ class RenderedStereo:
         light, ambient = _light(rng), rng.uniform(0.35, 0.7)
         image_l = render(scene, left, self.image_hw, light, ambient, self.supersample)
         image_r = render(scene, right, self.image_hw, light, ambient, self.supersample)
-        image_l = _expose(rng, image_l, self.strength)
-        image_r = _expose(rng, image_r, self.strength)
+        # One auto-exposure for the rig (from the left view, bounded): a synchronised pair.
+        gain = float(np.clip(0.45 / max(float(image_l.mean()), 1e-6), 0.7, 3.0))
+        image_l = _expose(rng, image_l, gain, self.strength)
+        image_r = _expose(rng, image_r, gain, self.strength)
         baseline = float(np.linalg.norm(right.centre - left.centre))
         return StereoRecord(image_l, image_r, disparity, nonocc, labels, labels_right,
                             float(left.k[0, 0]), baseline)
