@@ -6,7 +6,8 @@
 - :class:`SegmentationNet`: the same trunk with a ``K``-class last layer;
 - losses: :func:`smooth_l1`, :func:`disparity_loss`, :func:`cross_entropy`,
   :func:`segmentation_loss` (PSMNet's weights 0.5 / 0.7 / 1.0 over the three outputs);
-- :func:`confusion_matrix`, :func:`iou` for evaluation.
+- :func:`confusion_matrix`, :func:`iou`, :func:`disparity_scores` (EPE, bad-1/2/3, KITTI D1)
+  for evaluation; :func:`predict` on whole images, :func:`load_run` for ``train.disparity`` runs.
 """
 
 from sand_jax.heads.cost_volume import POOLINGS, cost_volume, downsample_features
@@ -20,6 +21,7 @@ from sand_jax.heads.hourglass import (
     soft_argmin,
     upsample_volume,
 )
+from sand_jax.heads.inference import HeadRun, d1_error, disparity_scores, head_from_config, load_run, predict
 from sand_jax.heads.losses import (
     IGNORE_LABEL,
     PSMNET_LOSS_WEIGHTS,
@@ -32,6 +34,7 @@ from sand_jax.heads.segmentation import SegmentationNet, confusion_matrix, iou
 
 __all__ = [
     "DisparityNet",
+    "HeadRun",
     "Hourglass",
     "IGNORE_LABEL",
     "POOLINGS",
@@ -42,11 +45,16 @@ __all__ = [
     "confusion_matrix",
     "cost_volume",
     "cross_entropy",
+    "d1_error",
     "disparity_loss",
     "disparity_regression",
+    "disparity_scores",
     "downsample_features",
+    "head_from_config",
     "init_net",
     "iou",
+    "load_run",
+    "predict",
     "segmentation_loss",
     "smooth_l1",
     "soft_argmin",

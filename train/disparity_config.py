@@ -1,0 +1,161 @@
+"""The configuration of ``python -m train.disparity``: one typed, frozen dataclass in sections,
+every field a flag (``--field-name VALUE``, tuples comma-separated), validated as a whole before
+anything is written (:class:`ConfigError` names the first impossible setting; exit status 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import typing
+from typing import Any
+
+TASKS = ("disparity", "segmentation")
+DATA_SOURCES = ("rendered", "disparity")
+SECTIONS = ("model", "optim", "data", "run")
+
+
+def _field(section: str, default: Any) -> Any:
+    return dataclasses.field(default=default, metadata={"section": section})
+
+
+class ConfigError(ValueError):
+    """An impossible or unknown setting; the message names it."""
+
+
+@dataclasses.dataclass(frozen=True)
+class DisparityConfig:
+    """Every knob of a cost-volume head run (defaults: the ~20-CPU-minute disparity run).
+
+    Sections: ``model`` (the SAND branch it starts from and the head), ``optim`` (the update
+    steps), ``data`` (the training pairs), ``run`` (seed and bookkeeping).
+    """
+
+    task: str = _field("model", "disparity")  # disparity | segmentation
+    # The SAND branch: a train.main run directory (or one of its checkpoints), a published
+    # PyTorch checkpoint (.pt/.pth), or "" for a random SAND network of n_dims channels.
+    features: str = _field("model", "")
+    n_dims: int = _field("model", 32)  # only for features = "" (random)
+    max_disparity: int = _field("model", 32)  # D at training resolution; a multiple of 16
+    width: int = _field("model", 16)  # hourglass width (PSMNet: 32)
+    pooling: str = _field("model", "average")  # average | strided: features -> 1/4 for the volume
+    skip: bool = _field("model", True)  # the early-feature skip (sand_jax.heads.hourglass)
+
+    steps: int = _field("optim", 900)
+    learning_rate: float = _field("optim", 1e-3)  # PSMNet: Adam 1e-3
+    # The SAND branch is frozen for the first finetune_after steps, then trained at
+    # learning_rate * feature_lr_scale (its BN keeps its running statistics: batches are small).
+    finetune_after: int = _field("optim", 700)
+    feature_lr_scale: float = _field("optim", 0.1)
+    batch_size: int = _field("optim", 1)
+    grad_clip: float = _field("optim", 0.0)  # global-norm clipping; 0 disables (PSMNet: none)
+
+    data: str = _field("data", "rendered")  # rendered | disparity (KITTI stereo layout)
+    data_root: str = _field("data", "")  # --data disparity: e.g. data_scene_flow/training
+    left_dir: str = _field("data", "image_2")
+    right_dir: str = _field("data", "image_3")
+    disparity_dir: str = _field("data", "disp_occ_0")  # PSMNet trains on disp_occ (all valid GT)
+    crop_hw: tuple[int, int] = _field("data", (64, 128))
+    augment: float = _field("data", 0.5)  # rendered: per-view photometric strength
+
+    seed: int = _field("run", 0)
+    log_every: int = _field("run", 25)
+    checkpoint_every: int = _field("run", 100)
+    keep_checkpoints: int = _field("run", 2)
+    eval_pairs: int = _field("run", 8)  # held-out rendered pairs of the closing evaluation (0: skip)
+
+    def section(self, name: str) -> dict[str, Any]:
+        if name not in SECTIONS:
+            raise ValueError(f"unknown config section {name!r}; choose from {SECTIONS}")
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.metadata["section"] == name}
+
+    def to_json(self) -> dict[str, Any]:
+        return {f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v
+                for f in dataclasses.fields(self)}
+
+
+def validate(c: DisparityConfig) -> None:
+    """Raises :class:`ConfigError` naming the first impossible setting (paths are checked when
+    the source and the features are built, still before anything is written)."""
+
+    def need(ok: bool, field: str, why: str) -> None:
+        if not ok:
+            raise ConfigError(f"{field.replace('_', '-')}: {why} (got {getattr(c, field)!r})")
+
+    need(c.task in TASKS, "task", f"must be one of {', '.join(TASKS)}")
+    need(c.data in DATA_SOURCES, "data", f"must be one of {', '.join(DATA_SOURCES)}")
+    need(c.data != "disparity" or bool(c.data_root), "data_root", "--data disparity needs --data-root DIR")
+    need(c.task != "segmentation" or c.data == "rendered", "data",
+         "--task segmentation needs class labels: --data rendered")
+    need(c.n_dims >= 1, "n_dims", "must be at least 1")
+    need(len(c.crop_hw) == 2 and all(n >= 16 and n % 16 == 0 for n in c.crop_hw), "crop_hw",
+         "must be H,W, multiples of 16 (the 1/4-scale volume halves twice)")
+    need(c.max_disparity >= 16 and c.max_disparity % 16 == 0, "max_disparity", "must be a positive multiple of 16")
+    need(c.max_disparity < c.crop_hw[1], "max_disparity", f"must be below the crop width {c.crop_hw[1]}")
+    need(c.width >= 1, "width", "must be at least 1")
+    need(c.pooling in ("average", "strided"), "pooling", "must be average or strided")
+    need(c.steps >= 1, "steps", "must be at least 1")
+    need(0 < c.learning_rate < math.inf, "learning_rate", "must be finite and positive")
+    need(0 <= c.finetune_after <= c.steps, "finetune_after", f"must be in [0, steps = {c.steps}] (steps: never)")
+    need(0 <= c.feature_lr_scale < math.inf, "feature_lr_scale", "must be finite and non-negative")
+    need(c.batch_size >= 1, "batch_size", "must be at least 1")
+    need(c.grad_clip >= 0, "grad_clip", "must be non-negative (0 disables)")
+    need(0 <= c.augment < math.inf, "augment", "must be finite and non-negative")
+    need(0 <= c.seed < 2**32, "seed", "must be in [0, 2**32)")
+    need(c.log_every >= 1, "log_every", "must be at least 1")
+    need(c.checkpoint_every >= 1, "checkpoint_every", "must be at least 1")
+    need(c.keep_checkpoints >= 1, "keep_checkpoints", "must be at least 1")
+    need(c.eval_pairs >= 0, "eval_pairs", "must be non-negative")
+
+
+def _parser_for(tp) -> Any:
+    if typing.get_origin(tp) is tuple:
+        conv = _parser_for(typing.get_args(tp)[0])
+        return lambda s: tuple(conv(x) for x in s.split(",") if x != "")
+    if tp is bool:
+        def parse_bool(s: str) -> bool:
+            if s.lower() in ("1", "true", "yes", "on"):
+                return True
+            if s.lower() in ("0", "false", "no", "off"):
+                return False
+            raise argparse.ArgumentTypeError(f"expected true/false, got {s!r}")
+        return parse_bool
+    return tp
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m train.disparity",
+        description="Train a cost-volume head (disparity or segmentation) on SAND features.",
+    )
+    parser.add_argument("--workdir", default=None, help="run directory (default: runs/disparity-<task>-<time>); "
+                        "an existing run with the same config is resumed")
+    hints = typing.get_type_hints(DisparityConfig)
+    for f in dataclasses.fields(DisparityConfig):
+        shown = ",".join(map(str, f.default)) if isinstance(f.default, tuple) else f.default
+        parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=_parser_for(hints[f.name]),
+                            default=None, metavar=f.name.upper(), help=f"(default: {shown!r})")
+    return parser
+
+
+def parse_args(argv: list[str] | None) -> tuple[DisparityConfig, str | None]:
+    """Flags -> a validated config and the workdir (None: default). Bad flags exit 2 (argparse)."""
+    ns = build_parser().parse_args(argv)
+    values = {k: v for k, v in vars(ns).items() if k != "workdir" and v is not None}
+    config = DisparityConfig(**values)
+    validate(config)
+    return config, ns.workdir
+
+
+def from_json(data: dict[str, Any]) -> DisparityConfig:
+    """The config saved by :meth:`DisparityConfig.to_json` (other keys are ignored)."""
+    hints = typing.get_type_hints(DisparityConfig)
+    values = {f.name: tuple(data[f.name]) if typing.get_origin(hints[f.name]) is tuple else data[f.name]
+              for f in dataclasses.fields(DisparityConfig) if f.name in data}
+    return DisparityConfig(**values)
+
+
+def dumps(config: DisparityConfig) -> str:
+    return json.dumps(config.to_json(), indent=2, sort_keys=True)
