@@ -74,6 +74,7 @@ __all__ = [
 DEFAULT_MAX_ELEMENTS = 1 << 22  # floats per distance chunk (16 MiB in float32)
 
 Mode = Literal["nn", "mnn", "snn", "smnn"]
+ArrayLike = jax.Array | np.ndarray
 _MODES = ("nn", "mnn", "snn", "smnn")
 
 
@@ -264,7 +265,8 @@ def _two_nearest(
     valid1 = jnp.pad(valid1, (0, pad))
     norms2 = jnp.sum(f2 * f2, axis=1)
     p1p = jnp.pad(points1, ((0, pad), (0, 0))) if points1 is not None else jnp.zeros((n1 + pad, 2))
-    cols = jnp.arange(n2)
+    cols = jnp.arange(n2, dtype=jnp.int32)
+    rows_idx = jnp.arange(chunk_rows, dtype=jnp.int32)
     inf = jnp.float32(jnp.inf)
 
     def body(carry, xs):
@@ -285,13 +287,17 @@ def _two_nearest(
         d = jnp.where(allowed, d, inf)
         # Rows: argmin takes the first of tied minima; masking only that column keeps a tied
         # twin as the second, so equal neighbours give the ratio 1 (topk's multiplicity).
-        j = jnp.argmin(d, axis=1)
+        # (min, then the first index attaining it: two plain reductions, which XLA:CPU
+        # vectorises, where argmin's variadic reduction is several times slower.)
         first = jnp.min(d, axis=1)
+        j = jnp.min(jnp.where(d == first[:, None], cols[None, :], n2), axis=1)
+        j = jnp.where(j == n2, 0, j)
         sec = jnp.min(jnp.where(cols[None, :] == j[:, None], inf, d), axis=1)
         # Columns: this chunk's two smallest, merged with those of the earlier (lower) rows.
-        i = jnp.argmin(d, axis=0)
         kb = jnp.min(d, axis=0)
-        ks = jnp.min(jnp.where(jnp.arange(chunk_rows)[:, None] == i[None, :], inf, d), axis=0)
+        i = jnp.min(jnp.where(d == kb[None, :], rows_idx[:, None], chunk_rows), axis=0)
+        i = jnp.where(i == chunk_rows, 0, i)
+        ks = jnp.min(jnp.where(rows_idx[:, None] == i[None, :], inf, d), axis=0)
         better = kb < best  # strict: a tie keeps the earlier, lower row
         new_index = jnp.where(better, start + i, index)
         new_second = jnp.minimum(jnp.maximum(best, kb), jnp.minimum(second, ks))
@@ -436,21 +442,36 @@ def match_masked(
     # Sizes are padded up to a few buckets per octave (masked rows), so that keypoint sets whose
     # counts change every frame share a handful of compiled matchers.
     m1, m2 = _bucket(n1), _bucket(n2)
-    desc1, valid1 = _pad_rows(desc1, m1), _pad_rows(valid1, m1)
-    desc2, valid2 = _pad_rows(desc2, m2), _pad_rows(valid2, m2)
-    if points1 is not None:
-        points1, points2 = _pad_rows(points1, m1), _pad_rows(points2, m2)
     if chunk_rows is None:
         chunk_rows = max(1, min(m1, int(max_elements) // m2))
     elif chunk_rows < 1:
         raise ValueError(f"match_masked: chunk_rows must be >= 1, got {chunk_rows}")
-    c = _candidates(
-        desc1, desc2, valid1, valid2, points1, points2, window,
-        binary=bool(binary), chunk_rows=int(chunk_rows),
+    scores, indices, valid = _match_all(
+        desc1, desc2, valid1, valid2, points1, points2, window, jnp.float32(th),
+        binary=bool(binary), chunk_rows=int(chunk_rows), m1=m1, m2=m2,
     )
-    score, valid = _select(c, mode, jnp.float32(th))
-    indices = jnp.stack([jnp.arange(m1, dtype=jnp.int32), c.index], axis=1)
-    return score[:n1, None].astype(jnp.float32), indices[:n1], valid[:n1]
+    k = _MODES.index(mode)
+    return scores[k], indices, valid[k]
+
+
+@functools.partial(jax.jit, static_argnames=("binary", "chunk_rows", "m1", "m2"))
+def _match_all(desc1, desc2, valid1, valid2, points1, points2, window, th, *, binary, chunk_rows, m1, m2):
+    """Pads to ``(m1, m2)`` rows, finds the candidates and scores every mode in one compiled call
+    (so that the host does no per-op dispatch): ``scores (4, N1, 1)``, ``indices (N1, 2)``,
+    ``valid (4, N1)`` in the order of ``_MODES``."""
+    n1 = desc1.shape[0]
+    desc1, valid1 = _pad_rows(desc1, m1), _pad_rows(valid1, m1)
+    desc2, valid2 = _pad_rows(desc2, m2), _pad_rows(valid2, m2)
+    if points1 is not None:
+        points1, points2 = _pad_rows(points1, m1), _pad_rows(points2, m2)
+    c = _candidates(
+        desc1, desc2, valid1, valid2, points1, points2, window, binary=binary, chunk_rows=chunk_rows
+    )
+    selected = [_select(c, mode, th) for mode in _MODES]
+    scores = jnp.stack([s[:n1, None].astype(jnp.float32) for s, _ in selected])
+    valid = jnp.stack([v[:n1] for _, v in selected])
+    indices = jnp.stack([jnp.arange(n1, dtype=jnp.int32), c.index[:n1]], axis=1)
+    return scores, indices, valid
 
 
 def _bucket(n: int) -> int:
@@ -483,7 +504,8 @@ def _match(mode: Mode, desc1, desc2, th, binary, points1, points2, window, chunk
 
 
 def match_nn(
-    desc1, desc2, *, binary: bool = False, points1=None, points2=None, window: Window | None = None,
+    desc1: ArrayLike, desc2: ArrayLike, *, binary: bool = False, points1: ArrayLike | None = None,
+    points2: ArrayLike | None = None, window: Window | None = None,
     chunk_rows: int | None = None, max_elements: int = DEFAULT_MAX_ELEMENTS,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Nearest neighbour in ``desc2`` of every row of ``desc1`` (``kornia.feature.match_nn``).
@@ -500,7 +522,8 @@ def match_nn(
 
 
 def match_mnn(
-    desc1, desc2, *, binary: bool = False, points1=None, points2=None, window: Window | None = None,
+    desc1: ArrayLike, desc2: ArrayLike, *, binary: bool = False, points1: ArrayLike | None = None,
+    points2: ArrayLike | None = None, window: Window | None = None,
     chunk_rows: int | None = None, max_elements: int = DEFAULT_MAX_ELEMENTS,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Mutual nearest neighbours (``kornia.feature.match_mnn``).
@@ -515,8 +538,9 @@ def match_mnn(
 
 
 def match_snn(
-    desc1, desc2, th: float = 0.8, *, binary: bool = False, points1=None, points2=None,
-    window: Window | None = None, chunk_rows: int | None = None, max_elements: int = DEFAULT_MAX_ELEMENTS,
+    desc1: ArrayLike, desc2: ArrayLike, th: float = 0.8, *, binary: bool = False,
+    points1: ArrayLike | None = None, points2: ArrayLike | None = None, window: Window | None = None,
+    chunk_rows: int | None = None, max_elements: int = DEFAULT_MAX_ELEMENTS,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Nearest neighbours passing Lowe's ratio test, ``nearest / second <= th``
     (``kornia.feature.match_snn``).
@@ -528,8 +552,9 @@ def match_snn(
 
 
 def match_smnn(
-    desc1, desc2, th: float = 0.95, *, binary: bool = False, points1=None, points2=None,
-    window: Window | None = None, chunk_rows: int | None = None, max_elements: int = DEFAULT_MAX_ELEMENTS,
+    desc1: ArrayLike, desc2: ArrayLike, th: float = 0.95, *, binary: bool = False,
+    points1: ArrayLike | None = None, points2: ArrayLike | None = None, window: Window | None = None,
+    chunk_rows: int | None = None, max_elements: int = DEFAULT_MAX_ELEMENTS,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Mutual nearest neighbours passing the ratio test in both directions
     (``kornia.feature.match_smnn``).
