@@ -97,14 +97,16 @@ def _open_sequence(root: str, name: str, cameras: str, n_frames: int) -> _Sequen
         pair = next(((l, r) for l, r in ((2, 3), (0, 1))
                      if all(os.path.isdir(os.path.join(seq_dir, f"image_{c}")) for c in (l, r))), None)
         if pair is None:
-            raise common.EvalError(f"missing camera folders in {seq_dir}: need image_2 and image_3, or image_0 and image_1")
+            raise common.EvalError(
+                f"missing camera folders in {seq_dir}: need image_2 and image_3, or image_0 and image_1")
     else:
         try:
             pair = tuple(int(c) for c in cameras.split(","))
             if len(pair) != 2 or not all(0 <= c <= 3 for c in pair) or pair[0] == pair[1]:
                 raise ValueError
         except ValueError:
-            raise common.EvalError(f"--cameras must be two different numbers 0-3 like 2,3, got {cameras!r}") from None
+            raise common.EvalError(
+                f"--cameras must be two different numbers 0-3 like 2,3, got {cameras!r}") from None
         for c in pair:
             if not os.path.isdir(os.path.join(seq_dir, f"image_{c}")):
                 raise common.EvalError(f"missing camera folder: {os.path.join(seq_dir, f'image_{c}')}")
@@ -235,7 +237,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     for s in sequences:
         if s.gt is None:
-            print(f"note: sequence {s.name} has no poses file ({os.path.join(args.kitti_root, 'poses', s.name + '.txt')}): "
+            pose_path = os.path.join(args.kitti_root, "poses", s.name + ".txt")
+            print(f"note: sequence {s.name} has no poses file ({pose_path}): "
                   "trajectories are written without metrics", file=sys.stderr)
 
     results: dict[str, dict[str, Any]] = {}
@@ -251,9 +254,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             t = traj.timings
             row: dict[str, Any] = {
                 "frames": n, "tracked_frames": int(traj.tracked.sum()),
+                "lost_frames": np.flatnonzero(~traj.tracked).tolist(),
                 "ape_rmse_m": None, "rpe_trans_m": None, "rpe_rot_deg": None,
                 "kitti_t_err_pct": None, "kitti_r_err_deg_per_100m": None, "kitti_segments": 0,
-                "mean_inliers": float(traj.inliers[1:].mean()), "mean_stereo_points": float(traj.stereo_points.mean()),
+                "mean_inliers": float(traj.inliers[1:].mean()),
+                "mean_stereo_points": float(traj.stereo_points.mean()),
                 "frames_per_s": n / t["total"], "seconds": t,
                 "descriptor_share": t["describe"] / t["total"],
             }
@@ -261,8 +266,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 row.update(evo_errors(s.gt, est))
                 k = odometry.kitti_errors(s.gt, est, lengths=lengths)
                 if k is not None:
-                    row.update(kitti_t_err_pct=k["t_err_pct"], kitti_r_err_deg_per_100m=k["r_err_deg_per_100m"],
-                               kitti_segments=k["segments"])
+                    row.update(kitti_t_err_pct=k["t_err_pct"],
+                               kitti_r_err_deg_per_100m=k["r_err_deg_per_100m"], kitti_segments=k["segments"])
             results[d.name][s.name] = row
             f = lambda v, digits=3: common.fmt(v, digits)  # noqa: E731
             rows.append([d.name, s.name, str(n), str(row["tracked_frames"]), f(row["ape_rmse_m"]),
@@ -277,9 +282,11 @@ def main(argv: Sequence[str] | None = None) -> int:
              "(NA: no segment that long, or no poses)")
     print(title)
     print(common.text_table(HEADERS, rows))
-    info = {"kitti_root": args.kitti_root, "segment_lengths_m": list(lengths), "config": dataclasses.asdict(config),
-            "sequences": {s.name: {"frames": len(s.left), "cameras": list(s.cameras), "poses": s.gt is not None,
-                                   "baseline_m": s.rig.baseline} for s in sequences},
+    info = {"kitti_root": args.kitti_root, "segment_lengths_m": list(lengths),
+            "config": dataclasses.asdict(config),
+            "sequences": {s.name: {"frames": len(s.left), "cameras": list(s.cameras),
+                                   "poses": s.gt is not None, "baseline_m": s.rig.baseline}
+                          for s in sequences},
             "models": common.model_info(models + extra), "results": results}
     md = ["# Stereo visual odometry", "", title, "", common.markdown_table(HEADERS, rows), ""]
     missing = [s.name for s in sequences if s.gt is None]

@@ -130,7 +130,9 @@ class StereoRig(NamedTuple):
         t_right = np.linalg.solve(k, p_right[:, 3])
         baseline = float(t_left[0] - t_right[0])
         if baseline <= 0:
-            raise ValueError(f"StereoRig: the right camera is not to the right of the left one (baseline {baseline:.4g} m)")
+            raise ValueError(
+                f"StereoRig: the right camera is not to the right of the left one (baseline {baseline:.4g} m)"
+            )
         left_from_ref = np.eye(4)
         left_from_ref[:3, 3] = t_left
         return cls(k.copy(), baseline, left_from_ref)
@@ -361,8 +363,8 @@ def run(
         d_max = config.max_disparity if config.max_disparity is not None else w / 3.0
         band = matching.Window(-d_max, -config.min_disparity, -config.stereo_band, config.stereo_band)
         sidx = (
-            _match(dl, dr, mode=config.stereo_mode, th=config.stereo_th, binary=describer.binary, size=config.max_keypoints,
-                   points1=pl, points2=pr, window=band)
+            _match(dl, dr, mode=config.stereo_mode, th=config.stereo_th, binary=describer.binary,
+                   size=config.max_keypoints, points1=pl, points2=pr, window=band)
             if len(pl) and len(pr) else np.zeros((0, 2), np.int64)
         )
         xyz = triangulate(pl[sidx[:, 0]], pr[sidx[:, 1]], K, rig.baseline)
@@ -382,7 +384,8 @@ def run(
         win = None if radius is None else matching.Window(-radius, radius, -radius, radius)
         tidx = (
             _match(prev.xyz_desc, dl, mode=config.temporal_mode, th=config.temporal_th,
-                   binary=describer.binary, size=config.max_keypoints, points1=prev.xyz_points, points2=pl, window=win)
+                   binary=describer.binary, size=config.max_keypoints, points1=prev.xyz_points,
+                   points2=pl, window=win)
             if len(prev.xyz) and len(pl) else np.zeros((0, 2), np.int64)
         )
         # Older frames of the window, matched to this frame the same way.
@@ -392,9 +395,10 @@ def run(
                 continue
             win_b = None if radius is None else matching.Window(
                 -back * radius, back * radius, -back * radius, back * radius)
-            older.append((back, old, _match(old.xyz_desc, dl, mode=config.temporal_mode,
-                                            th=config.temporal_th, binary=describer.binary, size=config.max_keypoints,
-                                            points1=old.xyz_points, points2=pl, window=win_b)))
+            older.append((back, old, _match(
+                old.xyz_desc, dl, mode=config.temporal_mode, th=config.temporal_th,
+                binary=describer.binary, size=config.max_keypoints, points1=old.xyz_points,
+                points2=pl, window=win_b)))
         timings["match"] += time.perf_counter() - s
 
         s = time.perf_counter()
