@@ -185,8 +185,9 @@ def tiny_nets():
     target = jnp.full((2, H, W), 3.0)
     valid = jnp.ones((2, H, W), bool)
     labels = jnp.asarray(rng.integers(0, 5, (2, H, W)).astype(np.int32)).at[:, :4].set(255)
-    disp = heads.DisparityNet(max_disparity=D, width=4)
-    seg = heads.SegmentationNet(n_classes=5, max_disparity=D, width=4)
+    # XLA's convolutions compile several times faster; the default ones are tested against them.
+    disp = heads.DisparityNet(max_disparity=D, width=4, conv_impl="lax")
+    seg = heads.SegmentationNet(n_classes=5, max_disparity=D, width=4, conv_impl="lax")
     disp_vars = _random_variables(disp, f1, f2, skip, seed=0)
     seg_vars = _random_variables(seg, f1, f2, skip, seed=1)
 
@@ -244,3 +245,53 @@ def test_segmentation_net_shapes_and_finite_gradients(tiny_nets):
     f1, f2, _ = tiny_nets["f"]
     with pytest.raises(ValueError, match="n_classes"):
         jax.eval_shape(heads.SegmentationNet(n_classes=1, max_disparity=D).init, jax.random.key(0), f1, f2)
+
+
+def test_d1_and_disparity_scores_hand_computed():
+    gt = np.array([[10.0, 100.0, 50.0, 2.0, np.nan]])
+    pred = np.array([[14.0, 104.0, 50.0, np.nan, 1.0]])  # errors 4 (> 3 px and > 5 %), 4 (< 5 %), 0, none
+    valid = np.ones_like(gt, bool)
+    assert heads.d1_error(pred, gt, valid) == pytest.approx(50.0)  # 2 outliers of 4 valid pixels
+    s = heads.disparity_scores(pred, gt, valid)
+    assert s["epe"] == pytest.approx(8 / 3) and s["density"] == pytest.approx(75.0)
+    assert (s["bad_1"], s["bad_2"], s["bad_3"]) == pytest.approx((75.0, 75.0, 75.0))
+    with pytest.raises(ValueError, match="share"):
+        heads.d1_error(pred, gt[:, :2], valid)
+
+
+def test_predict_pads_and_crops_back():
+    import flax.linen as nn
+
+    class Echo(nn.Module):
+        """A parameter-free 'head' whose output is f1 - f2's first channel (3 copies)."""
+        downsample: int = 4
+        pooling: str = "average"
+
+        def __call__(self, f1, f2, skip=None, train=False):
+            assert f1.shape[1] % 16 == 0 and f1.shape[2] % 16 == 0 and skip.shape[1:3] == (f1.shape[1] // 4, f1.shape[2] // 4)
+            return jnp.stack([f1[..., 0] - f2[..., 0]] * 3)
+
+    rng = np.random.default_rng(7)
+    f1, f2 = rng.standard_normal((2, 30, 37, 2)).astype(np.float32)
+    out = heads.predict(Echo(), {}, f1, f2, skip=True)
+    np.testing.assert_allclose(out, f1[..., 0] - f2[..., 0], atol=1e-6)
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+def test_conv3d_matches_lax(stride):
+    from sand_jax.heads.conv3d import conv3x3x3, conv_transpose3x3x3
+
+    rng = np.random.default_rng(8)
+    x = jnp.asarray(rng.standard_normal((2, 4, 6, 8, 3)), jnp.float32)
+    w = jnp.asarray(rng.standard_normal((3, 3, 3, 3, 5)), jnp.float32)
+    dims = ("NDHWC", "DHWIO", "NDHWC")
+    want = jax.lax.conv_general_dilated(x, w, (stride,) * 3, ((1, 1),) * 3, dimension_numbers=dims,
+                                        precision="highest")
+    np.testing.assert_allclose(np.asarray(conv3x3x3(x, w, stride)), np.asarray(want), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(conv3x3x3(x, w, stride, impl="lax")), np.asarray(want), rtol=1e-4, atol=1e-4)
+    # PyTorch's ConvTranspose3d(k=3, s=2, padding=1, output_padding=1), as lax writes it.
+    want_t = jax.lax.conv_transpose(x, w, (2, 2, 2), ((1, 2),) * 3, dimension_numbers=dims, precision="highest")
+    got_t = conv_transpose3x3x3(x, w)
+    assert got_t.shape == (2, 8, 12, 16, 5)
+    np.testing.assert_allclose(np.asarray(conv_transpose3x3x3(x, w, impl="lax")), np.asarray(want_t), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(got_t), np.asarray(want_t), rtol=1e-4, atol=1e-4)

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -148,7 +149,8 @@ def n_classes_of(config: DisparityConfig) -> int:
 def head_config(config: DisparityConfig) -> dict[str, Any]:
     """What :func:`sand_jax.heads.head_from_config` reads (stored with every checkpoint)."""
     return {"task": config.task, "max_disparity": config.max_disparity, "width": config.width,
-            "pooling": config.pooling, "n_classes": n_classes_of(config), "skip": config.skip}
+            "pooling": config.pooling, "n_classes": n_classes_of(config), "skip": config.skip,
+            "conv_impl": config.conv_impl}
 
 
 def _optimizer(lr: float, clip: float):
@@ -158,10 +160,26 @@ def _optimizer(lr: float, clip: float):
     return optax.chain(*parts, optax.adam(lr))
 
 
-def make_steps(config: DisparityConfig, group_sizes: tuple[int, ...], l2_normalize: bool):
+def step_key(config: DisparityConfig) -> DisparityConfig:
+    """``config`` with every field the steps do not depend on (all but the model and optim
+    sections and the crop size) at its default: equal keys, equal compiled steps."""
+    keep = {"crop_hw"} | set(config.section("model")) | set(config.section("optim"))
+    return dataclasses.replace(config, **{f.name: f.default for f in dataclasses.fields(config) if f.name not in keep})
+
+
+def make_steps(config: DisparityConfig, group_sizes: tuple[int, ...], l2_normalize: bool,
+               compiler_options: tuple[tuple[str, Any], ...] = ()):
     """``(init_state, frozen_step, finetune_step)``; both steps are ``(state, batch) -> (state,
     metrics)``, jitted with the state donated. The frozen step takes no gradient through the
-    SAND branch; the fine-tuning step updates it with its own Adam (started at fine-tuning)."""
+    SAND branch; the fine-tuning step updates it with its own Adam (started at fine-tuning).
+    Cached: runs in one process whose configs differ only in data or bookkeeping (tests,
+    resumed runs) share the compiled steps."""
+    return _make_steps(step_key(config), tuple(group_sizes), bool(l2_normalize), tuple(compiler_options))
+
+
+@functools.lru_cache(maxsize=4)
+def _make_steps(config: DisparityConfig, group_sizes: tuple[int, ...], l2_normalize: bool,
+                compiler_options: tuple[tuple[str, Any], ...]):
     import jax
     import jax.numpy as jnp
     import optax
@@ -234,7 +252,9 @@ def make_steps(config: DisparityConfig, group_sizes: tuple[int, ...], l2_normali
                "variables": {"params": optax.apply_updates(sand["params"], up_sand), "batch_stats": sand["batch_stats"]}}
         return new, {**metrics, "loss": loss, "grad_norm": optax.tree.norm((g_head, g_sand))}
 
-    return init_state, jax.jit(frozen_step, donate_argnums=0), jax.jit(finetune_step, donate_argnums=0)
+    options = dict(compiler_options) or None
+    return (init_state, jax.jit(frozen_step, donate_argnums=0, compiler_options=options),
+            jax.jit(finetune_step, donate_argnums=0, compiler_options=options))
 
 
 # ------------------------------------------------------------------------------ run folder
@@ -282,6 +302,8 @@ def train_and_evaluate(
     *,
     log: Callable[[str], None] = lambda s: print(s, file=sys.stderr),
     stop_after: int | None = None,
+    source: Any = None,
+    compiler_options: tuple[tuple[str, Any], ...] = (),
 ) -> dict[str, Any]:
     """Trains (or resumes) a run, then evaluates it on held-out rendered pairs.
 
@@ -290,6 +312,9 @@ def train_and_evaluate(
       workdir: the run directory (default ``runs/disparity-<task>-<time>``).
       log: where progress goes.
       stop_after: stop (with a checkpoint) after this global step, as if interrupted (tests).
+      source: an object with ``get(seed, index) -> {'left', 'right', 'disparity', 'labels'}``
+        to train on instead of the one ``config.data`` names.
+      compiler_options: XLA options for the compiled steps (tests use cheaper backend passes).
 
     Returns:
       ``{'workdir', 'step', 'metrics' (last logged), 'evaluation' (or None)}``.
@@ -300,11 +325,12 @@ def train_and_evaluate(
     from sand_jax import protocol
 
     workdir = Path(workdir) if workdir is not None else default_workdir(config)
-    source = build_source(config)  # data paths are checked before anything is written
+    if source is None:
+        source = build_source(config)  # data paths are checked before anything is written
     init_key, head_key = jax.random.split(jax.random.key(config.seed))
     sand_variables, group_sizes, l2, described = load_features(config, init_key)
     resumed = prepare_workdir(config, workdir)
-    init_state, frozen_step, finetune_step = make_steps(config, group_sizes, l2)
+    init_state, frozen_step, finetune_step = make_steps(config, group_sizes, l2, compiler_options)
     state = init_state(head_key, sand_variables)
     mngr = ckpt.manager(workdir, keep=config.keep_checkpoints)
     start = 0

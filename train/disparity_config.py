@@ -42,6 +42,9 @@ class DisparityConfig:
     width: int = _field("model", 16)  # hourglass width (PSMNet: 32)
     pooling: str = _field("model", "average")  # average | strided: features -> 1/4 for the volume
     skip: bool = _field("model", True)  # the early-feature skip (sand_jax.heads.hourglass)
+    # The 3-D convolutions: matmul (sums of GEMMs: ~4x faster steps on XLA:CPU, slower to
+    # compile) or lax (XLA's own convolutions).
+    conv_impl: str = _field("model", "matmul")
 
     steps: int = _field("optim", 900)
     learning_rate: float = _field("optim", 1e-3)  # PSMNet: Adam 1e-3
@@ -96,6 +99,7 @@ def validate(c: DisparityConfig) -> None:
     need(c.max_disparity < c.crop_hw[1], "max_disparity", f"must be below the crop width {c.crop_hw[1]}")
     need(c.width >= 1, "width", "must be at least 1")
     need(c.pooling in ("average", "strided"), "pooling", "must be average or strided")
+    need(c.conv_impl in ("matmul", "lax"), "conv_impl", "must be matmul or lax")
     need(c.steps >= 1, "steps", "must be at least 1")
     need(0 < c.learning_rate < math.inf, "learning_rate", "must be finite and positive")
     need(0 <= c.finetune_after <= c.steps, "finetune_after", f"must be in [0, steps = {c.steps}] (steps: never)")

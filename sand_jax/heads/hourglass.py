@@ -39,6 +39,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from sand_jax.heads.conv3d import conv3x3x3, conv_transpose3x3x3
 from sand_jax.heads.cost_volume import POOLINGS, cost_volume
 from sand_jax.network import BatchNorm
 from sand_jax.resample import resize_axis_align_corners
@@ -52,33 +53,48 @@ __all__ = [
 _KERNEL_INIT = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
 
 
+class Conv3d(nn.Module):
+    """A bias-free 3x3x3 convolution, zero padding 1 (:mod:`sand_jax.heads.conv3d`: fast on
+    XLA:CPU), stride 1 or 2, or the stride-2 transposed convolution (``transpose``)."""
+
+    features: int
+    stride: int = 1
+    transpose: bool = False
+    impl: str = "matmul"
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        kernel = self.param("kernel", _KERNEL_INIT, (3, 3, 3, x.shape[-1], self.features), jnp.float32)
+        if self.transpose:
+            return conv_transpose3x3x3(x, kernel, impl=self.impl)
+        return conv3x3x3(x, kernel, self.stride, impl=self.impl)
+
+
 class ConvBN3d(nn.Module):
     """3x3x3 convolution (no bias, zero padding 1) then batch norm, optionally ReLU."""
 
     features: int
     stride: int = 1
     relu: bool = True
+    impl: str = "matmul"
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool) -> jax.Array:
-        x = nn.Conv(self.features, (3, 3, 3), strides=(self.stride,) * 3, padding=((1, 1),) * 3,
-                    use_bias=False, kernel_init=_KERNEL_INIT, name="conv")(x)
+        x = Conv3d(self.features, self.stride, impl=self.impl, name="conv")(x)
         x = BatchNorm(name="bn")(x, train)
         return nn.relu(x) if self.relu else x
 
 
 class DeconvBN3d(nn.Module):
-    """Stride-2 3x3x3 transposed convolution that doubles each axis, then batch norm.
-
-    The padding ``(1, 2)`` of the dilated input is PyTorch's ``padding=1, output_padding=1``.
-    """
+    """Stride-2 3x3x3 transposed convolution that doubles each axis (PyTorch's ``padding=1,
+    output_padding=1``), then batch norm."""
 
     features: int
+    impl: str = "matmul"
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool) -> jax.Array:
-        x = nn.ConvTranspose(self.features, (3, 3, 3), strides=(2, 2, 2), padding=((1, 2),) * 3,
-                             use_bias=False, kernel_init=_KERNEL_INIT, name="conv")(x)
+        x = Conv3d(self.features, transpose=True, impl=self.impl, name="conv")(x)
         return BatchNorm(name="bn")(x, train)
 
 
@@ -86,17 +102,19 @@ class Hourglass(nn.Module):
     """One PSMNet hourglass: ``(x, presqu, postsqu) -> (out, pre, post)`` (module docstring)."""
 
     width: int
+    impl: str = "matmul"
 
     @nn.compact
     def __call__(self, x, presqu, postsqu, train: bool):
-        out = ConvBN3d(2 * self.width, stride=2, name="conv1")(x, train)
-        pre = ConvBN3d(2 * self.width, relu=False, name="conv2")(out, train)
+        w2, impl = 2 * self.width, self.impl
+        out = ConvBN3d(w2, stride=2, impl=impl, name="conv1")(x, train)
+        pre = ConvBN3d(w2, relu=False, impl=impl, name="conv2")(out, train)
         pre = nn.relu(pre + postsqu if postsqu is not None else pre)
-        out = ConvBN3d(2 * self.width, stride=2, name="conv3")(pre, train)
-        out = ConvBN3d(2 * self.width, name="conv4")(out, train)
-        up = DeconvBN3d(2 * self.width, name="conv5")(out, train)
+        out = ConvBN3d(w2, stride=2, impl=impl, name="conv3")(pre, train)
+        out = ConvBN3d(w2, impl=impl, name="conv4")(out, train)
+        up = DeconvBN3d(w2, impl=impl, name="conv5")(out, train)
         post = nn.relu(up + (presqu if presqu is not None else pre))
-        out = DeconvBN3d(self.width, name="conv6")(post, train)
+        out = DeconvBN3d(self.width, impl=impl, name="conv6")(post, train)
         return out, pre, post
 
 
@@ -105,11 +123,12 @@ class StackedHourglass(nn.Module):
 
     ``D'``, ``H'`` and ``W'`` must be multiples of 4 (two stride-2 levels); ``skip``, when given,
     is ``(B, H', W', Cs)``. Returns a tuple of the three intermediate outputs, the last one the
-    final output.
+    final output. ``conv_impl``: :data:`sand_jax.heads.conv3d.CONV_IMPLS`.
     """
 
     width: int = 32
     out_channels: int = 1
+    conv_impl: str = "matmul"
 
     @nn.compact
     def __call__(self, volume: jax.Array, skip: jax.Array | None = None, train: bool = False):
@@ -117,25 +136,24 @@ class StackedHourglass(nn.Module):
             raise ValueError(f"StackedHourglass: volume must be (B, D', H', W', C) with D', H', W' multiples of 4; got {volume.shape}")
         if skip is not None and (skip.ndim != 4 or skip.shape[:3] != (volume.shape[0], *volume.shape[2:4])):
             raise ValueError(f"StackedHourglass: skip must be (B, H', W', Cs) = {(volume.shape[0], *volume.shape[2:4])} + (Cs,); got {skip.shape}")
-        w = self.width
-        cost0 = ConvBN3d(w, name="dres0_0")(volume, train)
-        cost0 = ConvBN3d(w, name="dres0_1")(cost0, train)
-        res = ConvBN3d(w, name="dres1_0")(cost0, train)
-        cost0 = ConvBN3d(w, relu=False, name="dres1_1")(res, train) + cost0
-        out1, pre1, post1 = Hourglass(w, name="dres2")(cost0, None, None, train)
+        w, impl = self.width, self.conv_impl
+        cost0 = ConvBN3d(w, impl=impl, name="dres0_0")(volume, train)
+        cost0 = ConvBN3d(w, impl=impl, name="dres0_1")(cost0, train)
+        res = ConvBN3d(w, impl=impl, name="dres1_0")(cost0, train)
+        cost0 = ConvBN3d(w, relu=False, impl=impl, name="dres1_1")(res, train) + cost0
+        out1, pre1, post1 = Hourglass(w, impl=impl, name="dres2")(cost0, None, None, train)
         out1 = out1 + cost0
-        out2, _, post2 = Hourglass(w, name="dres3")(out1, pre1, post1, train)
+        out2, _, post2 = Hourglass(w, impl=impl, name="dres3")(out1, pre1, post1, train)
         out2 = out2 + cost0
-        out3, _, _ = Hourglass(w, name="dres4")(out2, pre1, post2, train)
+        out3, _, _ = Hourglass(w, impl=impl, name="dres4")(out2, pre1, post2, train)
         out3 = out3 + cost0
         if skip is not None:
             early = nn.Dense(w, use_bias=False, name="skip")(skip)[:, None]  # broadcast over D'
             out1, out2, out3 = out1 + early, out2 + early, out3 + early
         outputs, previous = [], None
         for k, out in enumerate((out1, out2, out3), start=1):
-            h = ConvBN3d(w, name=f"classif{k}_0")(out, train)
-            c = nn.Conv(self.out_channels, (3, 3, 3), padding=((1, 1),) * 3, use_bias=False,
-                        kernel_init=_KERNEL_INIT, name=f"classif{k}_1")(h)
+            h = ConvBN3d(w, impl=impl, name=f"classif{k}_0")(out, train)
+            c = Conv3d(self.out_channels, impl=impl, name=f"classif{k}_1")(h)
             previous = c if previous is None else c + previous
             outputs.append(previous)
         return tuple(outputs)
@@ -187,6 +205,7 @@ class DisparityNet(nn.Module):
       width: the hourglass width (PSMNet: 32).
       downsample: the volume's resolution factor (PSMNet: 4).
       pooling: how the features are reduced for the volume (``POOLINGS``).
+      conv_impl: the 3-D convolutions (:data:`sand_jax.heads.conv3d.CONV_IMPLS`).
 
     ``__call__(f1, f2, skip=None, train=False)``: ``f1``, ``f2`` ``(B, H, W, C)``, ``skip``
     ``(B, H / downsample, W / downsample, Cs)`` or None. Returns ``(3, B, H, W)`` float32
@@ -197,6 +216,7 @@ class DisparityNet(nn.Module):
     width: int = 32
     downsample: int = 4
     pooling: str = "average"
+    conv_impl: str = "matmul"
 
     @nn.compact
     def __call__(self, f1: jax.Array, f2: jax.Array, skip: jax.Array | None = None, train: bool = False) -> jax.Array:
@@ -207,7 +227,7 @@ class DisparityNet(nn.Module):
         b, h, w, _ = f1.shape
         check_sizes((h, w), self.max_disparity, self.downsample)
         volume = cost_volume(f1, f2, self.max_disparity, downsample=self.downsample, pooling=self.pooling)
-        outputs = StackedHourglass(self.width, 1, name="hourglass")(volume, skip, train)
+        outputs = StackedHourglass(self.width, 1, conv_impl=self.conv_impl, name="hourglass")(volume, skip, train)
         preds = [disparity_regression(upsample_volume(o[..., 0], (self.max_disparity, h, w)), axis=1)
                  for o in outputs]
         return jnp.stack(preds)

@@ -37,7 +37,8 @@ def head_from_config(config: Mapping[str, Any], *, max_disparity: int | None = N
     layer is convolutional along disparity, so a head runs over more levels than it saw)."""
     try:
         d = int(max_disparity or config["max_disparity"])
-        common = dict(max_disparity=d, width=int(config["width"]), pooling=str(config["pooling"]))
+        common = dict(max_disparity=d, width=int(config["width"]), pooling=str(config["pooling"]),
+                      conv_impl=str(config.get("conv_impl", "matmul")))
         if config["task"] == "segmentation":
             return SegmentationNet(n_classes=int(config["n_classes"]), **common)
         if config["task"] == "disparity":
@@ -85,10 +86,10 @@ def predict(net: nn.Module, variables: Any, f1: np.ndarray, f2: np.ndarray, *, s
 def d1_error(pred: np.ndarray, gt: np.ndarray, gt_valid: np.ndarray, pred_valid: np.ndarray | None = None) -> float:
     """KITTI 2015's D1: the percentage of valid ground-truth pixels whose error exceeds both
     3 px and 5 % of the true disparity (pixels without a prediction count as outliers)."""
-    pred, gt = np.asarray(pred, np.float64), np.asarray(gt, np.float64)
-    gv = np.asarray(gt_valid, bool) & np.isfinite(gt)
+    pred, gt, gv = np.asarray(pred, np.float64), np.asarray(gt, np.float64), np.asarray(gt_valid, bool)
     if pred.shape != gt.shape or gv.shape != gt.shape:
         raise ValueError(f"d1_error: pred, gt and gt_valid must share one (H, W); got {pred.shape}, {gt.shape}, {gv.shape}")
+    gv = gv & np.isfinite(gt)
     pv = np.isfinite(pred) if pred_valid is None else np.asarray(pred_valid, bool) & np.isfinite(pred)
     if not gv.any():
         return float("nan")

@@ -35,7 +35,8 @@ class SegmentationNet(nn.Module):
 
     Attributes:
       n_classes: ``K``.
-      max_disparity, width, downsample, pooling: as :class:`~sand_jax.heads.hourglass.DisparityNet`.
+      max_disparity, width, downsample, pooling, conv_impl: as
+        :class:`~sand_jax.heads.hourglass.DisparityNet`.
 
     ``__call__(f1, f2, skip=None, train=False)`` with ``f1``, ``f2`` ``(B, H, W, C)`` returns
     ``(3, B, H, W, K)`` logits, the three intermediate outputs (the last is the prediction).
@@ -46,6 +47,7 @@ class SegmentationNet(nn.Module):
     width: int = 32
     downsample: int = 4
     pooling: str = "average"
+    conv_impl: str = "matmul"
 
     @nn.compact
     def __call__(self, f1: jax.Array, f2: jax.Array, skip: jax.Array | None = None, train: bool = False) -> jax.Array:
@@ -58,7 +60,7 @@ class SegmentationNet(nn.Module):
         b, h, w, _ = f1.shape
         check_sizes((h, w), self.max_disparity, self.downsample)
         volume = cost_volume(f1, f2, self.max_disparity, downsample=self.downsample, pooling=self.pooling)
-        outputs = StackedHourglass(self.width, self.n_classes, name="hourglass")(volume, skip, train)
+        outputs = StackedHourglass(self.width, self.n_classes, conv_impl=self.conv_impl, name="hourglass")(volume, skip, train)
         return jnp.stack([resize_align_corners(o.mean(axis=1), (h, w)) for o in outputs])
 
 

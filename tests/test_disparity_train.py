@@ -1,0 +1,130 @@
+"""train.disparity: exact resume of a real (tiny) run, the NaN stop, the command line's exit
+status 2 before anything is written, the batches and the config's flags."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from train import disparity
+from train.disparity_config import ConfigError, DisparityConfig, parse_args, validate
+
+# On tiny inputs compiling dominates: XLA:CPU's cheaper backend passes (the steps are the same).
+FAST_COMPILE = (("xla_backend_optimization_level", 0), ("xla_llvm_disable_expensive_passes", True))
+TINY = DisparityConfig(n_dims=4, crop_hw=(32, 64), max_disparity=16, width=2, conv_impl="lax", steps=2, finetune_after=2,
+                       log_every=1, checkpoint_every=1, eval_pairs=0)
+
+
+class FlatSource:
+    """Two-plane scenes in closed form: left = texture, right = texture shifted by 4 px."""
+
+    def __init__(self, nan_at: int | None = None):
+        self.nan_at = nan_at
+
+    def get(self, seed, index):
+        rng = np.random.default_rng([seed, index])
+        tex = rng.uniform(size=(32, 80, 3)).astype(np.float32)
+        left, right = tex[:, 8:72], tex[:, 12:76]  # right(x) = left(x + 4): disparity 4
+        if index == self.nan_at:
+            left = np.full_like(left, np.nan)
+        return {"left": left, "right": right, "disparity": np.full((32, 64), 4.0, np.float32),
+                "labels": np.full((32, 64), 255, np.int32)}
+
+
+def _run(tmp_path, name, **kwargs):
+    return disparity.train_and_evaluate(TINY, tmp_path / name, log=lambda s: None, source=FlatSource(),
+                                        compiler_options=FAST_COMPILE, **kwargs)
+
+
+def _head_leaves(run_dir):
+    from sand_jax import heads
+
+    run = heads.load_run(run_dir)
+    return run.config["step"], [np.asarray(x) for x in __import__("jax").tree.leaves(run.head)]
+
+
+def test_interrupted_run_resumes_exactly(tmp_path):
+    full = _run(tmp_path, "full")
+    assert full["step"] == 2 and np.isfinite(full["metrics"]["loss"])
+    _run(tmp_path, "cut", stop_after=1)
+    step, _ = _head_leaves(tmp_path / "cut")
+    assert step == 1
+    resumed = _run(tmp_path, "cut")
+    assert resumed["step"] == 2
+    (s1, a), (s2, b) = _head_leaves(tmp_path / "full"), _head_leaves(tmp_path / "cut")
+    assert s1 == s2 == 2 and len(a) == len(b)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
+    lines = [json.loads(x) for x in (tmp_path / "cut" / disparity.METRICS_FILE).read_text().splitlines()]
+    assert [x["step"] for x in lines] == [1, 2] and lines[0]["phase"] == "frozen"
+    # The run's SAND branch reads like any training run's (frozen: unchanged from the random init).
+    from sand_jax import checkpoint
+
+    variables, config = checkpoint.load(tmp_path / "cut")
+    assert config["task"] == "disparity" and config["n_dims"] == 4
+
+
+def test_nan_loss_stops_without_saving(tmp_path):
+    with pytest.raises(disparity.TrainingError, match="non-finite loss .* step 1"):
+        disparity.train_and_evaluate(TINY, tmp_path / "nan", log=lambda s: None, source=FlatSource(nan_at=1),
+                                     compiler_options=FAST_COMPILE)
+    step, _ = _head_leaves(tmp_path / "nan")
+    assert step == 1  # step 1's checkpoint exists, step 2 was never written
+
+
+@pytest.mark.parametrize("flags,match", [
+    (["--task", "depth"], "task"),
+    (["--data", "disparity"], "data-root"),
+    (["--task", "segmentation", "--data", "disparity", "--data-root", "x"], "segmentation"),
+    (["--crop-hw", "60,128"], "crop-hw"),
+    (["--max-disparity", "24"], "max-disparity"),
+    (["--max-disparity", "128"], "crop width"),
+    (["--finetune-after", "5000"], "finetune-after"),
+    (["--features", "/no/such/run"], "features"),
+    (["--data", "disparity", "--data-root", "/no/such/root"], "missing data root"),
+])
+def test_bad_settings_exit_2_before_writing(tmp_path, capsys, flags, match):
+    workdir = tmp_path / "run"
+    assert disparity.main([*flags, "--workdir", str(workdir)]) == 2
+    err = capsys.readouterr().err
+    assert match in err and len(err.strip().splitlines()) == 1
+    assert not workdir.exists()
+
+
+def test_a_different_config_in_the_workdir_is_refused(tmp_path, capsys):
+    workdir = tmp_path / "run"
+    disparity.prepare_workdir(TINY, workdir)
+    with pytest.raises(ConfigError, match="differs in: width"):
+        disparity.prepare_workdir(dataclasses.replace(TINY, width=3), workdir)
+    assert disparity.prepare_workdir(TINY, workdir) is True  # the same config resumes
+
+
+def test_every_field_is_a_flag_and_round_trips():
+    config, workdir = parse_args(["--crop-hw", "48,96", "--skip", "false", "--feature-lr-scale", "0.05",
+                                  "--task", "segmentation", "--workdir", "w"])
+    assert config.crop_hw == (48, 96) and config.skip is False and config.feature_lr_scale == 0.05 and workdir == "w"
+    for f in dataclasses.fields(DisparityConfig):
+        assert f.metadata["section"] in ("model", "optim", "data", "run")
+    from train.disparity_config import from_json
+
+    assert from_json(json.loads(json.dumps(config.to_json()))) == config
+    validate(DisparityConfig())  # the defaults are valid
+    # The compiled steps depend on the model and optim sections and the crop only.
+    assert disparity.step_key(dataclasses.replace(TINY, seed=5, log_every=3)) == disparity.step_key(TINY)
+    assert disparity.step_key(dataclasses.replace(TINY, width=3)) != disparity.step_key(TINY)
+
+
+def test_batches_mask_psmnet_valid_pixels():
+    class Source:
+        def get(self, seed, index):
+            d = np.array([[0.0, 3.0, 15.9, 16.0], [np.inf, np.nan, 1.0, 2.0]], np.float32)
+            return {"left": np.zeros((2, 4, 3)), "right": np.zeros((2, 4, 3)), "disparity": d + index,
+                    "labels": np.zeros((2, 4), np.int32)}
+
+    config = dataclasses.replace(TINY, batch_size=2)
+    batch = disparity.make_batch(Source(), config, 3)  # records 6 and 7
+    np.testing.assert_array_equal(batch["valid"][0], [[True, True, False, False], [False, False, True, True]])
+    np.testing.assert_array_equal(batch["valid"][1], [[True, True, False, False], [False, False, True, True]])
+    np.testing.assert_allclose(batch["disparity"][0, 0, :2], [6.0, 9.0])
+    assert np.isfinite(batch["disparity"]).all()
