@@ -100,14 +100,20 @@ def test_matchers_equal_the_numpy_reference(float_sets, mode):
         assert len(idx) > 5  # the test says something
 
 
-@pytest.mark.parametrize("mode", MODES)
-def test_hamming_with_ties_equals_the_reference(mode):
+@pytest.fixture(scope="module")
+def hamming_sets():
     """One byte per descriptor: distances 0..8 with many exact ties, so the lower-index rule and
     the multiplicity of the second-nearest decide the result."""
     rng = np.random.default_rng(1)
     d1 = rng.integers(0, 256, size=(90, 1), dtype=np.uint8)
     d2 = rng.integers(0, 256, size=(70, 1), dtype=np.uint8)
     d1[5] = d2[3] = d2[40] = 77  # an exact tie at distance 0
+    return d1, d2
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_hamming_with_ties_equals_the_reference(hamming_sets, mode):
+    d1, d2 = hamming_sets
     dm = ref_distances(d1, d2, binary=True)
     dist, idx = call(mode, d1, d2, binary=True, chunk_rows=16)
     rdist, ridx = ref_match(dm, mode, TH[mode])
@@ -123,29 +129,29 @@ def test_window_and_masks_equal_the_reference():
     p1, p2 = rng.uniform(0, 50, (60, 2)).astype(np.float32), rng.uniform(0, 50, (80, 2)).astype(np.float32)
     win = matching.Window(-20.0, -1.0, -4.0, 4.0)  # a stereo-like band
     mask2 = rng.uniform(size=80) > 0.2
-    dm = ref_distances(d1, d2)
     delta = p2[None] - p1[:, None]
-    allowed = (delta[..., 0] >= -20) & (delta[..., 0] <= -1) & (np.abs(delta[..., 1]) <= 4) & mask2[None]
-    dm = np.where(allowed, dm, np.inf)
+    inside = (delta[..., 0] >= -20) & (delta[..., 0] <= -1) & (np.abs(delta[..., 1]) <= 4)
+    dm_window = np.where(inside, ref_distances(d1, d2), np.inf)
+    dm_masked = np.where(inside & mask2[None], ref_distances(d1, d2), np.inf)
     for mode in MODES:
         dist, idx = call(mode, d1, d2, points1=p1, points2=p2, window=win, chunk_rows=7)
-        # The mask through match_masked.
-        s, i, v = matching.match_masked(d1, d2, mode=mode, th=TH[mode] or 0.0, mask2=mask2,
-                                        points1=p1, points2=p2, window=win)
-        rdist, ridx = ref_match(dm, mode, TH[mode])
-        got = np.asarray(i)[np.asarray(v)]
-        if mode == "mnn":
-            ridx = ridx[np.argsort(ridx[:, 0])]  # match_masked keeps desc1's order
-        np.testing.assert_array_equal(got, ridx)
+        rdist, ridx = ref_match(dm_window, mode, TH[mode])
+        np.testing.assert_array_equal(idx, ridx)
+        np.testing.assert_allclose(dist, rdist, rtol=1e-5, atol=1e-5)
         assert len(ridx) > 3
-    assert np.all(np.isfinite(dist))
+        # Masked-out candidates through match_masked (desc1's order, every row with a flag).
+        _, i, v = matching.match_masked(d1, d2, mode=mode, th=TH[mode] or 0.0, mask2=mask2,
+                                        points1=p1, points2=p2, window=win, chunk_rows=7)
+        _, ridx = ref_match(dm_masked, mode, TH[mode])
+        np.testing.assert_array_equal(np.asarray(i)[np.asarray(v)], ridx[np.argsort(ridx[:, 0])])
+        assert len(ridx) > 3
 
 
 def test_jit_gives_the_same_matches(float_sets):
     a, b = float_sets
-    fn = jax.jit(lambda x, y: matching.match_masked(x, y, mode="smnn", th=0.9))
+    fn = jax.jit(lambda x, y: matching.match_masked(x, y, mode="smnn", th=0.9, chunk_rows=37))
     s1, i1, v1 = fn(jnp.asarray(a), jnp.asarray(b))
-    s2, i2, v2 = matching.match_masked(a, b, mode="smnn", th=0.9)
+    s2, i2, v2 = matching.match_masked(a, b, mode="smnn", th=0.9, chunk_rows=37)
     np.testing.assert_array_equal(np.asarray(i1)[np.asarray(v1)], np.asarray(i2)[np.asarray(v2)])
     assert s1.shape == (150, 1) and i1.shape == (150, 2) and v1.shape == (150,)
 
@@ -187,7 +193,7 @@ def test_bad_inputs_name_the_problem():
         matching.match_masked(a, a, mode="knn")
 
 
-def test_kornia_gives_the_same_matches(float_sets):
+def test_kornia_gives_the_same_matches(float_sets, hamming_sets):
     torch = pytest.importorskip("torch")
     kf = pytest.importorskip("kornia.feature")
     a, b = float_sets
@@ -198,16 +204,14 @@ def test_kornia_gives_the_same_matches(float_sets):
             dist, idx = call(mode, d1, d2, chunk_rows=37)  # the compile of the reference test
             np.testing.assert_array_equal(idx, ki.numpy())
             np.testing.assert_allclose(dist, kd.numpy(), rtol=1e-4, atol=1e-5)
-    # Hamming: kornia on the Hamming matrix given as dm.
-    rng = np.random.default_rng(3)
-    h1 = rng.integers(0, 256, size=(120, 32), dtype=np.uint8)
-    h2 = rng.integers(0, 256, size=(100, 32), dtype=np.uint8)
-    h2[:40] = h1[:40] ^ (rng.uniform(size=(40, 32)) < 0.05) * np.uint8(1)  # near copies
+    # Hamming with ties: kornia on the Hamming matrix given as dm. (torch.topk may order tied
+    # neighbours either way, but a tie makes the ratio 1, which every th < 1 rejects.)
+    h1, h2 = hamming_sets
     dm = torch.from_numpy(ref_distances(h1, h2, binary=True))
     for mode in MODES:
         args = () if TH[mode] is None else (TH[mode],)
-        kd, ki = getattr(kf, f"match_{mode}")(torch.zeros(120, 1), torch.zeros(100, 1), *args, dm=dm)
-        dist, idx = call(mode, h1, h2, binary=True)
+        kd, ki = getattr(kf, f"match_{mode}")(torch.zeros(len(h1), 1), torch.zeros(len(h2), 1), *args, dm=dm)
+        dist, idx = call(mode, h1, h2, binary=True, chunk_rows=16)
         np.testing.assert_array_equal(idx, ki.numpy())
         np.testing.assert_allclose(dist, kd.numpy(), rtol=1e-6)
 

@@ -184,12 +184,12 @@ def test_dense_describer_window_refinement_and_lost_frames(kitti, trajectories):
 # ---------------------------------------------------------------------------- the program
 
 
-def _copy(root, dest, *, drop=(), poses=True, drop_last_of=None):
+def _copy(root, dest, *, drop=(), poses=True, drop_last_of=None, cameras=(2, 3)):
     src = os.path.join(root, "sequences", "00")
     dst = os.path.join(dest, "sequences", "00")
     os.makedirs(dst)
     shutil.copy(os.path.join(src, "calib.txt"), dst)
-    for cam in (2, 3):
+    for cam in cameras:
         if f"image_{cam}" not in drop:
             shutil.copytree(os.path.join(src, f"image_{cam}"), os.path.join(dst, f"image_{cam}"))
     if drop_last_of:
@@ -225,13 +225,17 @@ def test_program_writes_metrics_table_plot_and_trajectories(kitti, tmp_path, cap
         assert r["kitti_r_err_deg_per_100m"] == pytest.approx(k["r_err_deg_per_100m"], rel=1e-6)
     assert "| ORB | 00 | 4 | 4 |" in (out / "odometry.md").read_text()
     assert (out / "odometry_00.png").read_bytes()[:4] == b"\x89PNG"
-    # Without poses: trajectories, no metrics, and a note.
-    bare = _copy(gt.root, tmp_path / "bare", poses=False)
+    # Without poses, and only the grey cameras: trajectories from cameras 0 and 1, no metrics,
+    # and a note.
+    bare = _copy(gt.root, tmp_path / "bare", poses=False, cameras=(0, 1))
     capsys.readouterr()
     assert main(["--kitti-root", str(bare), "--frames", "3", "--out", str(tmp_path / "o3")]) == 0
     err = capsys.readouterr().err
     assert "has no poses file" in err
-    r = json.loads((tmp_path / "o3" / "odometry.json").read_text())["results"]["ORB"]["00"]
+    info = json.loads((tmp_path / "o3" / "odometry.json").read_text())
+    assert info["sequences"]["00"]["cameras"] == [0, 1] and info["sequences"]["00"]["poses"] is False
+    assert info["sequences"]["00"]["baseline_m"] == pytest.approx(0.537)
+    r = info["results"]["ORB"]["00"]
     assert r["ape_rmse_m"] is None and r["kitti_t_err_pct"] is None and r["tracked_frames"] == 3
 
 
