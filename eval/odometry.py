@@ -2,7 +2,7 @@
 (paper section 5.4, table 5, with a VO front end in place of S-PTAM).
 
     python -m eval.odometry [MODEL ...] --kitti-root DIR [--sequences 00 02] [--out DIR]
-        [--frames N] [--detector orb|gftt] [--max-keypoints 1000] [--window 1]
+        [--frames N] [--detector orb|gftt] [--max-keypoints 1000] [--window 1] [--subpixel]
         [--segment-lengths 100,200,...,800] [--no-random-init] [--no-baselines]
 
 Every method runs the same pipeline (:func:`sand_jax.odometry.run`) on the same keypoints:
@@ -63,6 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="keypoints of every method (default orb: oriented FAST)")
     p.add_argument("--max-keypoints", type=int, default=1000, help="keypoints per image (default 1000)")
     p.add_argument("--window", type=int, default=1, help="frames of the local refinement (default 1: none)")
+    p.add_argument("--subpixel", action="store_true",
+                   help="refine keypoints with cv2.cornerSubPix (every method alike)")
     p.add_argument("--ransac-threshold", type=float, default=2.0, help="PnP inlier threshold, px (default 2)")
     p.add_argument("--segment-lengths", default=None,
                    help="KITTI error segment lengths in m, comma-separated (default the devkit's 100..800)")
@@ -233,8 +235,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise common.EvalError("nothing to evaluate: give a MODEL or leave --baselines on")
     config = odometry.VOConfig(
         detector=args.detector, max_keypoints=args.max_keypoints, window=args.window,
-        ransac_threshold=args.ransac_threshold,
+        ransac_threshold=args.ransac_threshold, subpixel=args.subpixel,
     )
+    if any(s.gt is not None for s in sequences):
+        try:
+            import evo  # noqa: F401  (checked now: the metrics come after the long runs)
+        except ImportError:
+            raise common.EvalError("the metrics need the evo package: pip install evo") from None
     for s in sequences:
         if s.gt is None:
             pose_path = os.path.join(args.kitti_root, "poses", s.name + ".txt")

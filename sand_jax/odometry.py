@@ -190,6 +190,9 @@ class VOConfig:
       ransac_iterations, ransac_confidence: ``cv2.solvePnPRansac`` settings.
       min_inliers: fewer PnP inliers and the frame is not tracked.
       window: frames of the local refinement (1: frame to frame only).
+      subpixel: refine keypoint positions with ``cv2.cornerSubPix`` (for every method alike;
+        descriptors are still computed where each method computes them). Off by default: on
+        the 40-frame synthetic sequence it halved ORB's APE but raised SIFT's by 40 %.
       seed: OpenCV's RNG seed (``cv2.setRNGSeed(seed + t)`` before frame ``t``'s RANSAC).
     """
 
@@ -209,6 +212,7 @@ class VOConfig:
     ransac_confidence: float = 0.999
     min_inliers: int = 12
     window: int = 1
+    subpixel: bool = False
     seed: int = 0
 
     def __post_init__(self):
@@ -254,6 +258,26 @@ class _Frame(NamedTuple):
     xyz_points: np.ndarray  # (S, 2) their left keypoints
 
 
+def _refine_subpixel(image: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``cv2.cornerSubPix`` on a 7x7 window; a point that moves more than a pixel (no corner
+    there) keeps its detected position. Integer FAST positions would quantise disparities."""
+    if len(points) == 0:
+        return points
+    gray = _gray(image)
+    refined = cv2.cornerSubPix(
+        gray, points.reshape(-1, 1, 2).astype(np.float32).copy(), (3, 3), (-1, -1),
+        (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 0.01),
+    ).reshape(-1, 2)
+    moved = np.linalg.norm(refined - points, axis=1) > 1.0
+    return np.where(moved[:, None], points, refined).astype(np.float32)
+
+
+def _gray(image: np.ndarray) -> np.ndarray:
+    from sand_jax.baselines import to_gray_uint8
+
+    return to_gray_uint8(np.asarray(image))
+
+
 def _detect(image: np.ndarray, config: VOConfig) -> np.ndarray:
     hw = np.asarray(image).shape[:2]
     # Detect more than needed, then keep the strongest per cell for spread.
@@ -263,7 +287,8 @@ def _detect(image: np.ndarray, config: VOConfig) -> np.ndarray:
         kps = matching.detect_gftt(image, max_keypoints=3 * config.max_keypoints, min_distance=3.0)
     cells = config.grid[0] * config.grid[1]
     kps = matching.bucket(kps, hw, grid=config.grid, per_cell=max(1, -(-config.max_keypoints // cells)))
-    return matching.keypoint_array(kps[: config.max_keypoints])
+    points = matching.keypoint_array(kps[: config.max_keypoints])
+    return _refine_subpixel(image, points) if config.subpixel else points
 
 
 def _describe(describer: Describer, image, points) -> tuple[np.ndarray, np.ndarray]:

@@ -137,6 +137,19 @@ def test_evo_errors_hand_computed():
 # ---------------------------------------------------------------------------- the pipeline
 
 
+def test_subpixel_refinement_finds_a_known_corner():
+    """A checkerboard corner at (20.3, 15.6), rendered with 8x8 supersampling: the refined
+    position is within 0.1 px of it; a point on a flat area stays where it was."""
+    s = 8
+    ys, xs = (np.mgrid[0 : 32 * s, 0 : 40 * s] + 0.5) / s - 0.5
+    board = ((xs > 20.3) ^ (ys > 15.6)).astype(np.float32)
+    image = board.reshape(32, s, 40, s).mean(axis=(1, 3))
+    image = cv2.GaussianBlur(image, (0, 0), 0.8)
+    refined = odometry._refine_subpixel(image, np.array([[20.0, 16.0], [5.0, 5.0]], np.float32))
+    assert np.linalg.norm(refined[0] - [20.3, 15.6]) < 0.1
+    np.testing.assert_array_equal(refined[1], [5.0, 5.0])
+
+
 def _ape_aligned(gt, est):
     """Position RMSE after the best rigid alignment (Kabsch on the positions), by hand."""
     a, b = est[:, :3, 3], gt[:, :3, 3]
