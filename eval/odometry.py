@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib.util
 import copy
 import os
 import re
@@ -237,11 +238,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         detector=args.detector, max_keypoints=args.max_keypoints, window=args.window,
         ransac_threshold=args.ransac_threshold, subpixel=args.subpixel,
     )
-    if any(s.gt is not None for s in sequences):
-        try:
-            import evo  # noqa: F401  (checked now: the metrics come after the long runs)
-        except ImportError:
-            raise common.EvalError("the metrics need the evo package: pip install evo") from None
+    # Checked now: the metrics come after the long runs.
+    if any(s.gt is not None for s in sequences) and importlib.util.find_spec("evo") is None:
+        raise common.EvalError("the metrics need the evo package: pip install evo")
     for s in sequences:
         if s.gt is None:
             pose_path = os.path.join(args.kitti_root, "poses", s.name + ".txt")
