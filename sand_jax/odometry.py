@@ -314,7 +314,7 @@ def _match(desc1, desc2, *, mode, th, binary, size, points1=None, points2=None, 
     return idx[valid]
 
 
-def _pnp(object_points, image_points, K, config: VOConfig, guess=None):
+def _pnp(object_points, image_points, K, config: VOConfig):
     """``cv2.solvePnPRansac`` then LM on the inliers: ``(T (4, 4) camera <- object frame, inliers)``."""
     if len(object_points) < max(config.min_inliers, 6):
         return None, np.zeros((0,), np.int64)
