@@ -124,6 +124,9 @@ def load_model(arg: str) -> Model:
     label, sep, spec = arg.partition("=")
     if not sep:
         label, spec = "", arg
+    if not spec.strip() or spec.strip() in ("init:", "random:"):
+        # An empty path would silently mean the current directory.
+        raise EvalError(f"{arg!r}: empty MODEL (expected [LABEL=]RUN, a checkpoint, a .pth file, random:N or init:RUN)")
     if spec.startswith("random:"):
         parts = spec.split(":")
         try:
@@ -167,7 +170,10 @@ def _initial_model(label: str, spec: str) -> Model:
             raise ValueError(f"n_dims {n_dims}, descriptor_init_scale {scale}")
     except (KeyError, ValueError, TypeError) as e:
         raise EvalError(f"{spec}: the run's config cannot be rebuilt ({type(e).__name__}: {e})") from None
-    init_key, _ = protocol.run_keys(seed)
+    try:
+        init_key, _ = protocol.run_keys(seed)
+    except ValueError as e:
+        raise EvalError(f"{spec}: the run's config cannot be rebuilt ({e})") from None
     variables = protocol.initial_variables(init_key, n_dims, descriptor_init_scale=scale)
     sizes, names = protocol.channel_groups(stored, n_dims)
     config_row = {**stored, "step": 0}  # the network before its first update
@@ -335,6 +341,23 @@ def _jsonable(x: Any) -> Any:
     if isinstance(x, np.ndarray):
         return _jsonable(x.tolist())
     return x
+
+
+def check_out(out_dir: str | None) -> None:
+    """Refuses an ``--out`` that cannot become a folder (a file, under a file, not writable)
+    before any evaluation runs."""
+    if not out_dir:
+        return
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise EvalError(f"--out {out_dir}: exists and is not a folder")
+    ancestor = out.absolute()
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise EvalError(f"--out {out_dir}: cannot be created: {ancestor} is a file")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise EvalError(f"--out {out_dir}: cannot be created or written: {ancestor} is not writable")
 
 
 def write_outputs(out_dir: str | None, stem: str, results: dict[str, Any], markdown: str) -> list[str]:

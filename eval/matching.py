@@ -55,6 +55,7 @@ def _pct(values) -> list[str]:
 @common.cli("eval.matching")
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    common.check_out(args.out)
     common.positive_int("--max-queries", args.max_queries)
     common.positive_int("--keypoints", args.keypoints)
     if not args.radius >= 0:

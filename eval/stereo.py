@@ -124,6 +124,7 @@ def _panel(left, gt, pred, valid, d_max, max_error, label) -> np.ndarray:
 @common.cli("eval.stereo")
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    common.check_out(args.out)
     if not 0 < args.scale <= 1:
         raise common.EvalError(f"--scale must be in (0, 1], got {args.scale}")
     if args.lr_check is not None and args.lr_check < 0:

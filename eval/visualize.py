@@ -178,6 +178,7 @@ def _safe(label: str) -> str:
 @common.cli("eval.visualize")
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    common.check_out(args.out)
     common.positive_int("--max-side", args.max_side)
     common.positive_int("--negatives", args.negatives)
     common.positive_int("--max-queries", args.max_queries)

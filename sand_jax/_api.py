@@ -113,6 +113,38 @@ def prepare_images(images: Any) -> tuple[jax.Array, bool]:
     return x, batched
 
 
+# Resampled or colour-converted float images overshoot [0, 1] by rounding; 0..255 or 0..65535
+# floats, the mistake the check is for, exceed it by far.
+VALUE_TOLERANCE = 1e-3
+
+
+@jax.jit
+def _value_summary(variables: Variables, batch: jax.Array) -> tuple[jax.Array, ...]:
+    finite = jnp.array(True)
+    for leaf in jax.tree.leaves(variables):
+        finite &= jnp.all(jnp.isfinite(leaf))
+    return finite, jnp.all(jnp.isfinite(batch)), jnp.min(batch), jnp.max(batch)
+
+
+def check_values(variables: Variables, batch: jax.Array) -> None:
+    """Raises ``ValueError`` on non-finite weights or a float image with values that are not
+    finite or outside [0, 1] (one inf pixel would turn the whole map to NaN; 0..255 floats
+    would saturate it), beyond ``VALUE_TOLERANCE``. Skipped under a transformation, where the values are not known."""
+    leaves = [batch, *jax.tree.leaves(variables)]
+    if any(isinstance(x, jax.core.Tracer) for x in leaves):
+        return
+    weights_ok, finite, lo, hi = (np.asarray(v) for v in _value_summary(variables, batch))
+    if not weights_ok:
+        raise ValueError("variables: the network weights hold non-finite values (NaN or inf)")
+    if not finite:
+        raise ValueError("images: hold non-finite values (NaN or inf)")
+    if lo < -VALUE_TOLERANCE or hi > 1.0 + VALUE_TOLERANCE:
+        raise ValueError(
+            f"images: float values must lie in [0, 1]; got [{float(lo):.4g}, {float(hi):.4g}] "
+            "(pass uint8, divide by 255, or clip)"
+        )
+
+
 @functools.partial(jax.jit, static_argnames=("padding", "conv_impl"))
 def _features(variables: Variables, batch: jax.Array, padding: int, conv_impl: str) -> jax.Array:
     return _module(variables, padding, conv_impl=conv_impl).apply(variables, batch, train=False)
@@ -127,9 +159,9 @@ def features(
 ) -> jax.Array:
     """Dense SAND descriptors of one image or a batch, in inference mode (BN running stats).
 
-    Pure and jit-compatible: ``jax.jit`` and ``jax.grad`` may wrap it (the checks below look
-    at static shapes and dtypes only). Repeated calls with the same shapes reuse one compiled
-    program.
+    Pure and jit-compatible: ``jax.jit`` and ``jax.grad`` may wrap it (under a transformation
+    only shapes and dtypes are checked; called directly, the values are checked too). Repeated
+    calls with the same shapes reuse one compiled program.
 
     Args:
       variables: from :func:`init`, :func:`sand_jax.checkpoint.load` or ``load_torch``.
@@ -147,9 +179,11 @@ def features(
 
     Raises:
       ValueError: on any other shape (the message names it), an empty image, a non-image
-        dtype or an unknown ``conv_impl``.
+        dtype, an unknown ``conv_impl``, non-finite weights, or float images that are not
+        finite or leave [0, 1].
     """
     batch, batched = prepare_images(images)
+    check_values(variables, batch)
     dense = _features(variables, batch, int(padding), check_impl(conv_impl))
     return dense if batched else dense[0]
 

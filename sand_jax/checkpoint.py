@@ -8,15 +8,21 @@ Run directory layout (written by ``python -m train.main`` or :func:`save`)::
       checkpoints/<step>/      one Orbax checkpoint per saved step, items:
         state/                 {'variables': {'params', 'batch_stats'}, ...training state}
         config/                the config as JSON, with FORMAT_VERSION and n_dims
+        checksums/             a BLAKE2 digest of every array of state/, by tree path
 
 Orbax writes each step into a temporary folder and renames it when complete, so a run killed
-mid-save leaves the previous checkpoints intact.
+mid-save leaves the previous checkpoints intact. The digests are of the arrays' values, not of
+Orbax's files, so that a reader can verify just the part it restores: evaluation reads and
+verifies only the variables, and flipped bytes anywhere in them are an error, never weights.
+Every restored array must also be finite.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +34,7 @@ from sand_jax.network import POOL_BRANCHES, STAGES
 
 FORMAT_VERSION = 1
 CHECKPOINT_SUBDIR = "checkpoints"
+ITEMS = ("state", "config", "checksums")
 
 Variables = dict[str, Any]
 
@@ -55,8 +62,89 @@ def manager(
     return ocp.CheckpointManager(
         Path(run_dir).absolute() / CHECKPOINT_SUBDIR,
         options=options,
-        item_names=("state", "config"),
+        item_names=ITEMS,
     )
+
+
+def _one_line(e: BaseException, limit: int = 240) -> str:
+    """The first line of an exception, shortened: Orbax and TensorStore errors can carry
+    kilobytes of spec dumps that bury the reason."""
+    seen = {id(e)}
+    while (inner := e.__cause__ or e.__context__) is not None and id(inner) not in seen:
+        seen.add(id(inner))  # the innermost error names the damaged file or array
+        e = inner
+    text = (str(e).strip().splitlines() or [""])[0].split(" See full TensorStore details")[0]
+    text = text if len(text) <= limit else text[: limit - 3] + "..."
+    return f"{type(e).__name__}: {text}"
+
+
+def _quiet_closed_loop_errors() -> None:
+    """After a failed restore, TensorStore's reads still in flight complete into the event loop
+    Orbax has closed, and each prints an unraisable ``RuntimeError: Event loop is closed``
+    traceback (dozens, at exit). They carry nothing the one-line error does not; this drops
+    exactly those and passes every other unraisable error on."""
+    previous = sys.unraisablehook
+    if getattr(previous, "_sand_jax_filter", False):
+        return
+
+    def hook(unraisable):
+        exc = unraisable.exc_value
+        if isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed":
+            return
+        previous(unraisable)
+
+    hook._sand_jax_filter = True  # type: ignore[attr-defined]
+    sys.unraisablehook = hook
+
+
+def _restore_failed(where: str, what: str, e: BaseException) -> CheckpointError:
+    _quiet_closed_loop_errors()
+    return CheckpointError(f"{where}: cannot restore {what} ({_one_line(e)})")
+
+
+def _host_array(x: Any) -> np.ndarray:
+    """A leaf as a host array (a replicated global array of several hosts: this host's copy)."""
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        x = x.addressable_data(0)
+    return np.asarray(x)
+
+
+def _leaves(tree: Any) -> list[tuple[str, Any]]:
+    return [(jax.tree_util.keystr(p, simple=True, separator="/"), leaf)
+            for p, leaf in jax.tree_util.tree_leaves_with_path(tree)]
+
+
+def _digest(value: np.ndarray) -> str:
+    value = np.ascontiguousarray(value)
+    h = hashlib.blake2b(digest_size=16)
+    h.update(f"{value.dtype.str}{value.shape}".encode())
+    h.update(value.tobytes())
+    return h.hexdigest()
+
+
+def tree_checksums(tree: Any) -> dict[str, str]:
+    """``{tree path ('variables/params/final/kernel'): BLAKE2b-128 hex digest}`` of every array
+    leaf of ``tree`` (its dtype, shape and bytes)."""
+    return {path: _digest(_host_array(leaf)) for path, leaf in _leaves(tree)}
+
+
+def verify_tree(tree: Any, checksums: dict[str, str] | None, where: str, *, prefix: str = "") -> None:
+    """Raises :class:`CheckpointError` unless every array of ``tree`` (found under ``prefix/``
+    in the saved tree) is finite (floats) and matches its saved digest (``checksums`` None:
+    a checkpoint written before digests existed, checked for finiteness only)."""
+    for path, leaf in _leaves(tree):
+        full = f"{prefix}/{path}" if prefix else path
+        value = _host_array(leaf)
+        if checksums is not None:
+            want = checksums.get(full)
+            if want is None:
+                raise CheckpointError(f"{where}: {full} has no saved checksum; the checkpoint is incomplete")
+            if _digest(value) != want:
+                raise CheckpointError(
+                    f"{where}: {full} does not match its saved checksum; the checkpoint is corrupt"
+                )
+        if np.issubdtype(value.dtype, np.inexact) and not np.all(np.isfinite(value)):
+            raise CheckpointError(f"{where}: {full} holds non-finite values (NaN or inf)")
 
 
 def checkpoint_config(config: dict[str, Any], variables: Variables) -> dict[str, Any]:
@@ -105,7 +193,9 @@ def write_step(
     mngr.save(
         step,
         args=ocp.args.Composite(
-            state=ocp.args.StandardSave(state), config=ocp.args.JsonSave(stored_config)
+            state=ocp.args.StandardSave(state),
+            config=ocp.args.JsonSave(stored_config),
+            checksums=ocp.args.JsonSave(tree_checksums(state)),
         ),
     )
     mngr.wait_until_finished()
@@ -114,9 +204,30 @@ def write_step(
 def read_step(mngr: ocp.CheckpointManager, step: int, abstract_state: Any) -> Any:
     """Restores the ``state`` pytree of one step written by :func:`write_step`, into the
     shapes, dtypes and shardings of ``abstract_state`` (e.g. ``jax.eval_shape`` of the
-    initial state with ``sharding=`` set on every leaf): nothing is materialised twice."""
-    restored = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state)))
+    initial state with ``sharding=`` set on every leaf): nothing is materialised twice.
+
+    Raises :class:`CheckpointError` (one line) when the step cannot be read, or any array
+    differs from its saved checksum or is non-finite."""
+    where = f"{mngr.directory}/{step}"
+    try:
+        restored = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state)))
+    except Exception as e:  # TensorStore and Orbax raise many types for damaged files
+        raise _restore_failed(where, "the state", e) from None
+    verify_tree(restored["state"], _read_checksums(mngr, step, where), where)
     return restored["state"]
+
+
+def _read_checksums(mngr: ocp.CheckpointManager, step: int, where: str) -> dict[str, str] | None:
+    """The step's digests; None for a step written before they existed (no checksums/)."""
+    if not (Path(mngr.directory) / str(step) / "checksums").is_dir():
+        return None
+    try:
+        sums = mngr.restore(step, args=ocp.args.Composite(checksums=ocp.args.JsonRestore()))["checksums"]
+    except Exception as e:
+        raise CheckpointError(f"{where}: cannot read its checksums ({_one_line(e)})") from None
+    if not isinstance(sums, dict) or not all(isinstance(v, str) for v in sums.values()):
+        raise CheckpointError(f"{where}: its checksums are not a {{path: digest}} table")
+    return sums
 
 
 def _resolve(path: str | os.PathLike, step: int | None) -> tuple[Path, int]:
@@ -181,23 +292,39 @@ def load(path: str | os.PathLike, step: int | None = None) -> tuple[Variables, d
 
 
 def _restore(mngr: ocp.CheckpointManager, run_dir: Path, step: int) -> tuple[Any, dict[str, Any]]:
-    """(state, config) of one step; the config's format version is checked first."""
+    """(``{'variables': ...}``, config) of one step: the config's format version is checked
+    first; then only the variables are read (a damaged optimiser state does not stop
+    evaluation) and verified against their checksums."""
+    where = f"{run_dir}: step {step}"
     try:
         config = mngr.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))["config"]
     except Exception as e:  # Orbax raises many types for unreadable metadata
-        raise CheckpointError(f"{run_dir}: cannot read the config of step {step}: {e}") from e
+        raise CheckpointError(f"{where}: cannot read its config ({_one_line(e)})") from None
     version = config.get("format_version") if isinstance(config, dict) else None
     if version != FORMAT_VERSION:
         raise CheckpointError(
             f"{run_dir}: checkpoint format version {version!r}, this sand-jax reads version "
             f"{FORMAT_VERSION}"
         )
+    state_dir = Path(mngr.directory) / str(step) / "state"
     try:
-        restored = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))
+        handler = ocp.PyTreeCheckpointHandler()
+        tree = handler.metadata(state_dir).tree
+        if not isinstance(tree, dict) or not isinstance(tree.get("variables"), dict):
+            raise CheckpointError(f"{where} holds no 'variables'")
+        wanted = {"variables": tree["variables"]}
+        restore_args = jax.tree.map(lambda _: ocp.RestoreArgs(restore_type=np.ndarray), wanted)
+        with ocp.Checkpointer(handler) as reader:
+            state = reader.restore(
+                state_dir,
+                args=ocp.args.PyTreeRestore(item=wanted, restore_args=restore_args, partial_restore=True),
+            )
+    except CheckpointError:
+        raise
     except Exception as e:
-        raise CheckpointError(f"{run_dir}: cannot restore step {step}: {e}") from e
-    state = restored["state"]
-    return (state if isinstance(state, dict) else {}), config
+        raise _restore_failed(where, "its variables", e) from None
+    verify_tree(state["variables"], _read_checksums(mngr, step, where), where, prefix="variables")
+    return state, config
 
 
 # --------------------------------------------------------------------------------------------
@@ -256,13 +383,28 @@ def variables_from_state_dict(state_dict: dict[str, Any], *, source: str = "stat
     """Maps a published SAND state dict (tensors or arrays, keys with or without ``branch.``)
     to Flax variables. Raises :class:`CheckpointError` naming missing, unexpected or
     mis-shaped keys."""
-    arrays = {_strip_prefix(k): np.asarray(v.detach().cpu().numpy() if hasattr(v, "detach") else v)
-              for k, v in state_dict.items()}
+    if not isinstance(state_dict, dict):
+        raise CheckpointError(f"{source}: expected a state dict, got {type(state_dict).__name__}")
+    bad_keys = [k for k in state_dict if not isinstance(k, str)]
+    if bad_keys:
+        raise CheckpointError(f"{source}: state-dict keys must be strings; got {bad_keys[0]!r}")
+    arrays = {}
+    for k, v in state_dict.items():
+        if k.endswith("num_batches_tracked"):
+            continue  # an integer counter that inference does not use
+        try:
+            value = np.asarray(v.detach().cpu().numpy() if hasattr(v, "detach") else v)
+        except Exception as e:  # e.g. a tensor type numpy cannot hold
+            raise CheckpointError(f"{source}: {k} is not an array ({_one_line(e)})") from None
+        if not (np.issubdtype(value.dtype, np.floating) or np.issubdtype(value.dtype, np.integer)):
+            # complex, bool, string or object weights have no float32 meaning: refused, not cast
+            raise CheckpointError(f"{source}: {k} has dtype {value.dtype}; weights must be real numbers")
+        if not np.all(np.isfinite(value)):
+            raise CheckpointError(f"{source}: {k} holds non-finite values (NaN or inf)")
+        arrays[_strip_prefix(k)] = value
     rows = torch_key_map()
     expected = {r[0] for r in rows}
-    unexpected = sorted(
-        k for k in arrays if k not in expected and not k.endswith("num_batches_tracked")
-    )
+    unexpected = sorted(k for k in arrays if k not in expected)
     missing = sorted(expected - set(arrays))
     if missing or unexpected:
         parts = []
@@ -330,8 +472,8 @@ def load_torch(path: str | os.PathLike) -> Variables:
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
-        raise CheckpointError(f"{path}: not a loadable PyTorch weights file: {e}") from e
-    if isinstance(obj, dict) and "model" in obj and isinstance(obj["model"], dict):
+        raise CheckpointError(f"{path}: not a loadable PyTorch weights file ({_one_line(e)})") from None
+    if isinstance(obj, dict) and isinstance(obj.get("model"), dict):
         obj = obj["model"]
     if not isinstance(obj, dict):
         raise CheckpointError(f"{path}: expected a dict with a 'model' state dict; got {type(obj).__name__}")

@@ -98,6 +98,10 @@ def hierarchical_contrastive(
         )
     bounds = _group_bounds(f1.shape[-1], n_groups, group_sizes)
 
+    # Padding rows may hold anything (NaN included): they are replaced before any arithmetic,
+    # since a NaN multiplied by a zero weight is still NaN, in the loss and in its gradient.
+    matches = jnp.where(valid[:, None], matches, 0.0)
+    negatives = jnp.where(valid[None, :, None, None], negatives, 0.0)
     d1 = sample(f1, matches[:, :2])  # (N, C)
     d2 = sample(f2, matches[:, 2:])  # (N, C)
     w = valid.astype(jnp.float32)

@@ -54,7 +54,9 @@ def annulus(
         far as possible from the positive) rather than left undefined.
 
     Returns:
-      ``(N, n, 2)`` float32 negatives ``(x, y)`` with ``0 <= x <= W - 1``, ``0 <= y <= H - 1``.
+      ``(N, n, 2)`` float32 negatives ``(x, y)`` with ``0 <= x <= W - 1``, ``0 <= y <= H - 1``;
+      all NaN when a traced ``alpha``, ``beta`` break ``0 <= alpha < beta`` (concrete ones
+      raise ``ValueError``).
     """
     points = jnp.asarray(points, jnp.float32)
     if points.ndim != 2 or points.shape[1] != 2:
@@ -63,8 +65,8 @@ def annulus(
         raise ValueError(f"image_hw must be a positive (H, W); got {tuple(image_hw)}")
     if int(n) < 1 or int(proposals) < 1:
         raise ValueError(f"n and proposals must be positive; got n={n}, proposals={proposals}")
-    if not isinstance(alpha, jax.Array) and not isinstance(beta, jax.Array):
-        if not (alpha >= 0 and beta > alpha):
+    if not isinstance(alpha, jax.core.Tracer) and not isinstance(beta, jax.core.Tracer):
+        if not (float(alpha) >= 0 and float(beta) > float(alpha)):
             raise ValueError(f"the annulus needs 0 <= alpha < beta; got alpha={alpha}, beta={beta}")
     h, w = int(image_hw[0]), int(image_hw[1])
     x_max, y_max = float(w - 1), float(h - 1)
@@ -125,7 +127,11 @@ def annulus(
     fy = jnp.broadcast_to(jnp.where(cy > y_max - cy, 0.0, y_max)[..., 0], shape[:2])
     start = (jnp.int32(0), fx, fy, jnp.zeros(shape[:2], bool))
     _, nx, ny, _ = jax.lax.while_loop(more, body, start)
-    return jnp.stack([nx, ny], axis=-1)
+    # A traced (alpha, beta) cannot be refused here: an impossible annulus gives NaN negatives,
+    # which make the loss NaN (training stops on it) instead of plausible corner points.
+    a, b = jnp.asarray(alpha, jnp.float32), jnp.asarray(beta, jnp.float32)
+    possible = (a >= 0) & (b > a)
+    return jnp.where(possible, jnp.stack([nx, ny], axis=-1), jnp.nan)
 
 
 def mine(
@@ -146,6 +152,8 @@ def mine(
       strategies: ``S`` pairs ``(alpha, beta)`` (e.g. ``[(s.alpha, s.beta) for s in preset.strategies]``).
       n: negatives per point and strategy.
     """
+    if len(strategies) == 0:
+        raise ValueError("strategies: at least one (alpha, beta) pair is needed")
     keys = jax.random.split(key, len(strategies))
     return jnp.stack(
         [

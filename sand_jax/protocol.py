@@ -106,7 +106,10 @@ def channel_groups(config: Mapping[str, Any], n_dims: int) -> tuple[tuple[int, .
 
 def run_keys(seed: int) -> tuple[jax.Array, jax.Array]:
     """``(init_key, step_key)`` of a run with ``seed`` (the step key is folded with the step
-    number inside the update step)."""
+    number inside the update step). ``seed`` must be in ``[0, 2**32)``: ``jax.random.key``
+    wraps larger seeds, which would silently repeat another run's keys."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**32:
+        raise ValueError(f"seed: must be an integer in [0, 2**32), got {seed!r}")
     init_key, step_key = jax.random.split(jax.random.key(seed))
     return init_key, step_key
 

@@ -239,7 +239,7 @@ def test_grad_through_features(variables, rgb):
 def test_no_retracing_for_same_shapes(variables, rgb, ref):
     before = _api._features._cache_size()
     for i in range(4):
-        out = sand_jax.features(variables, rgb + 0.01 * i)
+        out = sand_jax.features(variables, rgb * (1 - 0.01 * i))
         out = sand_jax.features(variables, (rgb * 255).astype(np.uint8))  # converted: same program
     assert _api._features._cache_size() == before  # `ref` compiled this shape already
     chex.assert_shape(out, ref.shape)
@@ -250,7 +250,7 @@ def test_no_retracing_for_same_shapes(variables, rgb, ref):
 
     jitted = jax.jit(wrapped)
     for i in range(3):
-        jitted(variables, rgb + 0.01 * i)
+        jitted(variables, rgb * (1 - 0.01 * i))
     chex.clear_trace_counter()
 
 

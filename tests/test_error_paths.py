@@ -163,13 +163,13 @@ def test_an_interrupted_save_is_skipped_for_the_last_complete_step(tmp_path):
     assert snapshot(run) == before
 
 
-@pytest.mark.parametrize("item, message", [("config", "cannot read the config of step 3"),
-                                           ("state", "cannot restore step 3")])
+@pytest.mark.parametrize("item, message", [("config", "step 3: cannot read its config"),
+                                           ("state", "step 3: cannot restore its variables")])
 def test_load_of_a_damaged_step_names_the_step(item, message, tmp_path):
     run = tmp_path / "run"
     checkpoint.save(run, tiny_variables(), {}, step=3)
     shutil.rmtree(run / "checkpoints" / "3" / item)
-    with pytest.raises(CheckpointError, match=re.escape(f"{run}: {message}: ") + f".*{item}"):
+    with pytest.raises(CheckpointError, match=re.escape(f"{run}: {message} (") + f".*{item}"):
         checkpoint.load(run)
 
 

@@ -67,6 +67,9 @@ class TrainConfig:
     data: str = _field("data", "scenes")
     data_weights: tuple[float, ...] = _field("data", ())  # one per --data name; () is equal weights
     data_root: str = _field("data", "")  # root folder for the disparity / flow / depth sources
+    # --data depth with 16-bit PNG depth: PNG units per metre (e.g. 256 for KITTI, 5000 for
+    # TUM); 0: the depth files are float (PFM / .npy), which need no scale.
+    depth_scale: float = _field("data", 0.0)
     # --data photos: the photos to train on; () is sand_jax.data.photos.TRAIN_PHOTOS. "grey"
     # stands for all of GREY_PHOTOS, "train" for TRAIN_PHOTOS (e.g. --photos train,grey).
     photos: tuple[str, ...] = _field("data", ())
@@ -90,7 +93,7 @@ class TrainConfig:
     warmup_steps: int = _field("optim", 20)
     schedule: str = _field("optim", "cosine")  # cosine | constant
     final_lr_fraction: float = _field("optim", 0.1)
-    grad_clip: float = _field("optim", 1.0)  # global-norm clipping; 0 disables
+    grad_clip: float = _field("optim", 1.0)  # global-norm clipping; 0 (or inf) disables
     weight_decay: float = _field("optim", 0.0)
     bn_momentum: float = _field("optim", 0.9)  # Flax convention (PyTorch 0.1); the published network's
 
@@ -142,10 +145,13 @@ class TrainConfig:
 
 def _jsonable(v):
     if isinstance(v, tuple):
-        return list(v)
-    if isinstance(v, float) and math.isinf(v):
-        return "inf"
+        return [_jsonable(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return str(v)  # 'inf', '-inf', 'nan': JSON has no such numbers
     return v
+
+
+SEED_LIMIT = 2**32  # jax.random.key(seed) wraps seeds at 2**32: larger ones would repeat runs
 
 
 def parse_strategy(text: str) -> strategies_lib.Strategy:
@@ -189,6 +195,15 @@ def validate(c: TrainConfig) -> None:
         if not ok:
             raise ConfigError(f"{field.replace('_', '-')}: {why} (got {getattr(c, field)!r})")
 
+    hints = typing.get_type_hints(TrainConfig)
+    for f in dataclasses.fields(TrainConfig):
+        # Non-finite floats are typos or overflows; only grad_clip has a meaning for inf (off).
+        values = getattr(c, f.name)
+        values = values if isinstance(values, tuple) else (values,)
+        floats = hints[f.name] is float or typing.get_args(hints[f.name])[:1] == (float,)
+        if floats and f.name != "grad_clip":
+            need(all(math.isfinite(v) for v in values), f.name, "must be finite")
+    need(0 <= c.seed < SEED_LIMIT, "seed", f"must be in [0, 2**32) ({SEED_LIMIT})")
     need(c.n_dims >= 1, "n_dims", "must be at least 1")
     strategies = c.strategy_list  # raises on unparsable or alpha >= beta
     need(len(strategies) >= 1, "strategies", "at least one strategy is needed")
@@ -211,6 +226,7 @@ def validate(c: TrainConfig) -> None:
     for name in ("disparity", "flow", "depth"):
         if name in names:
             need(bool(c.data_root), "data_root", f"--data {name} needs --data-root DIR")
+    need(c.depth_scale >= 0, "depth_scale", "must be 0 (float depth files) or PNG units per metre")
     need(len(c.crop_hw) == 2 and min(c.crop_hw) >= 16, "crop_hw", "must be H,W of at least 16 px")
     need(c.positives >= 1, "positives", "must be at least 1")
     need(0 <= c.min_positives <= c.positives, "min_positives", "must be in [0, positives]")
@@ -227,7 +243,7 @@ def validate(c: TrainConfig) -> None:
     need(0 <= c.warmup_steps, "warmup_steps", "must be non-negative")
     need(c.schedule in ("cosine", "constant"), "schedule", "must be cosine or constant")
     need(0 <= c.final_lr_fraction <= 1, "final_lr_fraction", "must be in [0, 1]")
-    need(c.grad_clip >= 0, "grad_clip", "must be non-negative (0 disables)")
+    need(c.grad_clip >= 0, "grad_clip", "must be non-negative (0 or inf disables)")
     need(c.weight_decay >= 0, "weight_decay", "must be non-negative")
     need(0 <= c.bn_momentum < 1, "bn_momentum", "must be in [0, 1)")
     need(c.log_every >= 1, "log_every", "must be at least 1")
@@ -260,7 +276,7 @@ def _field_parser(tp) -> Any:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m train.main",
-        description="Train a SAND feature network (default: 32D-G on the bundled photos).",
+        description="Train a SAND feature network (default: 32D-GL on rendered 3D scenes).",
     )
     parser.add_argument("--workdir", default=None,
                         help="run directory (default: runs/<preset>-<time>); an existing run "
@@ -285,15 +301,38 @@ def parse_args(argv: list[str] | None) -> tuple[TrainConfig, str | None]:
     return config, ns.workdir
 
 
+def _from_jsonable(tp: Any, v: Any, name: str) -> Any:
+    """One JSON value as a field of type ``tp`` (the inverse of :func:`_jsonable`); a value of
+    another type is a ``TypeError`` naming the field."""
+    if typing.get_origin(tp) is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(v, list) or (args[-1] is not Ellipsis and len(v) != len(args)):
+            raise TypeError(f"{name}: expected a list for {tp}, got {v!r}")
+        return tuple(_from_jsonable(args[0], x, name) for x in v)
+    if tp is float:
+        if isinstance(v, str) and v in ("inf", "-inf", "nan"):
+            return float(v)
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            return float(v)
+    elif tp is int and isinstance(v, int) and not isinstance(v, bool):
+        return v
+    elif tp is bool and isinstance(v, bool):
+        return v
+    elif tp is str and isinstance(v, str):
+        return v
+    raise TypeError(f"{name}: expected {tp.__name__}, got {v!r}")
+
+
 def from_json(data: dict[str, Any]) -> TrainConfig:
     """The config saved by :meth:`TrainConfig.to_json` (extra keys, e.g. checkpoint markers,
-    are ignored)."""
+    are ignored; a value of the wrong type is a ``TypeError`` naming the field)."""
+    if not isinstance(data, dict):
+        raise TypeError(f"expected a JSON object, got {type(data).__name__}")
     hints = typing.get_type_hints(TrainConfig)
-    values = {}
-    for f in dataclasses.fields(TrainConfig):
-        if f.name in data:
-            v = data[f.name]
-            values[f.name] = tuple(v) if typing.get_origin(hints[f.name]) is tuple else v
+    values = {
+        f.name: _from_jsonable(hints[f.name], data[f.name], f.name)
+        for f in dataclasses.fields(TrainConfig) if f.name in data
+    }
     return TrainConfig(**values)
 
 

@@ -52,6 +52,8 @@ def _source_options(config: TrainConfig, name: str) -> dict[str, Any]:
         options.update(root=config.kitti_root, sequences=tuple(config.sequences))
     else:
         options["root"] = config.data_root
+        if name == "depth" and config.depth_scale:
+            options["depth_scale"] = config.depth_scale
     return options
 
 

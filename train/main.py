@@ -1,17 +1,19 @@
 """``python -m train.main [--preset 32D-G] [--workdir DIR] [--steps N] [--seed N] [--data SOURCE]``
 
-Trains a SAND feature network. With no arguments: the default 32D-G preset for about 10
-minutes on a 2-core CPU, on self-supervised homography pairs of scikit-image's bundled photos,
-then a short held-out evaluation. Every config field is a flag (``--help`` lists them). Running
-the same command with the same ``--workdir`` resumes the run exactly.
+Trains a SAND feature network. With no arguments: the default 32D-GL preset for 200 steps
+(about 8-9 minutes on a 2-core CPU) on rendered 3D scenes, then a short held-out evaluation.
+Every config field is a flag (``--help`` lists them). Running the same command with the same
+``--workdir`` resumes the run exactly, from its newest intact checkpoint.
 
-Exit codes: 0 done, 2 bad settings (nothing written), 3 the run stopped on a non-finite loss.
+Exit codes: 0 done, 2 bad settings or unusable data or checkpoints (nothing written), 3 the
+run stopped on a non-finite loss.
 """
 
 from __future__ import annotations
 
 import sys
 
+from sand_jax.checkpoint import CheckpointError
 from sand_jax.data.record import DataError
 from train.config import ConfigError, parse_args
 
@@ -26,8 +28,8 @@ def main(argv: list[str] | None = None) -> int:
         except TrainingError as e:
             print(f"error: {e}", file=sys.stderr)
             return 3
-    except (ConfigError, DataError) as e:
-        print(f"error: {e}", file=sys.stderr)
+    except (ConfigError, DataError, CheckpointError) as e:
+        print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
     return 0
 

@@ -22,7 +22,8 @@ import numpy as np
 
 from sand_jax import checkpoint as ckpt
 from sand_jax import protocol
-from sand_jax.data.loader import Loader
+from sand_jax.data.loader import Loader, usable_record
+from sand_jax.data.record import DataError
 from train import step as step_lib
 from train.config import ConfigError, TrainConfig, dumps, from_json
 from train.data import build_training_source
@@ -37,6 +38,40 @@ class TrainingError(RuntimeError):
 
 def default_workdir(config: TrainConfig) -> Path:
     return Path("runs") / f"{config.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def check_workdir(workdir: Path) -> None:
+    """Refuses a workdir that cannot be created or written (under a file, or in a read-only
+    folder), before anything of the run is built or written."""
+    if workdir.exists() and not workdir.is_dir():
+        raise ConfigError(f"workdir: {workdir} exists and is not a directory")
+    ancestor = workdir.absolute()
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise ConfigError(f"workdir: cannot create {workdir}: {ancestor} is a file, not a folder")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise ConfigError(f"workdir: cannot create or write {workdir}: {ancestor} is not writable")
+
+
+def check_source(source: Any, config: TrainConfig) -> None:
+    """Reads the first sample's record as training will: a source that yields no usable record
+    (every candidate unreadable, too small for the crop, or without enough matches) is a
+    :class:`ConfigError` before the run directory is written."""
+    try:
+        usable_record(source, config.seed, 0, min_positives=config.min_positives)
+    except DataError as e:
+        raise ConfigError(f"data ({config.data}): {e}") from None
+
+
+def require_optional_dependencies(config: TrainConfig) -> None:
+    if config.tensorboard:
+        try:
+            import tensorboardX  # noqa: F401
+        except ImportError:
+            raise ConfigError(
+                "tensorboard: event files need tensorboardX: pip install 'sand-jax[tensorboard]'"
+            ) from None
 
 
 def prepare_workdir(config: TrainConfig, workdir: Path) -> bool:
@@ -72,6 +107,66 @@ def prepare_workdir(config: TrainConfig, workdir: Path) -> bool:
     tmp.write_text(dumps(config))
     os.replace(tmp, config_path)  # atomic: a reader never sees half a config
     return False
+
+
+CORRUPT_SUBDIR = "corrupt_checkpoints"
+
+
+def restore_latest_intact(workdir: Path, abstract_state: Any, log: Callable[[str], None]) -> tuple[int, Any]:
+    """``(step, state)`` of the newest checkpoint of ``workdir`` that restores and verifies
+    (``(0, None)`` when the run saved none). Newer damaged steps are moved, never deleted, to
+    ``workdir/corrupt_checkpoints/`` (so that the resumed run can save those steps again), each
+    with a warning naming it; when no step is intact nothing is moved and the run is refused."""
+    mngr = ckpt.manager(workdir, read_only=True)
+    try:
+        steps = sorted(mngr.all_steps(), reverse=True)
+        bad: list[tuple[int, str]] = []
+        for step in steps:
+            try:
+                state = ckpt.read_step(mngr, step, abstract_state)
+                break
+            except ckpt.CheckpointError as e:
+                bad.append((step, str(e)))
+        else:
+            state = None
+    finally:
+        mngr.close()
+    if not steps:
+        return 0, None
+    if state is None:
+        raise ckpt.CheckpointError(
+            f"workdir: no intact checkpoint in {workdir} (newest: {bad[0][1]}); nothing was changed "
+            f"— move the damaged steps out of {workdir / ckpt.CHECKPOINT_SUBDIR} to start afresh"
+        )
+    for step, why in bad:
+        target = workdir / CORRUPT_SUBDIR / str(step)
+        n = 1
+        while target.exists():
+            n += 1
+            target = workdir / CORRUPT_SUBDIR / f"{step}.{n}"
+        target.parent.mkdir(exist_ok=True)
+        os.replace(workdir / ckpt.CHECKPOINT_SUBDIR / str(step), target)
+        log(f"warning: checkpoint step {step} is damaged ({why}); moved it to {target}")
+    return int(steps[len(bad)]), state
+
+
+def trim_metrics(path: Path, step: int) -> None:
+    """Keeps the lines of ``metrics.jsonl`` up to the restored ``step`` (none when no checkpoint
+    was restored): the resumed run writes the later ones again, identically, so a run killed
+    between logging and saving leaves no duplicate. A line cut short by a kill is dropped."""
+    if not path.is_file():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            logged = json.loads(line)["step"]
+        except (ValueError, KeyError, TypeError):
+            continue
+        if step > 0 and isinstance(logged, int) and logged <= step:
+            kept.append(line)
+    tmp = path.with_suffix(".jsonl.tmp")
+    tmp.write_text("".join(k + "\n" for k in kept))
+    os.replace(tmp, path)
 
 
 def choose_devices(config: TrainConfig) -> int:
@@ -190,9 +285,13 @@ def train_and_evaluate(
     if config.distributed:
         jax.distributed.initialize()
     workdir = Path(workdir) if workdir is not None else default_workdir(config)
+    # Everything that can be refused is checked before the first write.
+    check_workdir(workdir)
+    require_optional_dependencies(config)
     if source is None:
-        source = build_training_source(config)  # validates data paths before anything is written
-    n_devices = choose_devices(config)  # a config error: checked before anything is written
+        source = build_training_source(config)  # validates data paths and options
+    check_source(source, config)
+    n_devices = choose_devices(config)
     resumed = prepare_workdir(config, workdir)
     mesh = step_lib.make_mesh(n_devices)
     train_step = step_lib.jitted_train_step(config, mesh)
@@ -201,18 +300,19 @@ def train_and_evaluate(
 
     init_key, step_key = step_lib.seed_keys(config)
     make_state = lambda: step_lib.initial_state(config, init_key)  # noqa: E731
-    mngr = ckpt.manager(workdir, keep=config.keep_checkpoints)
-    start = 0
-    if resumed and mngr.latest_step() is not None:
-        start = int(mngr.latest_step())
+    start, state = 0, None
+    if resumed:
         abstract = jax.eval_shape(make_state)
         abstract = jax.tree.map(
             lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=replicated), abstract
         )
-        state = ckpt.read_step(mngr, start, abstract)
-        log(f"resumed {workdir} from step {start}")
-    else:
+        start, state = restore_latest_intact(workdir, abstract, log)
+        if state is not None:
+            log(f"resumed {workdir} from step {start}")
+        trim_metrics(workdir / METRICS_FILE, start)
+    if state is None:
         state = jax.device_put(make_state(), replicated)
+    mngr = ckpt.manager(workdir, keep=config.keep_checkpoints)
     step_key = jax.device_put(step_key, replicated)
 
     checkpoint_config = ckpt.checkpoint_config(config.to_json(), state["variables"])
@@ -264,9 +364,11 @@ def train_and_evaluate(
                 host = _host_metrics(metrics)
                 if not math.isfinite(host["loss"]):
                     latest = mngr.latest_step()
+                    kept = (f"the last good checkpoint is step {latest} in {workdir}" if latest is not None
+                            else f"no checkpoint of {workdir} was saved yet")
                     raise TrainingError(
                         f"non-finite loss ({host['loss']}) at step {step}; stopped without saving "
-                        f"it. The last good checkpoint is step {latest} in {workdir}"
+                        f"it; {kept}"
                     )
                 state = new_state
                 done = step + 1
@@ -316,12 +418,8 @@ def train_and_evaluate(
 
 
 def _tensorboard_writer(workdir: Path):
-    try:
-        from tensorboardX import SummaryWriter
-    except ImportError:
-        raise ConfigError(
-            "tensorboard: event files need tensorboardX: pip install 'sand-jax[tensorboard]'"
-        ) from None
+    from tensorboardX import SummaryWriter  # importable: require_optional_dependencies
+
     return SummaryWriter(str(workdir / "tensorboard"))
 
 

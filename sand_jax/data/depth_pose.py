@@ -106,8 +106,7 @@ def read_poses(path: str | os.PathLike, n_frames: int) -> np.ndarray:
             raise DataError(f"{path}:{lineno}: expected 16 numbers (4x4) or 12 (3x4), found {v.size}")
         m = np.eye(4)
         m[: v.size // 4] = v.reshape(-1, 4)
-        r = m[:3, :3]
-        if not np.allclose(m[3], [0, 0, 0, 1]) or np.abs(r.T @ r - np.eye(3)).max() > 1e-4 or np.linalg.det(r) < 0:
+        if not formats.is_rigid(m):
             raise DataError(f"{path}:{lineno}: not a rigid camera-to-world transform")
         poses.append(m)
     return np.stack(poses)

@@ -65,9 +65,21 @@ def _require(path: PathLike) -> str:
     return path
 
 
+JPEG_START, JPEG_END = b"\xff\xd8", b"\xff\xd9"
+
+
 def _imread_raw(path: PathLike) -> np.ndarray:
     path = _require(path)
-    image = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError as e:
+        raise DataError(f"could not read image {path}: {e.strerror}") from None
+    # libjpeg decodes a truncated JPEG with a warning on stderr only, filling the missing rows
+    # with grey; a complete one ends with the end-of-image marker (some writers pad with zeros).
+    if data[:2] == JPEG_START and not data.rstrip(b"\x00").endswith(JPEG_END):
+        raise DataError(f"truncated JPEG {path} (no end-of-image marker)")
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
     if image is None:
         raise DataError(f"could not decode image {path} (corrupt or unsupported)")
     return image
@@ -375,8 +387,23 @@ def write_kitti_calib(path: PathLike, p: Sequence[np.ndarray], tr: np.ndarray) -
             f.write(f"{key}: " + " ".join(f"{v:.12e}" for v in m.reshape(-1)) + "\n")
 
 
+RIGID_TOLERANCE = 1e-4  # |R^T R - I| of poses printed with 6-7 significant digits is ~1e-6
+
+
+def is_rigid(m: np.ndarray, tolerance: float = RIGID_TOLERANCE) -> bool:
+    """Whether ``m (4, 4)`` is a rigid transform: bottom row (0, 0, 0, 1), an orthonormal
+    rotation with determinant +1 (within ``tolerance``), finite."""
+    m = np.asarray(m, np.float64)
+    r = m[:3, :3]
+    return bool(
+        np.all(np.isfinite(m)) and np.allclose(m[3], [0, 0, 0, 1])
+        and np.abs(r.T @ r - np.eye(3)).max() <= tolerance and np.linalg.det(r) > 0
+    )
+
+
 def read_kitti_poses(path: PathLike) -> np.ndarray:
-    """Reads ``poses/XX.txt`` as ``(N, 4, 4)``: cam0 of frame i -> cam0 of frame 0."""
+    """Reads ``poses/XX.txt`` as ``(N, 4, 4)``: cam0 of frame i -> cam0 of frame 0. Every line
+    must be a rigid transform (:func:`is_rigid`)."""
     path = _require(path)
     poses = []
     with open(path) as f:
@@ -384,6 +411,8 @@ def read_kitti_poses(path: PathLike) -> np.ndarray:
             if line.strip():
                 m = np.eye(4)
                 m[:3] = _numbers(path, lineno, line, 12).reshape(3, 4)
+                if not is_rigid(m):
+                    raise DataError(f"{path}:{lineno}: not a rigid transform (rotation not orthonormal with det +1)")
                 poses.append(m)
     if not poses:
         raise DataError(f"{path}: no poses")

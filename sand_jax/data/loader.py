@@ -24,7 +24,7 @@ import numpy as np
 
 from sand_jax.data.record import DataError, PairRecord, PairSource
 
-__all__ = ["Loader"]
+__all__ = ["Loader", "usable_record"]
 
 _FIELDS = ("image1", "image2", "matches", "valid")
 
@@ -40,6 +40,7 @@ def _sample(
     source: PairSource, seed: int, min_positives: int, max_attempts: int, index: int,
     stats: dict[str, Any],
 ) -> tuple[int, PairRecord]:
+    corrupt_before = stats["skipped_corrupt"]
     for attempt in range(max_attempts):
         candidate = candidate_index(seed, index, attempt)
         try:
@@ -52,10 +53,23 @@ def _sample(
             stats["skipped_few_positives"] += 1
             continue
         return candidate, record
-    raise DataError(
-        f"no usable record for sample {index} after {max_attempts} candidates "
-        f"(last errors: {stats['errors'][-3:]})"
-    )
+    unreadable = stats["skipped_corrupt"] - corrupt_before
+    few = max_attempts - unreadable
+    why = [f"{unreadable} could not be read" + (f" (last: {stats['errors'][-1]})" if unreadable else "")]
+    if few:
+        why.append(f"{few} had fewer than min_positives={min_positives} valid matches")
+    raise DataError(f"no usable record for sample {index} after {max_attempts} candidates: {'; '.join(why)}")
+
+
+def usable_record(
+    source: PairSource, seed: int, index: int, *, min_positives: int, max_attempts: int = 16
+) -> PairRecord:
+    """The record the loader would use for global sample ``index``: candidates are drawn as in
+    training until one reads and has ``min_positives`` valid matches. Raises
+    :class:`DataError` saying how many candidates failed and why (for checking a source
+    before a run writes anything)."""
+    stats: dict[str, Any] = {"skipped_corrupt": 0, "skipped_few_positives": 0, "errors": []}
+    return _sample(source, seed, min_positives, max_attempts, index, stats)[1]
 
 
 def _build_batch(
