@@ -13,7 +13,30 @@ from train.disparity_config import ConfigError, DisparityConfig, parse_args, val
 # On tiny inputs compiling dominates: XLA:CPU's cheaper backend passes (the steps are the same).
 FAST_COMPILE = (("xla_backend_optimization_level", 0), ("xla_llvm_disable_expensive_passes", True))
 TINY = DisparityConfig(n_dims=4, crop_hw=(32, 64), max_disparity=16, width=2, conv_impl="lax", steps=2, finetune_after=2,
-                       log_every=1, checkpoint_every=1, eval_pairs=0)
+                       log_every=1, checkpoint_every=100, eval_pairs=0)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """TINY starting from a saved 4-D SAND branch with He-scaled NumPy weights (sand_jax.init
+    would spend most of this file's time compiling its random draws)."""
+    import jax
+
+    import sand_jax
+    from sand_jax import checkpoint
+
+    rng = np.random.default_rng(0)
+    abstract = jax.eval_shape(lambda: sand_jax.init(jax.random.key(0), 4))
+
+    def fill(path, leaf):
+        name = jax.tree_util.keystr(path)
+        if name.endswith("['kernel']"):
+            return rng.standard_normal(leaf.shape).astype(np.float32) * np.sqrt(2.0 / np.prod(leaf.shape[:-1]))
+        return np.ones(leaf.shape, np.float32) if name.endswith("['var']") or name.endswith("['scale']") else np.zeros(leaf.shape, np.float32)
+
+    run = tmp_path_factory.mktemp("sand") / "run"
+    checkpoint.save(run, jax.tree_util.tree_map_with_path(fill, abstract), {"n_dims": 4}, 0)
+    return dataclasses.replace(TINY, features=str(run))
 
 
 class FlatSource:
@@ -32,8 +55,8 @@ class FlatSource:
                 "labels": np.full((32, 64), 255, np.int32)}
 
 
-def _run(tmp_path, name, **kwargs):
-    return disparity.train_and_evaluate(TINY, tmp_path / name, log=lambda s: None, source=FlatSource(),
+def _run(config, tmp_path, name, **kwargs):
+    return disparity.train_and_evaluate(config, tmp_path / name, log=lambda s: None, source=FlatSource(),
                                         compiler_options=FAST_COMPILE, **kwargs)
 
 
@@ -44,13 +67,13 @@ def _head_leaves(run_dir):
     return run.config["step"], [np.asarray(x) for x in __import__("jax").tree.leaves(run.head)]
 
 
-def test_interrupted_run_resumes_exactly(tmp_path):
-    full = _run(tmp_path, "full")
+def test_interrupted_run_resumes_exactly(tiny, tmp_path):
+    full = _run(tiny, tmp_path, "full")
     assert full["step"] == 2 and np.isfinite(full["metrics"]["loss"])
-    _run(tmp_path, "cut", stop_after=1)
+    _run(tiny, tmp_path, "cut", stop_after=1)
     step, _ = _head_leaves(tmp_path / "cut")
     assert step == 1
-    resumed = _run(tmp_path, "cut")
+    resumed = _run(tiny, tmp_path, "cut")
     assert resumed["step"] == 2
     (s1, a), (s2, b) = _head_leaves(tmp_path / "full"), _head_leaves(tmp_path / "cut")
     assert s1 == s2 == 2 and len(a) == len(b)
@@ -58,19 +81,23 @@ def test_interrupted_run_resumes_exactly(tmp_path):
         np.testing.assert_array_equal(x, y)
     lines = [json.loads(x) for x in (tmp_path / "cut" / disparity.METRICS_FILE).read_text().splitlines()]
     assert [x["step"] for x in lines] == [1, 2] and lines[0]["phase"] == "frozen"
-    # The run's SAND branch reads like any training run's (frozen: unchanged from the random init).
+    # The run's SAND branch reads like any training run's (frozen: unchanged from its start).
+    import jax
+
     from sand_jax import checkpoint
 
     variables, config = checkpoint.load(tmp_path / "cut")
+    start, _ = checkpoint.load(tiny.features)
     assert config["task"] == "disparity" and config["n_dims"] == 4
+    for x, y in zip(jax.tree.leaves(variables), jax.tree.leaves(start)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
-def test_nan_loss_stops_without_saving(tmp_path):
-    with pytest.raises(disparity.TrainingError, match="non-finite loss .* step 1"):
-        disparity.train_and_evaluate(TINY, tmp_path / "nan", log=lambda s: None, source=FlatSource(nan_at=1),
+def test_nan_loss_stops_without_saving(tiny, tmp_path):
+    with pytest.raises(disparity.TrainingError, match="non-finite loss .* step 1; stopped without saving"):
+        disparity.train_and_evaluate(tiny, tmp_path / "nan", log=lambda s: None, source=FlatSource(nan_at=1),
                                      compiler_options=FAST_COMPILE)
-    step, _ = _head_leaves(tmp_path / "nan")
-    assert step == 1  # step 1's checkpoint exists, step 2 was never written
+    assert not list((tmp_path / "nan" / "checkpoints").glob("[0-9]*"))  # nothing of the bad step was saved
 
 
 @pytest.mark.parametrize("flags,match", [
@@ -128,3 +155,13 @@ def test_batches_mask_psmnet_valid_pixels():
     np.testing.assert_array_equal(batch["valid"][1], [[True, True, False, False], [False, False, True, True]])
     np.testing.assert_allclose(batch["disparity"][0, 0, :2], [6.0, 9.0])
     assert np.isfinite(batch["disparity"]).all()
+
+
+def test_eval_disparity_refuses_bad_runs(tiny, tmp_path, capsys):
+    from eval import disparity as eval_disparity
+
+    assert eval_disparity.main([str(tmp_path / "none")]) == 2
+    assert "no such run" in capsys.readouterr().err
+    assert eval_disparity.main([tiny.features]) == 2  # a SAND run, not a train.disparity run
+    err = capsys.readouterr().err
+    assert "not a train.disparity run" in err and len(err.strip().splitlines()) == 1

@@ -331,12 +331,16 @@ def train_and_evaluate(
     sand_variables, group_sizes, l2, described = load_features(config, init_key)
     resumed = prepare_workdir(config, workdir)
     init_state, frozen_step, finetune_step = make_steps(config, group_sizes, l2, compiler_options)
-    state = init_state(head_key, sand_variables)
+    # Committed to the device, as a restored state is: both then hit one compiled step.
+    state = jax.device_put(init_state(head_key, sand_variables), jax.devices()[0])
     mngr = ckpt.manager(workdir, keep=config.keep_checkpoints)
     start = 0
     if resumed and mngr.latest_step() is not None:
         start = int(mngr.latest_step())
-        abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), state)
+        # The initial state's shardings and weak types: the restored state then hits the
+        # steps' compile cache.
+        abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=a.sharding,
+                                                               weak_type=a.weak_type), state)
         state = ckpt.read_step(mngr, start, abstract)
         log(f"resumed {workdir} from step {start}")
     stored_config = ckpt.checkpoint_config({**config.to_json(), **head_config(config),

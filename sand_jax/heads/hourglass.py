@@ -35,6 +35,8 @@ Where the paper is silent:
 
 from __future__ import annotations
 
+import functools
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -245,4 +247,10 @@ def init_net(key: jax.Array, net: nn.Module, *inputs: jax.Array) -> dict:
       ``{'params', 'batch_stats'}``.
     """
     rbg = jax.random.wrap_key_data(jax.random.bits(key, (4,), jnp.uint32), impl="rbg")
-    return jax.jit(net.init)(rbg, *inputs)
+    return _jitted_init(net)(rbg, *inputs)
+
+
+@functools.lru_cache(maxsize=16)
+def _jitted_init(net: nn.Module):
+    # One compiled init per head configuration (a fresh jax.jit(net.init) would recompile).
+    return jax.jit(net.init)

@@ -1,0 +1,225 @@
+"""Cost-volume heads (``python -m train.disparity`` runs) on held-out stereo pairs.
+
+    python -m eval.disparity RUN [MORE ...] [--out DIR] [--scale 0.5] [--rendered-pairs 8]
+        [--max-disparity D] [--no-baselines]
+
+Disparity runs are scored on the held-out Middlebury motorcycle pair (the protocol's pair and
+scale, :func:`eval.stereo.middlebury_ground_truth`: ``all`` valid ground truth and ``nonocc``)
+and on held-out rendered pairs (:class:`sand_jax.data.rendered_stereo.RenderedStereo` at each
+run's training size and range, drawn with the evaluation seed, which training never uses),
+against winner-take-all on the *same* SAND features of the run (:func:`sand_jax.stereo.wta_disparity`,
+the features as fine-tuned) and OpenCV's StereoBM and StereoSGBM. Metrics: EPE (px), bad-1/2/3
+(% of ground-truth pixels with error above 1, 2, 3 px; unpredicted pixels count bad) and KITTI
+2015's D1 (error > 3 px and > 5 %). The head runs over ``D`` levels (default: the smallest
+multiple of 16 above the ground truth's largest disparity, at least the run's own), since its
+layers are all convolutional along disparity.
+
+Segmentation runs are scored on held-out rendered pairs: mIoU and per-class IoU (%).
+
+Prints the tables; ``--out DIR`` writes ``disparity.json``, ``disparity.md`` and PNGs: per run
+and method the Middlebury prediction and error map, per run one rendered pair (prediction,
+error or labels).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import re
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from eval import common
+from eval.stereo import _panel, middlebury_ground_truth
+from sand_jax import baselines, heads, protocol, stereo, visualize
+from sand_jax.data.rendered_stereo import CLASSES, RenderedStereo
+
+METRICS = ("epe", "bad_1", "bad_2", "bad_3", "d1")
+HEADERS = ["set", "method", "EPE", ">1px", ">2px", ">3px", "D1", "density"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m eval.disparity",
+                                description="Cost-volume heads on held-out stereo pairs vs WTA and OpenCV.")
+    p.add_argument("runs", nargs="+", metavar="RUN", help="[LABEL=]train.disparity run directory or checkpoint step folder")
+    p.add_argument("--scale", type=float, default=protocol.MIDDLEBURY_SCALE, help="Middlebury resize factor (default 0.5)")
+    p.add_argument("--no-middlebury", action="store_true", help="skip the Middlebury pair")
+    p.add_argument("--rendered-pairs", type=int, default=8, help="held-out rendered pairs per run (default 8; 0 skips)")
+    p.add_argument("--max-disparity", type=int, default=0, help="levels D on Middlebury (0: from the ground truth)")
+    p.add_argument("--baselines", action=argparse.BooleanOptionalAction, default=True,
+                   help="add StereoBM and StereoSGBM (default on)")
+    p.add_argument("--seed", type=int, default=protocol.EVAL_SEED, help="seed of the rendered pairs")
+    p.add_argument("--max-error", type=float, default=8.0, help="error map colour range (px)")
+    p.add_argument("--out", default=None, help="write disparity.json/.md and PNGs here")
+    return p
+
+
+class Run:
+    """A loaded run: its head, SAND dense function and config."""
+
+    def __init__(self, arg: str) -> None:
+        label, sep, spec = arg.partition("=")
+        if not sep:
+            label, spec = "", arg
+        if not Path(spec).exists():
+            raise common.EvalError(f"{spec}: no such run directory")
+        loaded = heads.load_run(spec)
+        self.config, self.head = loaded.config, loaded.head
+        self.label = label or Path(spec).absolute().name
+        self.task = self.config["task"]
+        self.skip = bool(self.config.get("skip", True))
+        sizes = tuple(int(x) for x in self.config.get("group_sizes") or (int(self.config["n_dims"]),))
+        self.dense = protocol.dense_function(loaded.variables, group_sizes=sizes,
+                                             l2_normalize=bool(self.config.get("l2_normalize")))
+
+    def net(self, max_disparity: int | None = None):
+        return heads.head_from_config(self.config, max_disparity=max_disparity)
+
+
+def _row(set_name: str, method: str, s: dict) -> list[str]:
+    return [set_name, method] + [common.fmt(s[k], 2) for k in METRICS] + [common.fmt(s["density"], 1)]
+
+
+def _mean(scores: list[dict]) -> dict:
+    return {k: float(np.nanmean([s[k] for s in scores])) for k in scores[0]}
+
+
+def _safe(label: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", label)
+
+
+def _label_colours() -> np.ndarray:
+    rng = np.random.default_rng(0)
+    colours = rng.integers(40, 256, (256, 3)).astype(np.uint8)
+    colours[255] = 0  # ignore: black
+    return colours
+
+
+def evaluate_middlebury(runs: list[Run], args, pngs: dict) -> dict:
+    left, right, gt, nonocc = middlebury_ground_truth(args.scale)
+    d_gt = float(np.nanmax(gt))
+    n_disp = args.max_disparity or 16 * int(math.ceil((d_gt + 1) / 16))
+    masks = {"all": np.isfinite(gt), "nonocc": nonocc}
+    preds: dict[str, tuple[np.ndarray, np.ndarray | None, float]] = {}
+    for run in runs:
+        if run.task != "disparity":
+            continue
+        t0 = time.perf_counter()
+        f1, f2 = run.dense(left), run.dense(right)
+        t_feat = time.perf_counter() - t0
+        d = max(n_disp, int(run.config["max_disparity"]))
+        t0 = time.perf_counter()
+        preds[f"{run.label}: hourglass"] = (heads.predict(run.net(d), run.head, f1, f2, skip=run.skip), None,
+                                            t_feat + time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        preds[f"{run.label}: WTA"] = (stereo.wta_disparity(f1, f2, max_disparity=n_disp).disparity, None,
+                                      t_feat + time.perf_counter() - t0)
+    if args.baselines:
+        n_cv = 16 * int(math.ceil(n_disp / 16))
+        for label, fn, block in (("StereoBM", baselines.stereo_bm, 9), ("StereoSGBM", baselines.stereo_sgbm, 5)):
+            t0 = time.perf_counter()
+            r = fn(left, right, num_disparities=n_cv, block_size=block)
+            preds[label] = (r.disparity, r.valid, time.perf_counter() - t0)
+    out = {"image_hw": list(gt.shape), "max_disparity": n_disp, "methods": {}}
+    for method, (pred, valid, seconds) in preds.items():
+        out["methods"][method] = {name: heads.disparity_scores(pred, gt, m, valid) for name, m in masks.items()}
+        out["methods"][method]["seconds"] = seconds
+        ok = np.ones_like(gt, bool) if valid is None else valid
+        pngs[f"middlebury_{_safe(method)}.png"] = _panel(left, gt, pred, ok, float(n_disp), args.max_error, method)
+    return out
+
+
+def evaluate_rendered(run: Run, args, pngs: dict) -> dict:
+    c = run.config
+    hw, d_max = tuple(int(x) for x in c["crop_hw"]), int(c["max_disparity"])
+    source = RenderedStereo(image_hw=hw, max_disparity=d_max, strength=float(c.get("augment", 0.5)))
+    net = run.net()
+    if run.task == "segmentation":
+        confusion = np.zeros((len(CLASSES),) * 2, np.int64)
+        for i in range(args.rendered_pairs):
+            r = source.get(args.seed, i)
+            pred = np.argmax(heads.predict(net, run.head, run.dense(r.left), run.dense(r.right), skip=run.skip), -1)
+            confusion += heads.confusion_matrix(pred, r.labels, len(CLASSES))
+            if i == 0:
+                colours = _label_colours()
+                pngs[f"rendered_{_safe(run.label)}.png"] = visualize.mosaic([
+                    visualize.labelled(visualize.to_uint8(r.left), "left image"),
+                    visualize.labelled(colours[r.labels], "ground truth"),
+                    visualize.labelled(colours[pred], f"{run.label}: classes")], columns=3)
+        per_class, miou = heads.iou(confusion)
+        return {"pairs": args.rendered_pairs, "miou": miou, "per_class_iou": dict(zip(CLASSES, per_class.tolist())),
+                "pixels_per_class": dict(zip(CLASSES, confusion.sum(1).tolist()))}
+    scores = {"hourglass": [], "WTA": []}
+    for i in range(args.rendered_pairs):
+        r = source.get(args.seed, i)
+        f1, f2 = run.dense(r.left), run.dense(r.right)
+        valid = np.isfinite(r.disparity) & (r.disparity < d_max)
+        pred = heads.predict(net, run.head, f1, f2, skip=run.skip)
+        wta = stereo.wta_disparity(f1, f2, max_disparity=d_max).disparity
+        scores["hourglass"].append(heads.disparity_scores(pred, r.disparity, valid))
+        scores["WTA"].append(heads.disparity_scores(wta, r.disparity, valid))
+        if i == 0:
+            gt = np.where(valid, r.disparity, np.nan)
+            pngs[f"rendered_{_safe(run.label)}.png"] = _panel(r.left, gt, pred, np.ones_like(valid), float(d_max),
+                                                              args.max_error, f"{run.label}: hourglass")
+    return {"pairs": args.rendered_pairs, "image_hw": list(hw), "max_disparity": d_max,
+            "methods": {k: _mean(v) for k, v in scores.items()}}
+
+
+@common.cli("eval.disparity")
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if not 0 < args.scale <= 1:
+        raise common.EvalError(f"--scale must be in (0, 1], got {args.scale}")
+    if args.rendered_pairs < 0 or args.max_disparity < 0 or (args.max_disparity and args.max_disparity % 16):
+        raise common.EvalError("--rendered-pairs must be >= 0 and --max-disparity 0 or a positive multiple of 16")
+    common.check_out(args.out)
+    runs = [Run(a) for a in args.runs]
+    pngs: dict[str, np.ndarray] = {}
+    results: dict = {"runs": [{"label": r.label, "task": r.task, "step": r.config.get("step"),
+                               "features": r.config.get("features") or "random"} for r in runs]}
+    rows, seg_rows = [], []
+    if not args.no_middlebury and any(r.task == "disparity" for r in runs):
+        results["middlebury"] = mb = evaluate_middlebury(runs, args, pngs)
+        for method, s in mb["methods"].items():
+            rows.append(_row("middlebury all", method, s["all"]))
+            rows.append(_row("middlebury nonocc", method, s["nonocc"]))
+    if args.rendered_pairs:
+        results["rendered"] = {}
+        for run in runs:
+            results["rendered"][run.label] = r = evaluate_rendered(run, args, pngs)
+            if run.task == "disparity":
+                for method, s in r["methods"].items():
+                    rows.append(_row("rendered", f"{run.label}: {method}", s))
+            else:
+                seg_rows.append([run.label, common.fmt(r["miou"], 1)] + [common.fmt(v, 1) for v in r["per_class_iou"].values()])
+    md = ["# Cost-volume heads", ""]
+    if rows:
+        title = "disparity (EPE px; bad-pixel rates, D1 and density %)"
+        print(title)
+        print(common.text_table(HEADERS, rows))
+        md += [title, "", common.markdown_table(HEADERS, rows), ""]
+    if seg_rows:
+        seg_headers = ["run", "mIoU"] + list(CLASSES)
+        title = f"segmentation on {args.rendered_pairs} held-out rendered pairs (IoU %)"
+        print(title)
+        print(common.text_table(seg_headers, seg_rows))
+        md += [title, "", common.markdown_table(seg_headers, seg_rows), ""]
+    written = common.write_outputs(args.out, "disparity", results, "\n".join(md))
+    if args.out:
+        for name, image in pngs.items():
+            path = os.path.join(args.out, name)
+            visualize.save_png(path, image)
+            written.append(path)
+    for path in written:
+        print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
