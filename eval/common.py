@@ -104,10 +104,13 @@ class Model:
     def dense(self, image: np.ndarray) -> np.ndarray:
         """``image (H, W, 3)`` -> float32 ``(H, W, n_dims)`` (per-group unit length when the run
         was trained with ``l2_normalize``)."""
-        return protocol.dense_function(
+        dense = np.asarray(protocol.dense_function(
             self.variables, group_sizes=self.group_sizes,
             l2_normalize=bool(self.config.get("l2_normalize")),
-        )(image)
+        )(image))
+        if not np.all(np.isfinite(dense)):  # no table shows numbers computed from them
+            raise EvalError(f"{self.label}: the network produced non-finite descriptors")
+        return dense
 
     def method(self) -> evaluation.DenseModel:
         return evaluation.DenseModel(self.dense, name=self.label)

@@ -232,11 +232,17 @@ def sample(dense: jax.Array, points: jax.Array) -> jax.Array:
 
     Returns:
       ``(..., C)`` or ``(B, ..., C)``, in ``dense``'s dtype.
+
+    Raises:
+      ValueError: on bad shapes, or (outside a transformation) non-finite points.
     """
     dense = jnp.asarray(dense)
     points = jnp.asarray(points)
     if points.ndim < 1 or points.shape[-1] != 2:
         raise ValueError(f"points must have a last axis of 2 (x, y); got shape {points.shape}")
+    if not isinstance(points, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(points))):
+        # A NaN coordinate would index the map at an arbitrary place, not fail.
+        raise ValueError("points: hold non-finite coordinates (NaN or inf)")
     if dense.ndim == 4:
         if points.ndim < 2 or points.shape[0] != dense.shape[0]:
             raise ValueError(

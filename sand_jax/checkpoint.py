@@ -176,6 +176,7 @@ def save(
     # Everything is checked before the manager creates RUN_DIR/checkpoints/.
     stored_config = checkpoint_config(config, variables)
     tree = {"variables": jax.tree.map(np.asarray, variables)}
+    verify_tree(tree, None, f"{run_dir}: refusing to save step {step}")  # finite weights only
     mngr = manager(run_dir, keep=None)
     try:
         if step in mngr.all_steps():

@@ -8,6 +8,7 @@ started it long before, so that test runs in a fresh Python process.
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -93,6 +94,27 @@ def test_resume_continues_exactly(straight_run, tmp_path):
     chex.assert_trees_all_close(a, b, rtol=1e-5, atol=1e-6)
 
 
+def test_a_damaged_latest_checkpoint_resumes_from_the_one_before_exactly(straight_run, tmp_path):
+    run, _ = straight_run
+    damaged = tmp_path / "damaged"
+    shutil.copytree(run, damaged)
+    for f in (damaged / "checkpoints" / "4" / "state").rglob("*"):
+        if f.is_file() and f.parent.name == "d":  # truncate every data file of step 4
+            f.write_bytes(f.read_bytes()[:64])
+    messages = []
+    result = train_and_evaluate(tiny_config(), damaged, log=messages.append)
+    assert result["step"] == 4
+    assert any("warning: checkpoint step 4 is damaged" in m for m in messages), messages
+    assert any("resumed" in m and "from step 2" in m for m in messages)
+    assert (damaged / "corrupt_checkpoints" / "4" / "state").is_dir()  # kept, not deleted
+    a, _ = sand_jax.checkpoint.load(run)
+    b, _ = sand_jax.checkpoint.load(damaged)
+    chex.assert_trees_all_close(a, b, rtol=1e-5, atol=1e-6)
+    # Steps 3 and 4 were logged before the damage and again after: one line each.
+    logged = [json.loads(line)["step"] for line in (damaged / "metrics.jsonl").read_text().splitlines()]
+    assert logged == [1, 2, 3, 4]
+
+
 def test_a_different_config_is_refused_and_nothing_is_touched(straight_run):
     run, _ = straight_run
     before = {p: p.stat().st_mtime_ns for p in run.rglob("*")}
@@ -121,7 +143,7 @@ class NanSource:
 
 
 def test_non_finite_loss_stops_with_the_step_named(tmp_path):
-    with pytest.raises(TrainingError, match="non-finite loss.*at step 0"):
+    with pytest.raises(TrainingError, match="non-finite loss.*at step 0.*no checkpoint of .* was saved yet"):
         train_and_evaluate(tiny_config(), tmp_path / "nan", log=lambda s: None,
                            source=NanSource())
     assert not (tmp_path / "nan" / "checkpoints" / "1").exists()

@@ -283,7 +283,10 @@ def train_and_evaluate(
       network.
     """
     if config.distributed:
-        jax.distributed.initialize()
+        try:
+            jax.distributed.initialize()
+        except (RuntimeError, ValueError) as e:  # no coordinator found, or a bad address
+            raise ConfigError(f"distributed: jax.distributed.initialize() failed: {' '.join(str(e).split())[:300]}") from None
     workdir = Path(workdir) if workdir is not None else default_workdir(config)
     # Everything that can be refused is checked before the first write.
     check_workdir(workdir)
@@ -292,6 +295,8 @@ def train_and_evaluate(
         source = build_training_source(config)  # validates data paths and options
     check_source(source, config)
     n_devices = choose_devices(config)
+    # The learning curve's held-out and training-source pairs are drawn here, before any write.
+    curve = LearningCurve(config, source) if config.eval_every and config.eval_points else None
     resumed = prepare_workdir(config, workdir)
     mesh = step_lib.make_mesh(n_devices)
     train_step = step_lib.jitted_train_step(config, mesh)
@@ -323,7 +328,6 @@ def train_and_evaluate(
 
     writer = _tensorboard_writer(workdir) if config.tensorboard else None
     metrics_path = workdir / METRICS_FILE
-    curve = LearningCurve(config, source) if config.eval_every and config.eval_points else None
 
     def write_metrics(line: dict[str, Any]) -> None:
         with metrics_path.open("a") as f:
