@@ -5,6 +5,9 @@
         [--frames N] [--detector orb|gftt] [--max-keypoints 1000] [--window 1] [--subpixel]
         [--segment-lengths 100,200,...,800] [--no-random-init] [--no-baselines]
 
+Without KITTI at hand, ``python -m sand_jax.data.synthetic --out DIR [--frames N]`` writes a
+long synthetic sequence with exact poses in this layout (a drive through streets with turns).
+
 Every method runs the same pipeline (:func:`sand_jax.odometry.run`) on the same keypoints:
 only the descriptor differs (ORB and SIFT from :mod:`sand_jax.baselines`, compared by Hamming
 and Euclidean distance; SAND models sampled bilinearly from their dense maps). Cameras 2 and 3
@@ -55,7 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("models", nargs="*", metavar="MODEL",
                    help="[LABEL=]run directory, checkpoint step folder, .pth file, random:N or init:RUN")
-    p.add_argument("--kitti-root", required=True, help="KITTI odometry root (sequences/, poses/)")
+    p.add_argument("--kitti-root", required=True,
+                   help="KITTI odometry root (sequences/, poses/); python -m sand_jax.data.synthetic "
+                        "--out DIR writes a synthetic one")
     p.add_argument("--sequences", nargs="+", default=["00"], help="sequence names (default 00)")
     p.add_argument("--cameras", default="auto",
                    help="left,right camera numbers, e.g. 2,3 (default auto: 2,3, else 0,1)")

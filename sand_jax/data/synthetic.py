@@ -9,6 +9,14 @@ cameras (grey 0, 1 and colour 2, 3, same intrinsics, KITTI-like baselines) and s
 simulated 360-degree lidar (48 beams from -20 to +3 degrees elevation), whose points are the
 nearest surface hits, in the velodyne frame (x forward, y left, z up). Everything is written
 in the KITTI odometry layout described in :mod:`sand_jax.data.kitti`.
+
+:func:`write_synthetic_kitti_route` writes a long sequence in the same layout, with the same
+cameras and lidar: a drive of any length through streets with turns (a planned route of
+straights and alternating right and left bends, facades at varying setbacks, occluders), for
+visual odometry and KITTI's 100-800 m segment errors. From the command line::
+
+    python -m sand_jax.data.synthetic --out DIR [--frames 300] [--speed 1.0] [--size 128x416]
+        [--seed 0] [--sequence 00] [--cameras 0,1,2,3] [--no-lidar] [--no-occluders]
 """
 
 from __future__ import annotations
