@@ -78,8 +78,8 @@ def test_quaternions_against_hand_matrices_and_scipy():
 def test_regressor_shapes_and_resnet34_size():
     net = posenet.PoseNet(blocks=(1, 1), width=4)
     x = jnp.ones((2, *HW, 5))
-    variables = net.init(jax.random.key(0), x)
-    out = net.apply(variables, x)
+    variables = jax.jit(net.init, compiler_options=dict(FAST_COMPILE))(jax.random.key(0), x)
+    out = jax.jit(net.apply, compiler_options=dict(FAST_COMPILE))(variables, x)
     assert out.shape == (2, posenet.OUTPUTS)
     ref_x, ref_q = jnp.array([1.0, 2, 3]), jnp.array([0.0, 1, 0, 0])
     positions, quaternions = posenet.split_output(out, ref_x, ref_q)
@@ -91,7 +91,7 @@ def test_regressor_shapes_and_resnet34_size():
     shapes = jax.eval_shape(lambda: posenet.PoseNet(posenet.RESNET34, 64).init(jax.random.key(0), jnp.zeros((1, 64, 64, 3))))
     assert sum(math.prod(a.shape) for a in jax.tree.leaves(shapes["params"])) == 21_797_672 - 513_000 + 512 * 7 + 7
     with pytest.raises(ValueError, match=r"\(B, H, W, C\)"):
-        net.apply(variables, x[0])
+        jax.eval_shape(net.apply, variables, x[0])
 
 
 # ------------------------------------------------------------------------------ the data

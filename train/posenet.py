@@ -195,7 +195,10 @@ def _make_steps(config: PoseNetConfig, n_channels: int, group_sizes: tuple[int, 
     tx_sand = optax.adam(config.learning_rate * config.feature_lr_scale)
     h, w = config.image_hw
 
-    @jax.jit
+    # Run once per process: XLA's cheap backend passes compile the random draws in a fraction of
+    # the time (their values are integer hashing and one scaling, the same either way).
+    @functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0,
+                                                  "xla_llvm_disable_expensive_passes": True})
     def _init_head(key):
         return net.init(key, jnp.zeros((1, h, w, n_channels), jnp.float32), train=False)
 
