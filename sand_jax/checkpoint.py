@@ -156,7 +156,8 @@ def checkpoint_config(config: dict[str, Any], variables: Variables) -> dict[str,
             "variables: not SAND network variables (no params['final']['kernel'] to read "
             "n_dims from)"
         ) from None
-    return {**config, "format_version": FORMAT_VERSION, "n_dims": n_dims}
+    # "checksummed" tells a reader that a step without checksums/ is incomplete, not older.
+    return {**config, "format_version": FORMAT_VERSION, "n_dims": n_dims, "checksummed": True}
 
 
 def save(
@@ -210,17 +211,33 @@ def read_step(mngr: ocp.CheckpointManager, step: int, abstract_state: Any) -> An
     Raises :class:`CheckpointError` (one line) when the step cannot be read, or any array
     differs from its saved checksum or is non-finite."""
     where = f"{mngr.directory}/{step}"
+    config = _read_config(mngr, step, where)  # a resumed run must be loadable for evaluation too
     try:
         restored = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state)))
     except Exception as e:  # TensorStore and Orbax raise many types for damaged files
         raise _restore_failed(where, "the state", e) from None
-    verify_tree(restored["state"], _read_checksums(mngr, step, where), where)
+    verify_tree(restored["state"], _read_checksums(mngr, step, where, config), where)
     return restored["state"]
 
 
-def _read_checksums(mngr: ocp.CheckpointManager, step: int, where: str) -> dict[str, str] | None:
-    """The step's digests; None for a step written before they existed (no checksums/)."""
+def _read_config(mngr: ocp.CheckpointManager, step: int, where: str) -> dict[str, Any]:
+    try:
+        config = mngr.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))["config"]
+    except Exception as e:  # Orbax raises many types for unreadable metadata
+        raise CheckpointError(f"{where}: cannot read its config ({_one_line(e)})") from None
+    if not isinstance(config, dict):
+        raise CheckpointError(f"{where}: its config is not a JSON object")
+    return config
+
+
+def _read_checksums(
+    mngr: ocp.CheckpointManager, step: int, where: str, config: dict[str, Any]
+) -> dict[str, str] | None:
+    """The step's digests; None for a step written before they existed (no checksums/ and no
+    ``checksummed`` mark in its config)."""
     if not (Path(mngr.directory) / str(step) / "checksums").is_dir():
+        if config.get("checksummed"):
+            raise CheckpointError(f"{where}: its checksums are missing; the checkpoint is incomplete")
         return None
     try:
         sums = mngr.restore(step, args=ocp.args.Composite(checksums=ocp.args.JsonRestore()))["checksums"]
@@ -272,10 +289,18 @@ def load(path: str | os.PathLike, step: int | None = None) -> tuple[Variables, d
       ``(variables, config)``: ``{'params', 'batch_stats'}`` as JAX arrays, and the config dict
       (with ``step`` set to the loaded step).
     """
+    asked_latest = step is None and not re.fullmatch(r"\d+", Path(path).name)
     run_dir, step = _resolve(path, step)
     mngr = manager(run_dir, read_only=True)
     try:
         state, config = _restore(mngr, run_dir, step)
+    except CheckpointError as e:
+        others = sorted(s for s in mngr.all_steps() if s != step)
+        if asked_latest and others:  # say how to reach the older steps
+            raise CheckpointError(
+                f"{e}; earlier saved steps: {others} (load one with step= or RUN/checkpoints/<step>)"
+            ) from None
+        raise
     finally:
         mngr.close()
     if not isinstance(state.get("variables"), dict):
@@ -297,11 +322,8 @@ def _restore(mngr: ocp.CheckpointManager, run_dir: Path, step: int) -> tuple[Any
     first; then only the variables are read (a damaged optimiser state does not stop
     evaluation) and verified against their checksums."""
     where = f"{run_dir}: step {step}"
-    try:
-        config = mngr.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))["config"]
-    except Exception as e:  # Orbax raises many types for unreadable metadata
-        raise CheckpointError(f"{where}: cannot read its config ({_one_line(e)})") from None
-    version = config.get("format_version") if isinstance(config, dict) else None
+    config = _read_config(mngr, step, where)
+    version = config.get("format_version")
     if version != FORMAT_VERSION:
         raise CheckpointError(
             f"{run_dir}: checkpoint format version {version!r}, this sand-jax reads version "
@@ -324,7 +346,7 @@ def _restore(mngr: ocp.CheckpointManager, run_dir: Path, step: int) -> tuple[Any
         raise
     except Exception as e:
         raise _restore_failed(where, "its variables", e) from None
-    verify_tree(state["variables"], _read_checksums(mngr, step, where), where, prefix="variables")
+    verify_tree(state["variables"], _read_checksums(mngr, step, where, config), where, prefix="variables")
     return state, config
 
 

@@ -25,6 +25,7 @@ from typing import Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from sand_jax._api import sample
 from sand_jax.strategies import split_channels
@@ -96,6 +97,8 @@ def hierarchical_contrastive(
         raise ValueError(
             f"margins must be ({n_groups},), one per negative strategy; got shape {margins.shape}"
         )
+    if not isinstance(margins, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(margins) & (margins >= 0))):
+        raise ValueError(f"margins must be finite and non-negative; got {np.asarray(margins).tolist()}")
     bounds = _group_bounds(f1.shape[-1], n_groups, group_sizes)
 
     # Padding rows may hold anything (NaN included): they are replaced before any arithmetic,

@@ -11,6 +11,7 @@ pytrees, so nothing but the one network ``init`` of the eval test is compiled.
 import dataclasses
 import json
 import math
+import shutil
 import sys
 import types
 import typing
@@ -543,3 +544,39 @@ def test_a_failed_distributed_initialisation_is_refused_before_writing(tmp_path,
     code, err = run_main([*TINY_ARGS, "--distributed", "true", "--workdir", str(tmp_path / "r")], capsys)
     assert code == 2 and "distributed: jax.distributed.initialize() failed: coordinator" in err
     assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("margins", [(0.5, np.nan), (0.5, -0.1), (np.inf, 0.3)])
+def test_the_loss_refuses_non_finite_or_negative_margins(margins):
+    f = jnp.zeros((4, 4, 2))
+    with pytest.raises(ValueError, match="margins must be finite and non-negative"):
+        losses.hierarchical_contrastive(f, f, jnp.zeros((1, 4)), jnp.ones(1, bool),
+                                        jnp.zeros((2, 1, 1, 2)), margins=margins)
+
+
+def test_a_damaged_latest_step_names_the_earlier_ones_for_evaluation(tmp_path):
+    run = tmp_path / "run"
+    for step in (1, 2):
+        write_state(run, step, tiny_state(step))
+    tamper_checksum(run, 2, "variables/")
+    with pytest.raises(CheckpointError, match=r"step 2: .*checksum.*earlier saved steps: \[1\]"):
+        checkpoint.load(run)
+    variables, config = checkpoint.load(run / "checkpoints" / "1")
+    assert config["step"] == 1
+
+
+@pytest.mark.parametrize("damage, reason", [
+    (lambda step: shutil.rmtree(step / "checksums"), "its checksums are missing"),
+    (lambda step: (step / "checksums" / "metadata").write_text("[1, 2"), "cannot read its checksums"),
+    (lambda step: (step / "config" / "metadata").write_text("{"), "cannot read its config"),
+    (lambda step: shutil.rmtree(step / "state"), "cannot restore the state"),
+    (lambda step: (step / "state" / "manifest.ocdbt").write_bytes(b"\0" * 10), "cannot restore the state"),
+])
+def test_every_kind_of_damage_to_the_latest_step_falls_back(damage, reason, tmp_path):
+    run = tmp_path / "run"
+    for step in (1, 2):
+        write_state(run, step, tiny_state(step))
+    damage(run / "checkpoints" / "2")
+    log = []
+    step, _ = restore_latest_intact(run, abstract_of(tiny_state()), log.append)
+    assert step == 1 and reason in log[0], log
