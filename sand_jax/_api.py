@@ -131,8 +131,9 @@ def check_values(variables: Variables, batch: jax.Array) -> None:
     finite or outside [0, 1] (one inf pixel would turn the whole map to NaN; 0..255 floats
     would saturate it), beyond ``VALUE_TOLERANCE``. Skipped under a transformation, where the values are not known."""
     leaves = [batch, *jax.tree.leaves(variables)]
-    if any(isinstance(x, jax.core.Tracer) for x in leaves):
-        return
+    if any(isinstance(x, jax.core.Tracer) or not isinstance(x, (jax.Array, np.ndarray, np.generic))
+           for x in leaves):
+        return  # traced, or abstract (jax.ShapeDtypeStruct): no values to check
     weights_ok, finite, lo, hi = (np.asarray(v) for v in _value_summary(variables, batch))
     if not weights_ok:
         raise ValueError("variables: the network weights hold non-finite values (NaN or inf)")
@@ -183,8 +184,9 @@ def features(
         finite or leave [0, 1].
     """
     batch, batched = prepare_images(images)
+    conv_impl = check_impl(conv_impl)
     check_values(variables, batch)
-    dense = _features(variables, batch, int(padding), check_impl(conv_impl))
+    dense = _features(variables, batch, int(padding), conv_impl)
     return dense if batched else dense[0]
 
 

@@ -203,7 +203,10 @@ def test_kornia_gives_the_same_matches(float_sets, hamming_sets):
             kd, ki = getattr(kf, f"match_{mode}")(torch.from_numpy(d1), torch.from_numpy(d2), *args)
             dist, idx = call(mode, d1, d2, chunk_rows=37)  # the compile of the reference test
             np.testing.assert_array_equal(idx, ki.numpy())
-            np.testing.assert_allclose(dist, kd.numpy(), rtol=1e-4, atol=1e-5)
+            # kornia's distances come from torch.cdist, which for more than 25 rows expands
+            # |a|^2 + |b|^2 - 2ab in float32 (cancellation, and thread-dependent summation):
+            # measured up to 2.7e-4 relative apart from the direct difference used here.
+            np.testing.assert_allclose(dist, kd.numpy(), rtol=2e-3, atol=1e-4)
     # Hamming with ties: kornia on the Hamming matrix given as dm. (torch.topk may order tied
     # neighbours either way, but a tie makes the ratio 1, which every th < 1 rejects.)
     h1, h2 = hamming_sets

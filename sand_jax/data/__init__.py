@@ -18,7 +18,6 @@ from sand_jax.data.photos import HELDOUT_PHOTOS, TRAIN_PHOTOS, load_photo
 from sand_jax.data.record import DataError, PairRecord, PairSource, pad_matches
 from sand_jax.data.scenes import RenderedScenes
 from sand_jax.data.sources import build_source, parse_source_spec
-from sand_jax.data.synthetic import write_synthetic_depth_pose, write_synthetic_kitti
 
 __all__ = [
     "DataError",
@@ -43,3 +42,13 @@ __all__ = [
     "write_synthetic_depth_pose",
     "write_synthetic_kitti",
 ]
+
+
+def __getattr__(name: str):
+    # The synthetic-data writers load lazily, so that ``python -m sand_jax.data.synthetic``
+    # does not find its own module imported by the package first (runpy's RuntimeWarning).
+    if name in ("write_synthetic_depth_pose", "write_synthetic_kitti"):
+        from sand_jax.data import synthetic
+
+        return getattr(synthetic, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
