@@ -4,6 +4,7 @@ the Cambridge Landmarks reader and its one-line errors, the rendered-scene write
 runs of train.posenet (one step, exact resume, the NaN stop, exit 2 before writing) and of
 eval.posenet on them."""
 
+import dataclasses
 import json
 import math
 
@@ -249,3 +250,39 @@ def test_eval_writes_table_json_and_png(raw_run, tmp_path, capsys):
     assert (out / "posenet.md").read_text().count("|") > 10 and (out / "posenet_positions.png").stat().st_size > 1000
     assert eval_posenet.main(["/no/such/run"]) == 2
     assert "no such run" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def tiny_sand(tmp_path_factory):
+    """A saved 4-D SAND branch with He-scaled NumPy weights (sand_jax.init would spend most of
+    this file's time compiling its random draws)."""
+    import sand_jax
+    from sand_jax import checkpoint
+
+    rng = np.random.default_rng(0)
+    abstract = jax.eval_shape(lambda: sand_jax.init(jax.random.key(0), 4))
+
+    def fill(path, leaf):
+        name = jax.tree_util.keystr(path)
+        if name.endswith("['kernel']"):
+            return rng.standard_normal(leaf.shape).astype(np.float32) * np.sqrt(2.0 / np.prod(leaf.shape[:-1]))
+        return np.ones(leaf.shape, np.float32) if name.endswith("['var']") or name.endswith("['scale']") else np.zeros(leaf.shape, np.float32)
+
+    run = tmp_path_factory.mktemp("sand") / "run"
+    checkpoint.save(run, jax.tree_util.tree_map_with_path(fill, abstract), {"n_dims": 4}, 0)
+    return run
+
+
+def test_frozen_sand_features_train_the_regressor_only(tiny_sand, tmp_path):
+    from sand_jax import checkpoint
+
+    config = dataclasses.replace(TINY, features=str(tiny_sand), steps=1)
+    result = _run(config, tmp_path / "frozen", data=synthetic_splits(n_train=2, n_test=2))
+    assert result["step"] == 1 and np.isfinite(result["metrics"]["loss"]) and result["evaluation"] is not None
+    run = posenet.load_run(tmp_path / "frozen")
+    assert run.config["n_dims"] == 4 and run.config["features"] == str(tiny_sand)
+    start, _ = checkpoint.load(tiny_sand)
+    for x, y in zip(jax.tree.leaves(run.variables), jax.tree.leaves(start)):  # frozen: the branch as it started
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # The regressor's stem reads the 4 SAND channels, not the 3 of the image.
+    assert run.head["params"]["Conv_0"]["kernel"].shape[2] == 4

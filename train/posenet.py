@@ -130,7 +130,7 @@ def load_features(config: PoseNetConfig, key) -> tuple[dict | None, tuple[int, .
 
 
 @functools.lru_cache(maxsize=4)
-def _dense_fn(group_sizes: tuple[int, ...], l2: bool):
+def _dense_fn(group_sizes: tuple[int, ...], l2: bool, compiler_options: tuple[tuple[str, Any], ...]):
     import jax
 
     import sand_jax
@@ -139,20 +139,21 @@ def _dense_fn(group_sizes: tuple[int, ...], l2: bool):
         d = sand_jax.features(variables, images)
         return sand_jax.normalize_groups(d, group_sizes) if l2 else d
 
-    return jax.jit(dense)
+    return jax.jit(dense, compiler_options=dict(compiler_options) or None)
 
 
-def inputs_of(variables: dict | None, images: np.ndarray, group_sizes: tuple[int, ...], l2: bool) -> np.ndarray:
+def inputs_of(variables: dict | None, images: np.ndarray, group_sizes: tuple[int, ...], l2: bool,
+              compiler_options: tuple[tuple[str, Any], ...] = ()) -> np.ndarray:
     """The regressor's inputs for uint8 ``images (N, H, W, 3)``: float32 ``(N, H, W, C)``, the
     SAND features (inference mode) or, without a SAND branch, the images in [0, 1]."""
     x = images.astype(np.float32) / 255.0
     if variables is None:
         return x
-    dense = _dense_fn(tuple(group_sizes), bool(l2))
-    out = []
-    for i in range(0, len(x), FEATURE_CHUNK):
-        part = x[i:i + FEATURE_CHUNK]
-        pad = FEATURE_CHUNK - len(part)  # one compiled shape for every chunk
+    dense = _dense_fn(tuple(group_sizes), bool(l2), tuple(compiler_options))
+    out, chunk = [], min(FEATURE_CHUNK, len(x))
+    for i in range(0, len(x), chunk):
+        part = x[i:i + chunk]
+        pad = chunk - len(part)  # one compiled shape for every chunk
         full = np.concatenate([part, np.repeat(part[-1:], pad, 0)]) if pad else part
         out.append(np.asarray(dense(variables, full))[:len(part)])
     return np.concatenate(out)
@@ -361,7 +362,7 @@ def train_and_evaluate(
     inputs, t_features = None, time.perf_counter()
     if not config.finetune or start < config.finetune_after:
         # Frozen steps remain: the features of the run's starting SAND branch, computed once.
-        inputs = inputs_of(sand_variables, train.images, group_sizes, l2)
+        inputs = inputs_of(sand_variables, train.images, group_sizes, l2, compiler_options)
     t_features = time.perf_counter() - t_features
     meta = stored_config(config, sand_variables, group_sizes, l2, scene)
     end = config.steps if stop_after is None else min(config.steps, stop_after)
@@ -408,7 +409,7 @@ def train_and_evaluate(
     evaluation = None
     if final_step >= config.steps:
         host_state = jax.device_get(state)
-        evaluation = evaluate(host_state, config, group_sizes, l2, data["test"])
+        evaluation = evaluate(host_state, config, group_sizes, l2, data["test"], compiler_options)
         evaluation["seconds"] = {"features": t_features, "training": t_train}
         (workdir / "evaluation.json").write_text(json.dumps(evaluation, indent=2))
         log("test split: " + json.dumps(evaluation["summary"]))
@@ -416,11 +417,12 @@ def train_and_evaluate(
     return {"workdir": str(workdir), "step": final_step, "metrics": last, "evaluation": evaluation}
 
 
-def evaluate(state: dict, config: PoseNetConfig, group_sizes, l2: bool, test) -> dict[str, Any]:
+def evaluate(state: dict, config: PoseNetConfig, group_sizes, l2: bool, test,
+             compiler_options: tuple[tuple[str, Any], ...] = ()) -> dict[str, Any]:
     """Median (and mean) position (m) and rotation (deg) errors of ``state`` on ``test``."""
     from sand_jax.heads import posenet
 
-    inputs = inputs_of(state.get("variables"), test.images, group_sizes, l2)
+    inputs = inputs_of(state.get("variables"), test.images, group_sizes, l2, compiler_options)
     x_hat, q_hat = posenet.predict(state["head"], state["reference"], inputs, blocks=config.blocks, width=config.width)
     dx = posenet.position_error(x_hat, test.positions)
     dq = posenet.rotation_error_deg(q_hat, test.quaternions)
