@@ -60,36 +60,37 @@ def _run(config, tmp_path, name, **kwargs):
                                         compiler_options=FAST_COMPILE, **kwargs)
 
 
-def _head_leaves(run_dir):
-    from sand_jax import heads
-
-    run = heads.load_run(run_dir)
-    return run.config["step"], [np.asarray(x) for x in __import__("jax").tree.leaves(run.head)]
-
-
 def test_interrupted_run_resumes_exactly(tiny, tmp_path):
-    full = _run(tiny, tmp_path, "full")
-    assert full["step"] == 2 and np.isfinite(full["metrics"]["loss"])
+    import jax
+
+    from sand_jax import checkpoint, heads
+
+    # The uninterrupted reference: the run's own compiled step twice from its initial state,
+    # on the run's batches (no checkpoint in between).
+    init_key, head_key = jax.random.split(jax.random.key(tiny.seed))
+    sand_variables, sizes, l2, _ = disparity.load_features(tiny, init_key)
+    init_state, frozen_step, _ = disparity.make_steps(tiny, sizes, l2, FAST_COMPILE)
+    state = jax.device_put(init_state(head_key, sand_variables), jax.devices()[0])
+    for step in range(2):
+        batch = disparity.make_batch(FlatSource(), tiny, step)
+        state, metrics = frozen_step(state, {k: batch[k] for k in ("left", "right", "disparity", "valid", "labels")})
+    reference = jax.device_get(state["head"])
+    assert np.isfinite(float(metrics["loss"]))
+
     _run(tiny, tmp_path, "cut", stop_after=1)
-    step, _ = _head_leaves(tmp_path / "cut")
-    assert step == 1
+    assert sorted(p.name for p in (tmp_path / "cut" / "checkpoints").glob("[0-9]*")) == ["1"]
     resumed = _run(tiny, tmp_path, "cut")
-    assert resumed["step"] == 2
-    (s1, a), (s2, b) = _head_leaves(tmp_path / "full"), _head_leaves(tmp_path / "cut")
-    assert s1 == s2 == 2 and len(a) == len(b)
-    for x, y in zip(a, b):
-        np.testing.assert_array_equal(x, y)
+    assert resumed["step"] == 2 and np.isfinite(resumed["metrics"]["loss"])
+    b = heads.load_run(tmp_path / "cut")
+    assert b.config["step"] == 2
+    for x, y in zip(jax.tree.leaves(reference), jax.tree.leaves(b.head), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     lines = [json.loads(x) for x in (tmp_path / "cut" / disparity.METRICS_FILE).read_text().splitlines()]
     assert [x["step"] for x in lines] == [1, 2] and lines[0]["phase"] == "frozen"
     # The run's SAND branch reads like any training run's (frozen: unchanged from its start).
-    import jax
-
-    from sand_jax import checkpoint
-
-    variables, config = checkpoint.load(tmp_path / "cut")
     start, _ = checkpoint.load(tiny.features)
-    assert config["task"] == "disparity" and config["n_dims"] == 4
-    for x, y in zip(jax.tree.leaves(variables), jax.tree.leaves(start)):
+    assert b.config["task"] == "disparity" and b.config["n_dims"] == 4
+    for x, y in zip(jax.tree.leaves(b.variables), jax.tree.leaves(start), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 

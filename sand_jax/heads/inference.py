@@ -134,4 +134,15 @@ def load_run(path: str | os.PathLike, step: int | None = None) -> HeadRun:
     head = state.get("head") if isinstance(state, dict) else None
     if not isinstance(head, dict) or "params" not in head:
         raise checkpoint.CheckpointError(f"{run_dir}: step {config['step']} holds no head variables")
+    # The head's arrays against the digests written with them (checkpoint.load verified the
+    # SAND variables); a checkpoint from before digests existed is checked for finiteness.
+    mngr = checkpoint.manager(run_dir, read_only=True)
+    try:
+        digests = mngr.restore(config["step"], args=ocp.args.Composite(checksums=ocp.args.JsonRestore()))["checksums"]
+    except Exception:  # no checksums item in older checkpoints
+        digests = None
+    finally:
+        mngr.close()
+    checkpoint.verify_tree(head, digests if isinstance(digests, dict) else None,
+                           f"{run_dir}: step {config['step']}", prefix="head")
     return HeadRun(variables, jax.tree.map(jnp.asarray, head), config)
