@@ -25,10 +25,14 @@ ANNULUS_STATIC = ("image_hw", "alpha", "beta", "n", "proposals")
 _annulus = jax.jit(mining.annulus, static_argnames=ANNULUS_STATIC)
 
 
+# The image sizes come from a few values (each is one compile); alpha and beta are traced.
+_annulus_dynamic_radii = jax.jit(mining.annulus, static_argnames=("image_hw", "n", "proposals"))
+
+
 @settings(max_examples=25, deadline=None)
 @given(
-    h=st.integers(2, 120),
-    w=st.integers(2, 120),
+    h=st.sampled_from([2, 3, 31, 120]),
+    w=st.sampled_from([2, 5, 64, 119]),
     fx=st.floats(0, 1),
     fy=st.floats(0, 1),
     strategy=st.sampled_from([(0.0, math.inf), (0.0, 25.0), (0.0, 75.0), (3.0, 9.0)]),
@@ -37,7 +41,7 @@ _annulus = jax.jit(mining.annulus, static_argnames=ANNULUS_STATIC)
 def test_negatives_stay_in_the_clipped_annulus(h, w, fx, fy, strategy, seed):
     alpha, beta = strategy
     point = np.array([[fx * (w - 1), fy * (h - 1)]], np.float32)
-    neg = _annulus(jax.random.key(seed), point, (h, w), alpha=alpha, beta=beta, n=16)
+    neg = _annulus_dynamic_radii(jax.random.key(seed), point, (h, w), alpha=alpha, beta=beta, n=16)
     chex.assert_shape(neg, (1, 16, 2))
     chex.assert_type(neg, jnp.float32)
     neg = np.asarray(neg)

@@ -193,7 +193,7 @@ def test_two_devices_give_the_same_trajectory_as_one():
         assert jax.device_count() == 2, jax.devices()
         out = {}
         for devices in (1, 2):
-            cfg = resolve(TrainConfig(crop_hw=(32, 32), positives=32, min_positives=8,
+            cfg = resolve(TrainConfig(data="photos", crop_hw=(32, 32), positives=32, min_positives=8,
                                       negatives=2, steps=2, batch_size=2, devices=devices,
                                       log_every=1, checkpoint_every=2, eval_points=0))
             with tempfile.TemporaryDirectory() as d:
@@ -271,7 +271,7 @@ def test_closing_evaluation_scores_the_trained_and_the_initial_network(tmp_path,
         return {"middlebury": {"kernel_sum": float(kernel.sum())}}
 
     monkeypatch.setattr(train.heldout, "evaluate_heldout", fake_evaluate)
-    config = tiny_config(eval_points=8)
+    config = tiny_config(eval_points=8, eval_every=0)  # the closing evaluation only
     run = tmp_path / "run"
     result = train_and_evaluate(config, run, log=lambda s: None)
     assert json.loads((run / "evaluation.json").read_text()) == result["evaluation"]
