@@ -8,8 +8,11 @@
   :func:`segmentation_loss` (PSMNet's weights 0.5 / 0.7 / 1.0 over the three outputs);
 - :func:`confusion_matrix`, :func:`iou`, :func:`disparity_scores` (EPE, bad-1/2/3, KITTI D1)
   for evaluation; :func:`predict` on whole images, :func:`load_run` for ``train.disparity`` runs.
+
+:mod:`sand_jax.heads.posenet` holds the PoseNet regressor of self-localisation (section 5).
 """
 
+from sand_jax.heads import posenet
 from sand_jax.heads.cost_volume import POOLINGS, cost_volume, downsample_features
 from sand_jax.heads.hourglass import (
     DisparityNet,
@@ -54,6 +57,7 @@ __all__ = [
     "init_net",
     "iou",
     "load_run",
+    "posenet",
     "predict",
     "segmentation_loss",
     "smooth_l1",
