@@ -145,6 +145,7 @@ def test_a_truncated_file_is_a_one_line_error_and_silences_only_closed_loop_nois
     # dropped, every other unraisable error still reaches the previous hook.
     noise = types.SimpleNamespace(exc_value=RuntimeError("Event loop is closed"))
     other = types.SimpleNamespace(exc_value=RuntimeError("something else"))
+    seen.clear()  # reports of an earlier test's reads may have arrived before the filter
     sys.unraisablehook(noise)
     sys.unraisablehook(other)
     assert seen == [other]

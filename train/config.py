@@ -140,7 +140,7 @@ class TrainConfig:
         return strategies_lib.split_channels(self.n_dims, len(self.strategies))
 
     def to_json(self) -> dict[str, Any]:
-        return {f.name: _jsonable(getattr(self, f.name)) for f in dataclasses.fields(self)}
+        return dataclass_to_json(self)
 
 
 def _jsonable(v):
@@ -257,6 +257,12 @@ def validate(c: TrainConfig) -> None:
 # Command line
 
 
+def field_parser(tp) -> Any:
+    """The argparse ``type=`` of a config field of type ``tp``: tuples as comma-separated
+    lists, bools as true/false (also 1/0, yes/no, on/off). Shared by every trainer's flags."""
+    return _field_parser(tp)
+
+
 def _field_parser(tp) -> Any:
     origin = typing.get_origin(tp)
     if origin is tuple:
@@ -323,17 +329,28 @@ def _from_jsonable(tp: Any, v: Any, name: str) -> Any:
     raise TypeError(f"{name}: expected {tp.__name__}, got {v!r}")
 
 
-def from_json(data: dict[str, Any]) -> TrainConfig:
-    """The config saved by :meth:`TrainConfig.to_json` (extra keys, e.g. checkpoint markers,
-    are ignored; a value of the wrong type is a ``TypeError`` naming the field)."""
+def dataclass_to_json(config: Any) -> dict[str, Any]:
+    """A config dataclass as JSON values (tuples as lists, non-finite floats as strings)."""
+    return {f.name: _jsonable(getattr(config, f.name)) for f in dataclasses.fields(config)}
+
+
+def dataclass_from_json(cls: type, data: dict[str, Any]) -> Any:
+    """The inverse of :func:`dataclass_to_json` for the config dataclass ``cls`` (extra keys,
+    e.g. checkpoint markers, are ignored; a value of the wrong type is a ``TypeError`` naming
+    the field)."""
     if not isinstance(data, dict):
         raise TypeError(f"expected a JSON object, got {type(data).__name__}")
-    hints = typing.get_type_hints(TrainConfig)
+    hints = typing.get_type_hints(cls)
     values = {
         f.name: _from_jsonable(hints[f.name], data[f.name], f.name)
-        for f in dataclasses.fields(TrainConfig) if f.name in data
+        for f in dataclasses.fields(cls) if f.name in data
     }
-    return TrainConfig(**values)
+    return cls(**values)
+
+
+def from_json(data: dict[str, Any]) -> TrainConfig:
+    """The config saved by :meth:`TrainConfig.to_json` (:func:`dataclass_from_json`)."""
+    return dataclass_from_json(TrainConfig, data)
 
 
 def dumps(config: TrainConfig) -> str:

@@ -12,6 +12,8 @@ import math
 import typing
 from typing import Any
 
+from train.config import dataclass_from_json, dataclass_to_json, field_parser
+
 TASKS = ("disparity", "segmentation")
 DATA_SOURCES = ("rendered", "disparity")
 SECTIONS = ("model", "optim", "data", "run")
@@ -75,8 +77,7 @@ class DisparityConfig:
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.metadata["section"] == name}
 
     def to_json(self) -> dict[str, Any]:
-        return {f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v
-                for f in dataclasses.fields(self)}
+        return dataclass_to_json(self)
 
 
 def validate(c: DisparityConfig) -> None:
@@ -114,21 +115,6 @@ def validate(c: DisparityConfig) -> None:
     need(c.eval_pairs >= 0, "eval_pairs", "must be non-negative")
 
 
-def _parser_for(tp) -> Any:
-    if typing.get_origin(tp) is tuple:
-        conv = _parser_for(typing.get_args(tp)[0])
-        return lambda s: tuple(conv(x) for x in s.split(",") if x != "")
-    if tp is bool:
-        def parse_bool(s: str) -> bool:
-            if s.lower() in ("1", "true", "yes", "on"):
-                return True
-            if s.lower() in ("0", "false", "no", "off"):
-                return False
-            raise argparse.ArgumentTypeError(f"expected true/false, got {s!r}")
-        return parse_bool
-    return tp
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m train.disparity",
@@ -139,7 +125,7 @@ def build_parser() -> argparse.ArgumentParser:
     hints = typing.get_type_hints(DisparityConfig)
     for f in dataclasses.fields(DisparityConfig):
         shown = ",".join(map(str, f.default)) if isinstance(f.default, tuple) else f.default
-        parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=_parser_for(hints[f.name]),
+        parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=field_parser(hints[f.name]),
                             default=None, metavar=f.name.upper(), help=f"(default: {shown!r})")
     return parser
 
@@ -154,11 +140,8 @@ def parse_args(argv: list[str] | None) -> tuple[DisparityConfig, str | None]:
 
 
 def from_json(data: dict[str, Any]) -> DisparityConfig:
-    """The config saved by :meth:`DisparityConfig.to_json` (other keys are ignored)."""
-    hints = typing.get_type_hints(DisparityConfig)
-    values = {f.name: tuple(data[f.name]) if typing.get_origin(hints[f.name]) is tuple else data[f.name]
-              for f in dataclasses.fields(DisparityConfig) if f.name in data}
-    return DisparityConfig(**values)
+    """The config saved by :meth:`DisparityConfig.to_json` (other keys are ignored; types checked)."""
+    return dataclass_from_json(DisparityConfig, data)
 
 
 def dumps(config: DisparityConfig) -> str:

@@ -14,6 +14,8 @@ import re
 import typing
 from typing import Any
 
+from train.config import dataclass_from_json, dataclass_to_json, field_parser
+
 SECTIONS = ("model", "optim", "data", "run")
 
 
@@ -70,8 +72,7 @@ class PoseNetConfig:
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.metadata["section"] == name}
 
     def to_json(self) -> dict[str, Any]:
-        return {f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v
-                for f in dataclasses.fields(self)}
+        return dataclass_to_json(self)
 
     @property
     def raw(self) -> bool:
@@ -117,21 +118,6 @@ def validate(c: PoseNetConfig) -> None:
     need(c.keep_checkpoints >= 1, "keep_checkpoints", "must be at least 1")
 
 
-def _parser_for(tp) -> Any:
-    if typing.get_origin(tp) is tuple:
-        conv = _parser_for(typing.get_args(tp)[0])
-        return lambda s: tuple(conv(x) for x in s.split(",") if x != "")
-    if tp is bool:
-        def parse_bool(s: str) -> bool:
-            if s.lower() in ("1", "true", "yes", "on"):
-                return True
-            if s.lower() in ("0", "false", "no", "off"):
-                return False
-            raise argparse.ArgumentTypeError(f"expected true/false, got {s!r}")
-        return parse_bool
-    return tp
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m train.posenet",
@@ -143,7 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
     for f in dataclasses.fields(PoseNetConfig):
         shown = ",".join(map(str, f.default)) if isinstance(f.default, tuple) else f.default
         bare = {"nargs": "?", "const": True} if hints[f.name] is bool else {}  # --finetune alone means true
-        parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=_parser_for(hints[f.name]),
+        parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=field_parser(hints[f.name]),
                             default=None, metavar=f.name.upper(), help=f"(default: {shown!r})", **bare)
     return parser
 
@@ -158,11 +144,8 @@ def parse_args(argv: list[str] | None) -> tuple[PoseNetConfig, str | None]:
 
 
 def from_json(data: dict[str, Any]) -> PoseNetConfig:
-    """The config saved by :meth:`PoseNetConfig.to_json` (other keys are ignored)."""
-    hints = typing.get_type_hints(PoseNetConfig)
-    values = {f.name: tuple(data[f.name]) if typing.get_origin(hints[f.name]) is tuple else data[f.name]
-              for f in dataclasses.fields(PoseNetConfig) if f.name in data}
-    return PoseNetConfig(**values)
+    """The config saved by :meth:`PoseNetConfig.to_json` (other keys are ignored; types checked)."""
+    return dataclass_from_json(PoseNetConfig, data)
 
 
 def dumps(config: PoseNetConfig) -> str:
