@@ -35,14 +35,10 @@ from typing import Any, Callable
 import numpy as np
 
 from sand_jax.data.record import DataError
-from train.disparity_config import ConfigError, DisparityConfig, dumps, from_json, parse_args
+from train import rundir
+from train.rundir import METRICS_FILE, TrainingError
+from train.disparity_config import ConfigError, DisparityConfig, parse_args
 
-CONFIG_FILE = "config.json"
-METRICS_FILE = "metrics.jsonl"
-
-
-class TrainingError(RuntimeError):
-    """The run cannot go on (a non-finite loss); the message names the step."""
 
 
 # ----------------------------------------------------------------------------------- data
@@ -264,29 +260,9 @@ def default_workdir(config: DisparityConfig) -> Path:
     return Path("runs") / f"disparity-{config.task}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
-def prepare_workdir(config: DisparityConfig, workdir: Path) -> bool:
-    """Creates or checks the run directory; True when it resumes a run with this very config
-    (a directory holding anything else is refused, never overwritten)."""
-    path = workdir / CONFIG_FILE
-    if workdir.exists() and not workdir.is_dir():
-        raise ConfigError(f"workdir: {workdir} exists and is not a directory")
-    if workdir.is_dir() and any(workdir.iterdir()):
-        if not path.is_file():
-            raise ConfigError(f"workdir: {workdir} is not empty and holds no {CONFIG_FILE}; refusing to write into it")
-        try:
-            saved = from_json(json.loads(path.read_text()))
-        except (ValueError, TypeError) as e:
-            raise ConfigError(f"workdir: {path} is not a train.disparity config ({e})") from None
-        if saved != config:
-            differ = [f.name for f in dataclasses.fields(DisparityConfig) if getattr(saved, f.name) != getattr(config, f.name)]
-            raise ConfigError(f"workdir: {workdir} holds a run with a different config (differs in: "
-                              f"{', '.join(differ)}); use another --workdir")
-        return True
-    workdir.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(dumps(config))
-    os.replace(tmp, path)
-    return False
+def prepare_workdir(config, workdir: Path) -> bool:
+    """:func:`train.rundir.prepare_workdir` for this trainer's config."""
+    return rundir.prepare_workdir(config, workdir, what="a train.disparity config")
 
 
 def _fmt_time(seconds: float) -> str:
@@ -422,19 +398,7 @@ def evaluate_rendered(state: dict, config: DisparityConfig, group_sizes, l2: boo
 
 
 def main(argv: list[str] | None = None) -> int:
-    from sand_jax.checkpoint import CheckpointError
-
-    try:
-        config, workdir = parse_args(argv)
-        try:
-            train_and_evaluate(config, workdir)
-        except TrainingError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 3
-    except (ConfigError, DataError, CheckpointError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
+    return rundir.exit_status(lambda: train_and_evaluate(*parse_args(argv)))
 
 
 if __name__ == "__main__":

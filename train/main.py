@@ -13,25 +13,18 @@ from __future__ import annotations
 
 import sys
 
-from sand_jax.checkpoint import CheckpointError
-from sand_jax.data.record import DataError
-from train.config import ConfigError, parse_args
+from train.config import parse_args
+from train.rundir import exit_status
 
 
 def main(argv: list[str] | None = None) -> int:
-    try:
+    def run() -> None:
         config, workdir = parse_args(argv)
-        from train.trainer import TrainingError, train_and_evaluate  # heavy: after flag checks
+        from train.trainer import train_and_evaluate  # heavy: after flag checks
 
-        try:
-            train_and_evaluate(config, workdir)
-        except TrainingError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 3
-    except (ConfigError, DataError, CheckpointError) as e:
-        print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
-        return 2
-    return 0
+        train_and_evaluate(config, workdir)
+
+    return exit_status(run)
 
 
 if __name__ == "__main__":

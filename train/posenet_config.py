@@ -14,17 +14,13 @@ import re
 import typing
 from typing import Any
 
-from train.config import dataclass_from_json, dataclass_to_json, field_parser
+from train.config import ConfigError, dataclass_from_json, dataclass_to_json, field_parser
 
 SECTIONS = ("model", "optim", "data", "run")
 
 
 def _field(section: str, default: Any) -> Any:
     return dataclasses.field(default=default, metadata={"section": section})
-
-
-class ConfigError(ValueError):
-    """An impossible or unknown setting; the message names it."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -8,7 +8,6 @@ uninterrupted run would have.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import os
@@ -25,15 +24,10 @@ from sand_jax import protocol
 from sand_jax.data.loader import Loader, usable_record
 from sand_jax.data.record import DataError
 from train import step as step_lib
-from train.config import ConfigError, TrainConfig, dumps, from_json
+from train.config import ConfigError, TrainConfig
 from train.data import build_training_source
+from train.rundir import METRICS_FILE, TrainingError, prepare_workdir  # noqa: F401 (re-exported)
 
-CONFIG_FILE = "config.json"
-METRICS_FILE = "metrics.jsonl"
-
-
-class TrainingError(RuntimeError):
-    """The run cannot go on (for instance a non-finite loss); the message names the step."""
 
 
 def default_workdir(config: TrainConfig) -> Path:
@@ -72,41 +66,6 @@ def require_optional_dependencies(config: TrainConfig) -> None:
             raise ConfigError(
                 "tensorboard: event files need tensorboardX: pip install 'sand-jax[tensorboard]'"
             ) from None
-
-
-def prepare_workdir(config: TrainConfig, workdir: Path) -> bool:
-    """Creates or checks the run directory; returns True when it resumes an existing run.
-
-    A non-empty directory is only reused when it holds a run with exactly this config; anything
-    else is refused (never overwritten).
-    """
-    config_path = workdir / CONFIG_FILE
-    if workdir.exists() and not workdir.is_dir():
-        raise ConfigError(f"workdir: {workdir} exists and is not a directory")
-    if workdir.is_dir() and any(workdir.iterdir()):
-        if not config_path.is_file():
-            raise ConfigError(
-                f"workdir: {workdir} is not empty and holds no {CONFIG_FILE}; refusing to write into it"
-            )
-        try:
-            saved = from_json(json.loads(config_path.read_text()))
-        except (ValueError, TypeError) as e:
-            raise ConfigError(f"workdir: {config_path} is not a sand-jax training config ({e})") from None
-        if saved != config:
-            differ = [
-                f.name for f in dataclasses.fields(TrainConfig)
-                if getattr(saved, f.name) != getattr(config, f.name)
-            ]
-            raise ConfigError(
-                f"workdir: {workdir} holds a run with a different config (differs in: "
-                f"{', '.join(differ)}); refusing to overwrite it — use another --workdir"
-            )
-        return True
-    workdir.mkdir(parents=True, exist_ok=True)
-    tmp = config_path.with_suffix(".json.tmp")
-    tmp.write_text(dumps(config))
-    os.replace(tmp, config_path)  # atomic: a reader never sees half a config
-    return False
 
 
 CORRUPT_SUBDIR = "corrupt_checkpoints"
