@@ -23,9 +23,15 @@ DEFAULT_PRESET = "32D-GL"  # the best of G, L and GL on rendered scenes (README,
 DATA_SOURCES = ("photos", "scenes", "kitti", "disparity", "flow", "depth")
 
 
+PRECISIONS = ("fp32", "bf16")  # compute dtype of the update step (--precision)
+
+
 SECTIONS = ("model", "mining", "optim", "data", "run")
 # What the compiled update step depends on (with the crop size, which picks compiler options).
-STEP_SECTIONS = ("model", "mining", "optim")
+STEP_PRECISIONS = ("fp32", "bf16")  # compute dtype of the update step (--precision)
+
+
+SECTIONS = ("model", "mining", "optim")
 
 
 def _field(section: str, default: Any) -> Any:
@@ -96,6 +102,9 @@ class TrainConfig:
     grad_clip: float = _field("optim", 1.0)  # global-norm clipping; 0 (or inf) disables
     weight_decay: float = _field("optim", 0.0)
     bn_momentum: float = _field("optim", 0.9)  # Flax convention (PyTorch 0.1); the published network's
+    # Compute dtype of the update step: fp32, or bf16 (bfloat16 compute, float32 master weights,
+    # optimiser state, loss and batch-norm statistics).
+    precision: str = _field("optim", "fp32")
 
     # Bookkeeping.
     seed: int = _field("run", 0)
@@ -108,6 +117,13 @@ class TrainConfig:
     eval_every: int = _field("run", 50)
     tensorboard: bool = _field("run", False)
     distributed: bool = _field("run", False)  # call jax.distributed.initialize() (multi-host)
+    # Multi-process by hand: all three, or none for auto-detection from the environment (SLURM,
+    # ...). Only with --distributed true.
+    coordinator_address: str = _field("run", "")  # HOST:PORT of process 0
+    num_processes: int = _field("run", 0)  # 0: auto-detect
+    process_id: int = _field("run", -1)  # -1: auto-detect
+    # Input pipeline: worker processes preparing pairs (0: in this process).
+    data_workers: int = _field("data", 0)
 
     def section(self, name: str) -> dict[str, Any]:
         """The fields of section ``name`` (one of ``SECTIONS``) and their values."""
@@ -246,6 +262,16 @@ def validate(c: TrainConfig) -> None:
     need(c.grad_clip >= 0, "grad_clip", "must be non-negative (0 or inf disables)")
     need(c.weight_decay >= 0, "weight_decay", "must be non-negative")
     need(0 <= c.bn_momentum < 1, "bn_momentum", "must be in [0, 1)")
+    need(c.precision in PRECISIONS, "precision", f"must be one of {', '.join(PRECISIONS)}")
+    need(c.data_workers >= 0, "data_workers", "must be non-negative (0: prepare pairs in this process)")
+    manual = (bool(c.coordinator_address), c.num_processes != 0, c.process_id != -1)
+    need(all(manual) or not any(manual), "coordinator_address",
+         "--coordinator-address, --num-processes and --process-id go together (or none: auto-detect)")
+    need(not any(manual) or c.distributed, "distributed", "--coordinator-address etc. need --distributed true")
+    if all(manual):
+        need(":" in c.coordinator_address, "coordinator_address", "must be HOST:PORT")
+        need(c.num_processes >= 1, "num_processes", "must be at least 1")
+        need(0 <= c.process_id < c.num_processes, "process_id", "must be in [0, num_processes)")
     need(c.log_every >= 1, "log_every", "must be at least 1")
     need(c.checkpoint_every >= 1, "checkpoint_every", "must be at least 1")
     need(c.keep_checkpoints >= 1, "keep_checkpoints", "must be at least 1")
