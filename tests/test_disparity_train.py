@@ -140,6 +140,7 @@ def test_every_field_is_a_flag_and_round_trips():
     validate(DisparityConfig())  # the defaults are valid
     # The compiled steps depend on the model and optim sections and the crop only.
     assert disparity.step_key(dataclasses.replace(TINY, seed=5, log_every=3)) == disparity.step_key(TINY)
+    assert disparity.step_key(dataclasses.replace(TINY, steps=7, finetune_after=3)) == disparity.step_key(TINY)
     assert disparity.step_key(dataclasses.replace(TINY, width=3)) != disparity.step_key(TINY)
 
 
@@ -166,3 +167,49 @@ def test_eval_disparity_refuses_bad_runs(tiny, tmp_path, capsys):
     assert eval_disparity.main([tiny.features]) == 2  # a SAND run, not a train.disparity run
     err = capsys.readouterr().err
     assert "not a train.disparity run" in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.fixture(scope="module")
+def finetuned(tiny, tmp_path_factory):
+    """TINY with its second step fine-tuning the SAND branch (one frozen step, one fine-tuning;
+    the frozen step is the compiled one of the resume test: the loop's length is not in the key)."""
+    config = dataclasses.replace(tiny, steps=2, finetune_after=1)
+    workdir = tmp_path_factory.mktemp("ft") / "run"
+    result = disparity.train_and_evaluate(config, workdir, log=lambda s: None, source=FlatSource(),
+                                          compiler_options=FAST_COMPILE)
+    return config, workdir, result
+
+
+def test_the_finetuning_step_trains_the_sand_branch(finetuned):
+    import jax
+
+    from sand_jax import checkpoint, heads
+
+    config, workdir, result = finetuned
+    assert result["step"] == 2 and np.isfinite(result["metrics"]["loss"])
+    lines = [json.loads(x) for x in (workdir / disparity.METRICS_FILE).read_text().splitlines()]
+    assert [x["phase"] for x in lines] == ["frozen", "finetune"]
+    run = heads.load_run(workdir)
+    start, _ = checkpoint.load(config.features)
+    moved = [not np.array_equal(np.asarray(x), np.asarray(y))
+             for x, y in zip(jax.tree.leaves(run.variables["params"]), jax.tree.leaves(start["params"]), strict=True)]
+    # One fine-tuning step moves the branch's weights (only those that got a gradient), all finite.
+    assert sum(moved) > len(moved) // 2
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(run.variables))
+
+
+def test_eval_disparity_end_to_end_writes_scores_and_pictures(finetuned, tmp_path):
+    from eval import disparity as eval_disparity
+
+    _, workdir, _ = finetuned
+    out = tmp_path / "out"
+    # Middlebury only (the rendered pairs go through the same predict and scores).
+    assert eval_disparity.main([f"tiny={workdir}", "--scale", "0.2", "--max-disparity", "16",
+                                "--rendered-pairs", "0", "--out", str(out)]) == 0
+    results = json.loads((out / "disparity.json").read_text())
+    methods = results["middlebury"]["methods"]
+    assert set(methods) == {"tiny: hourglass", "tiny: WTA", "StereoBM", "StereoSGBM"}
+    for scores in methods.values():
+        s = scores["all"]
+        assert 0 <= s["bad_3"] <= s["bad_2"] <= s["bad_1"] <= 100 and s["epe"] >= 0
+    assert (out / "disparity.md").exists() and (out / "middlebury_tiny_hourglass.png").exists()

@@ -159,7 +159,8 @@ def _optimizer(lr: float, clip: float):
 def step_key(config: DisparityConfig) -> DisparityConfig:
     """``config`` with every field the steps do not depend on (all but the model and optim
     sections and the crop size) at its default: equal keys, equal compiled steps."""
-    keep = {"crop_hw"} | set(config.section("model")) | set(config.section("optim"))
+    # The loop's length and switch point are read by the loop, not traced into the steps.
+    keep = ({"crop_hw"} | set(config.section("model")) | set(config.section("optim"))) - {"steps", "finetune_after"}
     return dataclasses.replace(config, **{f.name: f.default for f in dataclasses.fields(config) if f.name not in keep})
 
 
