@@ -34,8 +34,8 @@ from typing import Any
 import jax
 import numpy as np
 
-import sand_jax
 from sand_jax import checkpoint, evaluation, protocol
+from sand_jax import models as models_lib
 from sand_jax.data.record import DataError, PairRecord
 
 # Orbax logs a warning for every read-only checkpoint manager; the scripts only read.
@@ -116,10 +116,9 @@ class Model:
         return evaluation.DenseModel(self.dense, name=self.label)
 
 
-@functools.lru_cache(maxsize=None)
-def random_variables(n_dims: int, seed: int = 0):
-    """Random-init variables (cached: initialising compiles the network once per n_dims)."""
-    return sand_jax.init(jax.random.key(seed), n_dims)
+# The MODEL strings are resolved by the library (sand_jax.models), shared with
+# ``python -m sand_jax export`` and ``describe``; the cache is shared with it too.
+random_variables = models_lib.random_variables
 
 
 def load_model(arg: str) -> Model:
@@ -130,57 +129,11 @@ def load_model(arg: str) -> Model:
     if not spec.strip() or spec.strip() in ("init:", "random:"):
         # An empty path would silently mean the current directory.
         raise EvalError(f"{arg!r}: empty MODEL (expected [LABEL=]RUN, a checkpoint, a .pth file, random:N or init:RUN)")
-    if spec.startswith("random:"):
-        parts = spec.split(":")
-        try:
-            n_dims = int(parts[1])
-            seed = int(parts[2]) if len(parts) > 2 else 0
-            if n_dims < 1 or len(parts) > 3:
-                raise ValueError
-        except (ValueError, IndexError):
-            raise EvalError(f"{spec!r}: expected random:N or random:N:SEED with N >= 1") from None
-        variables = random_variables(n_dims, seed)
-        return Model(label or f"random-init {n_dims}D", spec, variables, {"n_dims": n_dims}, (n_dims,), ())
-    if spec.startswith("init:"):
-        return _initial_model(label, spec)
-    path = Path(spec)
-    if not path.exists():
-        raise EvalError(f"{spec}: no such run directory, checkpoint or file")
-    if path.is_file():
-        variables = checkpoint.load_torch(path)
-        n_dims = sand_jax.n_dims_of(variables)
-        config = {"n_dims": n_dims, "source": str(path)}
-        return Model(label or path.stem, spec, variables, config, (n_dims,), ())
-    variables, config = checkpoint.load(path)
-    n_dims = sand_jax.n_dims_of(variables)
-    sizes, names = protocol.channel_groups(config, n_dims)
-    if not label:
-        run = path.absolute()
-        label = f"{run.parent.parent.name}@{run.name}" if run.parent.name == checkpoint.CHECKPOINT_SUBDIR else run.name
-    return Model(label, spec, variables, config, sizes, names)
-
-
-def _initial_model(label: str, spec: str) -> Model:
-    """``init:RUN``: the run's step-0 variables, from the config of its latest checkpoint."""
-    run = Path(spec[len("init:"):])
-    if not run.exists():
-        raise EvalError(f"{spec}: no such run directory {run}")
-    _, stored = checkpoint.load(run)
     try:
-        n_dims, seed = int(stored["n_dims"]), int(stored["seed"])
-        scale = float(stored.get("descriptor_init_scale", 1.0))
-        if n_dims < 1 or not scale > 0:
-            raise ValueError(f"n_dims {n_dims}, descriptor_init_scale {scale}")
-    except (KeyError, ValueError, TypeError) as e:
-        raise EvalError(f"{spec}: the run's config cannot be rebuilt ({type(e).__name__}: {e})") from None
-    try:
-        init_key, _ = protocol.run_keys(seed)
-    except ValueError as e:
-        raise EvalError(f"{spec}: the run's config cannot be rebuilt ({e})") from None
-    variables = protocol.initial_variables(init_key, n_dims, descriptor_init_scale=scale)
-    sizes, names = protocol.channel_groups(stored, n_dims)
-    config_row = {**stored, "step": 0}  # the network before its first update
-    return Model(label or f"init of {run.absolute().name}", spec, variables, config_row, sizes, names)
+        variables, info = models_lib.load_model_spec(spec)
+    except models_lib.ModelSpecError as e:
+        raise EvalError(str(e)) from None
+    return Model(label or info.label, spec, variables, info.config, info.group_sizes, info.group_names)
 
 
 def load_models(args: Sequence[str]) -> list[Model]:
