@@ -28,10 +28,7 @@ PRECISIONS = ("fp32", "bf16")  # compute dtype of the update step (--precision)
 
 SECTIONS = ("model", "mining", "optim", "data", "run")
 # What the compiled update step depends on (with the crop size, which picks compiler options).
-STEP_PRECISIONS = ("fp32", "bf16")  # compute dtype of the update step (--precision)
-
-
-SECTIONS = ("model", "mining", "optim")
+STEP_SECTIONS = ("model", "mining", "optim")
 
 
 def _field(section: str, default: Any) -> Any:
