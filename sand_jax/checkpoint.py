@@ -9,6 +9,8 @@ Run directory layout (written by ``python -m train.main`` or :func:`save`)::
         state/                 {'variables': {'params', 'batch_stats'}, ...training state}
         config/                the config as JSON, with FORMAT_VERSION and n_dims
         checksums/             a BLAKE2 digest of every array of state/, by tree path
+        data/                  the input pipeline's iterator state, one JSON file per
+                               process (grain's checkpoint handler; training only)
 
 Orbax writes each step into a temporary folder and renames it when complete, so a run killed
 mid-save leaves the previous checkpoints intact. The digests are of the arrays' values, not of
@@ -34,7 +36,7 @@ from sand_jax.network import POOL_BRANCHES, STAGES
 
 FORMAT_VERSION = 1
 CHECKPOINT_SUBDIR = "checkpoints"
-ITEMS = ("state", "config", "checksums")
+ITEMS = ("state", "config", "checksums", "data")
 
 Variables = dict[str, Any]
 
@@ -189,18 +191,49 @@ def save(
 
 
 def write_step(
-    mngr: ocp.CheckpointManager, step: int, state: Any, stored_config: dict[str, Any]
+    mngr: ocp.CheckpointManager, step: int, state: Any, stored_config: dict[str, Any],
+    data_state: dict[str, Any] | None = None,
 ) -> None:
-    """Writes one step (``state`` pytree + the :func:`checkpoint_config`) and waits for it."""
-    mngr.save(
-        step,
-        args=ocp.args.Composite(
-            state=ocp.args.StandardSave(state),
-            config=ocp.args.JsonSave(stored_config),
-            checksums=ocp.args.JsonSave(tree_checksums(state)),
-        ),
+    """Writes one step (``state`` pytree + the :func:`checkpoint_config`) and waits for it.
+
+    ``data_state``: this process's input-pipeline iterator state
+    (:meth:`sand_jax.data.pipeline.Pipeline.get_state`), saved in ``data/`` through grain's
+    Orbax handler: every process writes its own file (the others' items are process 0's)."""
+    items = dict(
+        state=ocp.args.StandardSave(state),
+        config=ocp.args.JsonSave(stored_config),
+        checksums=ocp.args.JsonSave(tree_checksums(state)),
     )
+    if data_state is not None:
+        import grain
+
+        from sand_jax.data.pipeline import IteratorState
+
+        items["data"] = grain.checkpoint.CheckpointSave(IteratorState(data_state))
+    mngr.save(step, args=ocp.args.Composite(**items))
     mngr.wait_until_finished()
+
+
+def read_data_state(mngr: ocp.CheckpointManager, step: int) -> dict[str, Any] | None:
+    """This process's input-pipeline state saved with ``step`` (None when the step has none:
+    written by :func:`save`, or before pipelines saved theirs). Raises
+    :class:`CheckpointError` when it is there but unreadable."""
+    where = f"{mngr.directory}/{step}"
+    if not (Path(mngr.directory) / str(step) / "data").is_dir():
+        return None
+    import grain
+
+    from sand_jax.data.pipeline import IteratorState
+
+    try:
+        restored = mngr.restore(
+            step, args=ocp.args.Composite(data=grain.checkpoint.CheckpointRestore(IteratorState()))
+        )["data"]
+    except Exception as e:  # a missing process file, bad JSON
+        raise CheckpointError(f"{where}: cannot restore the data iterator state ({_one_line(e)})") from None
+    if not isinstance(restored.value, dict):
+        raise CheckpointError(f"{where}: the data iterator state is not a JSON object")
+    return restored.value
 
 
 def read_step(mngr: ocp.CheckpointManager, step: int, abstract_state: Any) -> Any:

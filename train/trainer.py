@@ -3,7 +3,15 @@
 Data order and PRNG keys depend only on ``(seed, step)``: the batch of step ``s`` is built from
 global sample indices ``s * batch_size + b`` and the step's key is the seed key with ``s``
 folded in. Resuming from a checkpoint of step ``k`` therefore continues exactly as the
-uninterrupted run would have.
+uninterrupted run would have; the input pipeline's iterator state is saved with every
+checkpoint and restored with it.
+
+Several processes (``--distributed true``): each prepares only the rows of the global batch its
+own devices hold (``sand_jax.data.pipeline``) and contributes them with
+``jax.make_array_from_process_local_data``; process 0 alone writes ``config.json``,
+``metrics.jsonl``, TensorBoard events, the learning curves and the closing evaluation, every
+process takes part in the Orbax checkpoints (which process 0's primary host writes, the data
+iterator states one file per process) and every process restores them.
 """
 
 from __future__ import annotations
@@ -21,13 +29,13 @@ import numpy as np
 
 from sand_jax import checkpoint as ckpt
 from sand_jax import protocol
-from sand_jax.data.loader import Loader, usable_record
+from sand_jax.data.loader import usable_record
+from sand_jax.data.pipeline import Pipeline
 from sand_jax.data.record import DataError
 from train import step as step_lib
 from train.config import ConfigError, TrainConfig
 from train.data import build_training_source
 from train.rundir import METRICS_FILE, TrainingError, prepare_workdir  # noqa: F401 (re-exported)
-
 
 
 def default_workdir(config: TrainConfig) -> Path:
@@ -76,13 +84,26 @@ def restore_latest_intact(workdir: Path, abstract_state: Any, log: Callable[[str
     (``(0, None)`` when the run saved none). Newer damaged steps are moved, never deleted, to
     ``workdir/corrupt_checkpoints/`` (so that the resumed run can save those steps again), each
     with a warning naming it; when no step is intact nothing is moved and the run is refused."""
+    step, state, _ = restore_run(workdir, abstract_state, log)
+    return step, state
+
+
+def restore_run(
+    workdir: Path, abstract_state: Any, log: Callable[[str], None], *, move_damaged: bool = True
+) -> tuple[int, Any, dict[str, Any] | None]:
+    """:func:`restore_latest_intact`, also returning this process's data iterator state of the
+    restored step (None for a step saved without one). A step whose iterator state cannot be
+    read is damaged like one whose arrays cannot. ``move_damaged=False`` (processes other than
+    0) only reads, and warns."""
     mngr = ckpt.manager(workdir, read_only=True)
     try:
         steps = sorted(mngr.all_steps(), reverse=True)
         bad: list[tuple[int, str]] = []
+        data_state = None
         for step in steps:
             try:
                 state = ckpt.read_step(mngr, step, abstract_state)
+                data_state = ckpt.read_data_state(mngr, step)
                 break
             except ckpt.CheckpointError as e:
                 bad.append((step, str(e)))
@@ -91,13 +112,16 @@ def restore_latest_intact(workdir: Path, abstract_state: Any, log: Callable[[str
     finally:
         mngr.close()
     if not steps:
-        return 0, None
+        return 0, None, None
     if state is None:
         raise ckpt.CheckpointError(
             f"workdir: no intact checkpoint in {workdir} (newest: {bad[0][1]}); nothing was changed "
             f"— move the damaged steps out of {workdir / ckpt.CHECKPOINT_SUBDIR} to start afresh"
         )
     for step, why in bad:
+        if not move_damaged:
+            log(f"warning: checkpoint step {step} is damaged ({why}); process 0 moves it")
+            continue
         target = workdir / CORRUPT_SUBDIR / str(step)
         n = 1
         while target.exists():
@@ -106,7 +130,7 @@ def restore_latest_intact(workdir: Path, abstract_state: Any, log: Callable[[str
         target.parent.mkdir(exist_ok=True)
         os.replace(workdir / ckpt.CHECKPOINT_SUBDIR / str(step), target)
         log(f"warning: checkpoint step {step} is damaged ({why}); moved it to {target}")
-    return int(steps[len(bad)]), state
+    return int(steps[len(bad)]), state, data_state
 
 
 def trim_metrics(path: Path, step: int) -> None:
@@ -129,8 +153,18 @@ def trim_metrics(path: Path, step: int) -> None:
 
 
 def choose_devices(config: TrainConfig) -> int:
-    """``config.devices``, or the most devices that divide the batch (split evenly over them)."""
+    """``config.devices``, or the most devices that divide the batch (split evenly over them).
+    With several processes every device of every process is used (each process must hold
+    part of the batch), so the batch must split over all of them."""
     available = jax.device_count()
+    if jax.process_count() > 1:
+        if config.batch_size % available or config.devices not in (0, available):
+            raise ConfigError(
+                f"batch-size: {jax.process_count()} processes with {available} devices in all need "
+                f"a batch that splits over all of them (a multiple of {available}; got "
+                f"--batch-size {config.batch_size}, --devices {config.devices})"
+            )
+        return available
     if config.devices:
         if config.devices > available:
             raise ConfigError(f"devices: {config.devices} requested, {available} available")
@@ -141,18 +175,82 @@ def choose_devices(config: TrainConfig) -> int:
     return n
 
 
-def _global_array(value: np.ndarray, sharding) -> jax.Array:
-    """A sharded global array from the host copy of the whole batch (every process holds it,
-    so this also works across hosts: each fills only its addressable shards)."""
-    return jax.make_array_from_callback(value.shape, sharding, lambda index: value[index])
+def initialize_distributed(config: TrainConfig) -> None:
+    """``jax.distributed.initialize`` for ``--distributed true``: with the coordinator, process
+    count and id of the flags when they are given, else detected from the environment (SLURM,
+    Cloud TPU, ...). On CPUs the processes' collectives use gloo (JAX's default)."""
+    if not config.distributed or jax.distributed.is_initialized():  # once per process
+        return
+    manual = {}
+    if config.coordinator_address:
+        manual = dict(coordinator_address=config.coordinator_address,
+                      num_processes=config.num_processes, process_id=config.process_id)
+    try:
+        jax.distributed.initialize(**manual)
+    except (RuntimeError, ValueError) as e:  # no coordinator found, or a bad address
+        raise ConfigError(f"distributed: jax.distributed.initialize() failed: {' '.join(str(e).split())[:300]}") from None
+
+
+def process_rows(sharding, batch_size: int) -> tuple[int, int]:
+    """``(lo, hi)``: the rows of the global batch that this process's devices hold under the
+    batch ``sharding`` (all rows in one process)."""
+    spans = sorted(
+        (index[0].start or 0, batch_size if index[0].stop is None else index[0].stop)
+        for index in sharding.addressable_devices_indices_map((batch_size,)).values()
+    )
+    lo, hi = spans[0][0], spans[0][1]
+    for a, b in spans[1:]:
+        if a > hi:
+            raise ConfigError(f"devices: this process's devices hold rows {spans} of the batch, not one block")
+        hi = max(hi, b)
+    return lo, hi
+
+
+def _on_process_0(fn: Callable[[], bool], what: str) -> bool:
+    """``fn()`` run by process 0 alone, its (boolean) answer given to every process; an error
+    there is raised there and, as a ConfigError naming ``what``, in the others."""
+    if jax.process_count() == 1:
+        return fn()
+    from jax.experimental import multihost_utils
+
+    answer, error = 0, None
+    if jax.process_index() == 0:
+        try:
+            answer = int(bool(fn()))
+        except Exception as e:  # raised below, after the others heard of it
+            answer, error = -1, e
+    answer = int(multihost_utils.broadcast_one_to_all(np.int32(answer)))
+    if error is not None:
+        raise error
+    if answer < 0:
+        raise ConfigError(f"{what}: process 0 refused it (its error says why)")
+    return bool(answer)
+
+
+def _local(x: Any) -> np.ndarray:
+    """This process's copy of a replicated array (every process holds all of it)."""
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        x = x.addressable_data(0)
+    return np.asarray(x)
 
 
 def _host_metrics(metrics: dict[str, jax.Array]) -> dict[str, Any]:
     out = {}
-    for k, v in jax.device_get(metrics).items():
-        v = np.asarray(v)
+    for k, v in metrics.items():
+        v = _local(v)
         out[k] = float(v) if v.ndim == 0 else [float(x) for x in v.ravel()]
     return out
+
+
+def _summed_over_processes(counts: dict[str, int]) -> dict[str, int]:
+    """Per-process counts summed over all processes (every process must call this)."""
+    if jax.process_count() == 1:
+        return counts
+    from jax.experimental import multihost_utils
+
+    keys = sorted(counts)
+    gathered = multihost_utils.process_allgather(np.array([counts[k] for k in keys], np.int64))
+    return dict(zip(keys, (int(x) for x in np.asarray(gathered).reshape(-1, len(keys)).sum(0))))
 
 
 CURVE_KEYS = ("mu_pos", "global_auc", "local_auc")
@@ -175,7 +273,7 @@ class LearningCurve:
         return step % self.config.eval_every == 0
 
     def __call__(self, state) -> dict[str, dict[str, float]]:
-        variables = jax.device_get(state["variables"])
+        variables = jax.tree.map(_local, state["variables"])
         dense_fn = protocol.dense_function(
             variables, group_sizes=self.config.group_sizes, l2_normalize=self.config.l2_normalize
         )
@@ -241,11 +339,11 @@ def train_and_evaluate(
       holds the held-out scores per set and, under ``'initial'``, those of the run's step-0
       network.
     """
-    if config.distributed:
-        try:
-            jax.distributed.initialize()
-        except (RuntimeError, ValueError) as e:  # no coordinator found, or a bad address
-            raise ConfigError(f"distributed: jax.distributed.initialize() failed: {' '.join(str(e).split())[:300]}") from None
+    initialize_distributed(config)
+    primary = jax.process_index() == 0
+    if not primary:
+        user_log, index = log, jax.process_index()
+        log = lambda s: user_log(f"[process {index}] {s}")  # noqa: E731
     workdir = Path(workdir) if workdir is not None else default_workdir(config)
     # Everything that can be refused is checked before the first write.
     check_workdir(workdir)
@@ -255,40 +353,53 @@ def train_and_evaluate(
     check_source(source, config)
     n_devices = choose_devices(config)
     # The learning curve's held-out and training-source pairs are drawn here, before any write.
-    curve = LearningCurve(config, source) if config.eval_every and config.eval_points else None
-    resumed = prepare_workdir(config, workdir)
+    curve = LearningCurve(config, source) if primary and config.eval_every and config.eval_points else None
+    resumed = _on_process_0(lambda: prepare_workdir(config, workdir), "workdir")
     mesh = step_lib.make_mesh(n_devices)
     train_step = step_lib.jitted_train_step(config, mesh)
     replicated = step_lib.state_sharding(mesh)
     batch_sharding = step_lib.batch_sharding(mesh)
+    rows = process_rows(batch_sharding, config.batch_size)
 
     init_key, step_key = step_lib.seed_keys(config)
     make_state = lambda: step_lib.initial_state(config, init_key)  # noqa: E731
-    start, state = 0, None
+    start, state, data_state = 0, None, None
     if resumed:
         abstract = jax.eval_shape(make_state)
         abstract = jax.tree.map(
             lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=replicated), abstract
         )
-        start, state = restore_latest_intact(workdir, abstract, log)
+        start, state, data_state = restore_run(workdir, abstract, log, move_damaged=primary)
+        if jax.process_count() > 1:
+            from jax.experimental import multihost_utils
+
+            multihost_utils.assert_equal(start, f"the processes restored different steps of {workdir}")
         if state is not None:
             log(f"resumed {workdir} from step {start}")
-        trim_metrics(workdir / METRICS_FILE, start)
-    if state is None:
-        state = jax.device_put(make_state(), replicated)
+        if primary:
+            trim_metrics(workdir / METRICS_FILE, start)
+    if jax.process_count() == 1:
+        if state is None:
+            state = jax.device_put(make_state(), replicated)
+        step_key = jax.device_put(step_key, replicated)
+    else:  # device_put cannot reach other processes' devices: every process builds its copy
+        if state is None:
+            state = jax.jit(make_state, out_shardings=replicated)()
+        step_key = jax.jit(lambda: step_lib.seed_keys(config)[1], out_shardings=replicated)()
     mngr = ckpt.manager(workdir, keep=config.keep_checkpoints)
-    step_key = jax.device_put(step_key, replicated)
 
     checkpoint_config = ckpt.checkpoint_config(config.to_json(), state["variables"])
 
-    def save(state_to_save, at_step: int) -> None:
+    def save(state_to_save, at_step: int, pipeline_state: dict[str, Any]) -> None:
         if at_step not in mngr.all_steps():
-            ckpt.write_step(mngr, at_step, state_to_save, checkpoint_config)
+            ckpt.write_step(mngr, at_step, state_to_save, checkpoint_config, pipeline_state)
 
-    writer = _tensorboard_writer(workdir) if config.tensorboard else None
+    writer = _tensorboard_writer(workdir) if config.tensorboard and primary else None
     metrics_path = workdir / METRICS_FILE
 
     def write_metrics(line: dict[str, Any]) -> None:
+        if not primary:
+            return
         with metrics_path.open("a") as f:
             f.write(json.dumps(line) + "\n")
         if writer is not None:
@@ -299,18 +410,26 @@ def train_and_evaluate(
     end = config.steps if stop_after is None else min(config.steps, stop_after)
     log(
         f"training {config.preset} ({config.n_dims}D, strategies {','.join(config.strategies)}) "
-        f"on '{config.data}' for steps {start}..{config.steps} on {n_devices} device(s); run: {workdir}"
+        f"on '{config.data}' for steps {start}..{config.steps} on {n_devices} device(s)"
+        + (f" of {jax.process_count()} processes" if jax.process_count() > 1 else "")
+        + (f", {config.data_workers} data worker(s)" if config.data_workers else "")
+        + f"; run: {workdir}"
     )
     last: dict[str, Any] = {}
     if start < end:
-        loader = Loader(
-            source, seed=config.seed, batch_size=config.batch_size, start_step=start,
-            min_positives=config.min_positives, num_steps=end - start,
-        )
+        try:
+            loader = Pipeline(
+                source, seed=config.seed, batch_size=config.batch_size, start_step=start,
+                stop=end, end=config.steps, rows=rows, workers=config.data_workers,
+                min_positives=config.min_positives, state=data_state,
+            )
+        except ValueError as e:  # a saved iterator state of another pipeline layout
+            raise ckpt.CheckpointError(f"workdir: step {start} of {workdir}: {e}") from None
         progress = Progress(config.steps, start)
         window_t0, window_steps = time.perf_counter(), 0
         skipped = {"skipped_corrupt": 0, "skipped_few_positives": 0}
         data_time = {"data_seconds": 0.0, "wait_seconds": 0.0}
+        global_shape = lambda a: (config.batch_size, *a.shape[1:])  # noqa: E731
         try:
             for step, batch, stats in loader:
                 for k in skipped:
@@ -320,7 +439,8 @@ def train_and_evaluate(
                 for message in stats.get("errors", ()):
                     log(f"step {step}: skipped a pair: {message}")
                 arrays = {
-                    k: _global_array(np.asarray(batch[k]), batch_sharding)
+                    k: jax.make_array_from_process_local_data(
+                        batch_sharding, np.asarray(batch[k]), global_shape(batch[k]))
                     for k in ("image1", "image2", "matches", "valid")
                 }
                 new_state, metrics = train_step(state, arrays, step_key)
@@ -337,38 +457,42 @@ def train_and_evaluate(
                 done = step + 1
                 window_steps += 1
                 is_log = done % config.log_every == 0 or done == end
-                if curve is not None and curve.due(done):
-                    host["heldout"] = curve(state)
+                if config.eval_every and config.eval_points and done % config.eval_every == 0:
+                    if curve is not None:
+                        host["heldout"] = curve(state)
                     is_log = True
                 if is_log:
                     now = time.perf_counter()
                     host["steps_per_second"] = window_steps / max(now - window_t0, 1e-9)
-                    # Per-step data preparation (in the background thread) and the time the
-                    # step actually waited for it, averaged over the logging window.
+                    # Per-step data preparation (in the background thread or the workers) and
+                    # the time the step actually waited for it, averaged over the logging
+                    # window (process 0's: each process prepares its own rows).
                     host.update({k: v / window_steps for k, v in data_time.items()})
-                    host.update(skipped)  # totals since this process started
+                    host.update(_summed_over_processes(skipped))  # totals since the processes started
                     host["available_positives"] = float(np.mean(batch["num_available"]))
                     host["step"] = done
                     window_t0, window_steps = now, 0
                     data_time = dict.fromkeys(data_time, 0.0)
                     write_metrics(host)
                     last = host
-                progress.update(done, host, force_line=is_log)
+                if primary:
+                    progress.update(done, host, force_line=is_log)
                 if done % config.checkpoint_every == 0 or done == end:
-                    save(state, done)
+                    save(state, done, loader.get_state())
         finally:
             loader.close()
             if writer is not None:
                 writer.close()
     mngr.close()
-    final_step = int(jax.device_get(state["step"]))
+    final_step = int(_local(state["step"]))
     log(f"saved step {final_step} to {workdir / ckpt.CHECKPOINT_SUBDIR}")
 
     evaluation = None
-    if final_step >= config.steps and config.eval_points > 0:
+    if final_step >= config.steps and config.eval_points > 0 and primary:
         from train.heldout import evaluate_heldout
 
-        evaluation = evaluate_heldout(jax.device_get(state["variables"]), config, log=log)
+        variables = jax.tree.map(_local, state["variables"])
+        evaluation = evaluate_heldout(variables, config, log=log)
         # The same scores for this run's own random initialisation (step 0), the baseline a
         # recipe has to beat: the random SAND network already separates matches well.
         log("the initial (random) network of this run:")

@@ -72,6 +72,17 @@ def usable_record(
     return _sample(source, seed, min_positives, max_attempts, index, stats)[1]
 
 
+def check_batch_shapes(step: int, indices: list[int], records: list[PairRecord]) -> None:
+    """Raises :class:`DataError` when the records of one batch differ in an array's shape."""
+    for name in _FIELDS:
+        shapes = {np.shape(getattr(r, name)) for r in records}
+        if len(shapes) > 1:
+            raise DataError(
+                f"step {step}: records of indices {indices} differ in {name} shape "
+                f"{sorted(shapes)}; give the source a fixed crop size"
+            )
+
+
 def _build_batch(
     source: PairSource, seed: int, batch_size: int, min_positives: int, max_attempts: int,
     step: int,
@@ -83,13 +94,7 @@ def _build_batch(
         used, record = _sample(source, seed, min_positives, max_attempts, step * batch_size + b, stats)
         indices.append(used)
         records.append(record)
-    for name in _FIELDS:
-        shapes = {np.shape(getattr(r, name)) for r in records}
-        if len(shapes) > 1:
-            raise DataError(
-                f"step {step}: records of indices {indices} differ in {name} shape "
-                f"{sorted(shapes)}; give the source a fixed crop size"
-            )
+    check_batch_shapes(step, indices, records)
     batch = {name: np.stack([getattr(r, name) for r in records]) for name in _FIELDS}
     batch["num_available"] = np.array([r.num_available for r in records], np.int64)
     batch["index"] = np.array(indices, np.int64)
