@@ -95,6 +95,34 @@ def test_regressor_shapes_and_resnet34_size():
         jax.eval_shape(net.apply, variables, x[0])
 
 
+def _stem_moments(head, inputs):
+    """Mean and variance over all ``inputs`` of the regressor's stem convolution (the input of
+    its first batch norm), by lax.conv (not the module)."""
+    kernel = np.asarray(head["params"]["Conv_0"]["kernel"])
+    y = np.asarray(jax.lax.conv_general_dilated(jnp.asarray(inputs), jnp.asarray(kernel), (2, 2), ((3, 3), (3, 3)),
+                                                dimension_numbers=("NHWC", "HWIO", "NHWC")), np.float64)
+    return y.mean((0, 1, 2)), y.var((0, 1, 2))
+
+
+def test_recompute_batch_stats_are_the_population_moments():
+    net = posenet.PoseNet(blocks=(1,), width=4)
+    x = np.random.default_rng(0).standard_normal((5, 16, 16, 3)).astype(np.float32)
+    head = jax.jit(net.init, compiler_options=dict(FAST_COMPILE))(jax.random.key(0), x[:1])
+    order = np.array([4, 0, 3, 1, 2])  # batches (4, 0) and (3, 1); image 2, the remainder, left out
+    new = posenet.recompute_batch_stats(head, x, blocks=(1,), width=4, batch_size=2, order=order)
+    mean, var = _stem_moments(head, x[[4, 0, 3, 1]])
+    np.testing.assert_allclose(np.asarray(new["batch_stats"]["BatchNorm_0"]["mean"]), mean, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(new["batch_stats"]["BatchNorm_0"]["var"]), var, rtol=1e-4, atol=1e-6)
+    assert not np.allclose(var, _stem_moments(head, x)[1], rtol=1e-3)  # image 2 would change them
+    # Deeper layers change too; the parameters do not.
+    block = new["batch_stats"]["BasicBlock_0"]["BatchNorm_0"]["var"]
+    assert not np.allclose(np.asarray(block), np.asarray(head["batch_stats"]["BasicBlock_0"]["BatchNorm_0"]["var"]))
+    for a, b in zip(jax.tree.leaves(new["params"]), jax.tree.leaves(head["params"])):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="permutation"):
+        posenet.recompute_batch_stats(head, x, blocks=(1,), width=4, batch_size=2, order=np.zeros(5, int))
+
+
 # ------------------------------------------------------------------------------ the data
 
 
@@ -153,15 +181,15 @@ def test_rendered_scene_writes_and_reads_back(tmp_path):
 # ------------------------------------------------------------------------------ training
 
 
-def synthetic_splits(n_train=6, n_test=3, nan_position=False):
+def synthetic_splits(n_train=6, n_test=3, nan_position=False, hw=HW):
     """Views whose brightness pattern encodes the pose: enough for real (if tiny) learning."""
     rng = np.random.default_rng(0)
 
     def split(n, prefix):
         positions = rng.uniform(-1, 1, (n, 3))
         quaternions = Rotation.random(n, random_state=int(rng.integers(1 << 30))).as_quat()[:, [3, 0, 1, 2]]
-        ramp = np.linspace(0, 1, HW[1])[None, :, None]
-        images = np.clip(0.5 + 0.4 * positions[:, None, None, :] * ramp + 0.05 * rng.standard_normal((n, *HW, 3)), 0, 1)
+        ramp = np.linspace(0, 1, hw[1])[None, :, None]
+        images = np.clip(0.5 + 0.4 * positions[:, None, None, :] * ramp + 0.05 * rng.standard_normal((n, *hw, 3)), 0, 1)
         if nan_position:
             positions[:] = np.nan
         return cambridge.PoseSplit(tuple(f"{prefix}/{i}.png" for i in range(n)), np.round(images * 255).astype(np.uint8),
@@ -273,16 +301,61 @@ def tiny_sand(tmp_path_factory):
     return run
 
 
-def test_frozen_sand_features_train_the_regressor_only(tiny_sand, tmp_path):
+# The runs on the SAND branch: the smallest --image-hw (its gradient runs on 116x116 with the
+# zero border) and one compiled feature pass (chunks of 2) for all of them.
+SAND_HW = (16, 16)
+SAND_DATA = dict(n_train=2, n_test=2, hw=SAND_HW)
+
+
+@pytest.fixture(scope="module")
+def frozen_sand_run(tiny_sand, tmp_path_factory):
+    """Two frozen steps on the tiny SAND branch's features (the reference of the fine-tuning test)."""
+    config = dataclasses.replace(TINY, features=str(tiny_sand), image_hw=SAND_HW)
+    path = tmp_path_factory.mktemp("posenet") / "frozen"
+    return path, _run(config, path, data=synthetic_splits(**SAND_DATA))
+
+
+def test_frozen_sand_features_train_the_regressor_only(tiny_sand, frozen_sand_run):
     from sand_jax import checkpoint
 
-    config = dataclasses.replace(TINY, features=str(tiny_sand), steps=1)
-    result = _run(config, tmp_path / "frozen", data=synthetic_splits(n_train=2, n_test=2))
-    assert result["step"] == 1 and np.isfinite(result["metrics"]["loss"]) and result["evaluation"] is not None
-    run = posenet.load_run(tmp_path / "frozen")
+    path, result = frozen_sand_run
+    assert result["step"] == 2 and np.isfinite(result["metrics"]["loss"]) and result["evaluation"] is not None
+    run = posenet.load_run(path)
     assert run.config["n_dims"] == 4 and run.config["features"] == str(tiny_sand)
     start, _ = checkpoint.load(tiny_sand)
     for x, y in zip(jax.tree.leaves(run.variables), jax.tree.leaves(start)):  # frozen: the branch as it started
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     # The regressor's stem reads the 4 SAND channels, not the 3 of the image.
     assert run.head["params"]["Conv_0"]["kernel"].shape[2] == 4
+
+
+def test_finetuning_step_trains_the_sand_branch(tiny_sand, frozen_sand_run, tmp_path):
+    """One frozen step, then one fine-tuning step (--finetune-after 1), against the frozen run
+    of the same two steps."""
+    from sand_jax import checkpoint
+
+    data = synthetic_splits(**SAND_DATA)
+    tuned = dataclasses.replace(TINY, features=str(tiny_sand), image_hw=SAND_HW, finetune=True, finetune_after=1)
+    result = _run(tuned, tmp_path / "tuned", data=data)
+    assert result["step"] == 2 and result["metrics"]["phase"] == "finetune" and result["evaluation"] is not None
+    lines = [json.loads(x) for x in (tmp_path / "tuned" / train_posenet.METRICS_FILE).read_text().splitlines()]
+    frozen_lines = [json.loads(x) for x in (frozen_sand_run[0] / train_posenet.METRICS_FILE).read_text().splitlines()]
+    assert [x["phase"] for x in lines] == ["frozen", "finetune"]
+    # At the switch the SAND branch is still the frozen one: the fine-tuning step's loss (taken
+    # before its update) is the frozen step's on the same state and batch.
+    np.testing.assert_allclose(lines[1]["loss"], frozen_lines[1]["loss"], rtol=1e-5)
+    assert lines[1]["grad_norm"] > frozen_lines[1]["grad_norm"]  # the SAND branch's gradient counts too
+    start, _ = checkpoint.load(tiny_sand)
+    run = posenet.load_run(tmp_path / "tuned")
+    moved = [not np.allclose(np.asarray(a), np.asarray(b)) for a, b in
+             zip(jax.tree.leaves(run.variables["params"]), jax.tree.leaves(start["params"]))]
+    assert sum(moved) > len(moved) // 2  # trained...
+    for a, b in zip(jax.tree.leaves(run.variables["batch_stats"]), jax.tree.leaves(start["batch_stats"])):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))  # ...with inference-mode batch norm
+    # The stored regressor's first batch norm holds the moments of the final branch's features
+    # over the training split (--recompute-bn), not the running averages of the frozen ones.
+    final = train_posenet.inputs_of(run.variables, data["train"].images, (4,), False, FAST_COMPILE)
+    mean, var = _stem_moments(run.head, final)
+    np.testing.assert_allclose(np.asarray(run.head["batch_stats"]["BatchNorm_0"]["mean"]), mean, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(run.head["batch_stats"]["BatchNorm_0"]["var"]), var, rtol=1e-4, atol=1e-6)
+    assert json.loads((tmp_path / "tuned" / "evaluation.json").read_text())["bn_recomputed_relative_change"] > 0

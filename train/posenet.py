@@ -10,6 +10,8 @@ PyTorch checkpoint, or ``random:N`` (a random N-channel SAND network seeded by `
 Frozen features are computed once for the whole training split (inference-mode batch norm);
 ``--finetune`` trains the SAND branch too from step ``--finetune-after`` at
 ``--feature-lr-scale`` times the learning rate (its batch norm keeps its running statistics).
+After the last step the regressor's batch-norm statistics are recomputed over the training split
+with the final features (``--recompute-bn``, default true; see :func:`recompute_head_stats`).
 
 Data: ``--data-root DIR``, a Cambridge Landmarks scene folder (:mod:`sand_jax.data.cambridge`),
 or by default the rendered scene of ``--scene-seed`` (written once in that layout under
@@ -162,7 +164,7 @@ def step_key(config: PoseNetConfig) -> PoseNetConfig:
     """``config`` with every field the steps do not depend on at its default (all but the model
     and optim sections and the image size): equal keys, equal compiled steps."""
     keep = {"image_hw"} | set(config.section("model")) | set(config.section("optim"))
-    drop = {"steps", "finetune_after"}  # bookkeeping of the loop, not of one step
+    drop = {"steps", "finetune_after", "recompute_bn"}  # bookkeeping of the loop, not of one step
     return dataclasses.replace(config, **{f.name: f.default for f in dataclasses.fields(config)
                                           if f.name not in keep or f.name in drop})
 
@@ -248,6 +250,39 @@ def _make_steps(config: PoseNetConfig, n_channels: int, group_sizes: tuple[int, 
     options = dict(compiler_options) or None
     return (init_state, jax.jit(frozen_step, donate_argnums=0, compiler_options=options),
             jax.jit(finetune_step, donate_argnums=0, compiler_options=options))
+
+
+def bn_order(config: PoseNetConfig, n: int) -> np.ndarray:
+    """The order of the training images in which :func:`recompute_head_stats` batches them (a
+    stream of its own: ``[seed, steps, 1]`` is no step's batch)."""
+    return np.random.default_rng([config.seed, config.steps, 1]).permutation(n)
+
+
+def recompute_head_stats(state: dict, config: PoseNetConfig, train, inputs: np.ndarray | None, group_sizes, l2: bool,
+                         compiler_options: tuple[tuple[str, Any], ...] = ()) -> tuple[dict, float]:
+    """``state`` with the regressor's batch-norm statistics replaced by those of the whole
+    training split (:func:`sand_jax.heads.posenet.recompute_batch_stats`, in batches of
+    ``batch_size``), its inputs being the features of the state's own SAND branch (``inputs``
+    when given: the frozen features). Also returns the mean relative difference between the
+    running averages it replaces and the recomputed statistics.
+
+    Why: a fine-tuned SAND branch moves its features every step (8 steps at 1e-4 moved the
+    default run's by 23 %), while the running averages (momentum 0.9) are a mean over the features
+    of the last ~10 steps: evaluated with them, the regressor's inputs are normalised off-centre
+    (README, PoseNet: 0.49 m with the running averages, 0.37 m with recomputed statistics)."""
+    import jax
+
+    from sand_jax.heads import posenet
+
+    if inputs is None:
+        inputs = inputs_of(state.get("variables"), train.images, group_sizes, l2, compiler_options)
+    head = posenet.recompute_batch_stats(state["head"], inputs, blocks=config.blocks, width=config.width,
+                                         batch_size=config.batch_size, order=bn_order(config, len(inputs)))
+    gaps = []
+    for old, new in zip(jax.tree.leaves(state["head"]["batch_stats"]), jax.tree.leaves(head["batch_stats"])):
+        old, new = np.asarray(old, np.float64), np.asarray(new, np.float64)
+        gaps.append(float(np.linalg.norm(old - new) / max(np.linalg.norm(new), 1e-12)))
+    return {**state, "head": head}, float(np.mean(gaps))
 
 
 # ------------------------------------------------------------------------------ run folder
@@ -348,6 +383,7 @@ def train_and_evaluate(
         f"steps {start}..{config.steps}" + (f" (SAND fine-tuned from {config.finetune_after})" if config.finetune else "")
         + f"; run: {workdir}")
     last: dict[str, Any] = {}
+    bn_gap = None
     t_train = time.perf_counter()
     try:
         t0, window_t0, window = time.perf_counter(), time.perf_counter(), 0
@@ -375,6 +411,12 @@ def train_and_evaluate(
                     f"orientation {host['orientation']:.4f} {rate:.2f} steps/s "
                     f"ETA {_fmt_time((config.steps - done) / rate if rate > 0 else math.inf)}")
                 last = host
+            if done == config.steps and config.recompute_bn:
+                # Part of the last step: the stored final state carries the recomputed statistics.
+                state, bn_gap = recompute_head_stats(state, config, train, None if phase_of(step) == "finetune" else inputs,
+                                                     group_sizes, l2, compiler_options)
+                log(f"recomputed the regressor's batch-norm statistics over the training split "
+                    f"(the running averages differed by {100 * bn_gap:.1f} % on average)")
             if (done % config.checkpoint_every == 0 or done == end) and done not in mngr.all_steps():
                 ckpt.write_step(mngr, done, state, meta)
     finally:
@@ -387,6 +429,8 @@ def train_and_evaluate(
         host_state = jax.device_get(state)
         evaluation = evaluate(host_state, config, group_sizes, l2, data["test"], compiler_options)
         evaluation["seconds"] = {"features": t_features, "training": t_train}
+        if bn_gap is not None:  # None on a resumed finished run: its stored state already has them
+            evaluation["bn_recomputed_relative_change"] = bn_gap
         (workdir / "evaluation.json").write_text(json.dumps(evaluation, indent=2))
         log("test split: " + json.dumps(evaluation["summary"]))
     log(f"run directory: {workdir}")

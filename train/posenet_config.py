@@ -48,6 +48,10 @@ class PoseNetConfig:
     # trained at learning_rate * feature_lr_scale (its batch norm keeps its running statistics).
     finetune_after: int = _field("optim", 0)
     feature_lr_scale: float = _field("optim", 0.1)
+    # After the last step, replace the regressor's batch-norm running averages by the statistics
+    # of the whole training split under the final input features (precise BN). With --finetune
+    # the features move every step and the running averages lag them (README, PoseNet).
+    recompute_bn: bool = _field("optim", True)
 
     # A Cambridge Landmarks scene folder (dataset_train.txt, dataset_test.txt), or "" for the
     # rendered scene of scene_seed (rendered once into runs/posenet-scenes/).

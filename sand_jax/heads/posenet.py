@@ -7,7 +7,10 @@ camera position and orientation, trained per scene.
   un-normalised quaternion (4); :func:`split_output` adds the scene's reference pose;
 - :func:`pose_loss`: PoseNet's ``||x - x_hat|| + beta ||q - q_hat / |q_hat| ||``;
 - :func:`position_error`, :func:`rotation_error_deg`: the evaluation metrics;
-- :func:`predict` on a whole split, :func:`load_run` for ``train.posenet`` runs.
+- :func:`predict` on a whole split, :func:`load_run` for ``train.posenet`` runs;
+- :func:`recompute_batch_stats`: the regressor's batch-norm statistics over a whole split
+  ("precise BN"), which ``train.posenet`` stores after its last step: with a fine-tuned SAND
+  branch the inputs move every step, and the running averages lag behind them.
 
 Quaternions are ``(w, x, y, z)``. ``q`` and ``-q`` are the same rotation: the loss takes the
 smaller of the distances to ``q_hat / |q_hat|`` and to its negation (so a prediction is never
@@ -31,6 +34,7 @@ import numpy as np
 RESNET34 = (3, 4, 6, 3)  # BasicBlocks per stage (He et al. 2016), the paper's regressor
 SMALL = (1, 1, 1, 1)  # the CPU default
 OUTPUTS = 7  # position (3) + quaternion (4)
+BN_MOMENTUM = 0.9  # Flax convention: running = momentum * running + (1 - momentum) * batch
 _EPS = 1e-8
 
 
@@ -42,7 +46,7 @@ class BasicBlock(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool) -> jax.Array:
-        norm = lambda: nn.BatchNorm(use_running_average=not train, momentum=0.9)  # noqa: E731
+        norm = lambda: nn.BatchNorm(use_running_average=not train, momentum=BN_MOMENTUM)  # noqa: E731
         y = nn.Conv(self.features, (3, 3), strides=self.stride, padding=1, use_bias=False)(x)
         y = nn.relu(norm()(y))
         y = nn.Conv(self.features, (3, 3), padding=1, use_bias=False)(y)
@@ -69,7 +73,7 @@ class PoseNet(nn.Module):
         if x.ndim != 4:
             raise ValueError(f"PoseNet input must be (B, H, W, C); got shape {x.shape}")
         x = nn.Conv(self.width, (7, 7), strides=2, padding=3, use_bias=False)(x)
-        x = nn.relu(nn.BatchNorm(use_running_average=not train, momentum=0.9)(x))
+        x = nn.relu(nn.BatchNorm(use_running_average=not train, momentum=BN_MOMENTUM)(x))
         x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
         for i, n in enumerate(self.blocks):
             for j in range(n):
@@ -190,6 +194,58 @@ def predict(
         xs.append(np.asarray(x_hat)[:len(part)])
         qs.append(np.asarray(q_hat)[:len(part)])
     return np.concatenate(xs).astype(np.float64), np.concatenate(qs).astype(np.float64)
+
+
+@functools.lru_cache(maxsize=8)
+def _batch_moments_fn(blocks: tuple[int, ...], width: int):
+    net = PoseNet(tuple(blocks), int(width))
+
+    @jax.jit
+    def moments(head, inputs):
+        # From zero running statistics, one training-mode pass leaves (1 - momentum) times this
+        # batch's mean and (biased) variance in every batch-norm layer.
+        zero = jax.tree.map(jnp.zeros_like, head["batch_stats"])
+        _, updates = net.apply({"params": head["params"], "batch_stats": zero}, inputs, train=True,
+                               mutable=["batch_stats"])
+        return jax.tree.map(lambda a: a / (1.0 - BN_MOMENTUM), updates["batch_stats"])
+
+    return moments
+
+
+def recompute_batch_stats(
+    head: Any, inputs: np.ndarray, *, blocks: Sequence[int], width: int, batch_size: int, order: np.ndarray | None = None
+) -> Any:
+    """``head`` with every batch-norm layer's running statistics replaced by those of the whole
+    of ``inputs (N, H, W, C)`` ("precise BN", Wu & Johnson 2021): the network runs in training
+    mode on consecutive batches of ``batch_size`` inputs (in ``order``, a permutation of
+    ``range(N)``, default the given order; a remainder under ``batch_size`` is left out, so every
+    batch is of the training size), and each layer gets the mean of the batch means and the
+    variance of all its inputs (the mean of ``var_b + mean_b**2`` minus the mean squared). In
+    the first layer that is exactly the population's mean and variance; deeper layers see the
+    earlier ones normalised by batch statistics, as in training."""
+    inputs = np.asarray(inputs, np.float32)
+    if inputs.ndim != 4 or len(inputs) < batch_size or batch_size < 1:
+        raise ValueError(f"inputs must be (N, H, W, C) with N >= batch_size = {batch_size}; got shape {inputs.shape}")
+    order = np.arange(len(inputs)) if order is None else np.asarray(order)
+    if sorted(order.tolist()) != list(range(len(inputs))):
+        raise ValueError("order must be a permutation of range(N)")
+    moments = _batch_moments_fn(tuple(int(b) for b in blocks), int(width))
+    batches = [jax.device_get(moments(head, inputs[order[i:i + batch_size]]))
+               for i in range(0, len(inputs) - batch_size + 1, batch_size)]
+    stats = _population(batches)
+    return {**head, "batch_stats": jax.tree.map(lambda new, old: jnp.asarray(new, jnp.asarray(old).dtype),
+                                                stats, head["batch_stats"])}
+
+
+def _population(batches: list[Any]) -> Any:
+    """Per-batch ``{'mean', 'var'}`` trees (equal batch sizes) -> those of their union."""
+    first = batches[0]
+    if set(first) == {"mean", "var"}:
+        m = np.stack([np.asarray(b["mean"], np.float64) for b in batches])
+        v = np.stack([np.asarray(b["var"], np.float64) for b in batches])
+        mean = m.mean(0)
+        return {"mean": mean, "var": np.maximum((v + m ** 2).mean(0) - mean ** 2, 0.0)}
+    return {k: _population([b[k] for b in batches]) for k in first}
 
 
 class PoseRun(NamedTuple):
