@@ -1,0 +1,421 @@
+"""Dense features of large images tile by tile, equal to the untiled map within float rounding.
+
+Plain overlapping tiles of the image cannot reproduce :func:`sand_jax.features`: two parts of
+the network are global. The spatial pyramid average-pools ``layer4``'s whole 1/4-scale map
+with windows of 64, 32, 16 and 8 cells anchored at its origin and resizes the pooled maps back
+to the whole map's size, and every resize (pyramid, 1/4 -> 1/2 scale, 1/2 scale -> full size)
+is ``align_corners`` bilinear, whose sample positions ``i (n_in - 1) / (n_out - 1)`` depend on
+the whole map's size. :func:`features_tiled` therefore runs the network in three stages:
+
+1. **Encoder, in overlapping crops, in three stages** (:data:`ENCODER_STAGES`:
+   ``firstconv`` + ``layer1``, ``layer2``, ``layer3`` + ``layer4``; pure convolution stacks),
+   each stage's output stitched on the host before the next stage reads it, so that a crop
+   overlaps its neighbours by its own stage's reach only (:func:`stage_reach`: 17 px of the
+   padded image, 63 px at 1/2 scale, 18 px at 1/4 scale; 215 padded pixels for the encoder
+   as a whole, whose ``layer4`` cells see 431 px). Crops start at multiples of the stage's
+   stride (so that its stride-2 convolution samples the whole map's grid), and a crop that
+   reaches the map's border ends exactly there, so its convolutions' zero padding is the
+   network's own. The stitched maps are small: the skip and ``layer1`` maps (32 channels at
+   1/2 scale), ``layer2`` (64) and ``layer4`` (128) at 1/4 scale.
+2. **The pyramid, globally**: pooling and the 1x1 conv-BN-ReLU of the whole ``layer4`` map
+   (a few cells).
+3. **The decoder, per output tile**, with the exact global ``align_corners`` taps
+   (:func:`sand_jax.resample.align_corners_taps`, as the network uses) restricted to the
+   rows and columns the tile needs: the pyramid maps resized to the tile's 1/4-scale window,
+   the fused upsample + ``lastconv_0`` of :func:`sand_jax.resample.upsample_conv3x3` on that
+   window, ``lastconv_1`` plus the skip, the final 1x1 conv and the final resize to the tile's
+   pixels. Nothing here depends on a receptive field: each tile's output is computed from
+   exactly the inputs and weights the whole-image network uses for those pixels.
+
+Where the result differs from the untiled map, it does so by float rounding only: the same
+taps and weights are applied in the same order, but XLA may block a convolution or matmul of
+another shape differently (measured: about 1e-6 of the map's largest value).
+
+Memory: besides the input and the ``(B, H, W, n_dims)`` output, the stitched maps above (at
+most about 20 floats per padded pixel: 8 + 8 for the skip and ``layer1``, 4 + 8 for
+``layer2`` and ``layer4``, with ``layer1`` freed before ``layer4`` exists) and one
+crop's or one tile's activations; the untiled network's largest activation, the ``(Hp/4 * Wp/4, 1152)`` product of
+the fused decoder conv, is never formed for more than one tile.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sand_jax._api import check_values, n_dims_of, prepare_images
+from sand_jax.conv import check_impl, conv2d
+from sand_jax.network import (
+    BN_EPSILON,
+    DEFAULT_PADDING,
+    POOL_BRANCHES,
+    STAGES,
+    ConvBN,
+    ResidualBlock,
+    avg_pool_floor,
+)
+from sand_jax.resample import align_corners_taps
+
+__all__ = ["ENCODER_STAGES", "encoder_reach", "features_tiled", "stage_reach", "tile_plan"]
+
+# The encoder runs in three stages, each stitched before the next reads it, so that each
+# stage's crops overlap by that stage's own reach only: (name, layers of STAGES, stride).
+ENCODER_STAGES: tuple[tuple[str, tuple[int, ...], int], ...] = (
+    ("firstconv+layer1", (0,), 2),
+    ("layer2", (1,), 2),
+    ("layer3+layer4", (2, 3), 1),
+)
+
+
+def stage_reach(stage: int) -> int:
+    """How far (in the stage's input pixels, on either side of ``stride * u``) output cell
+    ``u`` of encoder stage ``stage`` (:data:`ENCODER_STAGES`) depends on its input.
+
+    Walks the stage's 3x3 convolutions (``firstconv_0..2`` in stage 0, then two per residual
+    block of :data:`sand_jax.network.STAGES`; a shortcut never reaches further than its
+    block's convolutions): a 3x3 convolution with dilation ``d`` on a map of stride ``s``
+    (relative to the stage's input) adds ``d * s`` on each side.
+    """
+    reach, stride = 0, 1
+    if stage == 0:
+        for conv_stride in (2, 1, 1):  # firstconv_0 .. 2
+            reach += stride
+            stride *= conv_stride
+    for layer in ENCODER_STAGES[stage][1]:
+        _, blocks, _, first_stride, dilation = STAGES[layer]
+        for b in range(blocks):
+            reach += dilation * stride  # conv1 (its stride applies to its output)
+            stride *= first_stride if b == 0 else 1
+            reach += dilation * stride  # conv2
+    assert stride == ENCODER_STAGES[stage][2]
+    return reach
+
+
+def encoder_reach() -> int:
+    """The reach of the whole encoder in padded-image pixels: a ``layer4`` cell ``u`` depends
+    on padded rows ``4u - 215 .. 4u + 215`` (a 431-px receptive field)."""
+    reach, stride = 0, 1
+    for k, (_, _, s) in enumerate(ENCODER_STAGES):
+        reach += stride * stage_reach(k)
+        stride *= s
+    return reach
+
+
+# ------------------------------------------------------------------------------- the plan
+
+
+def _out_len(n_in: int, stride: int) -> int:
+    return -(-n_in // stride)
+
+
+def _axis_crops(n_in: int, stride: int, core: int, reach: int) -> tuple[list[tuple[int, int, int]], int]:
+    """``([(crop start, owned output start, owned output stop), ...], crop length)`` along one
+    axis of a stage's input of length ``n_in``: crops of one length, starting at multiples of
+    the stride (so that strided convolutions sample the whole map's grid), each owning
+    ``core`` output cells whose ``reach`` lies inside it or that end at the map's border."""
+    n_out = _out_len(n_in, stride)
+    margin = stride * math.ceil(reach / stride)
+    core = -(-n_out // -(-n_out // core))  # as many crops as `core` needs, evenly filled
+    length = stride * core + 2 * margin
+    if length >= n_in:
+        return [(0, 0, n_out)], n_in
+    # The last crop ends at the border (its zero padding is the network's own) and starts at
+    # a multiple of the stride: every crop gets a length congruent to n_in mod stride.
+    length += (n_in - length) % stride
+    crops = []
+    for k in range(-(-n_out // core)):
+        start = min(max(stride * core * k - margin, 0), n_in - length)
+        crops.append((start, core * k, min(core * (k + 1), n_out)))
+    return crops, length
+
+
+def tile_plan(hw: tuple[int, int], tile: tuple[int, int], *, padding: int = DEFAULT_PADDING) -> dict[str, Any]:
+    """The crops and tiles :func:`features_tiled` uses for an ``hw`` image (for inspection and
+    the tests).
+
+    Returns ``{'stages': [{'input_hw', 'crops': (rows, cols), 'crop_hw'}, ...] (one per
+    :data:`ENCODER_STAGES`, each axis a list of (crop start, owned output start, owned output
+    stop) in the stage's input / output pixels), 'decoder_tiles': (row starts, column starts),
+    'tile_hw'}``.
+    """
+    th, tw = _check_tile(tile)
+    h, w = int(hw[0]), int(hw[1])
+    p = int(padding)
+    sizes = (h + 2 * p, w + 2 * p)
+    stages, scale = [], 1
+    for k, (_, _, stride) in enumerate(ENCODER_STAGES):
+        scale *= stride
+        reach = stage_reach(k)
+        # An axis the tile spans whole is not cut (its memory is bounded by the image's).
+        axes = [_axis_crops(n, stride, n if t >= n_image else -(-t // scale), reach)
+                for n, t, n_image in zip(sizes, (th, tw), (h, w))]
+        stages.append({"input_hw": sizes, "crops": tuple(a[0] for a in axes),
+                       "crop_hw": tuple(a[1] for a in axes)})
+        sizes = tuple(_out_len(n, stride) for n in sizes)
+    tile_hw = (min(th, h), min(tw, w))
+    starts = tuple(sorted({min(k * t, n - t) for k in range(-(-n // t))}) for n, t in zip((h, w), tile_hw))
+    return {"stages": stages, "decoder_tiles": starts, "tile_hw": tile_hw}
+
+
+def _check_tile(tile: Any) -> tuple[int, int]:
+    try:
+        th, tw = (int(t) for t in tile)
+    except (TypeError, ValueError):
+        raise ValueError(f"tile must be two positive integers (th, tw), got {tile!r}") from None
+    if th < 1 or tw < 1:
+        raise ValueError(f"tile must be two positive integers (th, tw), got {tile!r}")
+    return th, tw
+
+
+# ---------------------------------------------------------------------------- the encoder
+
+
+class _Stage(nn.Module):
+    """Encoder stage ``index`` (:data:`ENCODER_STAGES`) of
+    :class:`sand_jax.network.SandBranch`, with the network's submodule names (so that its
+    variables apply unchanged). Stage 0 returns ``(skip, layer1)``, the others their output."""
+
+    index: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array):
+        kw = dict(conv_impl="xla")  # forward only: the same convolutions as 'custom'
+        skip = None
+        if self.index == 0:
+            x = ConvBN(32, 3, stride=2, name="firstconv_0", **kw)(x, False)
+            x = ConvBN(32, 3, name="firstconv_1", **kw)(x, False)
+            x = skip = ConvBN(32, 3, name="firstconv_2", **kw)(x, False)
+        in_channels = x.shape[-1]
+        for layer in ENCODER_STAGES[self.index][1]:
+            stage, blocks, channels, stride, dilation = STAGES[layer]
+            for b in range(blocks):
+                first = b == 0
+                x = ResidualBlock(
+                    channels, stride=stride if first else 1, dilation=dilation,
+                    project=first and (stride != 1 or in_channels != channels),
+                    name=f"{stage}_{b}", **kw,
+                )(x, False)
+                in_channels = channels
+        return (skip, x) if self.index == 0 else x
+
+
+@functools.partial(jax.jit, static_argnames=("index",))
+def _run_stage(variables, x, index):
+    return _Stage(index).apply(variables, x)
+
+
+def _stage_tiled(variables, x: np.ndarray, index: int, stage_plan: dict[str, Any]) -> tuple[np.ndarray, ...]:
+    """One encoder stage over the whole map ``x`` (host array), crop by crop; its outputs
+    (two for stage 0) stitched on the host."""
+    (rows, cols), (ch, cw) = stage_plan["crops"], stage_plan["crop_hw"]
+    stride = ENCODER_STAGES[index][2]
+    b = x.shape[0]
+    outs: list[np.ndarray] | None = None
+    n_out = (_out_len(x.shape[1], stride), _out_len(x.shape[2], stride))
+    for sr, u0, u1 in rows:
+        for sc, v0, v1 in cols:
+            got = _run_stage(variables, jnp.asarray(x[:, sr : sr + ch, sc : sc + cw]), index)
+            got = got if isinstance(got, tuple) else (got,)
+            if outs is None:
+                outs = [np.empty((b, *n_out, g.shape[-1]), np.float32) for g in got]
+            r, c = sr // stride, sc // stride
+            for o, g in zip(outs, got):
+                o[:, u0:u1, v0:v1] = np.asarray(g[:, u0 - r : u1 - r, v0 - c : v1 - c])
+            del got
+    return tuple(outs)
+
+
+# ---------------------------------------------------------------------------- the decoder
+
+
+def _bn(x, node_params, node_stats):
+    """Inference BatchNorm exactly as :class:`sand_jax.network.BatchNorm`."""
+    inv = node_params["scale"] * jax.lax.rsqrt(node_stats["var"] + BN_EPSILON)
+    return x * inv + (node_params["bias"] - node_stats["mean"] * inv)
+
+
+def _take2(x, axis, index, weights):
+    """``sum_t weights[:, t] * x[index[:, t]]`` along ``axis`` (two taps, traced indices), the
+    arithmetic of :func:`sand_jax.resample._gather_sum`."""
+    shape = (index.shape[0],) + (1,) * (x.ndim - axis - 1)
+    out = None
+    for t in range(index.shape[1]):
+        g = jnp.take(x, index[:, t], axis=axis, mode="clip") * weights[:, t].reshape(shape)
+        out = g if out is None else out + g
+    return out
+
+
+@jax.jit
+def _pyramid(variables, deep):
+    """The pooled, 1x1 conv-BN-ReLU maps of the whole ``layer4`` map (small)."""
+    params, stats = variables["params"], variables["batch_stats"]
+    maps = []
+    for name, window in POOL_BRANCHES:
+        y = avg_pool_floor(deep, window)
+        y = conv2d(y, params[name]["conv"]["kernel"], impl="xla")
+        maps.append(nn.relu(_bn(y, params[name]["bn"], stats[name]["bn"])))
+    return tuple(maps)
+
+
+@functools.partial(jax.jit, static_argnames=("window4", "window2", "conv_first"))
+def _decode_tile(variables, raw, deep, skip, pyramid, starts, taps, window4, window2, conv_first):
+    """One output tile (module docstring, stage 3).
+
+    ``starts = (a4h, a4w, a2h, a2w)``: the 1/4- and 1/2-scale windows' origins; ``taps``:
+    ``pyr_h, pyr_w`` (per pyramid map: (index, weights) of its resize to the 1/4 window),
+    ``up_h, up_w`` (per tap offset -1, 0, 1: the 1/4 -> 1/2 resize into the 1/2 window,
+    indices relative to the 1/4 window) and ``out_h, out_w`` (the final resize, indices
+    relative to the 1/2 window).
+    """
+    params, stats = variables["params"], variables["batch_stats"]
+    a4h, a4w, a2h, a2w = starts
+    b = raw.shape[0]
+    crop4 = lambda m: jax.lax.dynamic_slice(m, (0, a4h, a4w, 0), (b, *window4, m.shape[-1]))  # noqa: E731
+    parts = [crop4(raw), crop4(deep)]
+    resized = []
+    for m, (ih, wh), (iw, ww) in zip(pyramid, taps["pyr_h"], taps["pyr_w"]):
+        resized.append(_take2(_take2(m, 1, ih, wh), 2, iw, ww))
+    # [layer2, layer4, branch4, branch3, branch2, branch1], as the network concatenates
+    x = jnp.concatenate(parts + resized[::-1], axis=-1)
+
+    w = params["lastconv_0"]["conv"]["kernel"]
+    ci, co = w.shape[2], w.shape[3]
+    per_tap = jnp.transpose(w, (2, 0, 1, 3)).reshape(ci, 9 * co)
+    y = jnp.dot(x.reshape(-1, ci), per_tap, precision=jax.lax.Precision.HIGHEST)
+    y = y.reshape(b, *window4, 3, 3, co)
+    out = None
+    for ky in range(3):
+        z = None
+        for kx in range(3):
+            t = _take2(y[:, :, :, ky, kx], 2, *taps["up_w"][kx])
+            z = t if z is None else z + t
+        t = _take2(z, 1, *taps["up_h"][ky])
+        out = t if out is None else out + t
+    x = nn.relu(_bn(out, params["lastconv_0"]["bn"], stats["lastconv_0"]["bn"]))
+    x = conv2d(x, params["lastconv_1"]["kernel"], impl="xla")
+    x = x + jax.lax.dynamic_slice(skip, (0, a2h, a2w, 0), (b, *window2, skip.shape[-1]))
+    final = params["final"]["kernel"]
+    if conv_first:
+        x = conv2d(x, final, impl="xla")
+    x = _take2(_take2(x, 1, *taps["out_h"]), 2, *taps["out_w"])
+    if not conv_first:
+        x = conv2d(x, final, impl="xla")
+    return x
+
+
+def _windowed(index: np.ndarray, n_total: int, n_window: int) -> int:
+    """The origin of a ``n_window`` window of ``[0, n_total)`` that holds every index."""
+    lo, hi = int(index.min()), int(index.max()) + 1
+    assert hi - lo <= n_window
+    return min(lo, n_total - n_window)
+
+
+def _axis_taps(n_out: int, p: int, n2: int, n4: int, starts: list[int], tile: int, pyramid_sizes):
+    """Per output tile along one axis: the window origins and the taps of :func:`_decode_tile`
+    (indices relative to the windows), with the windows' (common) lengths."""
+    n_padded = n_out + 2 * p
+    finals = [align_corners_taps(n2, n_padded, p + s, p + s + tile) for s in starts]
+    window2 = min(n2, max(int(i.max()) - int(i.min()) + 1 for i, _ in finals))
+    a2s = [_windowed(i, n2, window2) for i, _ in finals]
+    ups = [[align_corners_taps(n4, n2, a2, a2 + window2, shift) for shift in (-1, 0, 1)] for a2 in a2s]
+    window4 = min(n4, max(
+        max(int(i.max()) for i, _ in u) - min(int(i.min()) for i, _ in u) + 1 for u in ups
+    ))
+    a4s = [_windowed(np.concatenate([i for i, _ in u]), n4, window4) for u in ups]
+    per_tile = []
+    for (fi, fw), a2, u, a4 in zip(finals, a2s, ups, a4s):
+        per_tile.append({
+            "a4": a4, "a2": a2,
+            "out": (fi - a2, fw),
+            "up": [(i - a4, w) for i, w in u],
+            "pyr": [align_corners_taps(n_pool, n4, a4, a4 + window4) for n_pool in pyramid_sizes],
+        })
+    return per_tile, window4, window2
+
+
+# ------------------------------------------------------------------------------ the function
+
+
+def features_tiled(
+    variables: dict[str, Any],
+    images: Any,
+    tile: tuple[int, int],
+    *,
+    padding: int = DEFAULT_PADDING,
+    conv_impl: str = "custom",
+) -> jax.Array:
+    """:func:`sand_jax.features`, computed tile by tile in bounded memory (module docstring).
+
+    Args:
+      variables, images, padding, conv_impl: as :func:`sand_jax.features` (``conv_impl`` only
+        matters for gradients, which this function does not offer: it is checked and unused).
+      tile: ``(th, tw)``, the output tile in pixels; larger tiles use more memory and repeat
+        less of the encoder's overlap (a stage's crops overlap by its reach: at a 512-px tile
+        the encoder computes about 3x the cells of the whole image, at 1024 px about 2x). A tile at least the image's size computes the whole image at once.
+
+    Returns:
+      float32 ``(H, W, n_dims)`` or ``(B, H, W, n_dims)``, equal to ``features`` within float
+      rounding.
+
+    Raises:
+      ValueError: as :func:`sand_jax.features`, or for a tile that is not two positive ints.
+    """
+    th, tw = _check_tile(tile)
+    batch, batched = prepare_images(images)
+    check_impl(conv_impl)
+    check_values(variables, batch)
+    if isinstance(batch, jax.core.Tracer):
+        raise ValueError("features_tiled cannot run under a transformation (it stitches on the host)")
+    n_dims = n_dims_of(variables)
+    b, h, w, _ = batch.shape
+    p = int(padding)
+    if p < 0:
+        raise ValueError(f"padding must be >= 0, got {padding}")
+    plan = tile_plan((h, w), (th, tw), padding=p)
+    hp, wp = h + 2 * p, w + 2 * p
+    h2, w2 = (hp + 1) // 2, (wp + 1) // 2
+    h4, w4 = (h2 + 1) // 2, (w2 + 1) // 2
+
+    # 1. the encoder, stage by stage, crop by crop, stitched on the host
+    padded = np.pad(np.asarray(batch), ((0, 0), (p, p), (p, p), (0, 0)))
+    del batch
+    skip_g, layer1 = _stage_tiled(variables, padded, 0, plan["stages"][0])
+    del padded
+    (raw_g,) = _stage_tiled(variables, layer1, 1, plan["stages"][1])
+    del layer1
+    (deep_g,) = _stage_tiled(variables, raw_g, 2, plan["stages"][2])
+    raw_g, deep_g, skip_g = jnp.asarray(raw_g), jnp.asarray(deep_g), jnp.asarray(skip_g)
+
+    # 2. the pyramid, globally
+    pyramid = _pyramid(variables, deep_g)
+    sizes_h = [m.shape[1] for m in pyramid]
+    sizes_w = [m.shape[2] for m in pyramid]
+
+    # 3. the decoder, tile by tile
+    th, tw = plan["tile_hw"]
+    rows, wh4, wh2 = _axis_taps(h, p, h2, h4, list(plan["decoder_tiles"][0]), th, sizes_h)
+    cols, ww4, ww2 = _axis_taps(w, p, w2, w4, list(plan["decoder_tiles"][1]), tw, sizes_w)
+    out = np.empty((b, h, w, n_dims), np.float32)
+    as_taps = lambda iw: (jnp.asarray(iw[0], jnp.int32), jnp.asarray(iw[1]))  # noqa: E731
+    for r0, rt in zip(plan["decoder_tiles"][0], rows):
+        for c0, ct in zip(plan["decoder_tiles"][1], cols):
+            taps = {
+                "pyr_h": [as_taps(t) for t in rt["pyr"]], "pyr_w": [as_taps(t) for t in ct["pyr"]],
+                "up_h": [as_taps(t) for t in rt["up"]], "up_w": [as_taps(t) for t in ct["up"]],
+                "out_h": as_taps(rt["out"]), "out_w": as_taps(ct["out"]),
+            }
+            starts = tuple(jnp.int32(v) for v in (rt["a4"], ct["a4"], rt["a2"], ct["a2"]))
+            tile_out = _decode_tile(
+                variables, raw_g, deep_g, skip_g, pyramid, starts, taps,
+                window4=(wh4, ww4), window2=(wh2, ww2), conv_first=n_dims < 32,
+            )
+            out[:, r0 : r0 + th, c0 : c0 + tw] = np.asarray(tile_out)
+    del raw_g, deep_g, skip_g
+    result = jnp.asarray(out)
+    return result if batched else result[0]

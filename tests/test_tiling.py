@@ -1,0 +1,137 @@
+"""Tiled dense features (``sand_jax.tiling``) against the untiled network.
+
+The reference is :func:`sand_jax.features` on the whole image. The images are long and narrow
+(600 x 117 and 117 x 610) so that each needs three encoder crops along its long axis (the
+first and last clamped to the border, the middle one not) and three decoder tiles along both
+axes, at a fraction of the cost of a large square image; ``bench/export.py`` compares the two
+at 1000 x 1500 and measures their peak memory.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import sand_jax
+from sand_jax import tiling
+
+
+def _randomised(n_dims: int, seed: int):
+    """Random weights with random BN affine parameters and running statistics (``init``'s
+    are 1 / 0 / 0 / 1, which would hide a misplaced normalisation)."""
+    variables = sand_jax.init(jax.random.key(seed), n_dims)
+    rng = np.random.default_rng(seed)
+
+    def perturb(path, leaf):
+        name = path[-1].key
+        if name == "kernel":
+            return leaf
+        if name == "var":
+            return jnp.asarray(rng.uniform(0.5, 1.5, leaf.shape), jnp.float32)
+        if name == "scale":
+            return jnp.asarray(rng.uniform(0.5, 1.5, leaf.shape), jnp.float32)
+        return jnp.asarray(rng.normal(0.0, 0.2, leaf.shape), jnp.float32)  # bias, mean
+
+    return jax.tree_util.tree_map_with_path(perturb, variables)
+
+
+def _rel(got, ref):
+    return float(np.max(np.abs(np.asarray(got) - np.asarray(ref))) / np.max(np.abs(np.asarray(ref))))
+
+
+@pytest.mark.parametrize("hw, tile", [((600, 117), (240, 40)), ((117, 610), (40, 240)), ((345, 1001), (100, 333))])
+def test_the_plan_covers_every_cell_once_from_crops_that_reach_far_enough(hw, tile):
+    plan = tiling.tile_plan(hw, tile)
+    sizes = (hw[0] + 100, hw[1] + 100)
+    for k, stage in enumerate(plan["stages"]):
+        stride, reach = tiling.ENCODER_STAGES[k][2], tiling.stage_reach(k)
+        assert stage["input_hw"] == sizes
+        for axis, n_in in enumerate(sizes):
+            n_out = -(-n_in // stride)
+            crops, length = stage["crops"][axis], stage["crop_hw"][axis]
+            owned = np.concatenate([np.arange(u0, u1) for _, u0, u1 in crops])
+            np.testing.assert_array_equal(owned, np.arange(n_out))  # a partition, in order
+            for start, u0, u1 in crops:
+                assert start % stride == 0 and 0 <= start and start + length <= n_in
+                # every owned cell's reach lies inside the crop, or the crop ends at the map's
+                # border (where its convolutions' zero padding is the network's own)
+                assert start == 0 or stride * u0 - reach >= start
+                assert start + length == n_in or stride * (u1 - 1) + reach < start + length
+        sizes = tuple(-(-n // stride) for n in sizes)
+    for axis, n in enumerate(hw):
+        t, starts = plan["tile_hw"][axis], plan["decoder_tiles"][axis]
+        covered = np.zeros(n, bool)
+        for s in starts:
+            covered[s : s + t] = True
+        assert covered.all() and starts[-1] + t == n
+
+
+@pytest.mark.parametrize("stage, channels", [(0, 3), (1, 32), (2, 64)])
+def test_each_stage_reach_is_its_measured_receptive_field(stage, channels):
+    """An input pixel changes exactly the output cells within stage_reach() of it (every
+    phase of the stride tried); the whole encoder's is the 215 px the README quotes."""
+    assert tiling.encoder_reach() == 215
+    reach, stride = tiling.stage_reach(stage), tiling.ENCODER_STAGES[stage][2]
+    variables = _randomised(8, seed=1)
+    x = np.random.default_rng(0).random((1, 4 * reach + 16, 6, channels), dtype=np.float32)
+
+    def out(a):
+        got = tiling._run_stage(variables, jnp.asarray(a), stage)
+        return np.asarray(got[1] if stage == 0 else got)[0]
+
+    base = out(x)
+    furthest = []
+    for r in range(2 * reach, 2 * reach + stride):
+        y = x.copy()
+        y[0, r, 3] += 5.0
+        rows = np.nonzero(np.abs(out(y) - base).max(axis=(1, 2)) > 0)[0]
+        assert rows.size and np.all(np.diff(rows) == 1)
+        furthest.append(max(r - stride * rows.min(), stride * rows.max() - r))
+    assert max(furthest) == reach
+
+
+@pytest.mark.parametrize("hw, tile, n_dims, batch", [
+    ((600, 117), (240, 40), 8, 2),  # final 1x1 conv before the last upsample
+    ((117, 610), (40, 240), 32, 1),  # ... and after it (n_dims >= 32)
+])
+def test_tiled_equals_untiled(hw, tile, n_dims, batch):
+    variables = _randomised(n_dims, seed=n_dims)
+    images = np.random.default_rng(n_dims).random((batch, *hw, 3), dtype=np.float32)
+    plan = tiling.tile_plan(hw, tile)
+    for stage in plan["stages"]:  # every stage is cut, one axis into three crops at least
+        assert max(len(c) for c in stage["crops"]) >= 3
+    assert min(len(t) for t in plan["decoder_tiles"]) == 3
+    got = tiling.features_tiled(variables, images, tile)
+    ref = sand_jax.features(variables, images)
+    assert got.shape == ref.shape == (batch, *hw, n_dims) and got.dtype == jnp.float32
+    assert _rel(got, ref) < 1e-5
+    # unbatched uint8 input goes through the same conversion as features
+    if batch == 1:
+        u8 = (images[0] * 255).astype(np.uint8)
+        one = tiling.features_tiled(variables, u8, tile)
+        assert one.shape == (*hw, n_dims)
+        assert _rel(one, sand_jax.features(variables, u8)) < 1e-5
+
+
+def test_a_tile_as_large_as_the_image_is_one_crop_and_one_tile():
+    plan = tiling.tile_plan((40, 50), (64, 64))
+    assert [s["crops"] for s in plan["stages"]] == [
+        ([(0, 0, 70)], [(0, 0, 75)]), ([(0, 0, 35)], [(0, 0, 38)]), ([(0, 0, 35)], [(0, 0, 38)])]
+    assert plan["decoder_tiles"] == ([0], [0]) and plan["tile_hw"] == (40, 50)
+
+
+@pytest.mark.parametrize("tile", [(0, 8), (8,), "ab", None])
+def test_bad_tiles_are_refused(tile):
+    with pytest.raises(ValueError, match="tile must be two positive integers"):
+        variables = {"params": {"final": {"kernel": jnp.zeros((1, 1, 32, 4))}}}
+        tiling.features_tiled(variables, np.zeros((8, 8, 3), np.float32), tile)
+
+
+def test_bad_images_get_the_features_messages():
+    variables = {"params": {"final": {"kernel": jnp.zeros((1, 1, 32, 4))}}}
+    with pytest.raises(ValueError, match="float values must lie in"):
+        tiling.features_tiled(variables, np.full((8, 8, 3), 255.0, np.float32), (4, 4))
+    with pytest.raises(ValueError, match="channels"):
+        tiling.features_tiled(variables, np.zeros((8, 8, 2), np.float32), (4, 4))
