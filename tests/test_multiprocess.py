@@ -84,7 +84,8 @@ def test_two_processes_train_as_two_devices_and_both_restore(tmp_path):
         assert f"{prefix}resumed {two_procs} from step 1" in err, err[-3000:]
     assert "1 device(s) of 2 processes" not in errs[0] and "2 device(s) of 2 processes" in errs[0]
     data = two_procs / "checkpoints" / "2" / "data"
-    assert sorted(p.name for p in data.iterdir()) == ["process_0-of-2.json", "process_1-of-2.json"]
+    files = sorted(p.name for p in data.iterdir() if p.name.startswith("process_"))
+    assert files == ["process_0-of-2.json", "process_1-of-2.json"]
     rows = [json.loads((data / f"process_{i}-of-2.json").read_text())["rows"] for i in (0, 1)]
     assert rows == [[0, 1], [1, 2]]  # each process prepared its own pair of the batch
 

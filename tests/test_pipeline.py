@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import numpy as np
@@ -113,6 +114,26 @@ def test_two_worker_processes_give_the_same_batches_and_resume_from_their_state(
         assert len(pids) == 2 and os.getpid() not in pids
 
 
+class DyingSource(FakeSource):
+    """Dies (as if killed for memory) in a worker process when it reaches index 3."""
+
+    def __init__(self):
+        super().__init__()
+        self.parent = os.getpid()
+
+    def get(self, seed, index):
+        if index == 3 and os.getpid() != self.parent:
+            os._exit(9)
+        return super().get(seed, index)
+
+
+def test_a_dead_worker_stops_the_pipeline_with_an_error():
+    with Pipeline(DyingSource(), seed=0, batch_size=1, stop=8, workers=1) as p:
+        with pytest.raises(RuntimeError, match="Worker process was terminated unexpectedly with exit code 9"):
+            for _ in p:
+                pass
+
+
 def test_the_iterator_state_is_saved_and_read_with_the_checkpoint(tmp_path):
     import jax.numpy as jnp
 
@@ -133,6 +154,14 @@ def test_the_iterator_state_is_saved_and_read_with_the_checkpoint(tmp_path):
 
 
 
+def alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state not in ("Z", "X")  # a zombie has exited
+
+
 def losses_of(run: Path) -> list[float]:
     return [json.loads(line)["loss"] for line in (run / "metrics.jsonl").read_text().splitlines()]
 
@@ -146,7 +175,7 @@ def test_a_run_killed_after_a_checkpoint_resumes_its_workers_exactly(tmp_path):
     run, straight = tmp_path / "killed", tmp_path / "straight"
     script = textwrap.dedent(
         f"""
-        import os, signal
+        import multiprocessing, os, signal
         from sand_jax import checkpoint
         from train.config import TrainConfig, resolve
         from train.trainer import train_and_evaluate
@@ -154,6 +183,8 @@ def test_a_run_killed_after_a_checkpoint_resumes_its_workers_exactly(tmp_path):
         def write_then_die(mngr, step, *args, write=checkpoint.write_step):
             write(mngr, step, *args)
             if step == 2:
+                workers = [p.pid for p in multiprocessing.active_children()]
+                open({str(tmp_path / "workers")!r}, "w").write(" ".join(map(str, workers)))
                 os.kill(os.getpid(), signal.SIGKILL)
 
         if __name__ == "__main__":  # the data workers import this file too
@@ -172,6 +203,13 @@ def test_a_run_killed_after_a_checkpoint_resumes_its_workers_exactly(tmp_path):
     saved = json.loads((run / "checkpoints" / "2" / "data" / "process_0-of-1.json").read_text())
     assert saved["next_step"] == 2 and saved["workers"] == 2
     assert len(losses_of(run)) == 2
+    # The orphaned data workers notice and exit.
+    workers = [int(pid) for pid in (tmp_path / "workers").read_text().split()]
+    assert len(workers) == 2
+    deadline = time.monotonic() + 20
+    while any(alive(pid) for pid in workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not any(alive(pid) for pid in workers)
     messages = []
     config = resolve(TrainConfig(**TINY, data_workers=2))
     assert train_and_evaluate(config, run, log=messages.append)["step"] == 4

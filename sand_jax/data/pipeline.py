@@ -21,13 +21,15 @@ many workers there are.
 
 Worker processes are started with ``spawn`` (grain's choice: a forked copy of a process running
 JAX threads could deadlock) and restricted to JAX's CPU backend before they prepare anything,
-so that on a GPU host no worker claims accelerator memory.
+so that on a GPU host no worker claims accelerator memory; a worker exits when the training
+process is gone (also after ``kill -9``).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import threading
 import time
 from typing import Any
 
@@ -105,8 +107,16 @@ class _StepBatch:
         return step, batch, stats
 
 
-def _cpu_only_worker(worker_index: int, worker_count: int) -> None:
-    """Runs first in every worker process: JAX (if a source uses it) stays on the CPU."""
+def _watch_parent(parent: int, interval: float = 0.5) -> None:
+    while os.getppid() == parent:
+        time.sleep(interval)
+    os._exit(1)  # the training process is gone (killed): nothing will read this worker's batches
+
+
+def _init_worker(worker_index: int, worker_count: int) -> None:
+    """Runs first in every worker process: JAX (if a source uses it) stays on the CPU, and the
+    worker exits when the training process dies, even by SIGKILL (grain's workers would
+    otherwise wait forever on a full queue)."""
     os.environ["JAX_PLATFORMS"] = "cpu"
     try:
         import jax
@@ -114,6 +124,7 @@ def _cpu_only_worker(worker_index: int, worker_count: int) -> None:
         jax.config.update("jax_platforms", "cpu")
     except Exception:  # no JAX, or its backend already chosen: nothing to restrict
         pass
+    threading.Thread(target=_watch_parent, args=(os.getppid(),), name="sand-parent-watch", daemon=True).start()
 
 
 class IteratorState:
@@ -208,7 +219,7 @@ class Pipeline:
             )
             ds = ds.mp_prefetch(
                 grain.MultiprocessingOptions(num_workers=workers, per_worker_buffer_size=max(prefetch, 1)),
-                worker_init_fn=_cpu_only_worker,
+                worker_init_fn=_init_worker,
             )
         self._iterator = iter(ds)
         if state is not None:
