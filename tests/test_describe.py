@@ -172,3 +172,35 @@ def test_bad_inputs_exit_2(folder, tmp_path, capsys):
     assert main(["describe", "random:x", str(folder / "a0.png"), "--out", str(out)]) == 2
     assert "random:N" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_a_run_trained_with_l2_normalize_gets_unit_groups(folder, variables, tmp_path):
+    """The descriptors its evaluation uses: each strategy's channels scaled to unit length."""
+    run = tmp_path / "run"
+    checkpoint.save(run, variables, {"l2_normalize": True, "strategies": ["G", "L"]}, step=3)
+    out = tmp_path / "out"
+    files = [str(folder / "sub" / f"b{i}.png") for i in range(2)]
+    assert main(["describe", str(run), *files, "--out", str(out), "--quiet"]) == 0
+    ref = _reference(variables, files)
+    for i, r in enumerate(ref):
+        with np.load(out / f"b{i}.npz") as f:
+            got = f["features"]
+        for group in (slice(0, 4), slice(4, 8)):  # two strategies share the 8 channels
+            want = r[..., group] / np.linalg.norm(r[..., group], axis=-1, keepdims=True)
+            np.testing.assert_allclose(got[..., group], want, atol=1e-5)
+
+
+def test_python_m_sand_jax_exits_2_on_bad_arguments(tmp_path):
+    import subprocess
+    import sys
+
+    done = subprocess.run(
+        [sys.executable, "-m", "sand_jax", "describe", "random:4", str(tmp_path / "missing.png"),
+         "--out", str(tmp_path / "out")],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert done.returncode == 2
+    assert done.stderr.strip() == (
+        f"python -m sand_jax describe: error: {tmp_path / 'missing.png'}: no such image, folder or matching pattern"
+    )
+    assert not (tmp_path / "out").exists()
