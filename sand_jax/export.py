@@ -108,15 +108,18 @@ def _refuse_overwrite(path: str | os.PathLike, overwrite: bool) -> Path:
 @contextlib.contextmanager
 def _quiet_jax2onnx():
     """jax2onnx 0.12.5 prints ``DEBUG: conv_dtype_enum=...`` on stdout for every convolution
-    and logs a warning for plugins of packages that are not installed; neither is ours to show."""
-    logger = logging.getLogger("jax2onnx")
-    level = logger.level
-    logger.setLevel(logging.ERROR)
+    and logs warnings for plugins of packages that are not installed, and onnx_ir for the
+    untyped shape constants of the resizes' gathers; none of it is ours to show."""
+    loggers = [logging.getLogger(name) for name in ("jax2onnx", "onnx_ir")]
+    levels = [logger.level for logger in loggers]
+    for logger in loggers:
+        logger.setLevel(logging.ERROR)
     try:
         with contextlib.redirect_stdout(io.StringIO()):
             yield
     finally:
-        logger.setLevel(level)
+        for logger, level in zip(loggers, levels):
+            logger.setLevel(level)
 
 
 def export_onnx(
