@@ -295,3 +295,47 @@ def test_conv3d_matches_lax(stride):
     assert got_t.shape == (2, 8, 12, 16, 5)
     np.testing.assert_allclose(np.asarray(conv_transpose3x3x3(x, w, impl="lax")), np.asarray(want_t), rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(np.asarray(got_t), np.asarray(want_t), rtol=1e-4, atol=1e-4)
+
+
+def test_distance_prior_is_the_normalised_wta_cost():
+    """Against sand_jax.stereo's NumPy cost volume: -scale * C / mean_inside(C), OUTSIDE_SCORE
+    where x - d < 0; its argmax is the WTA disparity."""
+    from sand_jax import stereo
+    from sand_jax.heads.hourglass import OUTSIDE_SCORE
+
+    rng = np.random.default_rng(11)
+    f1, f2 = rng.standard_normal((2, 1, 6, 20, 4)).astype(np.float32)
+    f2[0, :, 3:18] = f1[0, :, 5:20]  # exact matches at d = 2 (distance 0)
+    prior_fn = jax.jit(lambda a, b: heads.distance_prior(a, b, 8, jnp.float32(2.5)), compiler_options=FAST_COMPILE)
+    prior = np.asarray(prior_fn(jnp.asarray(f1), jnp.asarray(f2)))[0]
+    cost = stereo.cost_volume(f1[0], f2[0], 8)  # (H, W, D), inf outside
+    inside = np.isfinite(cost)
+    mean = np.where(inside, cost, 0).sum(-1, keepdims=True) / inside.sum(-1, keepdims=True)
+    expected = np.where(inside, -2.5 * np.where(inside, cost, 0) / (mean + 1e-6), OUTSIDE_SCORE)
+    np.testing.assert_allclose(np.moveaxis(prior, 0, -1), expected, rtol=1e-5, atol=1e-5)
+    wta = stereo.wta_disparity(f1[0], f2[0], max_disparity=8).disparity
+    np.testing.assert_array_equal(np.argmax(prior, axis=0), wta)
+    # Finite gradients, also through exact matches and outside levels.
+    g = jax.jit(jax.grad(lambda a, b: heads.distance_prior(a, b, 8, 2.5).clip(-100).sum(), argnums=(0, 1)),
+                compiler_options=FAST_COMPILE)(jnp.asarray(f1), jnp.asarray(f2))
+    assert all(np.isfinite(np.asarray(x)).all() for x in g)
+
+
+def test_a_flat_hourglass_with_the_distance_prior_is_a_soft_wta():
+    """With every classifier zeroed, the hourglass's scores are flat: the prediction is the soft
+    argmin of the prior alone, sharpened by the learned scale (initially 10)."""
+    rng = np.random.default_rng(12)
+    f1 = jnp.asarray(rng.standard_normal((1, 16, 32, 3)), jnp.float32)
+    f2 = jnp.asarray(rng.standard_normal((1, 16, 32, 3)), jnp.float32)
+    net = heads.DisparityNet(max_disparity=16, width=2, conv_impl="lax", distance_prior=True)
+    variables = _random_variables(net, f1, f2, None, seed=3)
+    params = dict(variables["params"])
+    hg = dict(params["hourglass"])
+    for k in (1, 2, 3):
+        hg[f"classif{k}_1"] = {"kernel": jnp.zeros_like(hg[f"classif{k}_1"]["kernel"])}
+    params["hourglass"], params["prior_log_scale"] = hg, jnp.log(jnp.float32(10.0))
+    out = jax.jit(lambda v: net.apply(v, f1, f2, None, train=False), compiler_options=FAST_COMPILE)(
+        {**variables, "params": params})
+    expected = heads.disparity_regression(heads.distance_prior(f1, f2, 16, jnp.float32(10.0)), axis=1)
+    for o in np.asarray(out):
+        np.testing.assert_allclose(o, np.asarray(expected), atol=1e-4)

@@ -40,6 +40,9 @@ class DisparityConfig:
     width: int = _field("model", 16)  # hourglass width (PSMNet: 32)
     pooling: str = _field("model", "average")  # average | strided: features -> 1/4 for the volume
     skip: bool = _field("model", True)  # the early-feature skip (sand_jax.heads.hourglass)
+    # Disparity only: add the full-resolution WTA distance of the features (learned sharpness)
+    # to the hourglass's scores (sand_jax.heads.distance_prior; not in the paper): README.
+    distance_prior: bool = _field("model", False)
     # The 3-D convolutions: matmul (sums of GEMMs: ~4x faster steps on XLA:CPU, slower to
     # compile) or lax (XLA's own convolutions).
     conv_impl: str = _field("model", "matmul")
@@ -87,6 +90,7 @@ def validate(c: DisparityConfig) -> None:
     need(c.task in TASKS, "task", f"must be one of {', '.join(TASKS)}")
     need(c.data in DATA_SOURCES, "data", f"must be one of {', '.join(DATA_SOURCES)}")
     need(c.data != "disparity" or bool(c.data_root), "data_root", "--data disparity needs --data-root DIR")
+    need(c.task == "disparity" or not c.distance_prior, "distance_prior", "is for --task disparity only")
     need(c.task != "segmentation" or c.data == "rendered", "data",
          "--task segmentation needs class labels: --data rendered")
     need(c.n_dims >= 1, "n_dims", "must be at least 1")

@@ -199,6 +199,41 @@ def check_sizes(image_hw: tuple[int, int], max_disparity: int, downsample: int) 
         )
 
 
+# The score of levels whose match x - d leaves the image, where the distance prior is on: the
+# softmax gives them no weight, and no arithmetic touches an infinite value (finite gradients).
+OUTSIDE_SCORE = -1e9
+
+
+def distance_prior(f1: jax.Array, f2: jax.Array, max_disparity: int, scale: jax.Array) -> jax.Array:
+    """The WTA matching cost as a score volume: ``-scale * ||F1(x, y) - F2(x - d, y)|| / m(x, y)``.
+
+    ``m(x, y)`` is the pixel's mean distance over the levels inside the image (a per-pixel
+    normalisation: the argmax, i.e. the WTA disparity of :func:`sand_jax.stereo.wta_disparity`,
+    is unchanged, and ``scale`` does not depend on the descriptors' magnitude). Levels with
+    ``x - d < 0`` get :data:`OUTSIDE_SCORE`.
+
+    Args:
+      f1, f2: ``(B, H, W, C)`` left and right features at full resolution.
+      max_disparity: ``D``, levels ``0 .. D - 1``.
+      scale: a positive scalar (the sharpness; large: the softmax is the WTA choice).
+
+    Returns:
+      ``(B, D, H, W)`` float32 scores (add to a network's scores before the soft argmin).
+    """
+    b, h, w, _ = f1.shape
+    levels = []
+    for d in range(int(max_disparity)):
+        shifted = jnp.pad(f2, ((0, 0), (0, 0), (d, 0), (0, 0)))[:, :, :w] if d else f2
+        levels.append(jnp.sum(jnp.square(f1 - shifted), axis=-1))
+    squared = jnp.stack(levels, axis=1)  # (B, D, H, W)
+    inside = (jnp.arange(w)[None, :] >= jnp.arange(int(max_disparity))[:, None])[None, :, None, :]
+    # sqrt with a floor: its gradient at an exact match (distance 0) would be infinite.
+    dist = jnp.sqrt(jnp.maximum(jnp.where(inside, squared, 1.0), 1e-12))
+    dist = jnp.where(inside, dist, 0.0)
+    mean = jnp.sum(dist, axis=1, keepdims=True) / jnp.sum(inside, axis=1, keepdims=True)
+    return jnp.where(inside, -scale * dist / (mean + 1e-6), OUTSIDE_SCORE)
+
+
 class DisparityNet(nn.Module):
     """Features of a rectified pair -> disparity: volume, stacked hourglass, soft argmin.
 
@@ -208,6 +243,10 @@ class DisparityNet(nn.Module):
       downsample: the volume's resolution factor (PSMNet: 4).
       pooling: how the features are reduced for the volume (``POOLINGS``).
       conv_impl: the 3-D convolutions (:data:`sand_jax.heads.conv3d.CONV_IMPLS`).
+      distance_prior: add :func:`distance_prior` (the full-resolution WTA cost, with a learned
+        sharpness ``prior_log_scale``, initially ``log 10``) to each output's upsampled scores
+        before the soft argmin: the head starts from a soft WTA and learns what to change
+        (not in the paper or PSMNet; off by default).
 
     ``__call__(f1, f2, skip=None, train=False)``: ``f1``, ``f2`` ``(B, H, W, C)``, ``skip``
     ``(B, H / downsample, W / downsample, Cs)`` or None. Returns ``(3, B, H, W)`` float32
@@ -219,6 +258,7 @@ class DisparityNet(nn.Module):
     downsample: int = 4
     pooling: str = "average"
     conv_impl: str = "matmul"
+    distance_prior: bool = False
 
     @nn.compact
     def __call__(self, f1: jax.Array, f2: jax.Array, skip: jax.Array | None = None, train: bool = False) -> jax.Array:
@@ -230,9 +270,12 @@ class DisparityNet(nn.Module):
         check_sizes((h, w), self.max_disparity, self.downsample)
         volume = cost_volume(f1, f2, self.max_disparity, downsample=self.downsample, pooling=self.pooling)
         outputs = StackedHourglass(self.width, 1, conv_impl=self.conv_impl, name="hourglass")(volume, skip, train)
-        preds = [disparity_regression(upsample_volume(o[..., 0], (self.max_disparity, h, w)), axis=1)
-                 for o in outputs]
-        return jnp.stack(preds)
+        scores = [upsample_volume(o[..., 0], (self.max_disparity, h, w)) for o in outputs]
+        if self.distance_prior:
+            log_scale = self.param("prior_log_scale", lambda _: jnp.full((), jnp.log(10.0), jnp.float32))
+            prior = distance_prior(f1, f2, self.max_disparity, jnp.exp(log_scale))
+            scores = [s + prior for s in scores]
+        return jnp.stack([disparity_regression(s, axis=1) for s in scores])
 
 
 def init_net(key: jax.Array, net: nn.Module, *inputs: jax.Array) -> dict:
