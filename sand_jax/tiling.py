@@ -309,6 +309,13 @@ def _decode_tile(variables, raw, deep, skip, pyramid, starts, taps, window4, win
     return x
 
 
+@functools.partial(jax.jit, donate_argnums=0)
+def _put(out, tile, r0, c0):
+    """``out`` with ``tile`` at rows ``r0``, columns ``c0`` (``(B,) H, W, C`` maps)."""
+    start = (r0, c0, 0) if out.ndim == 3 else (0, r0, c0, 0)
+    return jax.lax.dynamic_update_slice(out, tile, start)
+
+
 def _windowed(index: np.ndarray, n_total: int, n_window: int) -> int:
     """The origin of a ``n_window`` window of ``[0, n_total)`` that holds every index."""
     lo, hi = int(index.min()), int(index.max()) + 1
@@ -390,7 +397,8 @@ def features_tiled(
     (raw_g,) = _stage_tiled(variables, layer1, 1, plan["stages"][1])
     del layer1
     (deep_g,) = _stage_tiled(variables, raw_g, 2, plan["stages"][2])
-    raw_g, deep_g, skip_g = jnp.asarray(raw_g), jnp.asarray(deep_g), jnp.asarray(skip_g)
+    # device_put makes one copy where jnp.asarray of a host array makes two at once
+    raw_g, deep_g, skip_g = (jax.device_put(a) for a in (raw_g, deep_g, skip_g))
 
     # 2. the pyramid, globally
     pyramid = _pyramid(variables, deep_g)
@@ -401,7 +409,8 @@ def features_tiled(
     th, tw = plan["tile_hw"]
     rows, wh4, wh2 = _axis_taps(h, p, h2, h4, list(plan["decoder_tiles"][0]), th, sizes_h)
     cols, ww4, ww2 = _axis_taps(w, p, w2, w4, list(plan["decoder_tiles"][1]), tw, sizes_w)
-    out = np.empty((b, h, w, n_dims), np.float32)
+    # updated in place (donated), never copied; unbatched from the start (out[0] would copy)
+    out = jnp.zeros((b, h, w, n_dims) if batched else (h, w, n_dims), jnp.float32)
     as_taps = lambda iw: (jnp.asarray(iw[0], jnp.int32), jnp.asarray(iw[1]))  # noqa: E731
     for r0, rt in zip(plan["decoder_tiles"][0], rows):
         for c0, ct in zip(plan["decoder_tiles"][1], cols):
@@ -415,7 +424,5 @@ def features_tiled(
                 variables, raw_g, deep_g, skip_g, pyramid, starts, taps,
                 window4=(wh4, ww4), window2=(wh2, ww2), conv_first=n_dims < 32,
             )
-            out[:, r0 : r0 + th, c0 : c0 + tw] = np.asarray(tile_out)
-    del raw_g, deep_g, skip_g
-    result = jnp.asarray(out)
-    return result if batched else result[0]
+            out = _put(out, tile_out if batched else tile_out[0], jnp.int32(r0), jnp.int32(c0))
+    return out
