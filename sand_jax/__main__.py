@@ -1,7 +1,7 @@
 """``python -m sand_jax export|describe``: SAND features outside sand-jax's Python.
 
     python -m sand_jax export MODEL --onnx OUT.onnx [--stablehlo OUT.jaxexport] --hw H,W
-                                    [--batch N] [--force]
+                                    [--batch N | --dims B|none] [--force]
     python -m sand_jax describe MODEL INPUT... --out DIR [--half] [--stride K]
                                     [--keypoints N [--detector orb|gftt]] [--tile TH,TW]
                                     [--batch-size N] [--force]
@@ -73,6 +73,10 @@ def _parser() -> argparse.ArgumentParser:
                     "cannot be traced through the network's align-corners resizes and pyramid)")
     ex.add_argument("--batch", type=_positive, default=None, metavar="N",
                     help="a fixed batch size (default: a symbolic batch, any B)")
+    ex.add_argument("--dims", default=None, metavar="B|none",
+                    help="the input dimensions left symbolic: 'B' (the default without --batch) "
+                    "or 'none' (batch fixed at --batch, default 1); H and W cannot be (refused "
+                    "with the reason)")
     ex.add_argument("--padding", type=int, default=None,
                     help="the network's zero border (default 50, the published network's)")
     ex.add_argument("--force", action="store_true", help="overwrite existing output files")
@@ -108,6 +112,25 @@ def _fail(command: str, message: str) -> int:
     return 2
 
 
+def _export_batch(dims: str | None, batch: int | None) -> int | None:
+    """The export's batch (``None``: symbolic) from ``--dims`` and ``--batch``."""
+    from sand_jax import export
+
+    if dims is None:
+        return batch
+    names = {d.strip().upper() for d in dims.split(",") if d.strip()}
+    unknown = names - {"B", "H", "W", "NONE"}
+    if unknown or not names or ("NONE" in names and len(names) > 1):
+        raise export.ExportError(f"--dims must be B, none, or a list of B, H, W; got {dims!r}")
+    if names & {"H", "W"}:
+        export.check_hw(None)  # raises with the reason
+    if "B" in names:
+        if batch is not None:
+            raise export.ExportError(f"--dims B (a symbolic batch) contradicts --batch {batch}")
+        return None
+    return 1 if batch is None else batch
+
+
 def _export(args: argparse.Namespace) -> int:
     from sand_jax import export, models
     from sand_jax.checkpoint import CheckpointError
@@ -120,22 +143,23 @@ def _export(args: argparse.Namespace) -> int:
         return _fail("export", f"--padding must be >= 0, got {padding}")
     targets = [p for p in (args.onnx, args.stablehlo) if p]
     try:
+        batch = _export_batch(args.dims, args.batch)
         hw = export.check_hw(args.hw)
         if len(set(targets)) < len(targets):
             raise export.ExportError(f"--onnx and --stablehlo name the same file {targets[0]}")
         for target in targets:  # refuse before the (slow) conversions, not between them
-            export._refuse_overwrite(target, args.force)
+            export.check_output_path(target, args.force)
         variables, info = models.load_model_spec(args.model)
         written = []
         if args.onnx:
-            written.append(export.export_onnx(variables, args.onnx, hw=hw, batch=args.batch,
+            written.append(export.export_onnx(variables, args.onnx, hw=hw, batch=batch,
                                               padding=padding, overwrite=args.force))
         if args.stablehlo:
-            written.append(export.export_stablehlo(variables, args.stablehlo, hw=hw, batch=args.batch,
+            written.append(export.export_stablehlo(variables, args.stablehlo, hw=hw, batch=batch,
                                                    padding=padding, overwrite=args.force))
     except (export.ExportError, models.ModelSpecError, CheckpointError) as e:
         return _fail("export", str(e))
-    batch = "B" if args.batch is None else str(args.batch)
+    batch = "B" if batch is None else str(batch)
     shape = f"images ({batch}, {hw[0]}, {hw[1]}, 3) -> features ({batch}, {hw[0]}, {hw[1]}, {info.n_dims})"
     for path in written:
         print(f"wrote {path}: {shape}")

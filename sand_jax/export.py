@@ -31,7 +31,6 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from sand_jax._api import _module, check_values
 from sand_jax.network import DEFAULT_PADDING
@@ -41,6 +40,7 @@ __all__ = [
     "INPUT_NAME",
     "OUTPUT_NAME",
     "check_hw",
+    "check_output_path",
     "export_onnx",
     "export_stablehlo",
     "load_stablehlo",
@@ -94,7 +94,9 @@ def network_function(variables: dict[str, Any], *, padding: int = DEFAULT_PADDIN
     return forward
 
 
-def _refuse_overwrite(path: str | os.PathLike, overwrite: bool) -> Path:
+def check_output_path(path: str | os.PathLike, overwrite: bool = False) -> Path:
+    """``path`` as a file that may be written: refused (:class:`ExportError`) where it
+    exists and ``overwrite`` is false, is a folder, or its folder does not exist."""
     path = Path(path)
     if path.exists() and not overwrite:
         raise ExportError(f"{path}: exists; not overwritten (pass overwrite=True / --force)")
@@ -148,7 +150,7 @@ def export_onnx(
     """
     h, w = check_hw(hw)
     batch = _check_batch(batch)
-    path = _refuse_overwrite(path, overwrite)
+    path = check_output_path(path, overwrite)
     try:
         with _quiet_jax2onnx():
             from jax2onnx import to_onnx
@@ -189,7 +191,7 @@ def export_stablehlo(
     """
     h, w = check_hw(hw)
     batch = _check_batch(batch)
-    path = _refuse_overwrite(path, overwrite)
+    path = check_output_path(path, overwrite)
     forward = jax.jit(network_function(variables, padding=padding))
     if batch is None:
         (b,) = jax.export.symbolic_shape("B")
@@ -212,12 +214,3 @@ def load_stablehlo(path: str | os.PathLike) -> jax.export.Exported:
         return jax.export.deserialize(bytearray(data))
     except Exception as e:  # flatbuffers raise several types for a file of another kind
         raise ExportError(f"{path}: not a serialised jax.export program ({type(e).__name__})") from None
-
-
-def onnx_features(path: str | os.PathLike, images: np.ndarray) -> np.ndarray:
-    """Runs an exported ``.onnx`` with onnxruntime on CPU: float32 ``(B, H, W, 3)`` ->
-    ``(B, H, W, n_dims)`` (a convenience for tests and benchmarks)."""
-    import onnxruntime as ort
-
-    session = ort.InferenceSession(os.fspath(path), providers=["CPUExecutionProvider"])
-    return session.run([OUTPUT_NAME], {INPUT_NAME: np.asarray(images, np.float32)})[0]

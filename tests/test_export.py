@@ -120,6 +120,14 @@ def test_an_existing_output_is_not_overwritten_without_force(published, tmp_path
     assert export.load_stablehlo(target).out_avals[0].shape[1:] == (33, 35, N_DIMS)
 
 
+def test_dims_none_fixes_the_batch(published, tmp_path, capsys):
+    _, pt, _ = published
+    target = tmp_path / "fixed.jaxexport"
+    assert main(["export", str(pt), "--stablehlo", str(target), "--hw", "33,35", "--dims", "none"]) == 0
+    assert "images (1, 33, 35, 3) -> features (1, 33, 35, 8)" in capsys.readouterr().out
+    assert export.load_stablehlo(target).in_avals[0].shape == (1, 33, 35, 3)
+
+
 @pytest.mark.parametrize("argv, message", [
     (["export", "random:4", "--hw", "8,8"], "nothing to write"),
     (["export", "random:4", "--onnx", "a.onnx", "--hw", "8"], "expected two integers"),
@@ -127,6 +135,9 @@ def test_an_existing_output_is_not_overwritten_without_force(published, tmp_path
     (["export", "random:0", "--onnx", "a.onnx", "--hw", "8,8"], "random:N"),
     (["export", "no/such/run", "--onnx", "a.onnx", "--hw", "8,8"], "no such run directory"),
     (["export", "random:4", "--onnx", "same", "--stablehlo", "same", "--hw", "8,8"], "the same file"),
+    (["export", "random:4", "--onnx", "a.onnx", "--hw", "8,8", "--dims", "B,H,W"], "dynamic spatial size is not supported"),
+    (["export", "random:4", "--onnx", "a.onnx", "--hw", "8,8", "--dims", "C"], "--dims must be"),
+    (["export", "random:4", "--onnx", "a.onnx", "--hw", "8,8", "--dims", "B", "--batch", "2"], "contradicts"),
 ])
 def test_bad_arguments_exit_2_with_one_line(argv, message, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)

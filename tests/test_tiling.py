@@ -9,6 +9,8 @@ at 1000 x 1500 and measures their peak memory.
 
 from __future__ import annotations
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -135,3 +137,15 @@ def test_bad_images_get_the_features_messages():
         tiling.features_tiled(variables, np.full((8, 8, 3), 255.0, np.float32), (4, 4))
     with pytest.raises(ValueError, match="channels"):
         tiling.features_tiled(variables, np.zeros((8, 8, 2), np.float32), (4, 4))
+
+
+@pytest.mark.skipif(not os.environ.get("SAND_JAX_LARGE_TESTS"),
+                    reason="about a minute on an idle 2-core CPU; set SAND_JAX_LARGE_TESTS=1 "
+                           "(bench/export.py makes the same comparison with peak memory)")
+def test_tiled_equals_untiled_at_1000x1500():
+    variables = _randomised(32, seed=3)
+    image = np.random.default_rng(3).random((1000, 1500, 3), dtype=np.float32)
+    ref = np.asarray(sand_jax.features(variables, image))
+    got = np.asarray(tiling.features_tiled(variables, image, (512, 512)))
+    assert got.shape == ref.shape == (1000, 1500, 32)
+    assert _rel(got, ref) < 1e-5
