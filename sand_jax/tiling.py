@@ -363,8 +363,9 @@ def features_tiled(
       variables, images, padding, conv_impl: as :func:`sand_jax.features` (``conv_impl`` only
         matters for gradients, which this function does not offer: it is checked and unused).
       tile: ``(th, tw)``, the output tile in pixels; larger tiles use more memory and repeat
-        less of the encoder's overlap (a stage's crops overlap by its reach: at a 512-px tile
-        the encoder computes about 3x the cells of the whole image, at 1024 px about 2x). A tile at least the image's size computes the whole image at once.
+        less of the encoder's overlap (a stage's crops overlap by its reach: at 1000 x 1500
+        the encoder does 1.22x the untiled multiply-adds with 1024-px tiles, 2.16x with 512,
+        3.29x with 256). A tile at least the image's size computes the whole image at once.
 
     Returns:
       float32 ``(H, W, n_dims)`` or ``(B, H, W, n_dims)``, equal to ``features`` within float
