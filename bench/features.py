@@ -1,6 +1,7 @@
 """Inference benchmark: ``sand_jax.features`` against the PyTorch twin, same weights, same process.
 
     python -m bench.features [--sizes 256x512,376x1248] [--runs 3] [--n-dims 32]
+                             [--dtypes float32,bfloat16] [--grad]
 
 Prints the float32 matmul rate of the machine through JAX (the best of 2048^2 and 4096^2
 products, best of 5 runs each; PyTorch's for reference), then per
@@ -11,6 +12,13 @@ achieved GFLOP/s and its percentage of the matmul rate. The first call of each s
 compilation, PyTorch allocator warm-up) is excluded, and the two take turns run by run so
 that load from other processes falls on both alike. The twin gets random weights that are
 loaded into JAX through ``load_torch``, and the two outputs are checked to agree.
+
+Rows: JAX in each ``--dtypes`` compute dtype (``features(..., dtype=...)``), PyTorch in float32
+and, when bfloat16 is asked for, under ``torch.autocast("cpu", dtype=torch.bfloat16)``, all
+interleaved run by run; every row's time is divided by both torch rows', and its output is
+compared with JAX's float32 one (relative L2 difference). ``--grad`` adds the gradient rows
+(issue 18): a user's ``jax.jit(jax.grad(...))`` over ``features`` for two images, compiled with
+XLA's defaults and with ``sand_jax.precision.compiler_options``, against torch's backward.
 """
 
 from __future__ import annotations
@@ -47,6 +55,16 @@ def main(argv=None) -> None:
         help="matmul sizes for the reference rate; the best one is used (default %(default)s)",
     )
     ap.add_argument("--no-torch", action="store_true", help="time JAX only")
+    ap.add_argument(
+        "--dtypes", default="float32,bfloat16",
+        help="JAX compute dtypes, one row each; with bfloat16, torch under "
+             "autocast(bfloat16) gets a row too (default %(default)s)",
+    )
+    ap.add_argument(
+        "--grad", action="store_true",
+        help="also time a user's jax.jit(jax.grad(mean(features**2))) over two images, with "
+             "XLA's defaults and with sand_jax.precision.compiler_options, against torch",
+    )
     args = ap.parse_args(argv)
     sizes = parse_sizes(args.sizes)
 
@@ -91,12 +109,15 @@ def main(argv=None) -> None:
         f"{args.runs} runs after 1 warm-up)\n"
     )
 
+    dtypes = [d.strip() for d in args.dtypes.split(",") if d.strip()]
     rows, mins = [], []
     for h, w in sizes:
         x = np.random.default_rng(0).random((1, h, w, 3), dtype=np.float32)
         xj = jax.numpy.asarray(x)
         gflop = tt.conv_flops(h, w, args.n_dims) / 1e9
-        fns = {"jax": lambda: sand_jax.features(variables, xj).block_until_ready()}
+        fns = {}
+        for dt in dtypes:
+            fns[f"jax {dt}"] = (lambda dt=dt: sand_jax.features(variables, xj, dtype=dt).block_until_ready())
         if use_torch:
             xt = tt.to_nchw(x)
 
@@ -104,30 +125,87 @@ def main(argv=None) -> None:
                 with torch.inference_mode():
                     return model(xt)
 
-            fns["torch"] = run_torch
-        times = time_interleaved(fns, warmup=1, runs=args.runs)
-        t_jax = statistics.median(times["jax"])
-        row = [f"{h}x{w}", f"{t_jax:.3f}"]
-        mins.append(f"{h}x{w}: " + ", ".join(f"{k} {min(v):.3f} s" for k, v in times.items()))
-        if use_torch:
-            t_torch = statistics.median(times["torch"])
-            ref = tt.to_nhwc(run_torch())
-            out = np.asarray(sand_jax.features(variables, xj))
-            rel = float(np.max(np.abs(out - ref)) / np.max(np.abs(ref)))
-            row += [f"{t_torch:.3f}", f"{t_jax / t_torch:.2f}"]
-        else:
-            row += ["-", "-"]
-        row += [f"{gflop:.1f}", f"{gflop / t_jax:.1f}", f"{100 * gflop / t_jax / mm:.0f}%"]
-        if use_torch:
-            row += [f"{gflop / t_torch:.1f}", f"{100 * gflop / t_torch / mm:.0f}%", f"{rel:.1e}"]
-        rows.append(row)
+            def run_autocast():
+                with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+                    return model(xt)
 
-    header = ["size", "JAX s", "torch s", "JAX/torch", "GFLOP", "JAX GFLOP/s", "JAX % mm"]
-    if use_torch:
-        header += ["torch GFLOP/s", "torch % mm", "max rel diff"]
+            fns["torch float32"] = run_torch
+            if "bfloat16" in dtypes:
+                fns["torch autocast bf16"] = run_autocast
+        # All implementations take turns run by run (time_interleaved), so that load from
+        # other processes falls on each alike.
+        times = time_interleaved(fns, warmup=1, runs=args.runs)
+        med = {k: statistics.median(v) for k, v in times.items()}
+        mins.append(f"{h}x{w}: " + ", ".join(f"{k} {min(v):.3f} s" for k, v in times.items()))
+        ref = np.asarray(sand_jax.features(variables, xj))  # JAX float32
+        outs = {f"jax {dt}": np.asarray(sand_jax.features(variables, xj, dtype=dt)) for dt in dtypes}
+        if use_torch:
+            outs["torch float32"] = tt.to_nhwc(run_torch())
+            if "bfloat16" in dtypes:
+                outs["torch autocast bf16"] = tt.to_nhwc(run_autocast().float())
+        for name, t in med.items():
+            out = outs[name]
+            rel = float(np.linalg.norm(out - ref) / np.linalg.norm(ref))
+            row = [f"{h}x{w}", name, f"{t:.3f}"]
+            row += [f"{t / med[k]:.2f}" if k in med else "-" for k in ("torch float32", "torch autocast bf16")]
+            row += [f"{gflop:.1f}", f"{gflop / t:.1f}", f"{100 * gflop / t / mm:.0f}%", f"{rel:.1e}"]
+            rows.append(row)
+
+    header = ["size", "impl", "s", "/ torch fp32", "/ torch autocast", "GFLOP", "GFLOP/s",
+              "% fp32 mm", "rel. L2 diff vs JAX fp32"]
     print_table(header, rows)
     print("fastest runs: " + "; ".join(mins))
-    print(f"\n(total {time.perf_counter() - t0:.0f} s; GFLOP counts convolutions exactly, 2 per MAC)")
+    if args.grad:
+        _grad_rows(args, variables, model if use_torch else None, sizes, tt)
+    print(f"\n(total {time.perf_counter() - t0:.0f} s; GFLOP counts convolutions exactly, 2 per MAC; "
+          f"load average at the end: {os.getloadavg()[0]:.1f})")
+
+
+def _grad_rows(args, variables, model, sizes, tt) -> None:
+    """A user's gradient of ``mean(features(v, x) ** 2)`` w.r.t. the parameters, for two
+    images of each size, compiled with ``jax.jit`` in user code: under XLA's defaults and with
+    ``sand_jax.precision.compiler_options`` (the trainer's options), against PyTorch's
+    backward of the same loss (eval-mode batch norm, as ``features``)."""
+    import jax
+    import jax.numpy as jnp
+
+    import sand_jax
+    from sand_jax.precision import compiler_options
+
+    rows = []
+    for h, w in sizes:
+        x = np.random.default_rng(0).random((2, h, w, 3), dtype=np.float32)
+        xj = jnp.asarray(x)
+
+        def loss(params, dtype="float32"):
+            return jnp.mean(sand_jax.features({**variables, "params": params}, xj, dtype=dtype) ** 2)
+
+        fns = {}
+        for dt in args.dtypes.split(","):
+            for label, opts in (("XLA defaults", None), ("compiler_options", compiler_options((h, w)))):
+                g = jax.jit(jax.grad(lambda p, dt=dt: loss(p, dt)), compiler_options=opts or None)
+                fns[f"jax {dt}, {label}"] = (lambda g=g: jax.block_until_ready(g(variables["params"])))
+        if model is not None:
+            import torch
+
+            xt = tt.to_nchw(x)
+
+            def torch_grad(autocast=False):
+                model.zero_grad(set_to_none=True)
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+                    out = model(xt)
+                (out.float() ** 2).mean().backward()
+
+            fns["torch float32"] = torch_grad
+            if "bfloat16" in args.dtypes:
+                fns["torch autocast bf16"] = lambda: torch_grad(True)
+        times = time_interleaved(fns, warmup=1, runs=args.runs)
+        med = {k: statistics.median(v) for k, v in times.items()}
+        for name, t in med.items():
+            rows.append([f"2x{h}x{w}", name, f"{t:.2f}"] + [
+                f"{t / med[k]:.2f}" if k in med else "-" for k in ("torch float32", "torch autocast bf16")])
+    print("\nUser-side gradient of mean(features(v, x)**2), two images, jax.jit in user code:")
+    print_table(["size", "impl", "s", "/ torch fp32", "/ torch autocast"], rows)
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
     python -m bench.train_step [--sizes 160x160,256x512] [--steps 3] [--warmup 1]
                                [--impls jax,torch] [--jax-variants train,default]
+                               [--precisions fp32,bf16]
 
 One step is what ``train.main`` runs for one image pair of the 32D-GL preset: the
 ``train.config.TrainConfig`` of ``--preset 32D-GL --crop-hw H,W --positives 1024 --negatives 10``
@@ -21,6 +22,13 @@ backward, global-norm clipping, Adam on the warm-up + cosine schedule.
   schedule gives each step. Negatives are drawn in torch too, inside the step (uniform over
   the image for G, polar over the disc and clamped to the image for L: the same work as JAX's
   rejection sampler, not bit-identical draws).
+
+Precisions (``--precisions``, one row each per implementation, fp32 and bf16 rows adjacent):
+``bf16`` is ``train.main --precision bf16`` for JAX (the same compiled step with the config's
+``precision='bf16'``: bfloat16 compute, float32 master weights, optimiser, statistics and
+loss) and ``torch.autocast("cpu", dtype=torch.bfloat16)`` around the twin's forward pass for
+PyTorch (the loss in float32, float32 parameters and Adam), PyTorch's own mixed precision.
+Every row's time is divided by each torch row's (float32 and autocast).
 
 Each implementation runs in a fresh subprocess, so its peak RSS (``ru_maxrss``, which includes
 JAX's compilation) is its own; the JAX process never imports torch, the torch process never
@@ -72,11 +80,15 @@ N_NEG = 10
 VARIANTS = ("train", "default", "dot", "none")
 
 
-def train_config(h: int, w: int):
+PRECISIONS = ("fp32", "bf16")  # --precisions: train.main's --precision / torch autocast
+
+
+def train_config(h: int, w: int, precision: str = "fp32"):
     """The trainer's resolved config of one benchmarked step (imports JAX: not in the torch child)."""
     from train.config import TrainConfig, resolve
 
-    return resolve(TrainConfig(preset=PRESET, crop_hw=(h, w), positives=N_POS, negatives=N_NEG))
+    return resolve(TrainConfig(preset=PRESET, crop_hw=(h, w), positives=N_POS, negatives=N_NEG,
+                               precision=precision))
 
 
 def _data(h: int, w: int, seed: int = 0):
@@ -150,14 +162,15 @@ def _miner_loss(config, options: dict):
     return jax.jit(miner_loss, compiler_options=options or None)
 
 
-def _child_jax(weights: str, h: int, w: int, steps: int, warmup: int, variant: str) -> dict:
+def _child_jax(weights: str, h: int, w: int, steps: int, warmup: int, variant: str,
+               precision: str = "fp32") -> dict:
     import jax
     import jax.numpy as jnp
     from flax import traverse_util
 
     from train import step as step_lib
 
-    config = train_config(h, w)
+    config = train_config(h, w, precision)
     mesh = step_lib.make_mesh(1)
     init_key, step_key = step_lib.seed_keys(config)
     state = step_lib.initial_state(config, init_key)
@@ -303,7 +316,10 @@ def _child_torch(weights: str, h: int, w: int, steps: int, warmup: int, recipe: 
         t0 = time.perf_counter()
         negatives = _torch_mine(m[:, 2:], h, w, g, strategies, recipe["negatives"])
         opt.zero_grad(set_to_none=True)
-        dense = model(x)
+        # bf16: the network under autocast (PyTorch's mixed precision), the loss in float32.
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=recipe.get("autocast", False)):
+            dense = model(x)
+        dense = dense.float()
         loss = torch_loss(dense[0], dense[1], m, negatives, recipe["group_sizes"], recipe["margins"])
         loss.backward()
         if recipe["grad_clip"] > 0:
@@ -364,7 +380,13 @@ def main(argv=None) -> None:
         default="train",
         help=f"JAX rows, each one of {', '.join(VARIANTS)} (default %(default)s; see the module doc)",
     )
+    ap.add_argument(
+        "--precisions", default="fp32,bf16",
+        help="rows per implementation: fp32, and bf16 (JAX: train.main's --precision bf16; "
+             "torch: autocast(bfloat16) around the network) (default %(default)s)",
+    )
     ap.add_argument("--child", choices=["jax", "torch"], help=argparse.SUPPRESS)
+    ap.add_argument("--precision", default="fp32", help=argparse.SUPPRESS)
     ap.add_argument("--variant", default="train", help=argparse.SUPPRESS)
     ap.add_argument("--weights", help=argparse.SUPPRESS)
     ap.add_argument("--recipe", help=argparse.SUPPRESS)
@@ -375,11 +397,15 @@ def main(argv=None) -> None:
     if args.child:
         (h, w), = sizes
         if args.child == "jax":
-            r = _child_jax(args.weights, h, w, args.steps, warmup, args.variant)
+            r = _child_jax(args.weights, h, w, args.steps, warmup, args.variant, args.precision)
         else:
             r = _child_torch(args.weights, h, w, args.steps, warmup, json.loads(args.recipe))
         print("RESULT " + json.dumps(r))
         return
+    precisions = args.precisions.split(",")
+    for p in precisions:
+        if p not in PRECISIONS:
+            ap.error(f"--precisions: {p!r} is not one of {', '.join(PRECISIONS)}")
     variants = args.jax_variants.split(",")
     for v in variants:
         if v not in VARIANTS:
@@ -412,16 +438,23 @@ def main(argv=None) -> None:
         del model
         for h, w in sizes:
             config = train_config(h, w)
-            recipe = json.dumps(torch_recipe(config, warmup + args.steps))
+            recipe = torch_recipe(config, warmup + args.steps)
             fwd = 2 * tt.conv_flops(h, w, config.n_dims) / 1e9  # both images of the pair
-            runs = [(impl, v) for impl in args.impls.split(",")
-                    for v in (variants if impl == "jax" else [None])]
+            # Per implementation, one row per precision: fp32 and bf16 rows alternate, so that
+            # each bf16 row is measured next to its float32 one.
+            runs = [(impl, v, p) for impl in args.impls.split(",")
+                    for v in (variants if impl == "jax" else [None]) for p in precisions]
             t_ref = {}
-            for impl, v in runs:
+            for impl, v, prec in runs:
                 cmd = [sys.executable, "-m", "bench.train_step", "--child", impl, "--sizes", f"{h}x{w}",
                        "--steps", str(args.steps), "--warmup", str(args.warmup)]
-                cmd += ["--weights", npz, "--variant", v] if impl == "jax" else ["--weights", pt, "--recipe", recipe]
+                if impl == "jax":
+                    cmd += ["--weights", npz, "--variant", v, "--precision", prec]
+                else:
+                    cmd += ["--weights", pt, "--recipe", json.dumps(dict(recipe, autocast=prec == "bf16"))]
                 label = f"jax {v}" if v else impl
+                if prec == "bf16":
+                    label = f"{label} bf16" if impl == "jax" else "torch autocast bf16"
                 proc = subprocess.run(cmd, capture_output=True, text=True, cwd=_repo_root())
                 line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
                 if proc.returncode != 0 or not line:
@@ -440,16 +473,18 @@ def main(argv=None) -> None:
                      if "miner_loss_times" in r else "-"),
                     " ".join(f"{x:.4f}" for x in r["losses"]),
                 ])
-            if "torch" in t_ref:  # against each torch row, in order
-                print(f"{h}x{w} step time / torch's: " + ", ".join(
-                    f"{k} " + " / ".join(f"{statistics.median(t) / tt:.2f}" for tt in t_ref["torch"])
-                    for k, t in t_ref.items() if k != "torch"))
+            for ref in ("torch", "torch autocast bf16"):  # against each torch row, in order
+                if ref in t_ref:
+                    print(f"{h}x{w} step time / {ref}'s: " + ", ".join(
+                        f"{k} " + " / ".join(f"{statistics.median(t) / tt:.2f}" for tt in t_ref[ref])
+                        for k, t in t_ref.items() if k != ref))
     print_table(
         ["size", "impl", "s/step", "steps/s", "GFLOP/step (3x fwd)", "GFLOP/s", "peak RSS MiB",
          "RSS growth in steps MiB", "first step s", "miner+loss % of step", "losses"],
         rows,
     )
-    print(f"\n(total {time.perf_counter() - t_all:.0f} s; 'first step' includes JAX's compilation)")
+    print(f"\n(total {time.perf_counter() - t_all:.0f} s; 'first step' includes JAX's compilation; "
+          f"load average at the end: {os.getloadavg()[0]:.1f})")
 
 
 def _repo_root() -> str:

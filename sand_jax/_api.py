@@ -11,6 +11,7 @@ import numpy as np
 
 from sand_jax.conv import check_impl
 from sand_jax.network import BN_MOMENTUM, DEFAULT_PADDING, SandBranch
+from sand_jax.precision import compute_dtype
 
 Variables = dict[str, Any]
 
@@ -23,11 +24,12 @@ def _module(
     padding: int = DEFAULT_PADDING,
     bn_momentum: float = BN_MOMENTUM,
     conv_impl: str = "custom",
+    dtype: str = "float32",
 ) -> SandBranch:
     """The module that matches ``variables`` (n_dims is read off the final kernel)."""
     return SandBranch(
         n_dims=n_dims_of(variables), padding=padding, bn_momentum=bn_momentum,
-        conv_impl=check_impl(conv_impl),
+        conv_impl=check_impl(conv_impl), dtype=compute_dtype(dtype),
     )
 
 
@@ -146,9 +148,12 @@ def check_values(variables: Variables, batch: jax.Array) -> None:
         )
 
 
-@functools.partial(jax.jit, static_argnames=("padding", "conv_impl"))
-def _features(variables: Variables, batch: jax.Array, padding: int, conv_impl: str) -> jax.Array:
-    return _module(variables, padding, conv_impl=conv_impl).apply(variables, batch, train=False)
+@functools.partial(jax.jit, static_argnames=("padding", "conv_impl", "dtype"))
+def _features(
+    variables: Variables, batch: jax.Array, padding: int, conv_impl: str, dtype: str
+) -> jax.Array:
+    module = _module(variables, padding, conv_impl=conv_impl, dtype=dtype)
+    return module.apply(variables, batch, train=False)
 
 
 def features(
@@ -157,6 +162,7 @@ def features(
     *,
     padding: int = DEFAULT_PADDING,
     conv_impl: str = "custom",
+    dtype: Any = jnp.float32,
 ) -> jax.Array:
     """Dense SAND descriptors of one image or a batch, in inference mode (BN running stats).
 
@@ -174,19 +180,27 @@ def features(
       conv_impl: the convolutions' weight gradient, which matters only where a gradient of
         the features is taken: ``'custom'`` (:mod:`sand_jax.conv`, fast on XLA:CPU) or
         ``'xla'`` (XLA's own). Same outputs either way.
+      dtype: the compute dtype: ``jnp.float32`` (the default, the published arithmetic) or
+        ``jnp.bfloat16`` (mixed precision: convolutions and activations in bfloat16,
+        batch-norm arithmetic, weight gradients and the output in float32; see
+        :mod:`sand_jax.precision`). The variables stay float32 either way. To differentiate
+        the features in your own ``jax.jit``, compile it with
+        ``compiler_options=sand_jax.precision.compiler_options(image_hw)`` (the options
+        of the trainer's step).
 
     Returns:
-      float32 ``(H, W, n_dims)`` or ``(B, H, W, n_dims)``.
+      float32 ``(H, W, n_dims)`` or ``(B, H, W, n_dims)``, whatever ``dtype``.
 
     Raises:
       ValueError: on any other shape (the message names it), an empty image, a non-image
-        dtype, an unknown ``conv_impl``, non-finite weights, or float images that are not
-        finite or leave [0, 1].
+        dtype, an unknown ``conv_impl`` or compute ``dtype``, non-finite weights, or float
+        images that are not finite or leave [0, 1].
     """
     batch, batched = prepare_images(images)
     conv_impl = check_impl(conv_impl)
+    dtype = compute_dtype(dtype)
     check_values(variables, batch)
-    dense = _features(variables, batch, int(padding), conv_impl)
+    dense = _features(variables, batch, int(padding), conv_impl, dtype)
     return dense if batched else dense[0]
 
 
@@ -197,6 +211,7 @@ def apply_train(
     padding: int = DEFAULT_PADDING,
     bn_momentum: float = BN_MOMENTUM,
     conv_impl: str = "custom",
+    dtype: Any = jnp.float32,
 ) -> tuple[jax.Array, Variables]:
     """Training-mode forward pass: BN uses batch statistics and updates the running ones.
 
@@ -209,13 +224,17 @@ def apply_train(
       conv_impl: the convolutions' weight gradient, ``'custom'`` (:mod:`sand_jax.conv`, fast
         on XLA:CPU) or ``'xla'`` (XLA's own autodiff). It is read while tracing, so a caller
         that jits a step around this function fixes it in that compiled step.
+      dtype: the compute dtype, ``jnp.float32`` (default) or ``jnp.bfloat16`` (mixed
+        precision, as in :func:`features`): the batch statistics, their running updates, the
+        weight gradients and ``dense`` stay float32, and so does the gradient with respect to
+        the (float32) variables.
 
     Returns:
-      ``(dense (B, H, W, n_dims), new_batch_stats)``.
+      ``(dense (B, H, W, n_dims) float32, new_batch_stats float32)``.
     """
     if images.ndim != 4 or images.shape[-1] != 3:
         raise ValueError(f"apply_train expects (B, H, W, 3) images; got shape {images.shape}")
-    dense, updates = _module(variables, padding, bn_momentum, conv_impl).apply(
+    dense, updates = _module(variables, padding, bn_momentum, conv_impl, compute_dtype(dtype)).apply(
         variables, images, train=True, mutable=["batch_stats"]
     )
     return dense, updates["batch_stats"]

@@ -19,6 +19,11 @@ convolution itself, then runs a convolution with batch and feature roles swapped
   moved to channel-major by the same identity product, and the product is then a plain
   (M, P) @ (P, N) matmul.
 
+Mixed precision: given a bfloat16 ``x`` and a float32 ``w``, the convolution runs in
+bfloat16 (``w`` cast inside), and the weight gradient is accumulated and returned in float32
+(``preferred_element_type``), so it is never rounded to bfloat16; the input gradient is
+bfloat16. With float32 operands nothing of this applies: the arithmetic is unchanged.
+
 ``conv2d(..., impl="xla")`` is the plain ``lax.conv_general_dilated`` (XLA's own gradient),
 kept for A/B benchmarks. The implementation is an explicit argument, not a process-wide
 setting: it is part of what a caller traces (``SandBranch.conv_impl``, the ``conv_impl``
@@ -52,6 +57,12 @@ def _fwd_conv(x, w, stride, dilation, padding):
     )
 
 
+def _acc(dtype):
+    """``preferred_element_type`` of a weight-gradient product: float32 for low-precision
+    operands, ``None`` (the operands' own type, the float32 programs unchanged) otherwise."""
+    return jnp.float32 if jnp.dtype(dtype) != jnp.float32 else None
+
+
 def _channel_major(a: jax.Array) -> jax.Array:
     """``(..., C)`` -> ``(C, ...)`` as ``eye(C) @ a^T`` (a matmul, not an XLA transpose)."""
     c = a.shape[-1]
@@ -66,12 +77,15 @@ def _weight_grad_1x1(x, g, stride):
         x = x[:, ::stride, ::stride]
     ci, co = x.shape[-1], g.shape[-1]
     hp = lax.Precision.HIGHEST
+    # Low-precision operands are widened to float32 here: XLA:CPU has no bf16 x bf16 -> f32
+    # matmul for every layout (DotThunk refuses it), and it would widen a bf16 one anyway.
+    f = (lambda a: a.astype(jnp.float32)) if _acc(x.dtype) is not None else (lambda a: a)
     if ci <= co:
         xt = _channel_major(x).reshape(ci, -1)  # (Ci, P)
-        dw = lax.dot_general(xt, g.reshape(-1, co), (((1,), (0,)), ((), ())), precision=hp)
+        dw = lax.dot_general(f(xt), f(g.reshape(-1, co)), (((1,), (0,)), ((), ())), precision=hp)
     else:
         gt = _channel_major(g).reshape(co, -1)  # (Co, P)
-        dw = lax.dot_general(gt, x.reshape(-1, ci), (((1,), (0,)), ((), ())), precision=hp).T
+        dw = lax.dot_general(f(gt), f(x.reshape(-1, ci)), (((1,), (0,)), ((), ())), precision=hp).T
     return dw.reshape(1, 1, ci, co)
 
 
@@ -93,23 +107,45 @@ def _weight_grad_grid(x, g, k, stride, dilation, padding):
     lhs = _channel_major(xp).reshape(ci, b * hq, wp, 1)[:, :need_h, :need_w]
     out = lax.conv_general_dilated(
         lhs, gk, (d, d), "VALID", rhs_dilation=(s, s), dimension_numbers=_DN,
-        precision=lax.Precision.HIGHEST,
+        precision=lax.Precision.HIGHEST, preferred_element_type=_acc(x.dtype),
     )  # (Ci, k, k, Co)
     return jnp.transpose(out, (1, 2, 0, 3))
 
 
+def _weight_grad_strided(x, g, w_shape, stride, dilation, padding):
+    """XLA's weight gradient of a strided convolution (the transposed conv that
+    ``jax.vjp`` emits: batch and feature roles swapped), accumulated in float32."""
+    # dW[kh, kw, ci, co] = sum_{b,y,x} xpad[b, y*s + kh*d, x*s + kw*d, ci] g[b, y, x, co]:
+    # a convolution of x (features as batch) with g as the kernel, dilated by the stride.
+    k = w_shape[0]
+    (pt, pb), (pl, pr) = padding
+    _, ho, wo, _ = g.shape
+    s, d = stride, dilation
+    xp = jnp.pad(x, ((0, 0), (pt, pb), (pl, pr), (0, 0)))
+    need_h = (k - 1) * d + (ho - 1) * s + 1
+    need_w = (k - 1) * d + (wo - 1) * s + 1
+    xp = xp[:, :need_h, :need_w]
+    out = lax.conv_general_dilated(
+        xp, g, (d, d), "VALID", rhs_dilation=(s, s),
+        dimension_numbers=("CHWN", "IHWO", "HWNC"),  # (batch = Ci) x (kernel HW, in = B, out = Co)
+        precision=lax.Precision.HIGHEST, preferred_element_type=_acc(x.dtype),
+    )  # (k, k, Ci, Co)
+    return out
+
+
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
 def _conv_custom(x, w, stride, dilation, padding):
-    return _fwd_conv(x, w, stride, dilation, padding)
+    return _fwd_conv(x, w.astype(x.dtype), stride, dilation, padding)
 
 
 def _conv_custom_fwd(x, w, stride, dilation, padding):
-    return _fwd_conv(x, w, stride, dilation, padding), (x, w)
+    return _conv_custom(x, w, stride, dilation, padding), (x, w)
 
 
 def _conv_custom_bwd(stride, dilation, padding, res, g):
-    x, w = res
-    _, vjp_x = jax.vjp(lambda x_: _fwd_conv(x_, w, stride, dilation, padding), x)
+    x, w = res  # w in its own (float32) dtype; x, g in the compute dtype
+    wc = w.astype(x.dtype)
+    _, vjp_x = jax.vjp(lambda x_: _fwd_conv(x_, wc, stride, dilation, padding), x)
     (dx,) = vjp_x(g)
     k = w.shape[0]
     if k == 1 and padding == ((0, 0), (0, 0)):
@@ -119,8 +155,11 @@ def _conv_custom_bwd(stride, dilation, padding, res, g):
     else:
         # Strided k x k: the grid formulation needs a dilated kernel there, which is slower
         # than XLA's own weight gradient; keep XLA's.
-        _, vjp_w = jax.vjp(lambda w_: _fwd_conv(x, w_, stride, dilation, padding), w)
-        (dw,) = vjp_w(g)
+        if x.dtype == w.dtype:
+            _, vjp_w = jax.vjp(lambda w_: _fwd_conv(x, w_, stride, dilation, padding), w)
+            (dw,) = vjp_w(g)
+        else:
+            dw = _weight_grad_strided(x, g, w.shape, stride, dilation, padding)
     return dx, dw.astype(w.dtype)
 
 
@@ -137,5 +176,5 @@ def conv2d(x, w, stride: int = 1, dilation: int = 1, padding=None, impl: str = "
         padding = ((p, p), (p, p))
     padding = tuple(tuple(int(v) for v in pair) for pair in padding)
     if check_impl(impl) == "xla":
-        return _fwd_conv(x, w, stride, dilation, padding)
+        return _fwd_conv(x, w.astype(x.dtype), stride, dilation, padding)
     return _conv_custom(x, w, int(stride), int(dilation), padding)

@@ -48,7 +48,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from sand_jax.conv import check_impl, conv2d
-from sand_jax.resample import resize_align_corners, resize_axis_align_corners, upsample_conv3x3
+from sand_jax.resample import (
+    resize_align_corners,
+    resize_axis_align_corners,
+    resize_operator,
+    upsample_conv3x3,
+)
 
 # PyTorch's BatchNorm2d defaults, as the published network was trained with.
 BN_EPSILON = 1e-5
@@ -87,10 +92,14 @@ class BatchNorm(nn.Module):
         bias = self.param("bias", nn.initializers.zeros, (features,), jnp.float32)
         ra_mean = self.variable("batch_stats", "mean", lambda: jnp.zeros((features,), jnp.float32))
         ra_var = self.variable("batch_stats", "var", lambda: jnp.ones((features,), jnp.float32))
+        # Statistics and normalisation in float32 whatever the compute dtype (a no-op cast in
+        # float32); the output is float32 too: with bfloat16 compute only the operands of the
+        # next convolution are rounded (sand_jax.precision).
+        x32 = x.astype(jnp.float32)
         if train:
             axes = tuple(range(x.ndim - 1))
-            mean = jnp.mean(x, axis=axes)
-            var = jnp.mean(jnp.square(x - mean), axis=axes)
+            mean = jnp.mean(x32, axis=axes)
+            var = jnp.mean(jnp.square(x32 - mean), axis=axes)
             if not self.is_initializing():
                 count = np.prod([x.shape[a] for a in axes])
                 unbiased = var * (count / max(count - 1, 1))
@@ -99,7 +108,7 @@ class BatchNorm(nn.Module):
         else:
             mean, var = ra_mean.value, ra_var.value
         inv = scale * jax.lax.rsqrt(var + self.epsilon)
-        return x * inv + (bias - mean * inv)
+        return x32 * inv + (bias - mean * inv)
 
 
 class Conv(nn.Module):
@@ -109,6 +118,10 @@ class Conv(nn.Module):
     convolution is :func:`sand_jax.conv.conv2d` (``lax.conv_general_dilated`` forward) with
     the weight gradient ``conv_impl``: ``'custom'`` (reformulated for XLA:CPU) or ``'xla'``
     (XLA's own). The choice changes no variable and no forward value.
+
+    ``dtype``: the compute dtype (``None``: that of the input and the float32 kernel, i.e.
+    float32). With ``bfloat16`` the input and the kernel are cast to it; the kernel variable
+    stays float32 and its gradient is accumulated and returned in float32.
     """
 
     features: int
@@ -119,6 +132,7 @@ class Conv(nn.Module):
     # stride-1 convolution by sand_jax.resample.upsample_conv3x3.
     upsample_to: tuple[int, int] | None = None
     conv_impl: str = "custom"
+    dtype: str | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -129,11 +143,41 @@ class Conv(nn.Module):
             (k, k, x.shape[-1], self.features),
             jnp.float32,
         )
-        dtype = jnp.result_type(x.dtype, w.dtype)
-        x, w = x.astype(dtype), w.astype(dtype)
+        if self.dtype is None or jnp.dtype(self.dtype) == jnp.float32:
+            dtype = jnp.result_type(x.dtype, w.dtype)
+            x, w = x.astype(dtype), w.astype(dtype)
+        else:
+            x = x.astype(self.dtype)  # w stays float32: conv2d casts it (float32 weight grad)
         if self.upsample_to is not None:
+            if x.dtype != w.dtype:
+                return upsample_conv3x3_mixed(x, w, self.upsample_to)
             return upsample_conv3x3(x, w, self.upsample_to)
         return conv2d(x, w, self.stride, self.dilation, impl=self.conv_impl)
+
+
+def upsample_conv3x3_mixed(x: jax.Array, w: jax.Array, out_hw) -> jax.Array:
+    """:func:`sand_jax.resample.upsample_conv3x3` for a low-precision ``x`` (bfloat16) and a
+    float32 ``w``: the per-tap product is one bfloat16 matmul with float32 output
+    (``preferred_element_type``: XLA:CPU runs it natively, where it widens a bfloat16 matmul
+    with bfloat16 output to float32), and the resizes and tap sums run in float32."""
+    b, h, wd, ci = x.shape
+    if w.shape[:3] != (3, 3, ci):
+        raise ValueError(f"upsample_conv3x3: kernel {w.shape} does not fit input {x.shape}")
+    co = w.shape[3]
+    out_h, out_w = out_hw
+    per_tap = jnp.transpose(w, (2, 0, 1, 3)).reshape(ci, 9 * co).astype(x.dtype)
+    y = jax.lax.dot_general(
+        x.reshape(-1, ci), per_tap, (((1,), (0,)), ((), ())), preferred_element_type=jnp.float32
+    ).reshape(b, h, wd, 3, 3, co)
+    out = None
+    for ky in range(3):
+        z = None
+        for kx in range(3):
+            t = resize_operator(wd, out_w, 0, out_w, kx - 1)(y[:, :, :, ky, kx], 2)
+            z = t if z is None else z + t
+        t = resize_operator(h, out_h, 0, out_h, ky - 1)(z, 1)
+        out = t if out is None else out + t
+    return out
 
 
 def _conv(
@@ -144,11 +188,12 @@ def _conv(
     upsample_to: tuple[int, int] | None = None,
     conv_impl: str = "custom",
     name: str | None = None,
+    dtype: str | None = None,
 ):
     """A bias-free convolution with PyTorch's padding: ``dilation`` for 3x3 kernels, 0 for 1x1."""
     if upsample_to is not None and (kernel, stride, dilation) != (3, 1, 1):
         raise ValueError("upsample_to is only fused into 3x3, stride-1, undilated convolutions")
-    return Conv(features, kernel, stride, dilation, upsample_to, check_impl(conv_impl), name=name)
+    return Conv(features, kernel, stride, dilation, upsample_to, check_impl(conv_impl), dtype, name=name)
 
 
 class ConvBN(nn.Module):
@@ -162,12 +207,13 @@ class ConvBN(nn.Module):
     bn_momentum: float = BN_MOMENTUM
     upsample_to: tuple[int, int] | None = None  # resize the input first (see Conv)
     conv_impl: str = "custom"  # the convolution's weight gradient (see Conv)
+    dtype: str | None = None  # the compute dtype (see Conv)
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool) -> jax.Array:
         x = _conv(
             self.features, self.kernel, self.stride, self.dilation, self.upsample_to,
-            self.conv_impl, name="conv",
+            self.conv_impl, name="conv", dtype=self.dtype,
         )(x)
         x = BatchNorm(momentum=self.bn_momentum, name="bn")(x, train)
         return nn.relu(x) if self.relu else x
@@ -182,10 +228,11 @@ class ResidualBlock(nn.Module):
     project: bool = False
     bn_momentum: float = BN_MOMENTUM
     conv_impl: str = "custom"
+    dtype: str | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool) -> jax.Array:
-        kw = dict(bn_momentum=self.bn_momentum, conv_impl=self.conv_impl)
+        kw = dict(bn_momentum=self.bn_momentum, conv_impl=self.conv_impl, dtype=self.dtype)
         y = ConvBN(self.features, 3, self.stride, self.dilation, name="conv1", **kw)(x, train)
         y = ConvBN(self.features, 3, 1, self.dilation, relu=False, name="conv2", **kw)(y, train)
         if self.project:
@@ -219,22 +266,30 @@ class SandBranch(nn.Module):
         convention; 0.9 is PyTorch's default 0.1).
       conv_impl: the weight gradient of every convolution, ``'custom'`` or ``'xla'``
         (:mod:`sand_jax.conv`); no variable and no forward value depends on it.
+      dtype: the compute dtype, ``'float32'`` (the default, the published arithmetic) or
+        ``'bfloat16'`` (mixed precision: what stays float32 is listed in
+        :mod:`sand_jax.precision`). The variables are float32 either way, and so is the output.
     """
 
     n_dims: int = 32
     padding: int = DEFAULT_PADDING
     bn_momentum: float = BN_MOMENTUM
     conv_impl: str = "custom"
+    dtype: str = "float32"
 
     @nn.compact
     def __call__(self, images: jax.Array, train: bool = False) -> jax.Array:
         """``images (B, H, W, 3)`` -> ``(B, H, W, n_dims)`` float32."""
         p = self.padding
         _, h, w, _ = images.shape
+        mixed = jnp.dtype(self.dtype) != jnp.float32
         x = jnp.pad(images, ((0, 0), (p, p), (p, p), (0, 0)))
+        if mixed:
+            x = x.astype(self.dtype)
         padded_hw = (h + 2 * p, w + 2 * p)
 
-        kw = dict(bn_momentum=self.bn_momentum, conv_impl=self.conv_impl)
+        cdt = self.dtype if mixed else None
+        kw = dict(bn_momentum=self.bn_momentum, conv_impl=self.conv_impl, dtype=cdt)
         x = ConvBN(32, 3, stride=2, name="firstconv_0", **kw)(x, train)
         x = ConvBN(32, 3, name="firstconv_1", **kw)(x, train)
         skip = ConvBN(32, 3, name="firstconv_2", **kw)(x, train)
@@ -271,13 +326,13 @@ class SandBranch(nn.Module):
         # The upsample to 1/2 scale and the 3x3 conv run fused (sand_jax.resample): the
         # 320-channel upsampled map, the largest activation of the network, is never formed.
         x = ConvBN(128, 3, upsample_to=skip.shape[1:3], name="lastconv_0", **kw)(x, train)
-        x = _conv(32, 1, conv_impl=self.conv_impl, name="lastconv_1")(x)
+        x = _conv(32, 1, conv_impl=self.conv_impl, name="lastconv_1", dtype=cdt)(x)
         x = x + skip
 
         # The final 1x1 conv is per-pixel and linear, and so is the bilinear upsample: they
         # commute exactly, so apply the conv first when it shrinks the channels. The upsample
         # then produces only the un-padded window, not the border that is cropped anyway.
-        final = _conv(self.n_dims, 1, conv_impl=self.conv_impl, name="final")
+        final = _conv(self.n_dims, 1, conv_impl=self.conv_impl, name="final", dtype=cdt)
         conv_first = self.n_dims < x.shape[-1]
         if conv_first:
             x = final(x)
@@ -285,4 +340,4 @@ class SandBranch(nn.Module):
         x = resize_axis_align_corners(x, 2, padded_hw[1], p, p + w)
         if not conv_first:
             x = final(x)
-        return x
+        return x.astype(jnp.float32)

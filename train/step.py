@@ -14,12 +14,23 @@ import sand_jax
 from sand_jax import losses, mining, protocol
 from sand_jax.hard_negatives import hardest_negatives
 from sand_jax.network import DEFAULT_PADDING
+from sand_jax.precision import CPU_GRAD_COMPILER_OPTIONS, EIGEN_CONV_MAX_PIXELS, compiler_options
 from train.config import TrainConfig
 
 State = dict[str, Any]  # {'step': int32 scalar, 'variables': {...}, 'opt_state': ...}
 Batch = dict[str, jax.Array]  # image1/image2 (B, H, W, 3), matches (B, N, 4), valid (B, N)
 
 DATA_AXIS = "data"
+
+# --precision -> the network's compute dtype. Master weights, optimiser state, batch-norm
+# statistics, the weight gradients, the descriptors and the loss stay float32 either way
+# (sand_jax.precision); bfloat16's exponent range needs no loss scaling.
+COMPUTE_DTYPES = {"fp32": jnp.float32, "bf16": jnp.bfloat16}
+
+
+def compute_dtype(config: TrainConfig):
+    """The network's compute dtype of ``config.precision``."""
+    return COMPUTE_DTYPES[config.precision]
 
 
 def learning_rate_schedule(config: TrainConfig) -> optax.Schedule:
@@ -123,6 +134,7 @@ def _step_fn(config: TrainConfig) -> Callable[[State, Batch, jax.Array], tuple[S
                 {"params": params, "batch_stats": batch_stats},
                 jnp.concatenate([image1, image2], axis=0),
                 bn_momentum=config.bn_momentum,
+                dtype=compute_dtype(config),
             )
             loss, metrics = pair_loss(config, dense, batch, negatives)
             return loss, (metrics, new_stats)
@@ -165,26 +177,15 @@ def jitted_train_step(config: TrainConfig, mesh: Mesh):
     return _jitted_train_step(config.step_key(), mesh)
 
 
-# On XLA:CPU, YNNPACK's backward convolutions are slow: giving it only the matmuls and the
-# reductions sends the convolutions and their gradients to Eigen, a faster training step.
-# Reductions stay with YNNPACK, because without it XLA rewrites each BatchNorm reduction into a
-# tree of reduce-windows. Eigen's convolutions hold large transient buffers, though, which at
-# big crops lift the step's peak memory above PyTorch's: crops whose padded size exceeds
-# EIGEN_CONV_MAX_PIXELS keep YNNPACK's convolutions (slower, lighter). Forward-only programs
-# (features) keep XLA's default, whose forward convolutions are as fast. The measurements
-# behind each choice are in the README's Performance section (bench.train_step).
-CPU_TRAIN_COMPILER_OPTIONS = {
-    "xla_cpu_experimental_ynn_fusion_type": (
-        "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT,LIBRARY_FUSION_TYPE_REDUCE"
-    )
-}
-EIGEN_CONV_MAX_PIXELS = 400_000  # 256x512 pads to 218k pixels, 376x1248 to 642k
+# The XLA:CPU options of the step live in sand_jax.precision (compiler_options), where user
+# code that differentiates sand_jax.features finds the same ones; the reasons are there.
+CPU_TRAIN_COMPILER_OPTIONS = CPU_GRAD_COMPILER_OPTIONS
 
 
 def cpu_compiler_options(crop_hw: tuple[int, int], padding: int = DEFAULT_PADDING) -> dict:
-    """The XLA:CPU options a training step on ``crop_hw`` images is compiled with."""
-    padded = (crop_hw[0] + 2 * padding) * (crop_hw[1] + 2 * padding)
-    return CPU_TRAIN_COMPILER_OPTIONS if padded <= EIGEN_CONV_MAX_PIXELS else {}
+    """The XLA:CPU options a training step on ``crop_hw`` images is compiled with
+    (:func:`sand_jax.precision.compiler_options`, gradient programs)."""
+    return compiler_options(crop_hw, padding=padding, gradient=True, backend="cpu")
 
 
 @functools.lru_cache(maxsize=8)
