@@ -1,9 +1,9 @@
 """Tiled dense features (``sand_jax.tiling``) against the untiled network.
 
-The reference is :func:`sand_jax.features` on the whole image. The images are long and narrow
-(600 x 117 and 117 x 610) so that each needs three encoder crops along its long axis (the
-first and last clamped to the border, the middle one not) and three decoder tiles along both
-axes, at a fraction of the cost of a large square image; ``bench/export.py`` compares the two
+The reference is :func:`sand_jax.features` on the whole image. The image is long and narrow
+(600 x 117) so that every encoder stage cuts it into three crops or more along one axis (the
+first and last clamped to the border, the middle ones not) and the decoder into three tiles
+along both axes, at a fraction of the cost of a large square image; ``bench/export.py`` compares the two
 at 1000 x 1500 and measures their peak memory.
 """
 
@@ -76,7 +76,7 @@ def test_each_stage_reach_is_its_measured_receptive_field(stage, channels):
     phase of the stride tried); the whole encoder's is the 215 px the README quotes."""
     assert tiling.encoder_reach() == 215
     reach, stride = tiling.stage_reach(stage), tiling.ENCODER_STAGES[stage][2]
-    variables = _randomised(8, seed=1)
+    variables = _randomised(32, seed=1)  # n_dims of the next test: one init compiled
     x = np.random.default_rng(0).random((1, 4 * reach + 16, 6, channels), dtype=np.float32)
 
     def out(a):
@@ -94,27 +94,20 @@ def test_each_stage_reach_is_its_measured_receptive_field(stage, channels):
     assert max(furthest) == reach
 
 
-@pytest.mark.parametrize("hw, tile, n_dims, batch", [
-    ((600, 117), (240, 40), 8, 2),  # final 1x1 conv before the last upsample
-    ((117, 610), (40, 240), 32, 1),  # ... and after it (n_dims >= 32)
-])
-def test_tiled_equals_untiled(hw, tile, n_dims, batch):
-    variables = _randomised(n_dims, seed=n_dims)
-    images = np.random.default_rng(n_dims).random((batch, *hw, 3), dtype=np.float32)
+def test_tiled_equals_untiled():
+    """Unbatched uint8 input, n_dims 32 (the final 1x1 conv after the last upsample); the
+    describe tests cover a batch and n_dims 8 (the conv before it) against features too."""
+    hw, tile = (600, 117), (240, 40)
+    variables = _randomised(32, seed=32)
+    image = (np.random.default_rng(32).random((*hw, 3)) * 255).astype(np.uint8)
     plan = tiling.tile_plan(hw, tile)
     for stage in plan["stages"]:  # every stage is cut, one axis into three crops at least
         assert max(len(c) for c in stage["crops"]) >= 3
     assert min(len(t) for t in plan["decoder_tiles"]) == 3
-    got = tiling.features_tiled(variables, images, tile)
-    ref = sand_jax.features(variables, images)
-    assert got.shape == ref.shape == (batch, *hw, n_dims) and got.dtype == jnp.float32
+    got = tiling.features_tiled(variables, image, tile)
+    ref = sand_jax.features(variables, image)
+    assert got.shape == ref.shape == (*hw, 32) and got.dtype == jnp.float32
     assert _rel(got, ref) < 1e-5
-    # unbatched uint8 input goes through the same conversion as features
-    if batch == 1:
-        u8 = (images[0] * 255).astype(np.uint8)
-        one = tiling.features_tiled(variables, u8, tile)
-        assert one.shape == (*hw, n_dims)
-        assert _rel(one, sand_jax.features(variables, u8)) < 1e-5
 
 
 def test_a_tile_as_large_as_the_image_is_one_crop_and_one_tile():
