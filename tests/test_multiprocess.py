@@ -49,14 +49,18 @@ def start(script: Path, argv: list[str], devices: int) -> subprocess.Popen:
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
 
 
-def finish(proc: subprocess.Popen) -> str:
-    try:
-        out, err = proc.communicate(timeout=600)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, err = proc.communicate()
-    assert proc.returncode == 0, err[-4000:]
-    return err
+def finish(procs: list[subprocess.Popen]) -> list[str]:
+    """Every process's stderr, once all have ended (a failure shows all of them)."""
+    errs = []
+    for proc in procs:
+        try:
+            errs.append(proc.communicate(timeout=1800)[1])  # minutes on a loaded 2-core machine
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            errs.append(proc.communicate()[1])
+    report = "\n".join(f"--- process {i}, exit {p.returncode}:\n{e[-2500:]}" for i, (p, e) in enumerate(zip(procs, errs)))
+    assert all(p.returncode == 0 for p in procs), report
+    return errs
 
 
 def logged(run: Path) -> list[dict]:
@@ -75,8 +79,7 @@ def test_two_processes_train_as_two_devices_and_both_restore(tmp_path):
         for i in (0, 1)
     ]
     reference = start(script, [*FLAGS, "--workdir", str(one_proc)], devices=2)
-    errs = [finish(p) for p in procs]
-    finish(reference)
+    *errs, _ = finish([*procs, reference])
 
     # Each process restored step 1 (its own data iterator state: one file per process).
     for i, err in enumerate(errs):
