@@ -21,22 +21,24 @@ from sand_jax import tiling
 
 
 def _randomised(n_dims: int, seed: int):
-    """Random weights with random BN affine parameters and running statistics (``init``'s
-    are 1 / 0 / 0 / 1, which would hide a misplaced normalisation)."""
-    variables = sand_jax.init(jax.random.key(seed), n_dims)
+    """Random weights (He-normal, fan-out, as init) with random BN affine parameters and
+    running statistics (init's are 1 / 0 / 0 / 1, which would hide a misplaced
+    normalisation), drawn in NumPy on init's shapes (no initialiser to compile)."""
+    shapes = jax.eval_shape(lambda: sand_jax.init(jax.random.key(0), n_dims))
     rng = np.random.default_rng(seed)
 
-    def perturb(path, leaf):
+    def draw(path, leaf):
         name = path[-1].key
         if name == "kernel":
-            return leaf
-        if name == "var":
-            return jnp.asarray(rng.uniform(0.5, 1.5, leaf.shape), jnp.float32)
-        if name == "scale":
-            return jnp.asarray(rng.uniform(0.5, 1.5, leaf.shape), jnp.float32)
-        return jnp.asarray(rng.normal(0.0, 0.2, leaf.shape), jnp.float32)  # bias, mean
+            kh, kw, _, co = leaf.shape
+            value = rng.normal(0.0, np.sqrt(2.0 / (kh * kw * co)), leaf.shape)
+        elif name in ("var", "scale"):
+            value = rng.uniform(0.5, 1.5, leaf.shape)
+        else:  # bias, mean
+            value = rng.normal(0.0, 0.2, leaf.shape)
+        return jnp.asarray(value, jnp.float32)
 
-    return jax.tree_util.tree_map_with_path(perturb, variables)
+    return jax.tree_util.tree_map_with_path(draw, shapes)
 
 
 def _rel(got, ref):
@@ -76,7 +78,7 @@ def test_each_stage_reach_is_its_measured_receptive_field(stage, channels):
     phase of the stride tried); the whole encoder's is the 215 px the README quotes."""
     assert tiling.encoder_reach() == 215
     reach, stride = tiling.stage_reach(stage), tiling.ENCODER_STAGES[stage][2]
-    variables = _randomised(32, seed=1)  # n_dims of the next test: one init compiled
+    variables = _randomised(32, seed=1)
     x = np.random.default_rng(0).random((1, 4 * reach + 16, 6, channels), dtype=np.float32)
 
     def out(a):
