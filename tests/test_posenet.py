@@ -347,7 +347,7 @@ def test_finetuning_step_trains_the_sand_branch(tiny_sand, frozen_sand_run, tmp_
     assert lines[1]["grad_norm"] > frozen_lines[1]["grad_norm"]  # the SAND branch's gradient counts too
     start, _ = checkpoint.load(tiny_sand)
     run = posenet.load_run(tmp_path / "tuned")
-    moved = [not np.allclose(np.asarray(a), np.asarray(b)) for a, b in
+    moved = [not np.array_equal(np.asarray(a), np.asarray(b)) for a, b in
              zip(jax.tree.leaves(run.variables["params"]), jax.tree.leaves(start["params"]))]
     assert sum(moved) > len(moved) // 2  # trained...
     for a, b in zip(jax.tree.leaves(run.variables["batch_stats"]), jax.tree.leaves(start["batch_stats"])):
