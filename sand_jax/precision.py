@@ -28,6 +28,14 @@ bfloat16 has float32's exponent range, so gradients do not underflow the way flo
 and no loss scaling is applied (``tests/test_bf16.py`` checks the bfloat16 gradient against
 float32's).
 
+Speed: on GPUs bfloat16 is the normal way to train. On XLA:CPU (jaxlib 0.10.2) it is not
+faster: XLA widens every bfloat16 convolution (and every bfloat16 matmul with a bfloat16
+result) to float32 between two converts, so only matmuls with a float32 result run natively
+in bfloat16 (2-6x float32's rate on AMX CPUs). The port uses one where the network is a
+matmul, the decoder's fused upsample-convolution (:func:`sand_jax.network.upsample_conv3x3_mixed`);
+convolutions written as bfloat16 matmuls were slower in every layout tried, XLA:CPU's
+concatenations and slices being slow (README, Performance).
+
 :func:`compiler_options` returns the XLA options of the trainer's step for a crop size, for
 users who differentiate :func:`sand_jax.features` in their own ``jax.jit``::
 
