@@ -175,7 +175,7 @@ def test_a_run_killed_after_a_checkpoint_resumes_its_workers_exactly(tmp_path):
     run, straight = tmp_path / "killed", tmp_path / "straight"
     script = textwrap.dedent(
         f"""
-        import multiprocessing, os, signal
+        import os, signal
         from sand_jax import checkpoint
         from train.config import TrainConfig, resolve
         from train.trainer import train_and_evaluate
@@ -183,8 +183,6 @@ def test_a_run_killed_after_a_checkpoint_resumes_its_workers_exactly(tmp_path):
         def write_then_die(mngr, step, *args, write=checkpoint.write_step):
             write(mngr, step, *args)
             if step == 2:
-                workers = [p.pid for p in multiprocessing.active_children()]
-                open({str(tmp_path / "workers")!r}, "w").write(" ".join(map(str, workers)))
                 os.kill(os.getpid(), signal.SIGKILL)
 
         if __name__ == "__main__":  # the data workers import this file too
@@ -203,16 +201,40 @@ def test_a_run_killed_after_a_checkpoint_resumes_its_workers_exactly(tmp_path):
     saved = json.loads((run / "checkpoints" / "2" / "data" / "process_0-of-1.json").read_text())
     assert saved["next_step"] == 2 and saved["workers"] == 2
     assert len(losses_of(run)) == 2
-    # The orphaned data workers notice and exit.
-    workers = [int(pid) for pid in (tmp_path / "workers").read_text().split()]
-    assert len(workers) == 2
-    deadline = time.monotonic() + 20
-    while any(alive(pid) for pid in workers) and time.monotonic() < deadline:
-        time.sleep(0.2)
-    assert not any(alive(pid) for pid in workers)
     messages = []
     config = resolve(TrainConfig(**TINY, data_workers=2))
     assert train_and_evaluate(config, run, log=messages.append)["step"] == 4
     assert any("resumed" in m and "from step 2" in m for m in messages), messages
     np.testing.assert_allclose(losses_of(run), losses_of(straight), rtol=1e-6)
     assert len(losses_of(straight)) == 4
+
+
+def test_workers_exit_when_the_training_process_is_killed(tmp_path):
+    """A process reading an endless pipeline is SIGKILLed with its worker busy: the worker,
+    orphaned, exits by itself (grain's would wait on its full queue forever)."""
+    script = textwrap.dedent(
+        """
+        import os, signal, sys
+        from sand_jax.data.pipeline import Pipeline
+        from tests.test_data_loader import FakeSource
+
+        if __name__ == "__main__":
+            p = Pipeline(FakeSource(), seed=0, batch_size=1, workers=1)
+            next(p)
+            tasks = f"/proc/{os.getpid()}/task"  # the children of every thread
+            print(" ".join(c for t in os.listdir(tasks) for c in open(f"{tasks}/{t}/children").read().split()))
+            sys.stdout.flush()
+            os.kill(os.getpid(), signal.SIGKILL)
+        """
+    )
+    path = tmp_path / "orphan.py"
+    path.write_text(script)
+    proc = subprocess.run([sys.executable, str(path)], capture_output=True, text=True, cwd=ROOT,
+                          env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=600)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-3000:]
+    children = [int(pid) for pid in proc.stdout.split()]
+    assert children  # the worker (and multiprocessing's resource tracker)
+    deadline = time.monotonic() + 30
+    while any(alive(pid) for pid in children) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not any(alive(pid) for pid in children)
