@@ -163,6 +163,7 @@ def features(
     padding: int = DEFAULT_PADDING,
     conv_impl: str = "custom",
     dtype: Any = jnp.float32,
+    tile: tuple[int, int] | None = None,
 ) -> jax.Array:
     """Dense SAND descriptors of one image or a batch, in inference mode (BN running stats).
 
@@ -187,6 +188,9 @@ def features(
         the features in your own ``jax.jit``, compile it with
         ``compiler_options=sand_jax.precision.compiler_options(image_hw)`` (the options
         of the trainer's step).
+      tile: ``(th, tw)`` output tiles: the same map computed tile by tile in bounded memory
+        (:func:`sand_jax.tiling.features_tiled`; float32 only, not under ``jit``/``grad``).
+        None (the default): the whole image at once.
 
     Returns:
       float32 ``(H, W, n_dims)`` or ``(B, H, W, n_dims)``, whatever ``dtype``.
@@ -196,6 +200,12 @@ def features(
         dtype, an unknown ``conv_impl`` or compute ``dtype``, non-finite weights, or float
         images that are not finite or leave [0, 1].
     """
+    if tile is not None:
+        if compute_dtype(dtype) != "float32":
+            raise ValueError(f"features: tile= computes in float32 only, got dtype {jnp.dtype(dtype).name}")
+        from sand_jax.tiling import features_tiled  # tiling builds on this module
+
+        return features_tiled(variables, images, tile, padding=padding, conv_impl=conv_impl)
     batch, batched = prepare_images(images)
     conv_impl = check_impl(conv_impl)
     dtype = compute_dtype(dtype)

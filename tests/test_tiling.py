@@ -106,10 +106,12 @@ def test_tiled_equals_untiled():
     for stage in plan["stages"]:  # every stage is cut, one axis into three crops at least
         assert max(len(c) for c in stage["crops"]) >= 3
     assert min(len(t) for t in plan["decoder_tiles"]) == 3
-    got = tiling.features_tiled(variables, image, tile)
+    got = sand_jax.features(variables, image, tile=tile)  # the public entry: features_tiled
     ref = sand_jax.features(variables, image)
     assert got.shape == ref.shape == (*hw, 32) and got.dtype == jnp.float32
     assert _rel(got, ref) < 1e-5
+    with pytest.raises(ValueError, match="float32 only"):
+        sand_jax.features(variables, image, tile=tile, dtype=jnp.bfloat16)
 
 
 def test_a_tile_as_large_as_the_image_is_one_crop_and_one_tile():
