@@ -12,6 +12,7 @@ import textwrap
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 FLAGS = ["--data", "photos", "--crop-hw", "32,32", "--positives", "32", "--min-positives", "8",
@@ -67,6 +68,7 @@ def logged(run: Path) -> list[dict]:
     return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
 
 
+@pytest.mark.slow
 def test_two_processes_train_as_two_devices_and_both_restore(tmp_path):
     script = tmp_path / "run.py"
     script.write_text(SCRIPT)

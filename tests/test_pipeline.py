@@ -166,6 +166,7 @@ def losses_of(run: Path) -> list[float]:
     return [json.loads(line)["loss"] for line in (run / "metrics.jsonl").read_text().splitlines()]
 
 
+@pytest.mark.slow
 def test_a_run_killed_after_a_checkpoint_resumes_its_workers_exactly(tmp_path):
     """In a subprocess: an uninterrupted run preparing its pairs in that process, then the same
     run with two data workers, SIGKILLed right after step 2's checkpoint (workers alive). Here:
