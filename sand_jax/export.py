@@ -124,6 +124,14 @@ def _quiet_jax2onnx():
             logger.setLevel(level)
 
 
+def _write_atomically(path: Path, data: bytes) -> None:
+    """Writes ``data`` under a temporary name and renames it: never a half-written model under
+    the final name."""
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
 def export_onnx(
     variables: dict[str, Any],
     path: str | os.PathLike,
@@ -166,10 +174,7 @@ def export_onnx(
             input_names=[INPUT_NAME],
             output_names=[OUTPUT_NAME],
         )
-    data = model.SerializeToString()
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)  # never a half-written model under the final name
+    _write_atomically(path, model.SerializeToString())
     return path
 
 
@@ -198,9 +203,7 @@ def export_stablehlo(
     else:
         b = batch
     exported = jax.export.export(forward)(jax.ShapeDtypeStruct((b, h, w, 3), jnp.float32))
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_bytes(exported.serialize())
-    os.replace(tmp, path)
+    _write_atomically(path, exported.serialize())
     return path
 
 

@@ -48,12 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sand_jax.conv import check_impl, conv2d
-from sand_jax.resample import (
-    resize_align_corners,
-    resize_axis_align_corners,
-    resize_operator,
-    upsample_conv3x3,
-)
+from sand_jax.resample import resize_align_corners, resize_axis_align_corners, upsample_conv3x3
 
 # PyTorch's BatchNorm2d defaults, as the published network was trained with.
 BN_EPSILON = 1e-5
@@ -149,35 +144,10 @@ class Conv(nn.Module):
         else:
             x = x.astype(self.dtype)  # w stays float32: conv2d casts it (float32 weight grad)
         if self.upsample_to is not None:
-            if x.dtype != w.dtype:
-                return upsample_conv3x3_mixed(x, w, self.upsample_to)
-            return upsample_conv3x3(x, w, self.upsample_to)
+            # Mixed (x bfloat16, w float32): the per-tap product in x's dtype, float32 result.
+            mixed = x.dtype if x.dtype != w.dtype else None
+            return upsample_conv3x3(x, w, self.upsample_to, operand_dtype=mixed)
         return conv2d(x, w, self.stride, self.dilation, impl=self.conv_impl)
-
-
-def upsample_conv3x3_mixed(x: jax.Array, w: jax.Array, out_hw) -> jax.Array:
-    """:func:`sand_jax.resample.upsample_conv3x3` for a low-precision ``x`` (bfloat16) and a
-    float32 ``w``: the per-tap product is one bfloat16 matmul with float32 output
-    (``preferred_element_type``: XLA:CPU runs it natively, where it widens a bfloat16 matmul
-    with bfloat16 output to float32), and the resizes and tap sums run in float32."""
-    b, h, wd, ci = x.shape
-    if w.shape[:3] != (3, 3, ci):
-        raise ValueError(f"upsample_conv3x3: kernel {w.shape} does not fit input {x.shape}")
-    co = w.shape[3]
-    out_h, out_w = out_hw
-    per_tap = jnp.transpose(w, (2, 0, 1, 3)).reshape(ci, 9 * co).astype(x.dtype)
-    y = jax.lax.dot_general(
-        x.reshape(-1, ci), per_tap, (((1,), (0,)), ((), ())), preferred_element_type=jnp.float32
-    ).reshape(b, h, wd, 3, 3, co)
-    out = None
-    for ky in range(3):
-        z = None
-        for kx in range(3):
-            t = resize_operator(wd, out_w, 0, out_w, kx - 1)(y[:, :, :, ky, kx], 2)
-            z = t if z is None else z + t
-        t = resize_operator(h, out_h, 0, out_h, ky - 1)(z, 1)
-        out = t if out is None else out + t
-    return out
 
 
 def _conv(

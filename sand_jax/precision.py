@@ -32,7 +32,7 @@ Speed: on GPUs bfloat16 is the normal way to train. On XLA:CPU (jaxlib 0.10.2) i
 faster: XLA widens every bfloat16 convolution (and every bfloat16 matmul with a bfloat16
 result) to float32 between two converts, so only matmuls with a float32 result run natively
 in bfloat16 (2-6x float32's rate on AMX CPUs). The port uses one where the network is a
-matmul, the decoder's fused upsample-convolution (:func:`sand_jax.network.upsample_conv3x3_mixed`);
+matmul, the decoder's fused upsample-convolution (:func:`sand_jax.resample.upsample_conv3x3` with ``operand_dtype``);
 convolutions written as bfloat16 matmuls were slower in every layout tried, XLA:CPU's
 concatenations and slices being slow (README, Performance).
 

@@ -139,7 +139,7 @@ def resize_align_corners(x: jax.Array, hw) -> jax.Array:
     return resize_axis_align_corners(x, 2, hw[1])
 
 
-def upsample_conv3x3(x: jax.Array, w: jax.Array, out_hw) -> jax.Array:
+def upsample_conv3x3(x: jax.Array, w: jax.Array, out_hw, operand_dtype=None) -> jax.Array:
     """``conv3x3(resize_align_corners(x, out_hw), w)``, stride 1, zero padding 1, computed exactly
     without forming the upsampled input (module docstring).
 
@@ -147,6 +147,11 @@ def upsample_conv3x3(x: jax.Array, w: jax.Array, out_hw) -> jax.Array:
       x: ``(B, h, w, Ci)``.
       w: ``(3, 3, Ci, Co)`` (HWIO, cross-correlation as ``lax.conv_general_dilated``).
       out_hw: ``(H, W)``, the size of the upsampled map and of the output.
+      operand_dtype: None (the default): the per-tap product in ``x``'s dtype at the highest
+        precision. A low-precision dtype (bfloat16): both operands are cast to it and the
+        product has a float32 result (``preferred_element_type``: XLA:CPU runs that natively,
+        where it widens a bfloat16 product with a bfloat16 result to float32); the resizes and
+        tap sums then run in float32 (``sand_jax.precision``).
 
     Returns:
       ``(B, H, W, Co)``.
@@ -157,7 +162,13 @@ def upsample_conv3x3(x: jax.Array, w: jax.Array, out_hw) -> jax.Array:
     co = w.shape[3]
     out_h, out_w = out_hw
     per_tap = jnp.transpose(w, (2, 0, 1, 3)).reshape(ci, 9 * co)  # columns ordered (ky, kx, co)
-    y = jnp.dot(x.reshape(-1, ci), per_tap, precision=jax.lax.Precision.HIGHEST)
+    if operand_dtype is None:
+        y = jnp.dot(x.reshape(-1, ci), per_tap, precision=jax.lax.Precision.HIGHEST)
+    else:
+        y = jax.lax.dot_general(
+            x.reshape(-1, ci).astype(operand_dtype), per_tap.astype(operand_dtype),
+            (((1,), (0,)), ((), ())), preferred_element_type=jnp.float32,
+        )
     y = y.reshape(b, h, wd, 3, 3, co)
     out = None
     for ky in range(3):

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from tiny_runs import save_tiny_sand_run
 from train import disparity
 from train.disparity_config import ConfigError, DisparityConfig, parse_args, validate
 
@@ -18,24 +19,8 @@ TINY = DisparityConfig(n_dims=4, crop_hw=(32, 64), max_disparity=16, width=2, co
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
-    """TINY starting from a saved 4-D SAND branch with He-scaled NumPy weights (sand_jax.init
-    would spend most of this file's time compiling its random draws)."""
-    import jax
-
-    import sand_jax
-    from sand_jax import checkpoint
-
-    rng = np.random.default_rng(0)
-    abstract = jax.eval_shape(lambda: sand_jax.init(jax.random.key(0), 4))
-
-    def fill(path, leaf):
-        name = jax.tree_util.keystr(path)
-        if name.endswith("['kernel']"):
-            return rng.standard_normal(leaf.shape).astype(np.float32) * np.sqrt(2.0 / np.prod(leaf.shape[:-1]))
-        return np.ones(leaf.shape, np.float32) if name.endswith("['var']") or name.endswith("['scale']") else np.zeros(leaf.shape, np.float32)
-
-    run = tmp_path_factory.mktemp("sand") / "run"
-    checkpoint.save(run, jax.tree_util.tree_map_with_path(fill, abstract), {"n_dims": 4}, 0)
+    """TINY starting from a saved 4-D SAND branch (tiny_runs.save_tiny_sand_run)."""
+    run = save_tiny_sand_run(tmp_path_factory.mktemp("sand") / "run")
     return dataclasses.replace(TINY, features=str(run))
 
 
@@ -107,6 +92,7 @@ def test_nan_loss_stops_without_saving(tiny, tmp_path):
     (["--task", "segmentation", "--data", "disparity", "--data-root", "x"], "segmentation"),
     (["--crop-hw", "60,128"], "crop-hw"),
     (["--max-disparity", "24"], "max-disparity"),
+    (["--task", "segmentation", "--distance-prior", "true"], "distance-prior"),
     (["--max-disparity", "128"], "crop width"),
     (["--finetune-after", "5000"], "finetune-after"),
     (["--features", "/no/such/run"], "features"),

@@ -288,6 +288,12 @@ BASE = resolve(TrainConfig())  # the default (32D-GL on rendered scenes): valid
         (dict(checkpoint_every=0), "checkpoint_every"),
         (dict(keep_checkpoints=0), "keep_checkpoints"),
         (dict(eval_points=-1), "eval_points"),
+        (dict(precision="fp16"), "precision"),
+        (dict(data_workers=-1), "data_workers"),
+        (dict(distributed=True, coordinator_address="h:1", num_processes=2), "coordinator_address"),
+        (dict(coordinator_address="h:1", num_processes=2, process_id=0), "distributed"),
+        (dict(distributed=True, coordinator_address="h", num_processes=2, process_id=0), "coordinator_address"),
+        (dict(distributed=True, coordinator_address="h:1", num_processes=2, process_id=2), "process_id"),
     ],
     ids=lambda v: ",".join(f"{k}={v[k]!r}" for k in v) if isinstance(v, dict) else None,
 )

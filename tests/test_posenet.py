@@ -17,6 +17,7 @@ from scipy.spatial.transform import Rotation
 from sand_jax.data import cambridge
 from sand_jax.data.record import DataError
 from sand_jax.heads import posenet
+from tiny_runs import save_tiny_sand_run
 from train import posenet as train_posenet
 from train.posenet_config import PoseNetConfig
 
@@ -282,23 +283,8 @@ def test_eval_writes_table_json_and_png(raw_run, tmp_path, capsys):
 
 @pytest.fixture(scope="module")
 def tiny_sand(tmp_path_factory):
-    """A saved 4-D SAND branch with He-scaled NumPy weights (sand_jax.init would spend most of
-    this file's time compiling its random draws)."""
-    import sand_jax
-    from sand_jax import checkpoint
-
-    rng = np.random.default_rng(0)
-    abstract = jax.eval_shape(lambda: sand_jax.init(jax.random.key(0), 4))
-
-    def fill(path, leaf):
-        name = jax.tree_util.keystr(path)
-        if name.endswith("['kernel']"):
-            return rng.standard_normal(leaf.shape).astype(np.float32) * np.sqrt(2.0 / np.prod(leaf.shape[:-1]))
-        return np.ones(leaf.shape, np.float32) if name.endswith("['var']") or name.endswith("['scale']") else np.zeros(leaf.shape, np.float32)
-
-    run = tmp_path_factory.mktemp("sand") / "run"
-    checkpoint.save(run, jax.tree_util.tree_map_with_path(fill, abstract), {"n_dims": 4}, 0)
-    return run
+    """A saved 4-D SAND branch (tiny_runs.save_tiny_sand_run)."""
+    return save_tiny_sand_run(tmp_path_factory.mktemp("sand") / "run")
 
 
 # The runs on the SAND branch: the smallest --image-hw (its gradient runs on 116x116 with the

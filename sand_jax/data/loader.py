@@ -83,6 +83,16 @@ def check_batch_shapes(step: int, indices: list[int], records: list[PairRecord])
             )
 
 
+def stack_records(step: int, indices: list[int], records: list[PairRecord]) -> dict[str, np.ndarray]:
+    """The batch of ``step``: each record field stacked, with ``num_available`` and the sample
+    ``index`` of every row (:func:`check_batch_shapes` first)."""
+    check_batch_shapes(step, indices, records)
+    batch = {name: np.stack([getattr(r, name) for r in records]) for name in _FIELDS}
+    batch["num_available"] = np.array([r.num_available for r in records], np.int64)
+    batch["index"] = np.array(indices, np.int64)
+    return batch
+
+
 def _build_batch(
     source: PairSource, seed: int, batch_size: int, min_positives: int, max_attempts: int,
     step: int,
@@ -94,10 +104,7 @@ def _build_batch(
         used, record = _sample(source, seed, min_positives, max_attempts, step * batch_size + b, stats)
         indices.append(used)
         records.append(record)
-    check_batch_shapes(step, indices, records)
-    batch = {name: np.stack([getattr(r, name) for r in records]) for name in _FIELDS}
-    batch["num_available"] = np.array([r.num_available for r in records], np.int64)
-    batch["index"] = np.array(indices, np.int64)
+    batch = stack_records(step, indices, records)
     stats["data_seconds"] = time.perf_counter() - start
     return batch, stats
 

@@ -36,7 +36,7 @@ from typing import Any
 import grain
 import numpy as np
 
-from sand_jax.data.loader import _FIELDS, _sample, check_batch_shapes
+from sand_jax.data.loader import _sample, stack_records
 from sand_jax.data.record import PairSource
 
 __all__ = ["INDEX_LIMIT", "IteratorState", "PairDataSource", "Pipeline"]
@@ -98,10 +98,7 @@ class _StepBatch:
             stats["errors"] += found["errors"]
             indices.append(used)
             records.append(record)
-        check_batch_shapes(step, indices, records)
-        batch = {name: np.stack([getattr(r, name) for r in records]) for name in _FIELDS}
-        batch["num_available"] = np.array([r.num_available for r in records], np.int64)
-        batch["index"] = np.array(indices, np.int64)
+        batch = stack_records(step, indices, records)
         stats["data_seconds"] = time.perf_counter() - start
         stats["worker_pid"] = os.getpid()
         return step, batch, stats
