@@ -34,10 +34,13 @@ program records the implementation it was built with.
 from __future__ import annotations
 
 import functools
+import warnings
 
 import jax
 import jax.numpy as jnp
 from jax import lax
+
+from sand_jax import onednn
 
 _DN = ("NHWC", "HWIO", "NHWC")
 # ``custom``: the reformulated weight gradient (the default); ``xla``: XLA's own autodiff.
@@ -166,15 +169,44 @@ def _conv_custom_bwd(stride, dilation, padding, res, g):
 _conv_custom.defvjp(_conv_custom_fwd, _conv_custom_bwd)
 
 
+@functools.cache
+def _warn_no_onednn(reason: str) -> None:
+    warnings.warn(f"bfloat16 convolutions run on XLA's float32 path (no faster than float32): {reason}",
+                  RuntimeWarning, stacklevel=3)
+
+
+def _bf16_on_cpu(x, w, stride, dilation, padding, xla_fn):
+    """A bfloat16 convolution: oneDNN's (sand_jax.onednn) when compiled for a CPU and the
+    custom calls are available, ``xla_fn`` on other platforms (GPUs run bfloat16 natively)."""
+    reason = onednn.unavailable()
+    if reason is not None:
+        _warn_no_onednn(reason)
+        return xla_fn(x, w)
+    return lax.platform_dependent(
+        x, w,
+        cpu=lambda x_, w_: onednn.conv2d(x_, w_, stride, dilation, padding),
+        default=xla_fn,
+    )
+
+
 def conv2d(x, w, stride: int = 1, dilation: int = 1, padding=None, impl: str = "custom"):
     """NHWC ``x`` * HWIO ``w``, square ``stride`` / ``dilation``, explicit ``padding``
     ``((top, bottom), (left, right))`` (default: PyTorch's ``dilation * (k - 1) // 2``);
-    ``impl`` in :data:`CONV_IMPLS` picks the weight gradient (the forward is the same)."""
+    ``impl`` in :data:`CONV_IMPLS` picks the weight gradient (the forward is the same).
+
+    A bfloat16 ``x`` with ``impl='custom'`` runs, on a CPU, all three convolutions of its
+    gradient in oneDNN (:mod:`sand_jax.onednn`: XLA:CPU would widen them to float32), with
+    the same semantics (operands rounded to bfloat16, float32 accumulation, float32 weight
+    gradient); where oneDNN is not available it warns once and keeps XLA's path."""
     k = w.shape[0]
     if padding is None:
         p = dilation * (k - 1) // 2
         padding = ((p, p), (p, p))
     padding = tuple(tuple(int(v) for v in pair) for pair in padding)
+    stride, dilation = int(stride), int(dilation)
     if check_impl(impl) == "xla":
         return _fwd_conv(x, w.astype(x.dtype), stride, dilation, padding)
-    return _conv_custom(x, w, int(stride), int(dilation), padding)
+    if jnp.dtype(x.dtype) == jnp.bfloat16:
+        return _bf16_on_cpu(x, w, stride, dilation, padding,
+                            lambda x_, w_: _conv_custom(x_, w_, stride, dilation, padding))
+    return _conv_custom(x, w, stride, dilation, padding)

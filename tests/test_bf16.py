@@ -95,7 +95,12 @@ def test_bf16_training_gradient_and_statistics(variables):
     assert _rel(flat(g32), flat(g16)) < 4 * _rel(flat(g32), flat(gn))
     for name in ("final", "lastconv_1", "lastconv_0"):
         assert _rel(flat(g32[name]), flat(g16[name])) < 3e-2, name
-    assert np.count_nonzero(flat(g16) == 0) <= np.count_nonzero(flat(g32) == 0)  # no underflow
+    # No underflow: bfloat16 has float32's exponent range, so exact zeros appear only where
+    # rounding flips a ReLU or ties the two values a 1x1 pyramid branch's batch norm sees at
+    # this size (oneDNN's rounding leaves 64 of 3.3e6 entries zero in branch2's kernel; XLA's
+    # none), never wholesale.
+    assert np.count_nonzero(flat(g16) == 0) <= np.count_nonzero(flat(g32) == 0) + 1e-4 * flat(g16).size
+    assert np.isfinite(flat(g16)).all()
     # The batch statistics are as sensitive (their running means are small differences).
     assert _rel(flat(s32), flat(s16)) < 4 * _rel(flat(s32), flat(sn))
     assert _rel(flat(s32["lastconv_0"]), flat(s16["lastconv_0"])) < 2e-2

@@ -1,0 +1,264 @@
+// XLA FFI custom calls into oneDNN's 2D convolution: forward, input gradient, weight gradient.
+//
+// Why: XLA:CPU (jaxlib 0.10) widens every bfloat16 convolution to float32, so a bfloat16
+// SAND branch is no faster than a float32 one. oneDNN (the library PyTorch's CPU
+// convolutions use) runs bfloat16 convolutions on AMX / AVX512-BF16 natively.
+//
+// Layouts are XLA's: activations NHWC, kernels HWIO, both dense row-major. oneDNN reads
+// and writes the activations in place (its "nhwc" tag); only the kernel is reordered into
+// the blocked layout the chosen implementation wants (kernels are small). Accumulation is
+// float32 inside oneDNN; results are rounded once to the result buffer's type.
+//
+// Every handler takes the geometry as attributes (stride, dilation as XLA counts it, i.e.
+// 1 = dense, and the four paddings) and derives the sizes from its buffers, which the
+// Python side (sand_jax/onednn.py) has already checked.
+
+#include <cstdint>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <unordered_map>
+
+#include "oneapi/dnnl/dnnl.hpp"
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+using dnnl::memory;
+using tag = dnnl::memory::format_tag;
+
+namespace {
+
+dnnl::engine& Engine() {
+  static dnnl::engine engine(dnnl::engine::kind::cpu, 0);
+  return engine;
+}
+
+bool DnnlType(ffi::DataType t, memory::data_type* out) {
+  switch (t) {
+    case ffi::DataType::F32: *out = memory::data_type::f32; return true;
+    case ffi::DataType::BF16: *out = memory::data_type::bf16; return true;
+    default: return false;
+  }
+}
+
+struct Geometry {
+  int64_t sh, sw, dh, dw, pt, pb, pl, pr;
+  memory::dims strides() const { return {sh, sw}; }
+  memory::dims dilates() const { return {dh - 1, dw - 1}; }  // oneDNN: 0 = dense
+  memory::dims pad_l() const { return {pt, pl}; }
+  memory::dims pad_r() const { return {pb, pr}; }
+};
+
+// The three tensors of a convolution as oneDNN descriptors: activations in place (nhwc),
+// the kernel as "any" (the implementation's own layout) plus the HWIO user layout.
+struct Descs {
+  memory::desc src, dst, wei_any, wei_user;
+};
+
+ffi::Error Rank4(const ffi::AnyBuffer& b, const char* what) {
+  if (b.dimensions().size() != 4) {
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument, std::string(what) + " must be rank 4");
+  }
+  return ffi::Error::Success();
+}
+
+// x: (N, H, W, Ci), w: (KH, KW, Ci, Co), y: (N, Ho, Wo, Co).
+Descs MakeDescs(ffi::Span<const int64_t> x, memory::data_type xt, ffi::Span<const int64_t> w,
+                memory::data_type wt, ffi::Span<const int64_t> y, memory::data_type yt) {
+  Descs d;
+  d.src = memory::desc({x[0], x[3], x[1], x[2]}, xt, tag::nhwc);
+  d.dst = memory::desc({y[0], y[3], y[1], y[2]}, yt, tag::nhwc);
+  memory::dims wd = {w[3], w[2], w[0], w[1]};  // (O, I, KH, KW), oneDNN's logical order
+  d.wei_any = memory::desc(wd, wt, tag::any);
+  d.wei_user = memory::desc(wd, wt, tag::hwio);
+  return d;
+}
+
+std::string Key(const char* kind, ffi::Span<const int64_t> a, ffi::Span<const int64_t> b,
+                ffi::Span<const int64_t> c, int types, const Geometry& g) {
+  std::string k(kind);
+  for (auto s : {a, b, c}) {
+    for (int64_t v : s) k += "," + std::to_string(v);
+    k += ";";
+  }
+  for (int64_t v : {int64_t(types), g.sh, g.sw, g.dh, g.dw, g.pt, g.pb, g.pl, g.pr}) {
+    k += "," + std::to_string(v);
+  }
+  return k;
+}
+
+// Primitive descriptors are cached per geometry: creating one dispatches over every
+// implementation, which would otherwise cost more than a small convolution itself. A
+// primitive may be executed from several threads at once (XLA runs independent thunks
+// concurrently); the kernel scratch buffers are allocated per call.
+struct Cached {
+  dnnl::primitive prim;
+  memory::desc wei;  // the implementation's kernel layout
+  bool reorder;      // whether it differs from HWIO
+};
+
+std::mutex cache_mutex;
+std::unordered_map<std::string, std::shared_ptr<Cached>> cache;
+
+template <typename Make>
+std::shared_ptr<Cached> Lookup(const std::string& key, Make make) {
+  {
+    std::lock_guard<std::mutex> lock(cache_mutex);
+    auto it = cache.find(key);
+    if (it != cache.end()) return it->second;
+  }
+  auto made = std::make_shared<Cached>(make());
+  std::lock_guard<std::mutex> lock(cache_mutex);
+  return cache.emplace(key, made).first->second;
+}
+
+int TypeCode(memory::data_type a, memory::data_type b, memory::data_type c) {
+  return int(a) * 10000 + int(b) * 100 + int(c);
+}
+
+template <typename F>
+ffi::Error Guard(F f) {
+  try {
+    return f();
+  } catch (const dnnl::error& e) {
+    return ffi::Error(ffi::ErrorCode::kInternal, std::string("oneDNN: ") + e.what());
+  } catch (const std::exception& e) {
+    return ffi::Error(ffi::ErrorCode::kInternal, e.what());
+  }
+}
+
+ffi::Error ConvForward(ffi::AnyBuffer x, ffi::AnyBuffer w, ffi::Result<ffi::AnyBuffer> y,
+                       int64_t sh, int64_t sw, int64_t dh, int64_t dw, int64_t pt, int64_t pb,
+                       int64_t pl, int64_t pr) {
+  return Guard([&]() -> ffi::Error {
+    for (auto [b, n] : {std::pair{&x, "x"}, std::pair{&w, "w"}}) {
+      if (auto e = Rank4(*b, n); e.failure()) return e;
+    }
+    memory::data_type xt, wt, yt;
+    if (!DnnlType(x.element_type(), &xt) || !DnnlType(w.element_type(), &wt) ||
+        !DnnlType(y->element_type(), &yt)) {
+      return ffi::Error(ffi::ErrorCode::kInvalidArgument, "dtypes must be float32 or bfloat16");
+    }
+    Geometry g{sh, sw, dh, dw, pt, pb, pl, pr};
+    Descs d = MakeDescs(x.dimensions(), xt, w.dimensions(), wt, y->dimensions(), yt);
+    auto key = Key("fwd", x.dimensions(), w.dimensions(), y->dimensions(), TypeCode(xt, wt, yt), g);
+    auto c = Lookup(key, [&] {
+      dnnl::convolution_forward::primitive_desc pd(
+          Engine(), dnnl::prop_kind::forward_inference, dnnl::algorithm::convolution_direct,
+          d.src, d.wei_any, d.dst, g.strides(), g.dilates(), g.pad_l(), g.pad_r());
+      return Cached{dnnl::convolution_forward(pd), pd.weights_desc(), pd.weights_desc() != d.wei_user};
+    });
+    dnnl::stream s(Engine());
+    memory src(d.src, Engine(), x.untyped_data());
+    memory dst(d.dst, Engine(), y->untyped_data());
+    memory wu(d.wei_user, Engine(), w.untyped_data());
+    memory wk = wu;
+    if (c->reorder) {
+      wk = memory(c->wei, Engine());
+      dnnl::reorder(wu, wk).execute(s, wu, wk);
+    }
+    c->prim.execute(s, {{DNNL_ARG_SRC, src}, {DNNL_ARG_WEIGHTS, wk}, {DNNL_ARG_DST, dst}});
+    s.wait();
+    return ffi::Error::Success();
+  });
+}
+
+// dx (N, H, W, Ci) of the forward above, from dy (N, Ho, Wo, Co) and w.
+ffi::Error ConvBackwardData(ffi::AnyBuffer dy, ffi::AnyBuffer w, ffi::Result<ffi::AnyBuffer> dx,
+                            int64_t sh, int64_t sw, int64_t dh, int64_t dw, int64_t pt,
+                            int64_t pb, int64_t pl, int64_t pr) {
+  return Guard([&]() -> ffi::Error {
+    memory::data_type gt, wt, xt;
+    if (!DnnlType(dy.element_type(), &gt) || !DnnlType(w.element_type(), &wt) ||
+        !DnnlType(dx->element_type(), &xt)) {
+      return ffi::Error(ffi::ErrorCode::kInvalidArgument, "dtypes must be float32 or bfloat16");
+    }
+    Geometry g{sh, sw, dh, dw, pt, pb, pl, pr};
+    Descs d = MakeDescs(dx->dimensions(), xt, w.dimensions(), wt, dy.dimensions(), gt);
+    auto key = Key("bwd_data", dx->dimensions(), w.dimensions(), dy.dimensions(), TypeCode(xt, wt, gt), g);
+    auto c = Lookup(key, [&] {
+      dnnl::convolution_forward::primitive_desc hint(
+          Engine(), dnnl::prop_kind::forward_training, dnnl::algorithm::convolution_direct,
+          d.src, d.wei_any, d.dst, g.strides(), g.dilates(), g.pad_l(), g.pad_r());
+      dnnl::convolution_backward_data::primitive_desc pd(
+          Engine(), dnnl::algorithm::convolution_direct, d.src, d.wei_any, d.dst, g.strides(),
+          g.dilates(), g.pad_l(), g.pad_r(), hint);
+      return Cached{dnnl::convolution_backward_data(pd), pd.weights_desc(), pd.weights_desc() != d.wei_user};
+    });
+    dnnl::stream s(Engine());
+    memory diff_src(d.src, Engine(), dx->untyped_data());
+    memory diff_dst(d.dst, Engine(), dy.untyped_data());
+    memory wu(d.wei_user, Engine(), w.untyped_data());
+    memory wk = wu;
+    if (c->reorder) {
+      wk = memory(c->wei, Engine());
+      dnnl::reorder(wu, wk).execute(s, wu, wk);
+    }
+    c->prim.execute(s, {{DNNL_ARG_DIFF_DST, diff_dst}, {DNNL_ARG_WEIGHTS, wk}, {DNNL_ARG_DIFF_SRC, diff_src}});
+    s.wait();
+    return ffi::Error::Success();
+  });
+}
+
+// dw (KH, KW, Ci, Co) of the forward above, from x (N, H, W, Ci) and dy (N, Ho, Wo, Co),
+// summed over the batch and every pixel in float32 inside oneDNN.
+ffi::Error ConvBackwardWeights(ffi::AnyBuffer x, ffi::AnyBuffer dy, ffi::Result<ffi::AnyBuffer> dw_out,
+                               int64_t sh, int64_t sw, int64_t dh, int64_t dw, int64_t pt,
+                               int64_t pb, int64_t pl, int64_t pr) {
+  return Guard([&]() -> ffi::Error {
+    memory::data_type xt, gt, wt;
+    if (!DnnlType(x.element_type(), &xt) || !DnnlType(dy.element_type(), &gt) ||
+        !DnnlType(dw_out->element_type(), &wt)) {
+      return ffi::Error(ffi::ErrorCode::kInvalidArgument, "dtypes must be float32 or bfloat16");
+    }
+    Geometry g{sh, sw, dh, dw, pt, pb, pl, pr};
+    Descs d = MakeDescs(x.dimensions(), xt, dw_out->dimensions(), wt, dy.dimensions(), gt);
+    auto key = Key("bwd_weights", x.dimensions(), dw_out->dimensions(), dy.dimensions(), TypeCode(xt, wt, gt), g);
+    auto c = Lookup(key, [&] {
+      // The forward hint is in the operands' type (its kernel type is the activations').
+      memory::desc wei_hint(d.wei_any.get_dims(), xt, tag::any);
+      dnnl::convolution_forward::primitive_desc hint(
+          Engine(), dnnl::prop_kind::forward_training, dnnl::algorithm::convolution_direct,
+          d.src, wei_hint, d.dst, g.strides(), g.dilates(), g.pad_l(), g.pad_r());
+      dnnl::convolution_backward_weights::primitive_desc pd(
+          Engine(), dnnl::algorithm::convolution_direct, d.src, d.wei_any, d.dst, g.strides(),
+          g.dilates(), g.pad_l(), g.pad_r(), hint);
+      return Cached{dnnl::convolution_backward_weights(pd), pd.diff_weights_desc(),
+                    pd.diff_weights_desc() != d.wei_user};
+    });
+    dnnl::stream s(Engine());
+    memory src(d.src, Engine(), x.untyped_data());
+    memory diff_dst(d.dst, Engine(), dy.untyped_data());
+    memory wu(d.wei_user, Engine(), dw_out->untyped_data());
+    memory wk = c->reorder ? memory(c->wei, Engine()) : wu;
+    c->prim.execute(s, {{DNNL_ARG_SRC, src}, {DNNL_ARG_DIFF_DST, diff_dst}, {DNNL_ARG_DIFF_WEIGHTS, wk}});
+    if (c->reorder) dnnl::reorder(wk, wu).execute(s, wk, wu);
+    s.wait();
+    return ffi::Error::Success();
+  });
+}
+
+}  // namespace
+
+#define SAND_CONV_ATTRS                                                                       \
+  .Attr<int64_t>("stride_h").Attr<int64_t>("stride_w").Attr<int64_t>("dilation_h")            \
+      .Attr<int64_t>("dilation_w").Attr<int64_t>("pad_top").Attr<int64_t>("pad_bottom")       \
+      .Attr<int64_t>("pad_left").Attr<int64_t>("pad_right")
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SandConvForward, ConvForward,
+                              ffi::Ffi::Bind().Arg<ffi::AnyBuffer>().Arg<ffi::AnyBuffer>()
+                                  .Ret<ffi::AnyBuffer>() SAND_CONV_ATTRS);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SandConvBackwardData, ConvBackwardData,
+                              ffi::Ffi::Bind().Arg<ffi::AnyBuffer>().Arg<ffi::AnyBuffer>()
+                                  .Ret<ffi::AnyBuffer>() SAND_CONV_ATTRS);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SandConvBackwardWeights, ConvBackwardWeights,
+                              ffi::Ffi::Bind().Arg<ffi::AnyBuffer>().Arg<ffi::AnyBuffer>()
+                                  .Ret<ffi::AnyBuffer>() SAND_CONV_ATTRS);
+
+// The instruction set oneDNN dispatches to on this CPU (dnnl_cpu_isa_t) and its version,
+// for the benchmarks' and describe's reports.
+extern "C" int sand_onednn_effective_isa() { return int(dnnl::get_effective_cpu_isa()); }
+extern "C" int sand_onednn_version() {
+  const dnnl_version_t* v = dnnl_version();
+  return v->major * 10000 + v->minor * 100 + v->patch;
+}

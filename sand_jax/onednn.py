@@ -1,0 +1,209 @@
+"""oneDNN convolutions on XLA:CPU: bfloat16 convolutions that run in bfloat16.
+
+XLA:CPU (jaxlib 0.10) widens every bfloat16 convolution to float32, so without this module a
+bfloat16 SAND branch is no faster on a CPU than a float32 one. Here the three convolutions of
+a training step (forward, input gradient, weight gradient) are XLA FFI custom calls into
+oneDNN, the library PyTorch's CPU convolutions use, which runs bfloat16 on AMX and
+AVX512-BF16. Activations stay in XLA's NHWC buffers (oneDNN reads them in place); kernels
+(HWIO) are reordered to oneDNN's blocked layout per call.
+
+Where it comes from: oneDNN is the ``onednn-cpu-gomp`` wheel (the ``cpu-bf16`` extra:
+``pip install -e '.[cpu-bf16]'``; x86-64 Linux), its headers ``onednn-devel-cpu-gomp``. The
+custom calls (``sand_jax/csrc/onednn_conv.cc``) are compiled with the system's C++ compiler
+(``$CXX``, else ``g++``) on first use, against the installed jaxlib's FFI headers, into
+``$SAND_JAX_CACHE`` (default ``~/.cache/sand_jax``), named by a digest of the source, the
+compiler command and the jaxlib version, so a changed source or jaxlib gets its own build.
+:func:`unavailable` says why the path cannot be used (no oneDNN, no compiler, a failed
+build); the network then keeps XLA's convolutions (``sand_jax.conv``).
+
+Semantics equal ``lax.conv_general_dilated`` on the same operands with float32
+accumulation: the forward and input gradient are rounded once to the operands' type, the
+weight gradient is accumulated over all pixels and returned in float32.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import shutil
+import subprocess
+import sys
+import sysconfig
+import tempfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+_SOURCE = Path(__file__).with_name("csrc") / "onednn_conv.cc"
+_TARGETS = {
+    "fwd": "sand_onednn_conv_forward",
+    "bwd_data": "sand_onednn_conv_backward_data",
+    "bwd_weights": "sand_onednn_conv_backward_weights",
+}
+_SYMBOLS = {"fwd": "SandConvForward", "bwd_data": "SandConvBackwardData", "bwd_weights": "SandConvBackwardWeights"}
+# dnnl_cpu_isa_t values (oneDNN 3.2, dnnl_types.h) of the names the reports print.
+_ISA_NAMES = {
+    0x0: "default", 0x1: "sse41", 0x3: "avx", 0x7: "avx2", 0xF: "avx2_vnni",
+    0x1F: "avx2_vnni_2", 0x27: "avx512_core", 0x67: "avx512_core_vnni",
+    0xE7: "avx512_core_bf16", 0x3E7: "avx512_core_amx", 0x1EF: "avx512_core_fp16",
+    0xFEF: "avx512_core_amx_fp16",
+}
+
+
+class OneDNNUnavailable(RuntimeError):
+    """The oneDNN custom calls cannot be built or loaded here (the message says why)."""
+
+
+def _onednn_prefix() -> Path | None:
+    """The install prefix holding oneDNN's headers and ``libdnnl.so.3`` (the wheels' data
+    scheme: ``<prefix>/include``, ``<prefix>/lib``), or None."""
+    for root in (sysconfig.get_paths()["data"], sys.prefix, "/usr/local", "/usr"):
+        p = Path(root)
+        if (p / "include/oneapi/dnnl/dnnl.hpp").is_file() and any(
+            (p / lib / "libdnnl.so.3").exists() for lib in ("lib", "lib64", "lib/x86_64-linux-gnu")
+        ):
+            return p
+    return None
+
+
+def _libdir(prefix: Path) -> Path:
+    return next(prefix / d for d in ("lib", "lib64", "lib/x86_64-linux-gnu") if (prefix / d / "libdnnl.so.3").exists())
+
+
+def _cache_dir() -> Path:
+    return Path(os.environ.get("SAND_JAX_CACHE") or Path.home() / ".cache" / "sand_jax")
+
+
+def _build(prefix: Path) -> Path:
+    """Compile the custom calls (once per source, compiler command and jaxlib) and return the
+    shared library's path."""
+    cxx = shutil.which(os.environ.get("CXX", "g++"))
+    if cxx is None:
+        raise OneDNNUnavailable(f"no C++ compiler ({os.environ.get('CXX', 'g++')!r} not found) to build {_SOURCE.name}")
+    libdir = _libdir(prefix)
+    command = [
+        cxx, "-O2", "-std=c++17", "-shared", "-fPIC", "-w",
+        f"-I{jax.ffi.include_dir()}", f"-I{prefix / 'include'}", str(_SOURCE),
+        f"-L{libdir}", "-l:libdnnl.so.3", f"-Wl,-rpath,{libdir}",
+    ]
+    digest = hashlib.sha256()
+    digest.update(_SOURCE.read_bytes())
+    digest.update("\0".join(command).encode())
+    digest.update(jax.lib.version_str.encode() if hasattr(jax.lib, "version_str") else jax.__version__.encode())
+    out = _cache_dir() / f"libsand_onednn_{digest.hexdigest()[:16]}.so"
+    if out.is_file():
+        return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    # Built under a temporary name and renamed: concurrent first uses (test workers, data
+    # workers) never load a half-written library.
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
+    os.close(fd)
+    try:
+        proc = subprocess.run([*command, "-o", tmp], capture_output=True, text=True)
+        if proc.returncode != 0:
+            last = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
+            raise OneDNNUnavailable(f"building {_SOURCE.name} failed ({cxx}): {last}")
+        os.replace(tmp, out)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+    return out
+
+
+@functools.cache
+def _library() -> ctypes.CDLL:
+    """The loaded custom calls, registered with XLA for the CPU platform (once per process)."""
+    prefix = _onednn_prefix()
+    if prefix is None:
+        raise OneDNNUnavailable(
+            "oneDNN is not installed (pip install -e '.[cpu-bf16]': onednn-cpu-gomp and onednn-devel-cpu-gomp)"
+        )
+    lib = ctypes.CDLL(str(_build(prefix)))
+    for key, target in _TARGETS.items():
+        jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, _SYMBOLS[key])), platform="cpu")
+    return lib
+
+
+@functools.cache
+def unavailable() -> str | None:
+    """None if the oneDNN convolutions can be used in this process, else the reason (one line)."""
+    try:
+        _library()
+    except OneDNNUnavailable as e:
+        return str(e)
+    except OSError as e:  # the library or one of its dependencies does not load
+        return f"loading the oneDNN custom calls failed: {e}"
+    return None
+
+
+def info() -> dict[str, str]:
+    """oneDNN's version and the instruction set it dispatches to here (for reports)."""
+    lib = _library()
+    v = lib.sand_onednn_version()
+    isa = lib.sand_onednn_effective_isa()
+    return {"version": f"{v // 10000}.{v // 100 % 100}.{v % 100}", "isa": _ISA_NAMES.get(isa, hex(isa))}
+
+
+def _attrs(stride: int, dilation: int, padding) -> dict[str, np.int64]:
+    (pt, pb), (pl, pr) = padding
+    vals = dict(stride_h=stride, stride_w=stride, dilation_h=dilation, dilation_w=dilation,
+                pad_top=pt, pad_bottom=pb, pad_left=pl, pad_right=pr)
+    return {k: np.int64(v) for k, v in vals.items()}
+
+
+def _out_hw(h: int, w: int, k: int, stride: int, dilation: int, padding) -> tuple[int, int]:
+    (pt, pb), (pl, pr) = padding
+    span = dilation * (k - 1) + 1
+    return (h + pt + pb - span) // stride + 1, (w + pl + pr - span) // stride + 1
+
+
+def _call(kind: str, out: jax.ShapeDtypeStruct, a, b, stride, dilation, padding):
+    _library()
+    return jax.ffi.ffi_call(_TARGETS[kind], out, vmap_method="sequential")(a, b, **_attrs(stride, dilation, padding))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def _conv(x, w, stride, dilation, padding):
+    n, h, wd, _ = x.shape
+    ho, wo = _out_hw(h, wd, w.shape[0], stride, dilation, padding)
+    out = jax.ShapeDtypeStruct((n, ho, wo, w.shape[3]), x.dtype)
+    return _call("fwd", out, x, w.astype(x.dtype), stride, dilation, padding)
+
+
+def _conv_fwd(x, w, stride, dilation, padding):
+    return _conv(x, w, stride, dilation, padding), (x, w)
+
+
+def _conv_bwd(stride, dilation, padding, res, g):
+    x, w = res
+    g = g.astype(x.dtype)
+    dx = _call("bwd_data", jax.ShapeDtypeStruct(x.shape, x.dtype), g, w.astype(x.dtype), stride, dilation, padding)
+    # The weight gradient in float32 (oneDNN accumulates in float32), then w's own dtype.
+    dw = _call("bwd_weights", jax.ShapeDtypeStruct(w.shape, jnp.float32), x, g, stride, dilation, padding)
+    return dx, dw.astype(w.dtype)
+
+
+_conv.defvjp(_conv_fwd, _conv_bwd)
+
+
+def conv2d(x: jax.Array, w: jax.Array, stride: int = 1, dilation: int = 1, padding=None) -> jax.Array:
+    """NHWC ``x`` (B, H, W, Ci) * HWIO ``w`` (k, k, Ci, Co) through oneDNN, in ``x``'s dtype.
+
+    ``w`` may be float32 with a bfloat16 ``x`` (it is cast inside; its gradient is float32);
+    ``padding`` is ``((top, bottom), (left, right))``, default PyTorch's
+    ``dilation * (k - 1) // 2``. Returns (B, Ho, Wo, Co) in ``x``'s dtype. CPU only: raises
+    :class:`OneDNNUnavailable` (with the reason) where the custom calls cannot be built.
+    """
+    if x.ndim != 4 or w.ndim != 4 or w.shape[2] != x.shape[3] or w.shape[0] != w.shape[1]:
+        raise ValueError(f"onednn.conv2d: need x (B, H, W, Ci) and w (k, k, Ci, Co); got {x.shape} and {w.shape}")
+    if jnp.dtype(x.dtype) not in (jnp.dtype(jnp.float32), jnp.dtype(jnp.bfloat16)):
+        raise ValueError(f"onednn.conv2d: x must be float32 or bfloat16, got {jnp.dtype(x.dtype).name}")
+    if padding is None:
+        p = dilation * (w.shape[0] - 1) // 2
+        padding = ((p, p), (p, p))
+    padding = tuple(tuple(int(v) for v in pair) for pair in padding)
+    return _conv(x, w, int(stride), int(dilation), padding)

@@ -1,0 +1,151 @@
+"""The oneDNN convolution custom calls (#18), against a NumPy float64 convolution."""
+
+from __future__ import annotations
+
+import platform
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import sand_jax
+from sand_jax import conv, onednn
+
+# The wheels of the cpu-bf16 extra exist for x86-64 Linux only; there (CI included) the custom
+# calls must build, so a broken build fails here instead of silently falling back.
+ONEDNN_PLATFORM = platform.system() == "Linux" and platform.machine() == "x86_64"
+pytestmark = pytest.mark.skipif(not ONEDNN_PLATFORM, reason="oneDNN wheels are x86-64 Linux only")
+
+
+def np_conv(x, w, stride, dilation, padding):
+    """NHWC x HWIO cross-correlation in float64, a plain loop over kernel taps."""
+    x, w = np.asarray(x, np.float64), np.asarray(w, np.float64)
+    (pt, pb), (pl, pr) = padding
+    xp = np.pad(x, ((0, 0), (pt, pb), (pl, pr), (0, 0)))
+    k = w.shape[0]
+    span = dilation * (k - 1) + 1
+    ho = (xp.shape[1] - span) // stride + 1
+    wo = (xp.shape[2] - span) // stride + 1
+    out = np.zeros((x.shape[0], ho, wo, w.shape[3]))
+    for i in range(k):
+        for j in range(k):
+            patch = xp[:, i * dilation: i * dilation + stride * (ho - 1) + 1: stride,
+                       j * dilation: j * dilation + stride * (wo - 1) + 1: stride]
+            out += patch @ w[i, j]
+    return out
+
+
+def _bf16(a):
+    return np.asarray(jnp.asarray(a, jnp.float32).astype(jnp.bfloat16).astype(jnp.float32))
+
+
+def test_custom_calls_build_and_load_here():
+    assert onednn.unavailable() is None
+    info = onednn.info()
+    assert info["version"].startswith("3.")
+
+
+def test_hand_computed_case():
+    # A 3x3 ones kernel over a 3x3 image of 1..9 with zero padding: each output is the sum of
+    # its neighbourhood (centre 45, corner 1+2+4+5 = 12).
+    x = jnp.arange(1, 10, dtype=jnp.float32).reshape(1, 3, 3, 1)
+    w = jnp.ones((3, 3, 1, 1), jnp.float32)
+    y = np.asarray(onednn.conv2d(x.astype(jnp.bfloat16), w).astype(jnp.float32))[0, :, :, 0]
+    np.testing.assert_array_equal(y, [[12, 21, 16], [27, 45, 33], [24, 39, 28]])
+
+
+CASES = [  # (k, stride, dilation, padding or None = PyTorch's)
+    (3, 1, 1, None), (3, 2, 1, None), (3, 1, 2, None), (1, 1, 1, None), (1, 2, 1, None),
+    (3, 1, 1, ((0, 2), (1, 0))), (3, 2, 1, ((1, 0), (0, 1))),
+]
+
+
+@pytest.mark.parametrize("k,stride,dilation,padding", CASES)
+def test_bf16_forward_and_gradients_match_numpy(k, stride, dilation, padding):
+    k1, k2, k3 = jax.random.split(jax.random.key(k * 100 + stride * 10 + dilation), 3)
+    x = jax.random.normal(k1, (2, 11, 14, 8)).astype(jnp.bfloat16)
+    w = jax.random.normal(k2, (k, k, 8, 12)) * 0.3  # float32 master kernel
+    pad = padding or ((dilation * (k - 1) // 2,) * 2,) * 2
+    y = jax.jit(lambda x_, w_: onednn.conv2d(x_, w_, stride, dilation, padding))(x, w)
+    ref = np_conv(x.astype(jnp.float32), _bf16(w), stride, dilation, pad)
+    assert y.dtype == jnp.bfloat16 and y.shape == ref.shape
+    # float32 accumulation rounded once to bfloat16: within half a bfloat16 ulp (2^-8 relative).
+    np.testing.assert_allclose(np.asarray(y, np.float64), ref, rtol=2.0**-8, atol=1e-6)
+
+    g = jax.random.normal(k3, y.shape).astype(jnp.bfloat16)
+    dx, dw = jax.jit(jax.vjp(lambda x_, w_: onednn.conv2d(x_, w_, stride, dilation, padding), x, w)[1])(g)
+    # The references: the transposes of the convolution, by finite sums in float64.
+    gf, xf, wf = np.asarray(g, np.float64), np.asarray(x, np.float64), _bf16(w).astype(np.float64)
+    jac_x = jax.jit(jax.vjp(lambda x_: jax.lax.conv_general_dilated(
+        x_, jnp.asarray(wf, jnp.float32), (stride, stride), pad, rhs_dilation=(dilation, dilation),
+        dimension_numbers=("NHWC", "HWIO", "NHWC"), precision="highest"), jnp.asarray(xf, jnp.float32))[1])
+    (ref_dx,) = jac_x(jnp.asarray(gf, jnp.float32))
+    # dw by NumPy directly: sum over pixels of x_patch (x) g.
+    xp = np.pad(xf, ((0, 0), pad[0], pad[1], (0, 0)))
+    ref_dw = np.zeros(w.shape)
+    ho, wo = g.shape[1:3]
+    for i in range(k):
+        for j in range(k):
+            patch = xp[:, i * dilation: i * dilation + stride * (ho - 1) + 1: stride,
+                       j * dilation: j * dilation + stride * (wo - 1) + 1: stride]
+            ref_dw[i, j] = np.einsum("bhwc,bhwo->co", patch, gf)
+    assert dx.dtype == jnp.bfloat16 and dx.shape == x.shape
+    assert dw.dtype == jnp.float32 and dw.shape == w.shape
+    np.testing.assert_allclose(np.asarray(dx, np.float64), np.asarray(ref_dx, np.float64), rtol=2.0**-7,
+                               atol=1e-2 * np.abs(ref_dx).max())
+    # The weight gradient is never rounded to bfloat16: float32 accumulation order only.
+    np.testing.assert_allclose(np.asarray(dw, np.float64), ref_dw, rtol=1e-4, atol=1e-4 * np.abs(ref_dw).max())
+
+
+def test_float32_operands_and_vmap():
+    x = jax.random.normal(jax.random.key(5), (3, 9, 10, 4))
+    w = jax.random.normal(jax.random.key(6), (3, 3, 4, 5))
+    y = onednn.conv2d(x, w)
+    assert y.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(y), np_conv(x, w, 1, 1, ((1, 1), (1, 1))), rtol=1e-4, atol=1e-4)
+    # vmap over a leading axis: each slice convolved alone.
+    yv = jax.vmap(lambda xi: onednn.conv2d(xi, w))(x[:, None])
+    np.testing.assert_allclose(np.asarray(yv[:, 0]), np.asarray(y), rtol=1e-6, atol=1e-6)
+
+
+def test_bad_shapes_and_dtypes_are_refused():
+    with pytest.raises(ValueError, match="need x"):
+        onednn.conv2d(jnp.zeros((4, 4, 3)), jnp.zeros((3, 3, 3, 2)))
+    with pytest.raises(ValueError, match="need x"):
+        onednn.conv2d(jnp.zeros((1, 4, 4, 3)), jnp.zeros((3, 3, 2, 2)))
+    with pytest.raises(ValueError, match="float16"):
+        onednn.conv2d(jnp.zeros((1, 4, 4, 3), jnp.float16), jnp.zeros((3, 3, 3, 2)))
+
+
+def _hlo(variables, dtype):
+    x = jnp.zeros((1, 32, 48, 3))
+    return jax.jit(lambda v, x_: sand_jax.apply_train(v, x_, dtype=dtype)[0]).lower(variables, x).as_text()
+
+
+def test_bf16_network_runs_its_convolutions_in_onednn():
+    variables = sand_jax.init(jax.random.key(0))
+    assert "sand_onednn_conv_forward" in _hlo(variables, jnp.bfloat16)
+    assert "sand_onednn_conv" not in _hlo(variables, jnp.float32)  # float32 keeps XLA's (parity)
+
+
+def test_missing_onednn_warns_and_keeps_xla(monkeypatch):
+    monkeypatch.setattr(onednn, "unavailable", lambda: "oneDNN is not installed (test)")
+    conv._warn_no_onednn.cache_clear()
+    x = jnp.ones((1, 6, 6, 2), jnp.bfloat16)
+    w = jnp.ones((3, 3, 2, 2), jnp.float32)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        text = jax.jit(lambda a, b: conv.conv2d(a, b)).lower(x, w).as_text()
+    assert "sand_onednn" not in text
+    assert any("oneDNN is not installed (test)" in str(c.message) for c in caught)
+    conv._warn_no_onednn.cache_clear()
+
+
+def test_build_without_compiler_names_it(monkeypatch, tmp_path):
+    monkeypatch.setenv("CXX", "no-such-compiler-xyz")
+    monkeypatch.setenv("SAND_JAX_CACHE", str(tmp_path))
+    with pytest.raises(onednn.OneDNNUnavailable, match="no-such-compiler-xyz"):
+        onednn._build(onednn._onednn_prefix())
+    assert list(tmp_path.iterdir()) == []  # nothing half-written left behind
