@@ -28,13 +28,16 @@ bfloat16 has float32's exponent range, so gradients do not underflow the way flo
 and no loss scaling is applied (``tests/test_bf16.py`` checks the bfloat16 gradient against
 float32's).
 
-Speed: on GPUs bfloat16 is the normal way to train. On XLA:CPU (jaxlib 0.10.2) it is not
-faster: XLA widens every bfloat16 convolution (and every bfloat16 matmul with a bfloat16
-result) to float32 between two converts, so only matmuls with a float32 result run natively
-in bfloat16 (2-6x float32's rate on AMX CPUs). The port uses one where the network is a
-matmul, the decoder's fused upsample-convolution (:func:`sand_jax.resample.upsample_conv3x3` with ``operand_dtype``);
-convolutions written as bfloat16 matmuls were slower in every layout tried, XLA:CPU's
-concatenations and slices being slow (README, Performance).
+Speed: on GPUs bfloat16 is the normal way to train (XLA runs bfloat16 convolutions
+natively there). On XLA:CPU (jaxlib 0.10.2) it would not be faster: XLA widens every
+bfloat16 convolution to float32 between two converts. So on a CPU every bfloat16
+convolution and both of its gradients are custom calls into oneDNN (:mod:`sand_jax.onednn`,
+the ``cpu-bf16`` extra), which runs them on AMX / AVX512-BF16 with float32 accumulation;
+:func:`sand_jax.conv.conv2d` picks it per platform (``lax.platform_dependent``), so one
+traced program still lowers for a GPU. Where oneDNN cannot be built it warns once and keeps
+XLA's widened path. The decoder's fused upsample-convolution is a bfloat16 x bfloat16 ->
+float32 matmul, which XLA:CPU runs natively (:func:`sand_jax.resample.upsample_conv3x3` with
+``operand_dtype``).
 
 :func:`compiler_options` returns the XLA options of the trainer's step for a crop size, for
 users who differentiate :func:`sand_jax.features` in their own ``jax.jit``::

@@ -149,3 +149,13 @@ def test_build_without_compiler_names_it(monkeypatch, tmp_path):
     with pytest.raises(onednn.OneDNNUnavailable, match="no-such-compiler-xyz"):
         onednn._build(onednn._onednn_prefix())
     assert list(tmp_path.iterdir()) == []  # nothing half-written left behind
+
+
+def test_gpu_lowering_keeps_xla_bfloat16_convolutions():
+    """The same traced bfloat16 program lowered for CUDA (cross-lowering needs no GPU) holds
+    no oneDNN call: GPUs run XLA's native bfloat16 convolutions."""
+    variables = sand_jax.init(jax.random.key(0))
+    fn = jax.jit(lambda v, x_: sand_jax.apply_train(v, x_, dtype=jnp.bfloat16)[0])
+    text = jax.export.export(fn, platforms=["cuda"])(variables, jnp.zeros((1, 32, 48, 3))).mlir_module()
+    assert "sand_onednn" not in text
+    assert "stablehlo.convolution" in text and "bf16" in text
