@@ -176,16 +176,20 @@ def _warn_no_onednn(reason: str) -> None:
 
 
 def _bf16_on_cpu(x, w, stride, dilation, padding, xla_fn):
-    """A bfloat16 convolution: oneDNN's (sand_jax.onednn) when compiled for a CPU and the
-    custom calls are available, ``xla_fn`` on other platforms (GPUs run bfloat16 natively)."""
+    """A bfloat16 convolution with a float32 result: oneDNN's (sand_jax.onednn) when compiled
+    for a CPU and the custom calls are available (its float32 accumulator, unrounded: batch
+    norm reads float32 anyway, and a rounded result would cost a separate convert pass
+    before each batch norm's reductions), ``xla_fn`` rounded to bfloat16 and widened on other
+    platforms (GPUs run bfloat16 convolutions natively)."""
+    xla_f32 = lambda x_, w_: xla_fn(x_, w_).astype(jnp.float32)  # noqa: E731
     reason = onednn.unavailable()
     if reason is not None:
         _warn_no_onednn(reason)
-        return xla_fn(x, w)
+        return xla_f32(x, w)
     return lax.platform_dependent(
         x, w,
-        cpu=lambda x_, w_: onednn.conv2d(x_, w_, stride, dilation, padding),
-        default=xla_fn,
+        cpu=lambda x_, w_: onednn.conv2d(x_, w_, stride, dilation, padding, out_dtype=jnp.float32),
+        default=xla_f32,
     )
 
 

@@ -166,22 +166,24 @@ def _call(kind: str, out: jax.ShapeDtypeStruct, a, b, stride, dilation, padding)
     return jax.ffi.ffi_call(_TARGETS[kind], out, vmap_method="sequential")(a, b, **_attrs(stride, dilation, padding))
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
-def _conv(x, w, stride, dilation, padding):
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4, 5))
+def _conv(x, w, stride, dilation, padding, out_dtype):
     n, h, wd, _ = x.shape
     ho, wo = _out_hw(h, wd, w.shape[0], stride, dilation, padding)
-    out = jax.ShapeDtypeStruct((n, ho, wo, w.shape[3]), x.dtype)
-    return _call("fwd", out, x, w.astype(x.dtype), stride, dilation, padding)
+    out = jax.ShapeDtypeStruct((n, ho, wo, w.shape[3]), out_dtype)
+    # The float32 kernel goes in as it is: oneDNN's reorder into its blocked layout rounds it
+    # to x's dtype (one pass instead of an XLA convert per call).
+    return _call("fwd", out, x, w, stride, dilation, padding)
 
 
-def _conv_fwd(x, w, stride, dilation, padding):
-    return _conv(x, w, stride, dilation, padding), (x, w)
+def _conv_fwd(x, w, stride, dilation, padding, out_dtype):
+    return _conv(x, w, stride, dilation, padding, out_dtype), (x, w)
 
 
-def _conv_bwd(stride, dilation, padding, res, g):
+def _conv_bwd(stride, dilation, padding, out_dtype, res, g):
     x, w = res
     g = g.astype(x.dtype)
-    dx = _call("bwd_data", jax.ShapeDtypeStruct(x.shape, x.dtype), g, w.astype(x.dtype), stride, dilation, padding)
+    dx = _call("bwd_data", jax.ShapeDtypeStruct(x.shape, x.dtype), g, w, stride, dilation, padding)
     # The weight gradient in float32 (oneDNN accumulates in float32), then w's own dtype.
     dw = _call("bwd_weights", jax.ShapeDtypeStruct(w.shape, jnp.float32), x, g, stride, dilation, padding)
     return dx, dw.astype(w.dtype)
@@ -190,12 +192,15 @@ def _conv_bwd(stride, dilation, padding, res, g):
 _conv.defvjp(_conv_fwd, _conv_bwd)
 
 
-def conv2d(x: jax.Array, w: jax.Array, stride: int = 1, dilation: int = 1, padding=None) -> jax.Array:
-    """NHWC ``x`` (B, H, W, Ci) * HWIO ``w`` (k, k, Ci, Co) through oneDNN, in ``x``'s dtype.
+def conv2d(x: jax.Array, w: jax.Array, stride: int = 1, dilation: int = 1, padding=None,
+           out_dtype=None) -> jax.Array:
+    """NHWC ``x`` (B, H, W, Ci) * HWIO ``w`` (k, k, Ci, Co) through oneDNN.
 
-    ``w`` may be float32 with a bfloat16 ``x`` (it is cast inside; its gradient is float32);
-    ``padding`` is ``((top, bottom), (left, right))``, default PyTorch's
-    ``dilation * (k - 1) // 2``. Returns (B, Ho, Wo, Co) in ``x``'s dtype. CPU only: raises
+    ``w`` may be float32 with a bfloat16 ``x`` (it is rounded to ``x``'s dtype inside; its
+    gradient is float32); ``padding`` is ``((top, bottom), (left, right))``, default
+    PyTorch's ``dilation * (k - 1) // 2``. Returns (B, Ho, Wo, Co) in ``out_dtype`` (default
+    ``x``'s; float32 keeps the float32 accumulator unrounded). The input gradient is in
+    ``x``'s dtype, the kernel gradient float32 then ``w``'s. CPU only: raises
     :class:`OneDNNUnavailable` (with the reason) where the custom calls cannot be built.
     """
     if x.ndim != 4 or w.ndim != 4 or w.shape[2] != x.shape[3] or w.shape[0] != w.shape[1]:
@@ -206,4 +211,7 @@ def conv2d(x: jax.Array, w: jax.Array, stride: int = 1, dilation: int = 1, paddi
         p = dilation * (w.shape[0] - 1) // 2
         padding = ((p, p), (p, p))
     padding = tuple(tuple(int(v) for v in pair) for pair in padding)
-    return _conv(x, w, int(stride), int(dilation), padding)
+    out_dtype = jnp.dtype(out_dtype or x.dtype)
+    if out_dtype not in (jnp.dtype(jnp.float32), jnp.dtype(jnp.bfloat16)):
+        raise ValueError(f"onednn.conv2d: out_dtype must be float32 or bfloat16, got {out_dtype.name}")
+    return _conv(x, w, int(stride), int(dilation), padding, out_dtype.name)

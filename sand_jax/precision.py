@@ -7,7 +7,9 @@ Mixed precision (``dtype=jnp.bfloat16`` in :func:`sand_jax.features` and
   upsample-convolution (the activation and the kernel are cast to bfloat16 right before
   it; the backends accumulate in float32), the upsample-convolution's per-tap products and
   their resizes, and the input gradient of every convolution;
-- *float32*: the variables themselves (master weights: the casts happen inside the
+- *float32*: every convolution's result (the float32 accumulator: unrounded on CPUs, where
+  oneDNN writes it directly; rounded to bfloat16 and widened on other platforms), the
+  variables themselves (master weights: the casts happen inside the
   program, so their gradient is float32 again), batch normalisation (statistics, running
   updates and the normalised output, computed from the convolution's output in float32),
   ReLU, the residual sums, pooling and the pyramid's resizes (all fed by batch norm's

@@ -159,3 +159,18 @@ def test_gpu_lowering_keeps_xla_bfloat16_convolutions():
     text = jax.export.export(fn, platforms=["cuda"])(variables, jnp.zeros((1, 32, 48, 3))).mlir_module()
     assert "sand_onednn" not in text
     assert "stablehlo.convolution" in text and "bf16" in text
+
+
+def test_float32_result_is_the_unrounded_accumulator():
+    """out_dtype=float32 (what the network uses for bfloat16 compute): bfloat16 operands,
+    the float32 sum not rounded to bfloat16, so it matches float64 far inside bf16's ulp."""
+    x = jax.random.normal(jax.random.key(7), (2, 9, 11, 16)).astype(jnp.bfloat16)
+    w = jax.random.normal(jax.random.key(8), (3, 3, 16, 8)) * 0.2
+    y = onednn.conv2d(x, w, out_dtype=jnp.float32)
+    assert y.dtype == jnp.float32
+    ref = np_conv(x.astype(jnp.float32), _bf16(w), 1, 1, ((1, 1), (1, 1)))
+    np.testing.assert_allclose(np.asarray(y, np.float64), ref, rtol=1e-5, atol=1e-5)
+    g = jax.grad(lambda x_, w_: jnp.sum(onednn.conv2d(x_, w_, out_dtype=jnp.float32) ** 2), (0, 1))(x, w)
+    assert g[0].dtype == jnp.bfloat16 and g[1].dtype == jnp.float32
+    with pytest.raises(ValueError, match="out_dtype"):
+        onednn.conv2d(x, w, out_dtype=jnp.float16)

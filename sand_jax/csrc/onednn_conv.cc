@@ -14,6 +14,8 @@
 // Python side (sand_jax/onednn.py) has already checked.
 
 #include <cstdint>
+#include <cstdlib>
+#include <new>
 #include <memory>
 #include <mutex>
 #include <string>
@@ -63,15 +65,54 @@ ffi::Error Rank4(const ffi::AnyBuffer& b, const char* what) {
 }
 
 // x: (N, H, W, Ci), w: (KH, KW, Ci, Co), y: (N, Ho, Wo, Co).
+// The kernel is computed in ``compute`` (the activations' type) but may be held in another
+// type (``wt``: a float32 master kernel): the reorder into the implementation's layout
+// converts it, so XLA needs no separate cast.
 Descs MakeDescs(ffi::Span<const int64_t> x, memory::data_type xt, ffi::Span<const int64_t> w,
-                memory::data_type wt, ffi::Span<const int64_t> y, memory::data_type yt) {
+                memory::data_type wt, ffi::Span<const int64_t> y, memory::data_type yt,
+                memory::data_type compute) {
   Descs d;
   d.src = memory::desc({x[0], x[3], x[1], x[2]}, xt, tag::nhwc);
   d.dst = memory::desc({y[0], y[3], y[1], y[2]}, yt, tag::nhwc);
   memory::dims wd = {w[3], w[2], w[0], w[1]};  // (O, I, KH, KW), oneDNN's logical order
-  d.wei_any = memory::desc(wd, wt, tag::any);
+  d.wei_any = memory::desc(wd, compute, tag::any);
   d.wei_user = memory::desc(wd, wt, tag::hwio);
   return d;
+}
+
+// Per-thread, 64-byte aligned scratch memory that only grows: the reordered kernels and
+// oneDNN's scratchpads are allocated once per XLA thread instead of once per call (per-call
+// allocations of these sizes are mmap/munmap pairs and page faults, which cost more than a
+// small convolution).
+class Scratch {
+ public:
+  void* get(size_t bytes) {
+    if (bytes > size_) {
+      std::free(data_);
+      size_ = (bytes + 63) / 64 * 64;
+      data_ = std::aligned_alloc(64, size_);
+      if (data_ == nullptr) throw std::bad_alloc();
+    }
+    return data_;
+  }
+  ~Scratch() { std::free(data_); }
+
+ private:
+  void* data_ = nullptr;
+  size_t size_ = 0;
+};
+
+thread_local Scratch kernel_scratch, pad_scratch;
+
+dnnl::stream& Stream() {
+  thread_local dnnl::stream stream(Engine());
+  return stream;
+}
+
+dnnl::primitive_attr UserScratchpad() {
+  dnnl::primitive_attr attr;
+  attr.set_scratchpad_mode(dnnl::scratchpad_mode::user);
+  return attr;
 }
 
 std::string Key(const char* kind, ffi::Span<const int64_t> a, ffi::Span<const int64_t> b,
@@ -93,8 +134,9 @@ std::string Key(const char* kind, ffi::Span<const int64_t> a, ffi::Span<const in
 // concurrently); the kernel scratch buffers are allocated per call.
 struct Cached {
   dnnl::primitive prim;
-  memory::desc wei;  // the implementation's kernel layout
-  bool reorder;      // whether it differs from HWIO
+  memory::desc wei;      // the implementation's kernel layout (and type)
+  bool reorder;          // whether it differs from the HWIO buffer's
+  memory::desc scratch;  // the implementation's scratchpad
 };
 
 std::mutex cache_mutex;
@@ -127,6 +169,16 @@ ffi::Error Guard(F f) {
   }
 }
 
+// The kernel as the implementation reads it: the HWIO buffer itself, or its reorder (and
+// conversion) into the per-thread kernel scratch.
+memory Kernel(const Cached& c, const Descs& d, void* data, dnnl::stream& s) {
+  memory wu(d.wei_user, Engine(), data);
+  if (!c.reorder) return wu;
+  memory wk(c.wei, Engine(), kernel_scratch.get(c.wei.get_size()));
+  dnnl::reorder(wu, wk).execute(s, wu, wk);
+  return wk;
+}
+
 ffi::Error ConvForward(ffi::AnyBuffer x, ffi::AnyBuffer w, ffi::Result<ffi::AnyBuffer> y,
                        int64_t sh, int64_t sw, int64_t dh, int64_t dw, int64_t pt, int64_t pb,
                        int64_t pl, int64_t pr) {
@@ -140,24 +192,22 @@ ffi::Error ConvForward(ffi::AnyBuffer x, ffi::AnyBuffer w, ffi::Result<ffi::AnyB
       return ffi::Error(ffi::ErrorCode::kInvalidArgument, "dtypes must be float32 or bfloat16");
     }
     Geometry g{sh, sw, dh, dw, pt, pb, pl, pr};
-    Descs d = MakeDescs(x.dimensions(), xt, w.dimensions(), wt, y->dimensions(), yt);
+    Descs d = MakeDescs(x.dimensions(), xt, w.dimensions(), wt, y->dimensions(), yt, xt);
     auto key = Key("fwd", x.dimensions(), w.dimensions(), y->dimensions(), TypeCode(xt, wt, yt), g);
     auto c = Lookup(key, [&] {
       dnnl::convolution_forward::primitive_desc pd(
           Engine(), dnnl::prop_kind::forward_inference, dnnl::algorithm::convolution_direct,
-          d.src, d.wei_any, d.dst, g.strides(), g.dilates(), g.pad_l(), g.pad_r());
-      return Cached{dnnl::convolution_forward(pd), pd.weights_desc(), pd.weights_desc() != d.wei_user};
+          d.src, d.wei_any, d.dst, g.strides(), g.dilates(), g.pad_l(), g.pad_r(), UserScratchpad());
+      return Cached{dnnl::convolution_forward(pd), pd.weights_desc(), pd.weights_desc() != d.wei_user,
+                    pd.scratchpad_desc()};
     });
-    dnnl::stream s(Engine());
+    dnnl::stream& s = Stream();
     memory src(d.src, Engine(), x.untyped_data());
     memory dst(d.dst, Engine(), y->untyped_data());
-    memory wu(d.wei_user, Engine(), w.untyped_data());
-    memory wk = wu;
-    if (c->reorder) {
-      wk = memory(c->wei, Engine());
-      dnnl::reorder(wu, wk).execute(s, wu, wk);
-    }
-    c->prim.execute(s, {{DNNL_ARG_SRC, src}, {DNNL_ARG_WEIGHTS, wk}, {DNNL_ARG_DST, dst}});
+    memory wk = Kernel(*c, d, w.untyped_data(), s);
+    memory pad(c->scratch, Engine(), pad_scratch.get(c->scratch.get_size()));
+    c->prim.execute(s, {{DNNL_ARG_SRC, src}, {DNNL_ARG_WEIGHTS, wk}, {DNNL_ARG_DST, dst},
+                        {DNNL_ARG_SCRATCHPAD, pad}});
     s.wait();
     return ffi::Error::Success();
   });
@@ -174,7 +224,7 @@ ffi::Error ConvBackwardData(ffi::AnyBuffer dy, ffi::AnyBuffer w, ffi::Result<ffi
       return ffi::Error(ffi::ErrorCode::kInvalidArgument, "dtypes must be float32 or bfloat16");
     }
     Geometry g{sh, sw, dh, dw, pt, pb, pl, pr};
-    Descs d = MakeDescs(dx->dimensions(), xt, w.dimensions(), wt, dy.dimensions(), gt);
+    Descs d = MakeDescs(dx->dimensions(), xt, w.dimensions(), wt, dy.dimensions(), gt, gt);
     auto key = Key("bwd_data", dx->dimensions(), w.dimensions(), dy.dimensions(), TypeCode(xt, wt, gt), g);
     auto c = Lookup(key, [&] {
       dnnl::convolution_forward::primitive_desc hint(
@@ -182,19 +232,17 @@ ffi::Error ConvBackwardData(ffi::AnyBuffer dy, ffi::AnyBuffer w, ffi::Result<ffi
           d.src, d.wei_any, d.dst, g.strides(), g.dilates(), g.pad_l(), g.pad_r());
       dnnl::convolution_backward_data::primitive_desc pd(
           Engine(), dnnl::algorithm::convolution_direct, d.src, d.wei_any, d.dst, g.strides(),
-          g.dilates(), g.pad_l(), g.pad_r(), hint);
-      return Cached{dnnl::convolution_backward_data(pd), pd.weights_desc(), pd.weights_desc() != d.wei_user};
+          g.dilates(), g.pad_l(), g.pad_r(), hint, UserScratchpad());
+      return Cached{dnnl::convolution_backward_data(pd), pd.weights_desc(), pd.weights_desc() != d.wei_user,
+                    pd.scratchpad_desc()};
     });
-    dnnl::stream s(Engine());
+    dnnl::stream& s = Stream();
     memory diff_src(d.src, Engine(), dx->untyped_data());
     memory diff_dst(d.dst, Engine(), dy.untyped_data());
-    memory wu(d.wei_user, Engine(), w.untyped_data());
-    memory wk = wu;
-    if (c->reorder) {
-      wk = memory(c->wei, Engine());
-      dnnl::reorder(wu, wk).execute(s, wu, wk);
-    }
-    c->prim.execute(s, {{DNNL_ARG_DIFF_DST, diff_dst}, {DNNL_ARG_WEIGHTS, wk}, {DNNL_ARG_DIFF_SRC, diff_src}});
+    memory wk = Kernel(*c, d, w.untyped_data(), s);
+    memory pad(c->scratch, Engine(), pad_scratch.get(c->scratch.get_size()));
+    c->prim.execute(s, {{DNNL_ARG_DIFF_DST, diff_dst}, {DNNL_ARG_WEIGHTS, wk}, {DNNL_ARG_DIFF_SRC, diff_src},
+                        {DNNL_ARG_SCRATCHPAD, pad}});
     s.wait();
     return ffi::Error::Success();
   });
@@ -212,7 +260,7 @@ ffi::Error ConvBackwardWeights(ffi::AnyBuffer x, ffi::AnyBuffer dy, ffi::Result<
       return ffi::Error(ffi::ErrorCode::kInvalidArgument, "dtypes must be float32 or bfloat16");
     }
     Geometry g{sh, sw, dh, dw, pt, pb, pl, pr};
-    Descs d = MakeDescs(x.dimensions(), xt, dw_out->dimensions(), wt, dy.dimensions(), gt);
+    Descs d = MakeDescs(x.dimensions(), xt, dw_out->dimensions(), wt, dy.dimensions(), gt, wt);
     auto key = Key("bwd_weights", x.dimensions(), dw_out->dimensions(), dy.dimensions(), TypeCode(xt, wt, gt), g);
     auto c = Lookup(key, [&] {
       // The forward hint is in the operands' type (its kernel type is the activations').
@@ -222,16 +270,18 @@ ffi::Error ConvBackwardWeights(ffi::AnyBuffer x, ffi::AnyBuffer dy, ffi::Result<
           d.src, wei_hint, d.dst, g.strides(), g.dilates(), g.pad_l(), g.pad_r());
       dnnl::convolution_backward_weights::primitive_desc pd(
           Engine(), dnnl::algorithm::convolution_direct, d.src, d.wei_any, d.dst, g.strides(),
-          g.dilates(), g.pad_l(), g.pad_r(), hint);
+          g.dilates(), g.pad_l(), g.pad_r(), hint, UserScratchpad());
       return Cached{dnnl::convolution_backward_weights(pd), pd.diff_weights_desc(),
-                    pd.diff_weights_desc() != d.wei_user};
+                    pd.diff_weights_desc() != d.wei_user, pd.scratchpad_desc()};
     });
-    dnnl::stream s(Engine());
+    dnnl::stream& s = Stream();
     memory src(d.src, Engine(), x.untyped_data());
     memory diff_dst(d.dst, Engine(), dy.untyped_data());
     memory wu(d.wei_user, Engine(), dw_out->untyped_data());
-    memory wk = c->reorder ? memory(c->wei, Engine()) : wu;
-    c->prim.execute(s, {{DNNL_ARG_SRC, src}, {DNNL_ARG_DIFF_DST, diff_dst}, {DNNL_ARG_DIFF_WEIGHTS, wk}});
+    memory wk = c->reorder ? memory(c->wei, Engine(), kernel_scratch.get(c->wei.get_size())) : wu;
+    memory pad(c->scratch, Engine(), pad_scratch.get(c->scratch.get_size()));
+    c->prim.execute(s, {{DNNL_ARG_SRC, src}, {DNNL_ARG_DIFF_DST, diff_dst}, {DNNL_ARG_DIFF_WEIGHTS, wk},
+                        {DNNL_ARG_SCRATCHPAD, pad}});
     if (c->reorder) dnnl::reorder(wk, wu).execute(s, wk, wu);
     s.wait();
     return ffi::Error::Success();
