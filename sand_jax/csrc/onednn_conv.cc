@@ -140,6 +140,12 @@ struct Cached {
 };
 
 std::mutex cache_mutex;
+
+// One oneDNN execution at a time per process. Each already runs on every core (an OpenMP
+// team of omp_get_max_threads()); XLA runs independent thunks concurrently (the pyramid's
+// branches), and two teams at once oversubscribe the cores, where OpenMP's barriers make
+// every thread wait for a descheduled one. Serialising loses no parallelism.
+std::mutex execute_mutex;
 std::unordered_map<std::string, std::shared_ptr<Cached>> cache;
 
 template <typename Make>
@@ -201,6 +207,7 @@ ffi::Error ConvForward(ffi::AnyBuffer x, ffi::AnyBuffer w, ffi::Result<ffi::AnyB
       return Cached{dnnl::convolution_forward(pd), pd.weights_desc(), pd.weights_desc() != d.wei_user,
                     pd.scratchpad_desc()};
     });
+    std::lock_guard<std::mutex> serial(execute_mutex);
     dnnl::stream& s = Stream();
     memory src(d.src, Engine(), x.untyped_data());
     memory dst(d.dst, Engine(), y->untyped_data());
@@ -236,6 +243,7 @@ ffi::Error ConvBackwardData(ffi::AnyBuffer dy, ffi::AnyBuffer w, ffi::Result<ffi
       return Cached{dnnl::convolution_backward_data(pd), pd.weights_desc(), pd.weights_desc() != d.wei_user,
                     pd.scratchpad_desc()};
     });
+    std::lock_guard<std::mutex> serial(execute_mutex);
     dnnl::stream& s = Stream();
     memory diff_src(d.src, Engine(), dx->untyped_data());
     memory diff_dst(d.dst, Engine(), dy.untyped_data());
@@ -274,6 +282,7 @@ ffi::Error ConvBackwardWeights(ffi::AnyBuffer x, ffi::AnyBuffer dy, ffi::Result<
       return Cached{dnnl::convolution_backward_weights(pd), pd.diff_weights_desc(),
                     pd.diff_weights_desc() != d.wei_user, pd.scratchpad_desc()};
     });
+    std::lock_guard<std::mutex> serial(execute_mutex);
     dnnl::stream& s = Stream();
     memory src(d.src, Engine(), x.untyped_data());
     memory diff_dst(d.dst, Engine(), dy.untyped_data());
