@@ -16,7 +16,8 @@ held-out rendered pairs against WTA on the same features (``RUN/evaluation.json`
 Data and keys depend only on ``(seed, step)``: the pairs of step ``s`` are records
 ``s * batch_size + b``, so a resumed run (the same command and ``--workdir``) continues exactly.
 
-Exit codes: 0 done, 2 bad settings (nothing written), 3 the run stopped on a non-finite loss.
+Exit codes: 0 done, 2 bad settings (nothing written), 3 the run stopped on a non-finite loss or
+non-finite state at a checkpoint (a batch norm's running variance can overflow under a finite loss).
 """
 
 from __future__ import annotations
@@ -266,6 +267,17 @@ def prepare_workdir(config, workdir: Path) -> bool:
     return rundir.prepare_workdir(config, workdir, what="a train.disparity config")
 
 
+def first_non_finite(tree) -> str | None:
+    """The '/'-joined path of the first floating leaf of ``tree`` holding NaN or inf, else None."""
+    import jax  # imported late, as everywhere here: bad settings fail before JAX loads
+
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        value = np.asarray(jax.device_get(leaf))
+        if np.issubdtype(value.dtype, np.floating) and not np.isfinite(value).all():
+            return "/".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path)
+    return None
+
+
 def _fmt_time(seconds: float) -> str:
     return "--:--" if not math.isfinite(seconds) else f"{int(seconds) // 60:d}:{int(seconds) % 60:02d}"
 
@@ -355,6 +367,12 @@ def train_and_evaluate(
                     f"ETA {_fmt_time((config.steps - done) / rate if rate > 0 else math.inf)}")
                 last = host
             if (done % config.checkpoint_every == 0 or done == end) and done not in mngr.all_steps():
+                # A finite loss does not mean finite state: a batch norm's running variance can
+                # overflow while its normalised output (x / sqrt(inf) = 0) keeps the loss finite.
+                bad = first_non_finite(state)
+                if bad is not None:
+                    raise TrainingError(f"non-finite values in {bad} at step {done}; stopped without saving it. "
+                                        f"The last good checkpoint is step {mngr.latest_step()} in {workdir}")
                 ckpt.write_step(mngr, done, state, stored_config)
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
