@@ -20,6 +20,7 @@
 #include <mutex>
 #include <string>
 #include <unordered_map>
+#include <utility>
 
 #include "oneapi/dnnl/dnnl.hpp"
 #include "xla/ffi/api/ffi.h"
@@ -175,6 +176,29 @@ ffi::Error Guard(F f) {
   }
 }
 
+// The oneDNN types of a handler's three buffers (two operands, one result), else the error.
+ffi::Error Types(const ffi::AnyBuffer& a, const ffi::AnyBuffer& b, const ffi::AnyBuffer& out,
+                 memory::data_type* at, memory::data_type* bt, memory::data_type* outt) {
+  if (!DnnlType(a.element_type(), at) || !DnnlType(b.element_type(), bt) ||
+      !DnnlType(out.element_type(), outt)) {
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "dtypes must be float32 or bfloat16");
+  }
+  return ffi::Error::Success();
+}
+
+// Runs a cached primitive on ``args`` with its scratchpad in the per-thread buffer (the
+// stream is in-order: a following reorder sees the result; wait() is the caller's, below).
+void Enqueue(const Cached& c, dnnl::stream& s, std::unordered_map<int, memory> args) {
+  args.emplace(DNNL_ARG_SCRATCHPAD, memory(c.scratch, Engine(), pad_scratch.get(c.scratch.get_size())));
+  c.prim.execute(s, args);
+}
+
+// Enqueue, then wait for the result.
+void Execute(const Cached& c, dnnl::stream& s, std::unordered_map<int, memory> args) {
+  Enqueue(c, s, std::move(args));
+  s.wait();
+}
+
 // The kernel as the implementation reads it: the HWIO buffer itself, or its reorder (and
 // conversion) into the per-thread kernel scratch.
 memory Kernel(const Cached& c, const Descs& d, void* data, dnnl::stream& s) {
@@ -193,10 +217,7 @@ ffi::Error ConvForward(ffi::AnyBuffer x, ffi::AnyBuffer w, ffi::Result<ffi::AnyB
       if (auto e = Rank4(*b, n); e.failure()) return e;
     }
     memory::data_type xt, wt, yt;
-    if (!DnnlType(x.element_type(), &xt) || !DnnlType(w.element_type(), &wt) ||
-        !DnnlType(y->element_type(), &yt)) {
-      return ffi::Error(ffi::ErrorCode::kInvalidArgument, "dtypes must be float32 or bfloat16");
-    }
+    if (auto e = Types(x, w, *y, &xt, &wt, &yt); e.failure()) return e;
     Geometry g{sh, sw, dh, dw, pt, pb, pl, pr};
     Descs d = MakeDescs(x.dimensions(), xt, w.dimensions(), wt, y->dimensions(), yt, xt);
     auto key = Key("fwd", x.dimensions(), w.dimensions(), y->dimensions(), TypeCode(xt, wt, yt), g);
@@ -212,10 +233,7 @@ ffi::Error ConvForward(ffi::AnyBuffer x, ffi::AnyBuffer w, ffi::Result<ffi::AnyB
     memory src(d.src, Engine(), x.untyped_data());
     memory dst(d.dst, Engine(), y->untyped_data());
     memory wk = Kernel(*c, d, w.untyped_data(), s);
-    memory pad(c->scratch, Engine(), pad_scratch.get(c->scratch.get_size()));
-    c->prim.execute(s, {{DNNL_ARG_SRC, src}, {DNNL_ARG_WEIGHTS, wk}, {DNNL_ARG_DST, dst},
-                        {DNNL_ARG_SCRATCHPAD, pad}});
-    s.wait();
+    Execute(*c, s, {{DNNL_ARG_SRC, src}, {DNNL_ARG_WEIGHTS, wk}, {DNNL_ARG_DST, dst}});
     return ffi::Error::Success();
   });
 }
@@ -226,10 +244,7 @@ ffi::Error ConvBackwardData(ffi::AnyBuffer dy, ffi::AnyBuffer w, ffi::Result<ffi
                             int64_t pb, int64_t pl, int64_t pr) {
   return Guard([&]() -> ffi::Error {
     memory::data_type gt, wt, xt;
-    if (!DnnlType(dy.element_type(), &gt) || !DnnlType(w.element_type(), &wt) ||
-        !DnnlType(dx->element_type(), &xt)) {
-      return ffi::Error(ffi::ErrorCode::kInvalidArgument, "dtypes must be float32 or bfloat16");
-    }
+    if (auto e = Types(dy, w, *dx, &gt, &wt, &xt); e.failure()) return e;
     Geometry g{sh, sw, dh, dw, pt, pb, pl, pr};
     Descs d = MakeDescs(dx->dimensions(), xt, w.dimensions(), wt, dy.dimensions(), gt, gt);
     auto key = Key("bwd_data", dx->dimensions(), w.dimensions(), dy.dimensions(), TypeCode(xt, wt, gt), g);
@@ -248,10 +263,7 @@ ffi::Error ConvBackwardData(ffi::AnyBuffer dy, ffi::AnyBuffer w, ffi::Result<ffi
     memory diff_src(d.src, Engine(), dx->untyped_data());
     memory diff_dst(d.dst, Engine(), dy.untyped_data());
     memory wk = Kernel(*c, d, w.untyped_data(), s);
-    memory pad(c->scratch, Engine(), pad_scratch.get(c->scratch.get_size()));
-    c->prim.execute(s, {{DNNL_ARG_DIFF_DST, diff_dst}, {DNNL_ARG_WEIGHTS, wk}, {DNNL_ARG_DIFF_SRC, diff_src},
-                        {DNNL_ARG_SCRATCHPAD, pad}});
-    s.wait();
+    Execute(*c, s, {{DNNL_ARG_DIFF_DST, diff_dst}, {DNNL_ARG_WEIGHTS, wk}, {DNNL_ARG_DIFF_SRC, diff_src}});
     return ffi::Error::Success();
   });
 }
@@ -263,10 +275,7 @@ ffi::Error ConvBackwardWeights(ffi::AnyBuffer x, ffi::AnyBuffer dy, ffi::Result<
                                int64_t pb, int64_t pl, int64_t pr) {
   return Guard([&]() -> ffi::Error {
     memory::data_type xt, gt, wt;
-    if (!DnnlType(x.element_type(), &xt) || !DnnlType(dy.element_type(), &gt) ||
-        !DnnlType(dw_out->element_type(), &wt)) {
-      return ffi::Error(ffi::ErrorCode::kInvalidArgument, "dtypes must be float32 or bfloat16");
-    }
+    if (auto e = Types(x, dy, *dw_out, &xt, &gt, &wt); e.failure()) return e;
     Geometry g{sh, sw, dh, dw, pt, pb, pl, pr};
     Descs d = MakeDescs(x.dimensions(), xt, dw_out->dimensions(), wt, dy.dimensions(), gt, wt);
     auto key = Key("bwd_weights", x.dimensions(), dw_out->dimensions(), dy.dimensions(), TypeCode(xt, wt, gt), g);
@@ -288,9 +297,7 @@ ffi::Error ConvBackwardWeights(ffi::AnyBuffer x, ffi::AnyBuffer dy, ffi::Result<
     memory diff_dst(d.dst, Engine(), dy.untyped_data());
     memory wu(d.wei_user, Engine(), dw_out->untyped_data());
     memory wk = c->reorder ? memory(c->wei, Engine(), kernel_scratch.get(c->wei.get_size())) : wu;
-    memory pad(c->scratch, Engine(), pad_scratch.get(c->scratch.get_size()));
-    c->prim.execute(s, {{DNNL_ARG_SRC, src}, {DNNL_ARG_DIFF_DST, diff_dst}, {DNNL_ARG_DIFF_WEIGHTS, wk},
-                        {DNNL_ARG_SCRATCHPAD, pad}});
+    Enqueue(*c, s, {{DNNL_ARG_SRC, src}, {DNNL_ARG_DIFF_DST, diff_dst}, {DNNL_ARG_DIFF_WEIGHTS, wk}});
     if (c->reorder) dnnl::reorder(wk, wu).execute(s, wk, wu);
     s.wait();
     return ffi::Error::Success();
