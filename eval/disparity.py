@@ -8,7 +8,9 @@ scale, :func:`eval.stereo.middlebury_ground_truth`: ``all`` valid ground truth a
 and on held-out rendered pairs (:class:`sand_jax.data.rendered_stereo.RenderedStereo` at each
 run's training size and range, drawn with the evaluation seed, which training never uses),
 against winner-take-all on the *same* SAND features of the run (:func:`sand_jax.stereo.wta_disparity`,
-the features as fine-tuned) and OpenCV's StereoBM and StereoSGBM. Metrics: EPE (px), bad-1/2/3
+the features as fine-tuned) and OpenCV's StereoBM and StereoSGBM, both as they come (EPE over the
+pixels they predict) and filled to full density by the KITTI devkit's background interpolation
+(:func:`sand_jax.baselines.fill_background`, the way KITTI scores semi-dense methods). Metrics: EPE (px), bad-1/2/3
 (% of ground-truth pixels with error above 1, 2, 3 px; unpredicted pixels count bad) and KITTI
 2015's D1 (error > 3 px and > 5 %). The head runs over ``D`` levels (default: the smallest
 multiple of 16 above the ground truth's largest disparity, at least the run's own), since its
@@ -124,7 +126,12 @@ def evaluate_middlebury(runs: list[Run], args, pngs: dict) -> dict:
         for label, fn, block in (("StereoBM", baselines.stereo_bm, 9), ("StereoSGBM", baselines.stereo_sgbm, 5)):
             t0 = time.perf_counter()
             r = fn(left, right, num_disparities=n_cv, block_size=block)
-            preds[label] = (r.disparity, r.valid, time.perf_counter() - t0)
+            seconds = time.perf_counter() - t0
+            preds[label] = (r.disparity, r.valid, seconds)
+            # KITTI's protocol for semi-dense methods: scored at full density after the devkit's
+            # background interpolation, so that EPE covers the same pixels as the dense heads'.
+            filled = baselines.fill_background(r.disparity, r.valid)
+            preds[f"{label}, filled"] = (filled, np.isfinite(filled), seconds)
     out = {"image_hw": list(gt.shape), "max_disparity": n_disp, "methods": {}}
     for method, (pred, valid, seconds) in preds.items():
         out["methods"][method] = {name: heads.disparity_scores(pred, gt, m, valid) for name, m in masks.items()}

@@ -349,3 +349,44 @@ def stereo_sgbm(
         speckleRange=32,
     )
     return _from_fixed_point(sgbm.compute(left, right))
+
+
+def fill_background(disparity: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """The KITTI stereo devkit's background interpolation of a semi-dense disparity map, with
+    which the benchmark scores methods that leave pixels unpredicted at 100 % density.
+
+    Per row, each interior run of invalid pixels (valid pixels on both sides) takes the smaller
+    of its two neighbours' disparities (the background side of an occlusion); the runs at the
+    row's ends take the nearest valid value in the row. The empty rows above the first row with an
+    estimate take that row, those below the last one take the last (the devkit extrapolates each
+    column up and down); empty rows between two rows with estimates stay NaN, as in the devkit,
+    where they count as errors.
+
+    Args:
+      disparity: ``(H, W)`` float disparities (values at invalid pixels are ignored).
+      valid: ``(H, W)`` bool, True where ``disparity`` is an estimate.
+    Returns:
+      ``(H, W)`` float32, ``disparity`` at valid pixels and the interpolation elsewhere.
+    """
+    disparity, valid = np.asarray(disparity), np.asarray(valid)
+    if disparity.ndim != 2 or valid.shape != disparity.shape or valid.dtype != bool:
+        raise ValueError(f"fill_background: needs (H, W) disparity and bool valid of that shape, got "
+                         f"{disparity.shape} {disparity.dtype} and {valid.shape} {valid.dtype}")
+    if not np.all(np.isfinite(disparity[valid])):
+        raise ValueError("fill_background: disparity is not finite at some valid pixels")
+    out = np.where(valid, disparity, np.nan).astype(np.float32)
+    filled_row = valid.any(axis=1)
+    for v in np.flatnonzero(filled_row):
+        cols = np.flatnonzero(valid[v])
+        row = out[v]
+        # Interior runs: between consecutive valid columns a < b with a gap, min of the two ends.
+        gaps = np.flatnonzero(np.diff(cols) > 1)
+        for a, b in zip(cols[gaps], cols[gaps + 1]):
+            row[a + 1:b] = min(row[a], row[b])
+        row[:cols[0]] = row[cols[0]]
+        row[cols[-1] + 1:] = row[cols[-1]]
+    rows = np.flatnonzero(filled_row)
+    if rows.size:
+        out[:rows[0]] = out[rows[0]]
+        out[rows[-1] + 1:] = out[rows[-1]]
+    return out

@@ -114,3 +114,28 @@ def test_bilinear_matches_sand_jax_sample():
     np.testing.assert_allclose(
         baselines.bilinear(dense, points), np.asarray(sand_jax.sample(dense, points)), atol=1e-5
     )
+
+
+def test_fill_background_matches_the_kitti_devkit_by_hand():
+    nan = np.nan
+    d = np.array([
+        [nan, 5.0, nan, nan, 2.0, nan],   # left end <- 5, gap <- min(5, 2), right end <- 2
+        [nan, nan, nan, nan, nan, nan],   # empty inner row: stays NaN (devkit)
+        [1.0, nan, 4.0, 3.0, nan, 9.0],   # gaps <- min(1, 4) and min(3, 9)
+        [nan, nan, nan, nan, nan, nan],   # empty last rows <- the last filled row
+    ])
+    valid = np.isfinite(d)
+    want = np.array([
+        [5, 5, 2, 2, 2, 2],
+        [nan] * 6,
+        [1, 1, 4, 3, 3, 9],
+        [1, 1, 4, 3, 3, 9],
+    ], np.float32)
+    np.testing.assert_array_equal(baselines.fill_background(np.nan_to_num(d, nan=-7.0), valid), want)
+    top = baselines.fill_background(d[::-1].copy(), valid[::-1].copy())  # empty first row <- first filled
+    np.testing.assert_array_equal(top[0], want[2])
+    assert np.isnan(baselines.fill_background(d, np.zeros_like(valid))).all()
+    with pytest.raises(ValueError, match="bool valid"):
+        baselines.fill_background(d, valid.astype(np.uint8))
+    with pytest.raises(ValueError, match="not finite at some valid"):
+        baselines.fill_background(d, np.ones_like(valid))

@@ -194,7 +194,11 @@ def test_eval_disparity_end_to_end_writes_scores_and_pictures(finetuned, tmp_pat
                                 "--rendered-pairs", "0", "--out", str(out)]) == 0
     results = json.loads((out / "disparity.json").read_text())
     methods = results["middlebury"]["methods"]
-    assert set(methods) == {"tiny: hourglass", "tiny: WTA", "StereoBM", "StereoSGBM"}
+    assert set(methods) == {"tiny: hourglass", "tiny: WTA", "StereoBM", "StereoSGBM",
+                            "StereoBM, filled", "StereoSGBM, filled"}
+    for name in ("StereoBM", "StereoSGBM"):  # filling leaves the predicted pixels' bad rates alone
+        raw, filled = methods[name]["all"], methods[f"{name}, filled"]["all"]
+        assert filled["density"] >= raw["density"] and filled["bad_3"] <= raw["bad_3"]
     for scores in methods.values():
         s = scores["all"]
         assert 0 <= s["bad_3"] <= s["bad_2"] <= s["bad_1"] <= 100 and s["epe"] >= 0
