@@ -144,7 +144,9 @@ def evaluate_middlebury(runs: list[Run], args, pngs: dict) -> dict:
 def evaluate_rendered(run: Run, args, pngs: dict) -> dict:
     c = run.config
     hw, d_max = tuple(int(x) for x in c["crop_hw"]), int(c["max_disparity"])
-    source = RenderedStereo(image_hw=hw, max_disparity=d_max, strength=float(c.get("augment", 0.5)))
+    # The pairs are drawn for the run's data range (below D when it trained with headroom).
+    d_data = int(c.get("data_disparity") or d_max)
+    source = RenderedStereo(image_hw=hw, max_disparity=d_data, strength=float(c.get("augment", 0.5)))
     net = run.net()
     if run.task == "segmentation":
         confusion = np.zeros((len(CLASSES),) * 2, np.int64)

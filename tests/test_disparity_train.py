@@ -94,6 +94,8 @@ def test_nan_loss_stops_without_saving(tiny, tmp_path):
     (["--max-disparity", "24"], "max-disparity"),
     (["--task", "segmentation", "--distance-prior", "true"], "distance-prior"),
     (["--max-disparity", "128"], "crop width"),
+    (["--data-disparity", "48"], "data-disparity"),
+    (["--data", "disparity", "--data-root", "x", "--data-disparity", "16"], "rendered only"),
     (["--finetune-after", "5000"], "finetune-after"),
     (["--features", "/no/such/run"], "features"),
     (["--data", "disparity", "--data-root", "/no/such/root"], "missing data root"),
@@ -128,6 +130,17 @@ def test_every_field_is_a_flag_and_round_trips():
     assert disparity.step_key(dataclasses.replace(TINY, seed=5, log_every=3)) == disparity.step_key(TINY)
     assert disparity.step_key(dataclasses.replace(TINY, steps=7, finetune_after=3)) == disparity.step_key(TINY)
     assert disparity.step_key(dataclasses.replace(TINY, width=3)) != disparity.step_key(TINY)
+
+
+def test_rendered_pairs_are_drawn_for_the_data_range_below_d():
+    from sand_jax.data.rendered_stereo import RenderedStereo
+
+    config = DisparityConfig(crop_hw=(32, 64), max_disparity=48, data_disparity=16)
+    got = disparity.RenderedPairs(config).get(0, 1)["disparity"]
+    want = RenderedStereo(image_hw=(32, 64), max_disparity=16, strength=config.augment).get(0, 1).disparity
+    np.testing.assert_array_equal(got, want)
+    # The baseline puts the 2nd-percentile depth at 50-95 % of the data range, far below D = 48.
+    assert np.percentile(got[np.isfinite(got)], 98) <= 0.95 * 16 + 1e-3
 
 
 def test_batches_mask_psmnet_valid_pixels():

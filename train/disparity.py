@@ -87,7 +87,7 @@ class RenderedPairs:
     def __init__(self, config: DisparityConfig, *, strength: float | None = None) -> None:
         from sand_jax.data.rendered_stereo import RenderedStereo
 
-        self.source = RenderedStereo(image_hw=config.crop_hw, max_disparity=config.max_disparity,
+        self.source = RenderedStereo(image_hw=config.crop_hw, max_disparity=config.data_disparity or config.max_disparity,
                                      strength=config.augment if strength is None else strength)
 
     def get(self, seed: int, index: int) -> dict[str, np.ndarray]:

@@ -63,6 +63,10 @@ class DisparityConfig:
     disparity_dir: str = _field("data", "disp_occ_0")  # PSMNet trains on disp_occ (all valid GT)
     crop_hw: tuple[int, int] = _field("data", (64, 128))
     augment: float = _field("data", 0.5)  # rendered: per-view photometric strength
+    # rendered: the disparity range the scenes' baselines are drawn for (0: max_disparity). A
+    # range below D leaves the head levels above every training disparity, as PSMNet's D = 192
+    # lies above most KITTI disparities: soft argmin then never trains against the volume's top.
+    data_disparity: int = _field("data", 0)
 
     seed: int = _field("run", 0)
     log_every: int = _field("run", 25)
@@ -98,6 +102,8 @@ def validate(c: DisparityConfig) -> None:
          "must be H,W, multiples of 16 (the 1/4-scale volume halves twice)")
     need(c.max_disparity >= 16 and c.max_disparity % 16 == 0, "max_disparity", "must be a positive multiple of 16")
     need(c.max_disparity < c.crop_hw[1], "max_disparity", f"must be below the crop width {c.crop_hw[1]}")
+    need(0 <= c.data_disparity <= c.max_disparity, "data_disparity", f"must be 0 (= max_disparity) or in [1, max_disparity = {c.max_disparity}]")
+    need(c.data == "rendered" or not c.data_disparity, "data_disparity", "is for --data rendered only")
     need(c.width >= 1, "width", "must be at least 1")
     need(c.pooling in ("average", "strided"), "pooling", "must be average or strided")
     need(c.conv_impl in ("matmul", "lax"), "conv_impl", "must be matmul or lax")
@@ -146,3 +152,4 @@ def from_json(data: dict[str, Any]) -> DisparityConfig:
 
 def dumps(config: DisparityConfig) -> str:
     return json.dumps(config.to_json(), indent=2, sort_keys=True)
+
