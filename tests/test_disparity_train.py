@@ -95,6 +95,7 @@ def test_nan_loss_stops_without_saving(tiny, tmp_path):
     (["--task", "segmentation", "--distance-prior", "true"], "distance-prior"),
     (["--max-disparity", "128"], "crop width"),
     (["--data-disparity", "48"], "data-disparity"),
+    (["--disparity-levels", "nearest"], "disparity-levels"),
     (["--data", "disparity", "--data-root", "x", "--data-disparity", "16"], "rendered only"),
     (["--finetune-after", "5000"], "finetune-after"),
     (["--features", "/no/such/run"], "features"),

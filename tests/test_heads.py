@@ -103,6 +103,32 @@ def test_upsample_volume_matches_numpy_interp():
     np.testing.assert_allclose(got, want, atol=1e-5)
 
 
+def test_exact_levels_put_level_k_at_shift_k_times_the_step():
+    rng = np.random.default_rng(4)
+    x = rng.standard_normal((2, 4, 3, 5))
+    out = (16, 6, 9)
+    # Reference: np.interp at d / 4 along the levels (it clamps past the last level), then
+    # align corners along height and width.
+    want = np.apply_along_axis(lambda v: np.interp(np.arange(16) / 4, np.arange(4), v), 1, x)
+    for axis, n in zip((2, 3), out[1:]):
+        coords = np.linspace(0, want.shape[axis] - 1, n)
+        want = np.apply_along_axis(lambda v: np.interp(coords, np.arange(len(v)), v), axis, want)
+    got = np.asarray(heads.upsample_volume(jnp.asarray(x, jnp.float32), out, "exact"))
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    # A volume certain of level 3 (shift 12 px): exact regression reads 12 (scores 50 at 12,
+    # 25 at 11 and 13); align corners puts level 3 at 3 * 31 / 7 = 13.29 of D = 32 (8 levels),
+    # so d = 13 scores 43.5, d = 14 33.9 and d = 12 21.0: the regression reads 13.00.
+    peaked = np.full((1, 8, 1, 1), -50.0, np.float32)
+    peaked[0, 3] = 50.0
+    for levels, want_d in (("exact", 12.0), ("align_corners", 13.0)):
+        d = heads.disparity_regression(heads.upsample_volume(jnp.asarray(peaked), (32, 1, 1), levels))
+        np.testing.assert_allclose(float(d[0, 0, 0]), want_d, atol=1e-3)
+    with pytest.raises(ValueError, match="not one of"):
+        heads.upsample_volume(jnp.asarray(x), out, "nearest")
+    with pytest.raises(ValueError, match="multiple of"):
+        heads.upsample_volume(jnp.asarray(x), (15, 6, 9), "exact")
+
+
 def test_smooth_l1_with_mask_hand_computed():
     pred = jnp.array([0.0, 1.0, 5.0, 2.0])
     target = jnp.array([0.5, 3.0, 5.0, jnp.nan])  # errors 0.5 (quadratic), 2 (linear), 0, invalid
@@ -339,3 +365,12 @@ def test_a_flat_hourglass_with_the_distance_prior_is_a_soft_wta():
     expected = heads.disparity_regression(heads.distance_prior(f1, f2, 16, jnp.float32(10.0)), axis=1)
     for o in np.asarray(out):
         np.testing.assert_allclose(o, np.asarray(expected), atol=1e-4)
+
+
+def test_head_from_config_reads_the_level_placement_and_defaults_for_older_runs():
+    config = {"task": "disparity", "max_disparity": 32, "width": 4, "pooling": "average"}
+    assert heads.head_from_config(config).disparity_levels == "align_corners"  # runs before the field
+    net = heads.head_from_config({**config, "disparity_levels": "exact"}, max_disparity=48)
+    assert (net.disparity_levels, net.max_disparity) == ("exact", 48)
+    with pytest.raises(ValueError, match="not a train.disparity config"):
+        heads.head_from_config({"task": "disparity"})

@@ -147,7 +147,8 @@ def head_config(config: DisparityConfig) -> dict[str, Any]:
     """What :func:`sand_jax.heads.head_from_config` reads (stored with every checkpoint)."""
     return {"task": config.task, "max_disparity": config.max_disparity, "width": config.width,
             "pooling": config.pooling, "n_classes": n_classes_of(config), "skip": config.skip,
-            "conv_impl": config.conv_impl, "distance_prior": config.distance_prior}
+            "conv_impl": config.conv_impl, "distance_prior": config.distance_prior,
+            "disparity_levels": config.disparity_levels}
 
 
 def _optimizer(lr: float, clip: float):

@@ -43,6 +43,9 @@ class DisparityConfig:
     # Disparity only: add the full-resolution WTA distance of the features (learned sharpness)
     # to the hourglass's scores (sand_jax.heads.distance_prior; not in the paper): README.
     distance_prior: bool = _field("model", False)
+    # Disparity only: where the 1/4-scale volume's levels land on the full-resolution disparity
+    # axis (sand_jax.heads.upsample_volume): align_corners (PSMNet's F.upsample) or exact.
+    disparity_levels: str = _field("model", "align_corners")
     # The 3-D convolutions: matmul (sums of GEMMs: ~4x faster steps on XLA:CPU, slower to
     # compile) or lax (XLA's own convolutions).
     conv_impl: str = _field("model", "matmul")
@@ -97,6 +100,7 @@ def validate(c: DisparityConfig) -> None:
     need(c.task == "disparity" or not c.distance_prior, "distance_prior", "is for --task disparity only")
     need(c.task != "segmentation" or c.data == "rendered", "data",
          "--task segmentation needs class labels: --data rendered")
+    need(c.disparity_levels in ("align_corners", "exact"), "disparity_levels", "must be align_corners or exact")
     need(c.n_dims >= 1, "n_dims", "must be at least 1")
     need(len(c.crop_hw) == 2 and all(n >= 16 and n % 16 == 0 for n in c.crop_hw), "crop_hw",
          "must be H,W, multiples of 16 (the 1/4-scale volume halves twice)")

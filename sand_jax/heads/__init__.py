@@ -22,6 +22,7 @@ from sand_jax.heads.hourglass import (
     disparity_regression,
     distance_prior,
     init_net,
+    level_operator,
     soft_argmin,
     upsample_volume,
 )
@@ -65,4 +66,5 @@ __all__ = [
     "smooth_l1",
     "soft_argmin",
     "upsample_volume",
+    "level_operator",
 ]

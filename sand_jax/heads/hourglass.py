@@ -40,6 +40,7 @@ import functools
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from sand_jax.heads.conv3d import conv3x3x3, conv_transpose3x3x3
 from sand_jax.heads.cost_volume import POOLINGS, cost_volume
@@ -48,7 +49,7 @@ from sand_jax.resample import resize_axis_align_corners
 
 __all__ = [
     "DisparityNet", "Hourglass", "StackedHourglass", "check_sizes", "disparity_regression",
-    "init_net", "soft_argmin", "upsample_volume",
+    "init_net", "soft_argmin", "upsample_volume", "level_operator", "DISPARITY_LEVELS",
 ]
 
 # PSMNet's Conv3d initialisation: normal(0, sqrt(2 / n)), n = k^3 * out_channels (fan-out).
@@ -161,11 +162,43 @@ class StackedHourglass(nn.Module):
         return tuple(outputs)
 
 
-def upsample_volume(x: jax.Array, dhw: tuple[int, int, int]) -> jax.Array:
-    """Trilinear (align-corners) resize of ``(B, D', H', W')`` to ``(B, D, H, W)``."""
+DISPARITY_LEVELS = ("align_corners", "exact")
+
+
+def level_operator(n_levels: int, n_out: int, step: int) -> np.ndarray:
+    """``(n_out, n_levels)`` linear interpolation that reads full-resolution disparity ``d`` at
+    level ``d / step`` of a volume whose level ``k`` compares shift ``k * step`` (as
+    :func:`cost_volume` builds it), clamped to the last level above ``(n_levels - 1) * step``."""
+    pos = np.minimum(np.arange(n_out, dtype=np.float64) / step, n_levels - 1)
+    lo = np.floor(pos).astype(np.int64)
+    hi = np.minimum(lo + 1, n_levels - 1)
+    op = np.zeros((n_out, n_levels))
+    np.add.at(op, (np.arange(n_out), lo), 1.0 - (pos - lo))
+    np.add.at(op, (np.arange(n_out), hi), pos - lo)
+    return op.astype(np.float32)
+
+
+def upsample_volume(x: jax.Array, dhw: tuple[int, int, int], levels: str = "align_corners") -> jax.Array:
+    """Trilinear resize of ``(B, D', H', W')`` to ``(B, D, H, W)``.
+
+    ``levels`` places the disparity axis: ``align_corners`` as PSMNet's ``F.upsample`` (level
+    ``k`` lands at ``k (D - 1) / (D' - 1)``: ``4.43 k`` for ``D`` = 32, ``4.06 k`` for PSMNet's
+    192) or ``exact`` (level ``k`` at its shift ``k D / D'``, :func:`level_operator`). Height
+    and width are align-corners either way.
+    """
     if x.ndim != 4:
         raise ValueError(f"upsample_volume: expected (B, D', H', W'); got shape {x.shape}")
-    for axis, n in zip((1, 2, 3), dhw):
+    if levels not in DISPARITY_LEVELS:
+        raise ValueError(f"upsample_volume: levels {levels!r} is not one of {DISPARITY_LEVELS}")
+    d_out = int(dhw[0])
+    if levels == "exact" and d_out % x.shape[1]:
+        raise ValueError(f"upsample_volume: exact levels need D = {d_out} to be a multiple of D' = {x.shape[1]}")
+    if levels == "exact":
+        op = jnp.asarray(level_operator(x.shape[1], d_out, d_out // x.shape[1]), x.dtype)
+        x = jnp.einsum("dk,bkhw->bdhw", op, x)
+    else:
+        x = resize_axis_align_corners(x, 1, d_out)
+    for axis, n in zip((2, 3), dhw[1:]):
         x = resize_axis_align_corners(x, axis, int(n))
     return x
 
@@ -247,6 +280,8 @@ class DisparityNet(nn.Module):
         sharpness ``prior_log_scale``, initially ``log 10``) to each output's upsampled scores
         before the soft argmin: the head starts from a soft WTA and learns what to change
         (not in the paper or PSMNet; off by default).
+      disparity_levels: where the volume's levels land on the full-resolution disparity axis
+        (:func:`upsample_volume`: ``align_corners``, PSMNet's, or ``exact``).
 
     ``__call__(f1, f2, skip=None, train=False)``: ``f1``, ``f2`` ``(B, H, W, C)``, ``skip``
     ``(B, H / downsample, W / downsample, Cs)`` or None. Returns ``(3, B, H, W)`` float32
@@ -259,6 +294,7 @@ class DisparityNet(nn.Module):
     pooling: str = "average"
     conv_impl: str = "matmul"
     distance_prior: bool = False
+    disparity_levels: str = "align_corners"
 
     @nn.compact
     def __call__(self, f1: jax.Array, f2: jax.Array, skip: jax.Array | None = None, train: bool = False) -> jax.Array:
@@ -270,7 +306,7 @@ class DisparityNet(nn.Module):
         check_sizes((h, w), self.max_disparity, self.downsample)
         volume = cost_volume(f1, f2, self.max_disparity, downsample=self.downsample, pooling=self.pooling)
         outputs = StackedHourglass(self.width, 1, conv_impl=self.conv_impl, name="hourglass")(volume, skip, train)
-        scores = [upsample_volume(o[..., 0], (self.max_disparity, h, w)) for o in outputs]
+        scores = [upsample_volume(o[..., 0], (self.max_disparity, h, w), self.disparity_levels) for o in outputs]
         if self.distance_prior:
             log_scale = self.param("prior_log_scale", lambda _: jnp.full((), jnp.log(10.0), jnp.float32))
             prior = distance_prior(f1, f2, self.max_disparity, jnp.exp(log_scale))

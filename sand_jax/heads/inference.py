@@ -42,7 +42,8 @@ def head_from_config(config: Mapping[str, Any], *, max_disparity: int | None = N
         if config["task"] == "segmentation":
             return SegmentationNet(n_classes=int(config["n_classes"]), **common)
         if config["task"] == "disparity":
-            return DisparityNet(distance_prior=bool(config.get("distance_prior", False)), **common)
+            return DisparityNet(distance_prior=bool(config.get("distance_prior", False)),
+                                disparity_levels=str(config.get("disparity_levels", "align_corners")), **common)
     except (KeyError, TypeError, ValueError) as e:
         raise ValueError(f"head_from_config: not a train.disparity config ({type(e).__name__}: {e})") from None
     raise ValueError(f"head_from_config: unknown task {config['task']!r}")
