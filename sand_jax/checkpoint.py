@@ -130,6 +130,16 @@ def tree_checksums(tree: Any) -> dict[str, str]:
     return {path: _digest(_host_array(leaf)) for path, leaf in _leaves(tree)}
 
 
+def first_non_finite(tree: Any) -> str | None:
+    """The '/'-joined path (as in :func:`tree_checksums`) of the first float leaf of ``tree``
+    holding NaN or inf, else None: what :func:`verify_tree` would refuse on reading it back."""
+    for path, leaf in _leaves(tree):
+        value = _host_array(leaf)
+        if np.issubdtype(value.dtype, np.inexact) and not np.all(np.isfinite(value)):
+            return path
+    return None
+
+
 def verify_tree(tree: Any, checksums: dict[str, str] | None, where: str, *, prefix: str = "") -> None:
     """Raises :class:`CheckpointError` unless every array of ``tree`` (found under ``prefix/``
     in the saved tree) is finite (floats) and matches its saved digest (``checksums`` None:

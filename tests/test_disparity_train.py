@@ -222,7 +222,7 @@ def test_eval_disparity_end_to_end_writes_scores_and_pictures(finetuned, tmp_pat
 def test_non_finite_state_is_named_before_a_checkpoint():
     """A finite loss can hide an overflowed running variance (x / sqrt(inf) = 0): the
     checkpoint check names the first non-finite leaf (found in an end-to-end run)."""
-    from train.disparity import first_non_finite
+    from sand_jax.checkpoint import first_non_finite
 
     state = {"step": np.int32(3), "head": {"bn": {"mean": np.zeros(2), "var": np.array([1.0, np.inf])}}}
     assert first_non_finite(state) == "head/bn/var"

@@ -268,17 +268,6 @@ def prepare_workdir(config, workdir: Path) -> bool:
     return rundir.prepare_workdir(config, workdir, what="a train.disparity config")
 
 
-def first_non_finite(tree) -> str | None:
-    """The '/'-joined path of the first floating leaf of ``tree`` holding NaN or inf, else None."""
-    import jax  # imported late, as everywhere here: bad settings fail before JAX loads
-
-    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
-        value = np.asarray(jax.device_get(leaf))
-        if np.issubdtype(value.dtype, np.floating) and not np.isfinite(value).all():
-            return "/".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path)
-    return None
-
-
 def _fmt_time(seconds: float) -> str:
     return "--:--" if not math.isfinite(seconds) else f"{int(seconds) // 60:d}:{int(seconds) % 60:02d}"
 
@@ -370,7 +359,7 @@ def train_and_evaluate(
             if (done % config.checkpoint_every == 0 or done == end) and done not in mngr.all_steps():
                 # A finite loss does not mean finite state: a batch norm's running variance can
                 # overflow while its normalised output (x / sqrt(inf) = 0) keeps the loss finite.
-                bad = first_non_finite(state)
+                bad = ckpt.first_non_finite(state)
                 if bad is not None:
                     raise TrainingError(f"non-finite values in {bad} at step {done}; stopped without saving it. "
                                         f"The last good checkpoint is step {mngr.latest_step()} in {workdir}")

@@ -191,9 +191,9 @@ def upsample_volume(x: jax.Array, dhw: tuple[int, int, int], levels: str = "alig
     if levels not in DISPARITY_LEVELS:
         raise ValueError(f"upsample_volume: levels {levels!r} is not one of {DISPARITY_LEVELS}")
     d_out = int(dhw[0])
-    if levels == "exact" and d_out % x.shape[1]:
-        raise ValueError(f"upsample_volume: exact levels need D = {d_out} to be a multiple of D' = {x.shape[1]}")
     if levels == "exact":
+        if d_out % x.shape[1]:
+            raise ValueError(f"upsample_volume: exact levels need D = {d_out} to be a multiple of D' = {x.shape[1]}")
         op = jnp.asarray(level_operator(x.shape[1], d_out, d_out // x.shape[1]), x.dtype)
         x = jnp.einsum("dk,bkhw->bdhw", op, x)
     else:
