@@ -12,6 +12,11 @@ Run directory layout (written by ``python -m train.main`` or :func:`save`)::
         data/                  the input pipeline's iterator state, one JSON file per
                                process (grain's checkpoint handler; training only)
 
+Every checkpoint's config names the trainer that wrote it under ``kind`` (:data:`RUN_KINDS`:
+``sand`` for ``train.main``, ``disparity``, ``posenet``); a config without one is read as
+:func:`run_kind` says (older runs stay loadable). :func:`load` and :func:`load_state` check it
+when asked, and :func:`write_step` refuses non-finite state (:class:`NonFiniteStateError`).
+
 Orbax writes each step into a temporary folder and renames it when complete, so a run killed
 mid-save leaves the previous checkpoints intact. The digests are of the arrays' values, not of
 Orbax's files, so that a reader can verify just the part it restores: evaluation reads and
@@ -43,6 +48,41 @@ Variables = dict[str, Any]
 
 class CheckpointError(ValueError):
     """A checkpoint that cannot be used; the message names the path or key."""
+
+
+class NonFiniteStateError(CheckpointError):
+    """A state holding NaN or inf that :func:`write_step` refused to save (the message names
+    the first such leaf); trainers stop on it (exit status 3), as on a non-finite loss."""
+
+
+class WrongKindError(CheckpointError):
+    """A run of another trainer than the one asked for (:func:`check_kind`)."""
+
+
+# The trainer that wrote a run, as its checkpoints' config names it under "kind".
+RUN_KINDS = ("sand", "disparity", "posenet")
+KIND_PROGRAMS = {"sand": "train.main", "disparity": "train.disparity", "posenet": "train.posenet"}
+
+
+def run_kind(config: dict[str, Any]) -> str:
+    """The kind of the run whose stored config is ``config``: its ``kind``, or for a config
+    written before kinds were stamped, ``'disparity'`` when it names a head (``task`` and
+    ``width``) and ``'sand'`` otherwise (PoseNet runs always carried theirs)."""
+    kind = config.get("kind")
+    if kind is None:
+        return "disparity" if "task" in config and "width" in config else "sand"
+    if kind not in RUN_KINDS:
+        raise CheckpointError(f"unknown run kind {kind!r} (known: {', '.join(RUN_KINDS)})")
+    return kind
+
+
+def check_kind(config: dict[str, Any], kind: str, where: str) -> None:
+    """Raises :class:`CheckpointError` unless the run of ``config`` is of ``kind``."""
+    if kind not in RUN_KINDS:
+        raise ValueError(f"kind must be one of {RUN_KINDS}; got {kind!r}")
+    actual = run_kind(config)
+    if actual != kind:
+        raise WrongKindError(f"{where}: a {KIND_PROGRAMS[actual]} run, not a {KIND_PROGRAMS[kind]} run")
 
 
 # --------------------------------------------------------------------------------------------
@@ -159,17 +199,26 @@ def verify_tree(tree: Any, checksums: dict[str, str] | None, where: str, *, pref
             raise CheckpointError(f"{where}: {full} holds non-finite values (NaN or inf)")
 
 
-def checkpoint_config(config: dict[str, Any], variables: Variables) -> dict[str, Any]:
-    """The config as stored with a checkpoint: marked with the format version and n_dims."""
-    try:
-        n_dims = int(variables["params"]["final"]["kernel"].shape[-1])
-    except (KeyError, TypeError, AttributeError, IndexError):
-        raise CheckpointError(
-            "variables: not SAND network variables (no params['final']['kernel'] to read "
-            "n_dims from)"
-        ) from None
+def checkpoint_config(
+    config: dict[str, Any], variables: Variables | None, *, kind: str | None = None
+) -> dict[str, Any]:
+    """The config as stored with a checkpoint: marked with the format version, n_dims (0 for
+    ``variables`` None: a run without a SAND branch) and the run's ``kind`` (the argument, else
+    the config's own ``kind``, else ``'sand'``: ``train.main``'s runs)."""
+    kind = kind or config.get("kind") or "sand"
+    if kind not in RUN_KINDS:
+        raise ValueError(f"kind must be one of {RUN_KINDS}; got {kind!r}")
+    n_dims = 0
+    if variables is not None:
+        try:
+            n_dims = int(variables["params"]["final"]["kernel"].shape[-1])
+        except (KeyError, TypeError, AttributeError, IndexError):
+            raise CheckpointError(
+                "variables: not SAND network variables (no params['final']['kernel'] to read "
+                "n_dims from)"
+            ) from None
     # "checksummed" tells a reader that a step without checksums/ is incomplete, not older.
-    return {**config, "format_version": FORMAT_VERSION, "n_dims": n_dims, "checksummed": True}
+    return {**config, "kind": kind, "format_version": FORMAT_VERSION, "n_dims": n_dims, "checksummed": True}
 
 
 def save(
@@ -206,9 +255,19 @@ def write_step(
 ) -> None:
     """Writes one step (``state`` pytree + the :func:`checkpoint_config`) and waits for it.
 
+    Raises :class:`NonFiniteStateError` (nothing written) when a float leaf of ``state`` holds
+    NaN or inf: a finite loss does not mean a finite state (a batch norm's running variance can
+    overflow while its normalised output, ``x / sqrt(inf) = 0``, keeps the loss finite), and
+    such a step could never be read back (:func:`verify_tree`).
+
     ``data_state``: this process's input-pipeline iterator state
     (:meth:`sand_jax.data.pipeline.Pipeline.get_state`), saved in ``data/`` through grain's
     Orbax handler: every process writes its own file (the others' items are process 0's)."""
+    bad = first_non_finite(state)
+    if bad is not None:
+        raise NonFiniteStateError(
+            f"non-finite values (NaN or inf) in {bad} at step {step}; refusing to save the state"
+        )
     items = dict(
         state=ocp.args.StandardSave(state),
         config=ocp.args.JsonSave(stored_config),
@@ -320,50 +379,78 @@ def _resolve(path: str | os.PathLike, step: int | None) -> tuple[Path, int]:
     return path, int(step)
 
 
-def load(path: str | os.PathLike, step: int | None = None) -> tuple[Variables, dict[str, Any]]:
+def load(
+    path: str | os.PathLike, step: int | None = None, kind: str | None = None
+) -> tuple[Variables, dict[str, Any]]:
     """Loads the variables and config of a training run.
 
     Args:
       path: a run directory (its latest checkpoint, or ``step``), its ``checkpoints/`` folder,
         or one checkpoint folder ``RUN/checkpoints/<step>``.
       step: a saved step; default the latest.
+      kind: when given, the run must be of this kind (:data:`RUN_KINDS`, :func:`run_kind`).
 
     Returns:
       ``(variables, config)``: ``{'params', 'batch_stats'}`` as JAX arrays, and the config dict
       (with ``step`` set to the loaded step).
     """
+    state, config = load_state(path, step, kind=kind, keys=("variables",))
+    run_dir = config["run_dir"]
+    if not isinstance(state.get("variables"), dict):
+        raise CheckpointError(f"{run_dir}: step {config['step']} holds no 'variables'")
+    missing = [k for k in ("params", "batch_stats") if k not in state["variables"]]
+    if missing:
+        raise CheckpointError(
+            f"{run_dir}: the variables of step {config['step']} have no {' or '.join(map(repr, missing))}"
+        )
+    variables = state["variables"]
+    config = {k: v for k, v in config.items() if k != "run_dir"}
+    return {"params": variables["params"], "batch_stats": variables["batch_stats"]}, config
+
+
+def load_state(
+    path: str | os.PathLike,
+    step: int | None = None,
+    *,
+    kind: str | None = None,
+    keys: tuple[str, ...] = ("variables",),
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The one reader of every trainer's runs: the top-level ``keys`` of a step's state that it
+    holds (e.g. ``('variables', 'head', 'reference')``; absent ones are left out, so a PoseNet
+    run on raw images has no ``'variables'``), each array verified against its digest, as JAX
+    arrays, and the step's config (with ``step`` and the resolved ``run_dir``).
+
+    Args:
+      path, step: as for :func:`load`.
+      kind: when given, the run must be of this kind (else :class:`CheckpointError`
+        ``'... a train.main run, not a train.disparity run'``).
+      keys: the state's top-level entries to read (only these are read from disk: a damaged
+        optimiser state does not stop evaluation).
+    """
     asked_latest = step is None and not re.fullmatch(r"\d+", Path(path).name)
     run_dir, step = _resolve(path, step)
     mngr = manager(run_dir, read_only=True)
     try:
-        state, config = _restore(mngr, run_dir, step)
+        state, config = _restore(mngr, run_dir, step, tuple(keys), kind)
     except CheckpointError as e:
         others = sorted(s for s in mngr.all_steps() if s != step)
-        if asked_latest and others:  # say how to reach the older steps
+        if asked_latest and others and not isinstance(e, WrongKindError):  # say how to reach the older steps
             raise CheckpointError(
                 f"{e}; earlier saved steps: {others} (load one with step= or RUN/checkpoints/<step>)"
             ) from None
         raise
     finally:
         mngr.close()
-    if not isinstance(state.get("variables"), dict):
-        raise CheckpointError(f"{run_dir}: step {step} holds no 'variables'")
-    missing = [k for k in ("params", "batch_stats") if k not in state["variables"]]
-    if missing:
-        raise CheckpointError(
-            f"{run_dir}: the variables of step {step} have no {' or '.join(map(repr, missing))}"
-        )
-    variables = jax.tree.map(jax.numpy.asarray, state["variables"])
-    return {"params": variables["params"], "batch_stats": variables["batch_stats"]}, {
-        **config,
-        "step": step,
-    }
+    state = jax.tree.map(jax.numpy.asarray, state)
+    return state, {**config, "step": step, "run_dir": str(run_dir)}
 
 
-def _restore(mngr: ocp.CheckpointManager, run_dir: Path, step: int) -> tuple[Any, dict[str, Any]]:
-    """(``{'variables': ...}``, config) of one step: the config's format version is checked
-    first; then only the variables are read (a damaged optimiser state does not stop
-    evaluation) and verified against their checksums."""
+def _restore(
+    mngr: ocp.CheckpointManager, run_dir: Path, step: int, keys: tuple[str, ...], kind: str | None
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(``{key: subtree}``, config) of one step: the config's format version (and kind) are
+    checked first; then only the state's ``keys`` are read and verified against their
+    checksums."""
     where = f"{run_dir}: step {step}"
     config = _read_config(mngr, step, where)
     version = config.get("format_version")
@@ -372,13 +459,17 @@ def _restore(mngr: ocp.CheckpointManager, run_dir: Path, step: int) -> tuple[Any
             f"{run_dir}: checkpoint format version {version!r}, this sand-jax reads version "
             f"{FORMAT_VERSION}"
         )
+    if kind is not None:
+        check_kind(config, kind, str(run_dir))
     state_dir = Path(mngr.directory) / str(step) / "state"
     try:
         handler = ocp.PyTreeCheckpointHandler()
         tree = handler.metadata(state_dir).tree
-        if not isinstance(tree, dict) or not isinstance(tree.get("variables"), dict):
-            raise CheckpointError(f"{where} holds no 'variables'")
-        wanted = {"variables": tree["variables"]}
+        if not isinstance(tree, dict):
+            raise CheckpointError(f"{where} holds no state tree")
+        wanted = {k: tree[k] for k in keys if k in tree}
+        if not wanted:
+            raise CheckpointError(f"{where} holds no {' or '.join(map(repr, keys))}")
         restore_args = jax.tree.map(lambda _: ocp.RestoreArgs(restore_type=np.ndarray), wanted)
         with ocp.Checkpointer(handler) as reader:
             state = reader.restore(
@@ -388,8 +479,10 @@ def _restore(mngr: ocp.CheckpointManager, run_dir: Path, step: int) -> tuple[Any
     except CheckpointError:
         raise
     except Exception as e:
-        raise _restore_failed(where, "its variables", e) from None
-    verify_tree(state["variables"], _read_checksums(mngr, step, where, config), where, prefix="variables")
+        raise _restore_failed(where, f"its {'/'.join(keys)}", e) from None
+    checksums = _read_checksums(mngr, step, where, config)
+    for key in wanted:
+        verify_tree(state[key], checksums, where, prefix=key)
     return state, config
 
 

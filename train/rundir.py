@@ -1,11 +1,13 @@
 """What the three trainers (``train.main``, ``train.disparity``, ``train.posenet``) share about
-their run directory and their command line: the config file that makes a rerun a resume, and
-the exit codes (0 done, 2 bad settings, data or checkpoints, 3 a non-finite loss)."""
+their run directory and their command line: the config file that makes a rerun a resume (and
+names the run's kind, so no trainer adopts another's run), and the exit codes (0 done, 2 bad
+settings, data or checkpoints, 3 a non-finite loss or state)."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import sys
 from collections.abc import Callable
@@ -16,20 +18,28 @@ from train.config import ConfigError, dataclass_from_json, dataclass_to_json
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
+# As sand_jax.checkpoint.RUN_KINDS / KIND_PROGRAMS (not imported: train.main's flag parsing
+# stays free of Orbax; tests/test_checkpoint.py checks that the two agree).
+KIND_PROGRAMS = {"sand": "train.main", "disparity": "train.disparity", "posenet": "train.posenet"}
 
 
 class TrainingError(RuntimeError):
     """The run cannot go on (for instance a non-finite loss); the message names the step."""
 
 
-def prepare_workdir(config: Any, workdir: Path, *, what: str = "a sand-jax training config") -> bool:
+def prepare_workdir(config: Any, workdir: Path, *, what: str = "a sand-jax training config", kind: str = "sand") -> bool:
     """Creates or checks the run directory of the config dataclass ``config``; returns True when
     it resumes an existing run.
 
-    A non-empty directory is only reused when its ``config.json`` holds exactly this config
-    (``what`` names the kind of config in the refusal); anything else is refused, never
-    overwritten.
+    ``config.json`` holds the config and the run's ``kind`` (:data:`sand_jax.checkpoint.RUN_KINDS`:
+    ``'sand'`` for ``train.main``). A non-empty directory is only reused when its ``config.json``
+    is of this kind and holds exactly this config (``what`` names the kind of config in the
+    refusal). A ``config.json`` without a kind (written before kinds) is of this kind when it
+    has no key this config lacks (another trainer's config has). Anything else is refused,
+    never overwritten; a directory that cannot be created is a :class:`ConfigError` too.
     """
+    if kind not in KIND_PROGRAMS:
+        raise ValueError(f"kind must be one of {tuple(KIND_PROGRAMS)}; got {kind!r}")
     config_path = workdir / CONFIG_FILE
     if workdir.exists() and not workdir.is_dir():
         raise ConfigError(f"workdir: {workdir} exists and is not a directory")
@@ -39,9 +49,20 @@ def prepare_workdir(config: Any, workdir: Path, *, what: str = "a sand-jax train
                 f"workdir: {workdir} is not empty and holds no {CONFIG_FILE}; refusing to write into it"
             )
         try:
-            saved = dataclass_from_json(type(config), json.loads(config_path.read_text()))
+            data = json.loads(config_path.read_text())
+            saved = dataclass_from_json(type(config), data)
         except (ValueError, TypeError) as e:
             raise ConfigError(f"workdir: {config_path} is not {what} ({e})") from None
+        saved_kind = data.get("kind")
+        fields = {f.name for f in dataclasses.fields(config)}
+        foreign = sorted(set(data) - fields - {"kind"})
+        if saved_kind is None and foreign:
+            raise ConfigError(f"workdir: {config_path} is not {what} (it has the keys {', '.join(foreign[:4])}"
+                              f"{' ...' if len(foreign) > 4 else ''}); refusing to write into another run")
+        if saved_kind is not None and saved_kind != kind:
+            program = KIND_PROGRAMS.get(saved_kind, repr(saved_kind))
+            raise ConfigError(f"workdir: {workdir} holds a {program} run, not a {KIND_PROGRAMS[kind]} run; "
+                              f"refusing to write into it — use another --workdir")
         if saved != config:
             differ = [f.name for f in dataclasses.fields(config) if getattr(saved, f.name) != getattr(config, f.name)]
             raise ConfigError(
@@ -49,22 +70,32 @@ def prepare_workdir(config: Any, workdir: Path, *, what: str = "a sand-jax train
                 f"{', '.join(differ)}); refusing to overwrite it — use another --workdir"
             )
         return True
-    workdir.mkdir(parents=True, exist_ok=True)
     tmp = config_path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(dataclass_to_json(config), indent=2, sort_keys=True))
-    os.replace(tmp, config_path)  # atomic: a reader never sees half a config
+    try:
+        workdir.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(json.dumps({"kind": kind, **dataclass_to_json(config)}, indent=2, sort_keys=True))
+        os.replace(tmp, config_path)  # atomic: a reader never sees half a config
+    except OSError as e:
+        raise ConfigError(f"workdir: cannot create {workdir} ({e.strerror or e})") from None
     return False
 
 
+def fmt_time(seconds: float) -> str:
+    """``M:SS`` (``--:--`` for an unknown, non-finite time)."""
+    return "--:--" if not math.isfinite(seconds) else f"{int(seconds) // 60:d}:{int(seconds) % 60:02d}"
+
+
 def exit_status(run: Callable[[], Any]) -> int:
-    """Runs a command's body and maps its known errors to one line on stderr and an exit code."""
-    from sand_jax.checkpoint import CheckpointError
+    """Runs a command's body and maps its known errors to one line on stderr and an exit code:
+    3 for a run stopped on a non-finite loss or state (:class:`TrainingError`,
+    :class:`sand_jax.checkpoint.NonFiniteStateError`), 2 for bad settings, data or checkpoints."""
+    from sand_jax.checkpoint import CheckpointError, NonFiniteStateError  # deferred: Orbax
     from sand_jax.data.record import DataError
 
     try:
         run()
-    except TrainingError as e:
-        print(f"error: {e}", file=sys.stderr)
+    except (TrainingError, NonFiniteStateError) as e:
+        print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
         return 3
     except (ConfigError, DataError, CheckpointError) as e:
         print(f"error: {' '.join(str(e).split())}", file=sys.stderr)

@@ -1,13 +1,14 @@
 """Camera-pose data in the Cambridge Landmarks layout (Kendall et al., ICCV 2015), for PoseNet.
 
-A scene folder holds ``dataset_train.txt`` and ``dataset_test.txt``: three header lines, then
+A scene folder holds ``dataset_train.txt`` and ``dataset_test.txt``: up to three header lines
+(recognised as lines that are not pose rows, so a file without them loses no image), then
 one image per line, ``image_path x y z qw qx qy qz``, the path relative to the scene folder,
 ``(x, y, z)`` the camera centre in the world and ``q`` the camera-from-world rotation as a
 quaternion ``(w, x, y, z)`` (VisualSFM's convention, which the dataset was made with).
 
 - :func:`read_split`: one split, checked line by line (one-line :class:`DataError` naming the
-  file and line for a missing image, a bad field count, a non-finite number, a zero or
-  far-from-unit quaternion; near-unit ones are normalised);
+  file and line for a missing image, a bad field count, a non-finite number, a position beyond
+  :data:`MAX_COORDINATE`, a zero or far-from-unit quaternion; near-unit ones are normalised);
 - :func:`render_scene`: a rendered scene with exact poses: one fixed random layout of
   :mod:`sand_jax.data.scenes`, cameras drawn along a path through it, a train and a test split;
 - :func:`write_scene`: writes such a scene in the layout (so PoseNet runs out of the box);
@@ -32,6 +33,9 @@ HEADER = ("Visual Landmark Dataset V1", "ImageFile, Camera Position [X Y Z W P Q
 # Cambridge's quaternions are printed with 6-7 significant digits; a norm further than this
 # from 1 is not rounding but a wrong column or a corrupt file.
 QUATERNION_TOLERANCE = 1e-2
+# Camera centres further than this from the origin (metres) are refused: Cambridge's scenes
+# span hundreds of metres, and float32 training overflows long before 1e300.
+MAX_COORDINATE = 1e6
 
 
 class PoseSplit(NamedTuple):
@@ -101,6 +105,26 @@ def split_file(root: str | os.PathLike, split: str) -> Path:
     return Path(root) / f"dataset_{split}.txt"
 
 
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".bmp", ".tif", ".tiff")
+
+
+def _is_header(line: str) -> bool:
+    """A line before the pose rows: blank, or text that neither is ``image x y z qw qx qy qz``
+    nor starts with an image path (a broken first row is an error, not a header)."""
+    fields = line.split()
+    if not fields:
+        return True
+    if fields[0].lower().endswith(IMAGE_SUFFIXES):
+        return False
+    if len(fields) == 8:
+        try:
+            [float(v) for v in fields[1:]]
+            return False
+        except ValueError:
+            pass
+    return True
+
+
 def read_poses(root: str | os.PathLike, split: str) -> tuple[tuple[str, ...], np.ndarray, np.ndarray]:
     """The poses of one split, without reading images: ``(names, positions (N, 3),
     quaternions (N, 4))``, every image file checked to exist. Raises :class:`DataError`
@@ -113,7 +137,10 @@ def read_poses(root: str | os.PathLike, split: str) -> tuple[tuple[str, ...], np
     except (OSError, UnicodeDecodeError) as e:
         raise DataError(f"{path}: cannot be read ({e})") from None
     names, positions, quaternions = [], [], []
-    for number, line in enumerate(lines[len(HEADER):], start=len(HEADER) + 1):
+    skip = 0
+    while skip < min(len(HEADER), len(lines)) and _is_header(lines[skip]):
+        skip += 1
+    for number, line in enumerate(lines[skip:], start=skip + 1):
         fields = line.split()
         if not fields:
             continue  # trailing blank lines
@@ -126,6 +153,9 @@ def read_poses(root: str | os.PathLike, split: str) -> tuple[tuple[str, ...], np
             raise DataError(f"{where}: the pose fields must be numbers; got {' '.join(fields[1:])!r}") from None
         if not np.all(np.isfinite(values)):
             raise DataError(f"{where}: non-finite pose value in {' '.join(fields[1:])!r}")
+        if np.max(np.abs(values[:3])) > MAX_COORDINATE:
+            raise DataError(f"{where}: the position {' '.join(fields[1:4])} lies beyond {MAX_COORDINATE:g} m of the "
+                            f"origin; not a plausible camera centre (a wrong unit or column?)")
         q = values[3:]
         norm = float(np.linalg.norm(q))
         if norm == 0:
@@ -139,7 +169,7 @@ def read_poses(root: str | os.PathLike, split: str) -> tuple[tuple[str, ...], np
         positions.append(values[:3])
         quaternions.append(q / norm)
     if not names:
-        raise DataError(f"{path}: no images after the {len(HEADER)} header lines")
+        raise DataError(f"{path}: no images after its {skip} header lines")
     return tuple(names), np.array(positions), np.array(quaternions)
 
 

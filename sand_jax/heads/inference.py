@@ -13,14 +13,12 @@ from __future__ import annotations
 import functools
 import os
 from collections.abc import Mapping
-from pathlib import Path
 from typing import Any, NamedTuple
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
-import orbax.checkpoint as ocp
 
 from sand_jax import checkpoint, metrics
 from sand_jax.heads.cost_volume import downsample_features
@@ -118,32 +116,12 @@ class HeadRun(NamedTuple):
 
 def load_run(path: str | os.PathLike, step: int | None = None) -> HeadRun:
     """Reads a ``train.disparity`` run directory (its latest checkpoint, or ``step``) or one of
-    its ``checkpoints/<step>`` folders. Raises :class:`sand_jax.checkpoint.CheckpointError` for
-    anything else."""
-    variables, config = checkpoint.load(path, step)
-    if "task" not in config or "width" not in config:
-        raise checkpoint.CheckpointError(f"{path}: a SAND training run, not a train.disparity run (no head)")
-    path = Path(path).absolute()
-    run_dir = path.parent.parent if path.parent.name == checkpoint.CHECKPOINT_SUBDIR else path
-    mngr = checkpoint.manager(run_dir, read_only=True)
-    try:
-        state = mngr.restore(config["step"], args=ocp.args.Composite(state=ocp.args.StandardRestore()))["state"]
-    except Exception as e:  # Orbax raises many types for unreadable data
-        raise checkpoint.CheckpointError(f"{run_dir}: cannot restore step {config['step']}: {e}") from e
-    finally:
-        mngr.close()
-    head = state.get("head") if isinstance(state, dict) else None
-    if not isinstance(head, dict) or "params" not in head:
-        raise checkpoint.CheckpointError(f"{run_dir}: step {config['step']} holds no head variables")
-    # The head's arrays against the digests written with them (checkpoint.load verified the
-    # SAND variables); a checkpoint from before digests existed is checked for finiteness.
-    mngr = checkpoint.manager(run_dir, read_only=True)
-    try:
-        digests = mngr.restore(config["step"], args=ocp.args.Composite(checksums=ocp.args.JsonRestore()))["checksums"]
-    except Exception:  # no checksums item in older checkpoints
-        digests = None
-    finally:
-        mngr.close()
-    checkpoint.verify_tree(head, digests if isinstance(digests, dict) else None,
-                           f"{run_dir}: step {config['step']}", prefix="head")
-    return HeadRun(variables, jax.tree.map(jnp.asarray, head), config)
+    its ``checkpoints/<step>`` folders through :func:`sand_jax.checkpoint.load_state` (kind
+    ``disparity``, every array checked against its digest). Raises
+    :class:`sand_jax.checkpoint.CheckpointError` for anything else."""
+    state, config = checkpoint.load_state(path, step, kind="disparity", keys=("variables", "head"))
+    head = state.get("head")
+    if not isinstance(head, dict) or "params" not in head or "variables" not in state:
+        raise checkpoint.CheckpointError(f"{config['run_dir']}: step {config['step']} holds no SAND and head variables")
+    variables = {k: state["variables"][k] for k in ("params", "batch_stats")}
+    return HeadRun(variables, head, {k: v for k, v in config.items() if k != "run_dir"})

@@ -23,13 +23,14 @@ from __future__ import annotations
 import functools
 import os
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 from typing import Any, NamedTuple
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from sand_jax import checkpoint as ckpt
 
 RESNET34 = (3, 4, 6, 3)  # BasicBlocks per stage (He et al. 2016), the paper's regressor
 SMALL = (1, 1, 1, 1)  # the CPU default
@@ -105,7 +106,16 @@ def split_output(out: jax.Array, position_ref: jax.Array, quaternion_ref: jax.Ar
 def normalize_quaternions(q: jax.Array) -> jax.Array:
     """``(..., 4)`` -> unit length (a zero quaternion stays zero rather than becoming NaN)."""
     q = jnp.asarray(q)
-    return q / jnp.maximum(jnp.linalg.norm(q, axis=-1, keepdims=True), _EPS)
+    return q / jnp.maximum(safe_norm(q)[..., None], _EPS)
+
+
+def safe_norm(v: jax.Array, axis: int = -1) -> jax.Array:
+    """``||v||_2`` along ``axis`` whose gradient at ``v = 0`` is 0 rather than NaN (the plain
+    norm's is ``v / ||v|| = 0 / 0``): the same values, and an exact prediction (a scene whose
+    cameras share one centre, a one-image split) trains on."""
+    sq = jnp.sum(jnp.square(v), axis=axis)
+    positive = sq > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
 
 
 def pose_loss(
@@ -121,7 +131,8 @@ def pose_loss(
     Returns:
       ``(loss, {'position', 'orientation'})``: the scalar loss and its two batch-mean terms.
       The orientation term is ``min(||q - n||, ||q + n||)`` with ``n = q_hat / |q_hat|``:
-      ``q`` and ``-q`` are the same rotation.
+      ``q`` and ``-q`` are the same rotation. The norms are :func:`safe_norm`: the gradient
+      is finite at an exact prediction.
     """
     x_hat, q_hat, x, q = (jnp.asarray(a, jnp.float32) for a in (x_hat, q_hat, x, q))
     if x_hat.shape != x.shape or x.ndim != 2 or x.shape[-1] != 3:
@@ -129,8 +140,8 @@ def pose_loss(
     if q_hat.shape != q.shape or q.shape != (x.shape[0], 4):
         raise ValueError(f"quaternions must both be (B, 4) with B = {x.shape[0]}; got {q_hat.shape} and {q.shape}")
     n = normalize_quaternions(q_hat)
-    position = jnp.linalg.norm(x - x_hat, axis=-1)
-    orientation = jnp.minimum(jnp.linalg.norm(q - n, axis=-1), jnp.linalg.norm(q + n, axis=-1))
+    position = safe_norm(x - x_hat)
+    orientation = jnp.minimum(safe_norm(q - n), safe_norm(q + n))
     terms = {"position": position.mean(), "orientation": orientation.mean()}
     return terms["position"] + beta * terms["orientation"], terms
 
@@ -261,45 +272,13 @@ class PoseRun(NamedTuple):
 
 def load_run(path: str | os.PathLike, step: int | None = None) -> PoseRun:
     """Reads a ``train.posenet`` run directory (its latest checkpoint, or ``step``) or one of its
-    ``checkpoints/<step>`` folders, every array checked against its saved checksum. Raises
+    ``checkpoints/<step>`` folders through :func:`sand_jax.checkpoint.load_state` (kind
+    ``posenet``, every array checked against its digest). Raises
     :class:`sand_jax.checkpoint.CheckpointError` (one line) for anything else."""
-    import orbax.checkpoint as ocp
-
     from sand_jax import checkpoint as ckpt
 
-    path = Path(path).absolute()
-    if not path.exists():
-        raise ckpt.CheckpointError(f"{path}: no such run directory")
-    if path.parent.name == ckpt.CHECKPOINT_SUBDIR and path.name.isdigit():
-        run_dir, step = path.parent.parent, int(path.name) if step is None else step
-    else:
-        run_dir = path.parent if path.name == ckpt.CHECKPOINT_SUBDIR else path
-    if not (run_dir / ckpt.CHECKPOINT_SUBDIR).is_dir():
-        raise ckpt.CheckpointError(f"{run_dir}: not a run directory (no {ckpt.CHECKPOINT_SUBDIR}/ folder)")
-    mngr = ckpt.manager(run_dir, read_only=True)
-    try:
-        steps = mngr.all_steps()
-        if not steps:
-            raise ckpt.CheckpointError(f"{run_dir}: the run has no complete checkpoint yet")
-        step = max(steps) if step is None else step
-        if step not in steps:
-            raise ckpt.CheckpointError(f"{run_dir}: no checkpoint for step {step}; saved steps: {sorted(steps)}")
-        where = f"{run_dir}: step {step}"
-        try:
-            got = mngr.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore(),
-                                                              checksums=ocp.args.JsonRestore()))
-            config, sums = got["config"], got["checksums"]
-        except Exception as e:  # Orbax raises many types for unreadable metadata
-            raise ckpt.CheckpointError(f"{where}: cannot read its config and checksums ({type(e).__name__})") from None
-        if not isinstance(config, dict) or config.get("kind") != "posenet":
-            raise ckpt.CheckpointError(f"{where}: not a train.posenet run (its config has no kind 'posenet')")
-        try:
-            state = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))["state"]
-        except Exception as e:
-            raise ckpt.CheckpointError(f"{where}: cannot restore the state ({type(e).__name__})") from None
-    finally:
-        mngr.close()
-    ckpt.verify_tree(state, sums, where)
-    as_jax = lambda t: None if t is None else jax.tree.map(jnp.asarray, t)  # noqa: E731
-    return PoseRun(as_jax(state.get("variables")), as_jax(state["head"]), as_jax(state["reference"]),
-                   {**config, "step": int(step)})
+    state, config = ckpt.load_state(path, step, kind="posenet", keys=("variables", "head", "reference"))
+    if "head" not in state or "reference" not in state:
+        raise ckpt.CheckpointError(f"{config['run_dir']}: step {config['step']} holds no regressor and reference pose")
+    return PoseRun(state.get("variables"), state["head"], state["reference"],
+                   {k: v for k, v in config.items() if k != "run_dir"})
