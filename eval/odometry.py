@@ -27,20 +27,31 @@ Writes into ``--out``: ``odometry.json`` (per method and sequence: ``ape_rmse_m`
 ``tracked_frames``, ``frames``, frames/s and the time shares), ``odometry.md`` (the table),
 ``odometry_<seq>.png`` (top view, x-z, of every trajectory and the ground truth) and
 ``trajectories/<method>_<seq>.txt`` (KITTI format, cam0, for ``evo_ape kitti`` and the devkit).
+
+Failures (docs/reliability.md): bad input (a layout, a calibration that is not text or gives an
+implausible rig, left and right images or frames of different sizes, a bound exceeded, labels
+that collide, an ``--out`` whose files cannot be written) is one line and exit status 2 before
+any method runs. A method's own failure degrades that method only: a metric that cannot be
+computed (evo's alignment is degenerate where the ground truth is straight or static, or the
+estimate never moves; a method that raises) is NA in the table and ``null`` in the JSON with its
+reason under ``na_reasons``; every other number is written.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import importlib.util
-import copy
+import math
 import os
 import re
 import sys
+import tempfile
 from collections.abc import Sequence
 from typing import Any
 
+import cv2
 import numpy as np
 
 from eval import common
@@ -57,7 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Stereo visual odometry on KITTI sequences: SAND models vs ORB and SIFT.",
     )
     p.add_argument("models", nargs="*", metavar="MODEL",
-                   help="[LABEL=]run directory, checkpoint step folder, .pth file, random:N or init:RUN")
+                   help="[LABEL=]run directory, checkpoint step folder, .pth file, random:N or init:RUN "
+                        "(labels must differ from each other and from the baselines ORB and SIFT)")
     p.add_argument("--kitti-root", required=True,
                    help="KITTI odometry root (sequences/, poses/); python -m sand_jax.data.synthetic "
                         "--out DIR writes a synthetic one")
@@ -67,13 +79,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=0, help="first N frames of each sequence (0: all)")
     p.add_argument("--detector", choices=("orb", "gftt"), default="orb",
                    help="keypoints of every method (default orb: oriented FAST)")
-    p.add_argument("--max-keypoints", type=int, default=1000, help="keypoints per image (default 1000)")
-    p.add_argument("--window", type=int, default=1, help="frames of the local refinement (default 1: none)")
+    p.add_argument("--max-keypoints", type=int, default=1000,
+                   help=f"keypoints per image, 8..{odometry.MAX_KEYPOINTS} (default 1000)")
+    p.add_argument("--window", type=int, default=1,
+                   help=f"frames of the local refinement, 1..{odometry.MAX_WINDOW} (default 1: none)")
     p.add_argument("--subpixel", action="store_true",
                    help="refine keypoints with cv2.cornerSubPix (every method alike)")
     p.add_argument("--ransac-threshold", type=float, default=2.0, help="PnP inlier threshold, px (default 2)")
     p.add_argument("--segment-lengths", default=None,
-                   help="KITTI error segment lengths in m, comma-separated (default the devkit's 100..800)")
+                   help="KITTI error segment lengths in m, finite and positive, comma-separated "
+                        "(default the devkit's 100..800)")
     p.add_argument("--random-init", action=argparse.BooleanOptionalAction, default=True,
                    help="add the network with random weights (default on, when models are given)")
     p.add_argument("--baselines", action=argparse.BooleanOptionalAction, default=True,
@@ -93,7 +108,56 @@ class _Sequence:
 
 
 def _pngs(folder: str) -> list[str]:
-    return sorted(os.path.join(folder, n) for n in os.listdir(folder) if n.lower().endswith(".png"))
+    try:
+        names = os.listdir(folder)
+    except OSError as e:
+        raise common.EvalError(f"cannot list {folder}: {e.strerror}") from None
+    return sorted(os.path.join(folder, n) for n in names if n.lower().endswith(".png"))
+
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def png_size(path: str) -> tuple[int, int]:
+    """``(H, W)`` of a PNG file from its header (24 bytes read), or an EvalError naming it."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(24)
+    except OSError as e:
+        raise common.EvalError(f"cannot read image {path}: {e.strerror}") from None
+    if len(head) < 24 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
+        raise common.EvalError(f"{path}: not a PNG image (bad or truncated header)")
+    return int.from_bytes(head[20:24], "big"), int.from_bytes(head[16:20], "big")
+
+
+def _check_sizes(name: str, left: list[str], right: list[str]) -> tuple[int, int]:
+    """Every left and right image of a sequence has one size (read from the PNG headers, so
+    that a mismatch is refused before any method runs, not in the middle of the first)."""
+    first = png_size(left[0])
+    for a, b in zip(left, right):
+        ha, hb = png_size(a), png_size(b)
+        if ha != hb:
+            raise common.EvalError(
+                f"sequence {name}: {a} is {ha[0]}x{ha[1]} but {b} is {hb[0]}x{hb[1]}: "
+                "left and right images must have one size (a rectified pair)")
+        if ha != first:
+            raise common.EvalError(
+                f"sequence {name}: {a} is {ha[0]}x{ha[1]} but {left[0]} is {first[0]}x{first[1]}: "
+                "every frame of a sequence must have one size")
+    return first
+
+
+def _read_text_file(reader, path: str):
+    """``reader(path)`` with a file that is not UTF-8 text, or cannot be read, as an EvalError
+    naming it (DataError, the readers' own, passes through to the one-line handler)."""
+    try:
+        return reader(path)
+    except UnicodeDecodeError as e:
+        raise common.EvalError(
+            f"{path}: not a text file (byte {e.object[e.start:e.start + 1]!r} at offset {e.start} is not UTF-8)"
+        ) from None
+    except OSError as e:
+        raise common.EvalError(f"cannot read {path}: {e.strerror}") from None
 
 
 def _open_sequence(root: str, name: str, cameras: str, n_frames: int) -> _Sequence:
@@ -127,7 +191,7 @@ def _open_sequence(root: str, name: str, cameras: str, n_frames: int) -> _Sequen
         )
     if [os.path.basename(p) for p in left] != [os.path.basename(p) for p in right]:
         raise common.EvalError(f"sequence {name}: image_{pair[0]} and image_{pair[1]} disagree on frame names")
-    calib = formats.read_kitti_calib(os.path.join(seq_dir, "calib.txt"))
+    calib = _read_text_file(formats.read_kitti_calib, os.path.join(seq_dir, "calib.txt"))
     try:
         rig = odometry.StereoRig.from_projections(calib[f"P{pair[0]}"], calib[f"P{pair[1]}"])
     except ValueError as e:
@@ -135,7 +199,7 @@ def _open_sequence(root: str, name: str, cameras: str, n_frames: int) -> _Sequen
     pose_path = os.path.join(root, "poses", f"{name}.txt")
     gt = None
     if os.path.isfile(pose_path):
-        gt = formats.read_kitti_poses(pose_path)
+        gt = _read_text_file(formats.read_kitti_poses, pose_path)
         if len(gt) != len(left):
             raise common.EvalError(f"{pose_path} has {len(gt)} poses for {len(left)} frames of sequence {name}")
     if n_frames:
@@ -143,6 +207,7 @@ def _open_sequence(root: str, name: str, cameras: str, n_frames: int) -> _Sequen
         gt = None if gt is None else gt[:n_frames]
     if len(left) < 2:
         raise common.EvalError(f"sequence {name}: need at least 2 frames, got {len(left)}")
+    _check_sizes(name, left, right)
     return _Sequence(name, left, right, rig, gt, pair)
 
 
@@ -151,39 +216,59 @@ def _lengths(arg: str | None) -> tuple[float, ...]:
         return odometry.KITTI_LENGTHS
     try:
         values = tuple(float(v) for v in arg.split(","))
-        if not values or min(values) <= 0:
+        if not values or not all(math.isfinite(v) and v > 0 for v in values):
             raise ValueError
     except ValueError:
-        raise common.EvalError(f"--segment-lengths must be positive numbers like 100,200, got {arg!r}") from None
+        raise common.EvalError(
+            f"--segment-lengths must be finite positive numbers like 100,200, got {arg!r}") from None
     return values
 
 
-def evo_errors(gt: np.ndarray, est: np.ndarray) -> dict[str, float]:
+def evo_errors(gt: np.ndarray, est: np.ndarray) -> tuple[dict[str, float | None], dict[str, str]]:
     """APE (SE(3)-aligned position RMSE, m) and RPE over consecutive frames (RMSE of the
     translation, m, and of the rotation angle, degrees), computed by ``evo``.
 
     Args:
-      gt, est: ``(N, 4, 4)`` poses ``t -> 0``.
+      gt, est: ``(N, 4, 4)`` poses ``t -> 0``, finite and rigid (else a ValueError).
+
+    Returns:
+      ``({'ape_rmse_m', 'rpe_trans_m', 'rpe_rot_deg'}, reasons)``: a metric evo cannot compute
+      is None and ``reasons[metric]`` says why (APE where Umeyama's alignment is degenerate: a
+      straight or static ground truth, a static estimate, two frames). RPE needs no alignment.
     """
     try:
-        from evo.core import metrics
+        from evo.core import geometry, metrics
         from evo.core.trajectory import PosePath3D
     except ImportError:
         raise common.EvalError("the metrics need the evo package: pip install -e '.[odometry]'") from None
-    ref = PosePath3D(poses_se3=list(np.asarray(gt, np.float64)))
-    traj = PosePath3D(poses_se3=list(np.asarray(est, np.float64)))
+    gt = odometry.check_poses(gt, "ground-truth poses")
+    est = odometry.check_poses(est, "estimated poses")
+    if gt.shape != est.shape:
+        raise ValueError(f"evo_errors: {len(gt)} ground-truth poses but {len(est)} estimated")
+    ref = PosePath3D(poses_se3=list(gt))
+    traj = PosePath3D(poses_se3=list(est))
+    out: dict[str, float | None] = {"ape_rmse_m": None}
+    reasons: dict[str, str] = {}
     aligned = copy.deepcopy(traj)
-    aligned.align(ref, correct_scale=False)
-    ape = metrics.APE(metrics.PoseRelation.translation_part)
-    ape.process_data((ref, aligned))
-    out = {"ape_rmse_m": float(ape.get_statistic(metrics.StatisticsType.rmse))}
+    try:
+        aligned.align(ref, correct_scale=False)
+    except geometry.GeometryException as e:
+        reasons["ape_rmse_m"] = (f"no SE(3) alignment ({e}): the ground truth or the estimate is "
+                                 "straight, static or two frames long")
+    else:
+        ape = metrics.APE(metrics.PoseRelation.translation_part)
+        ape.process_data((ref, aligned))
+        out["ape_rmse_m"] = float(ape.get_statistic(metrics.StatisticsType.rmse))
     # RPE compares relative motions, which a global rigid alignment does not change.
     for key, relation in (("rpe_trans_m", metrics.PoseRelation.translation_part),
                           ("rpe_rot_deg", metrics.PoseRelation.rotation_angle_deg)):
         rpe = metrics.RPE(relation, delta=1, delta_unit=metrics.Unit.frames, all_pairs=False)
         rpe.process_data((ref, traj))
         out[key] = float(rpe.get_statistic(metrics.StatisticsType.rmse))
-    return out
+    for key, value in out.items():
+        if value is not None and not math.isfinite(value):  # never a number from non-finite data
+            out[key], reasons[key] = None, f"evo returned {value}"
+    return out, reasons
 
 
 def _top_view(path: str, title: str, gt: np.ndarray | None, trajectories: dict[str, np.ndarray]) -> None:
@@ -196,7 +281,8 @@ def _top_view(path: str, title: str, gt: np.ndarray | None, trajectories: dict[s
     if gt is not None:
         ax.plot(gt[:, 0, 3], gt[:, 2, 3], color="black", lw=2.0, label="ground truth")
     for label, poses in trajectories.items():
-        ax.plot(poses[:, 0, 3], poses[:, 2, 3], lw=1.2, label=label)
+        if np.all(np.isfinite(poses[:, :3, 3])):
+            ax.plot(poses[:, 0, 3], poses[:, 2, 3], lw=1.2, label=label)
     ax.set_xlabel("x (m)")
     ax.set_ylabel("z (m)")
     ax.set_aspect("equal", adjustable="datalim")
@@ -204,8 +290,23 @@ def _top_view(path: str, title: str, gt: np.ndarray | None, trajectories: dict[s
     ax.legend(fontsize=8)
     ax.set_title(title, fontsize=9)
     fig.tight_layout()
-    fig.savefig(path)
+    _atomic(path, lambda tmp: fig.savefig(tmp, format="png"))
     plt.close(fig)
+
+
+def _atomic(path: str, write) -> None:
+    """``write(tmp)`` into a fresh temporary file beside ``path``, then renamed onto it: never a
+    half-written file under the final name, and no fixed temporary name that could be a user's."""
+    folder = os.path.dirname(path) or "."
+    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".partial", dir=folder)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
 
 
 def _describers(args, models) -> list[odometry.Describer]:
@@ -217,28 +318,125 @@ def _describers(args, models) -> list[odometry.Describer]:
     return out
 
 
+def _safe(label: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", label)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Label:
+    name: str
+
+
+def check_labels(describers: Sequence[odometry.Describer]) -> None:
+    """Labels must be unique, and so must the trajectory files they name (compared without
+    case, for case-insensitive file systems): a model labelled ``ORB=...`` would otherwise be
+    overwritten by the ORB baseline in the JSON and in ``trajectories/ORB_<seq>.txt``."""
+    baseline_names = {"ORB", "SIFT"}
+    seen: dict[str, str] = {}
+    for d in describers:
+        label = d.name
+        if not label or label.startswith("."):
+            raise common.EvalError(f"model label {label!r}: must be a non-empty name not starting with '.'")
+        key = _safe(label).lower()
+        if key in seen:
+            other = seen[key]
+            what = (f"two methods are labelled {label!r}" if other == label else
+                    f"labels {other!r} and {label!r} name one file trajectories/{_safe(label)}_<seq>.txt")
+            hint = ("rename the model (LABEL=MODEL) or pass --no-baselines" if baseline_names & {label, other}
+                    else "give each MODEL its own LABEL=")
+            raise common.EvalError(f"{what}: labels must be unique; {hint}")
+        seen[key] = label
+
+
+def _destinations(out: str, sequences: Sequence[_Sequence], labels: Sequence[str]) -> list[str]:
+    """Every file the run writes under ``out``, checked before any method runs: none may be a
+    folder (or under a file), and no two may be one file (resolved paths)."""
+    common.check_out(out)
+    paths = [os.path.join(out, "odometry.json"), os.path.join(out, "odometry.md")]
+    for s in sequences:
+        paths.append(os.path.join(out, f"odometry_{s.name}.png"))
+        paths += [os.path.join(out, "trajectories", f"{_safe(label)}_{s.name}.txt") for label in labels]
+    traj_dir = os.path.join(out, "trajectories")
+    if os.path.exists(traj_dir) and not os.path.isdir(traj_dir):
+        raise common.EvalError(f"--out {out}: {traj_dir} exists and is not a folder")
+    if os.path.isdir(traj_dir) and not os.access(traj_dir, os.W_OK | os.X_OK):
+        raise common.EvalError(f"--out {out}: {traj_dir} is not writable")
+    if os.path.isdir(out) and not os.access(out, os.W_OK | os.X_OK):
+        raise common.EvalError(f"--out {out}: not writable")
+    resolved: dict[str, str] = {}
+    for path in paths:
+        if os.path.isdir(path):
+            raise common.EvalError(f"--out {out}: {path} is a folder, where a result file is to be written")
+        real = os.path.normcase(os.path.realpath(path))
+        if real in resolved:
+            raise common.EvalError(f"--out {out}: {resolved[real]} and {path} are one file")
+        resolved[real] = path
+    return paths
+
+
+NA_METRICS = ("ape_rmse_m", "rpe_trans_m", "rpe_rot_deg", "kitti_t_err_pct", "kitti_r_err_deg_per_100m")
+
+
+def _metrics(gt: np.ndarray, est: np.ndarray, lengths: tuple[float, ...]) -> tuple[dict[str, Any], dict[str, str]]:
+    """One method's metrics on one sequence; a metric that cannot be computed is None with its
+    reason (the method degrades, the command goes on)."""
+    values: dict[str, Any] = {k: None for k in NA_METRICS}
+    values["kitti_segments"] = 0
+    if not np.all(np.isfinite(est)):
+        bad = int(np.argmin(np.all(np.isfinite(est), axis=(1, 2))))
+        return values, {k: f"the estimate is not finite from frame {bad}" for k in NA_METRICS}
+    try:
+        evo, reasons = evo_errors(gt, est)
+    except ValueError as e:
+        return values, {k: str(e) for k in NA_METRICS}
+    values.update(evo)
+    try:
+        k = odometry.kitti_errors(gt, est, lengths=lengths)
+    except ValueError as e:
+        reasons.update(kitti_t_err_pct=str(e), kitti_r_err_deg_per_100m=str(e))
+    else:
+        if k is None:
+            seg = ",".join(f"{v:g}" for v in lengths)
+            reasons.update(kitti_t_err_pct=f"no segment of {seg} m in the sequence",
+                           kitti_r_err_deg_per_100m=f"no segment of {seg} m in the sequence")
+        else:
+            values.update(kitti_t_err_pct=k["t_err_pct"], kitti_r_err_deg_per_100m=k["r_err_deg_per_100m"],
+                          kitti_segments=k["segments"])
+    return values, reasons
+
+
 @common.cli("eval.odometry")
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.frames < 0 or args.frames == 1:
         raise common.EvalError(f"--frames must be 0 (all) or >= 2, got {args.frames}")
-    if args.max_keypoints < 8:
-        raise common.EvalError(f"--max-keypoints must be >= 8, got {args.max_keypoints}")
-    if args.window < 1:
-        raise common.EvalError(f"--window must be >= 1, got {args.window}")
-    if not args.ransac_threshold > 0:
-        raise common.EvalError(f"--ransac-threshold must be > 0, got {args.ransac_threshold}")
+    if not 8 <= args.max_keypoints <= odometry.MAX_KEYPOINTS:
+        raise common.EvalError(f"--max-keypoints must be 8..{odometry.MAX_KEYPOINTS}, got {args.max_keypoints}")
+    if not 1 <= args.window <= odometry.MAX_WINDOW:
+        raise common.EvalError(f"--window must be 1..{odometry.MAX_WINDOW}, got {args.window}")
+    if not (math.isfinite(args.ransac_threshold) and args.ransac_threshold > 0):
+        raise common.EvalError(f"--ransac-threshold must be a finite number > 0, got {args.ransac_threshold}")
     lengths = _lengths(args.segment_lengths)
     if not os.path.isdir(args.kitti_root):
         raise common.EvalError(f"--kitti-root: no such folder {args.kitti_root}")
-    if args.out and os.path.exists(args.out) and not os.path.isdir(args.out):
-        raise common.EvalError(f"--out {args.out} exists and is not a folder")
+    for name in args.sequences:
+        if not re.fullmatch(r"[A-Za-z0-9_-][A-Za-z0-9_.-]*", name):
+            raise common.EvalError(f"--sequences: {name!r} is not a plain sequence name like 00")
+    if len(set(args.sequences)) < len(args.sequences):
+        raise common.EvalError(f"--sequences names a sequence twice: {' '.join(args.sequences)}")
+    common.check_out(args.out)
     sequences = [_open_sequence(args.kitti_root, s, args.cameras, args.frames) for s in args.sequences]
+    # Labels given as LABEL=MODEL are checked before the (slow) loading; all of them after it.
+    given = [a.partition("=")[0] for a in args.models if "=" in a]
+    check_labels([_Label(x) for x in given] + ([_Label("ORB"), _Label("SIFT")] if args.baselines else []))
     models = common.load_models(args.models)
     extra = common.random_init_models(models) if (args.random_init and models) else []
     describers = _describers(args, models + extra)
     if not describers:
         raise common.EvalError("nothing to evaluate: give a MODEL or leave --baselines on")
+    check_labels(describers)
+    if args.out:
+        _destinations(args.out, sequences, [d.name for d in describers])
     config = odometry.VOConfig(
         detector=args.detector, max_keypoints=args.max_keypoints, window=args.window,
         ransac_threshold=args.ransac_threshold, subpixel=args.subpixel,
@@ -255,10 +453,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     results: dict[str, dict[str, Any]] = {}
     estimates: dict[str, dict[str, np.ndarray]] = {s.name: {} for s in sequences}
     rows = []
+    f = lambda v, digits=3: common.fmt(v, digits)  # noqa: E731
     for d in describers:
         results[d.name] = {}
         for s in sequences:
-            traj = odometry.run(s.frames(), s.rig, d, config)
+            try:
+                traj = odometry.run(s.frames(), s.rig, d, config)
+            except (common.EvalError, ValueError, FloatingPointError, np.linalg.LinAlgError, cv2.error) as e:
+                # This method failed on this sequence; the others' results are still written.
+                reason = " ".join(f"{type(e).__name__}: {e}".split())
+                print(f"{d.name} {s.name}: failed ({reason}); its metrics are NA", file=sys.stderr)
+                results[d.name][s.name] = {"frames": len(s.left), "failed": reason,
+                                           **{k: None for k in NA_METRICS},
+                                           "na_reasons": {k: reason for k in NA_METRICS}}
+                rows.append([d.name, s.name, str(len(s.left)), "NA", *["NA"] * 5, "NA", "NA"])
+                continue
             est = odometry.change_frame(traj.poses, s.rig.left_from_reference)  # left camera -> cam0
             estimates[s.name][d.name] = est
             n = len(est)
@@ -266,21 +475,23 @@ def main(argv: Sequence[str] | None = None) -> int:
             row: dict[str, Any] = {
                 "frames": n, "tracked_frames": int(traj.tracked.sum()),
                 "lost_frames": np.flatnonzero(~traj.tracked).tolist(),
-                "ape_rmse_m": None, "rpe_trans_m": None, "rpe_rot_deg": None,
-                "kitti_t_err_pct": None, "kitti_r_err_deg_per_100m": None, "kitti_segments": 0,
+                **{k: None for k in NA_METRICS}, "kitti_segments": 0,
                 "mean_inliers": float(traj.inliers[1:].mean()),
                 "mean_stereo_points": float(traj.stereo_points.mean()),
                 "frames_per_s": n / t["total"], "seconds": t,
                 "descriptor_share": t["describe"] / t["total"],
             }
             if s.gt is not None:
-                row.update(evo_errors(s.gt, est))
-                k = odometry.kitti_errors(s.gt, est, lengths=lengths)
-                if k is not None:
-                    row.update(kitti_t_err_pct=k["t_err_pct"],
-                               kitti_r_err_deg_per_100m=k["r_err_deg_per_100m"], kitti_segments=k["segments"])
+                values, reasons = _metrics(s.gt, est, lengths)
+                row.update(values)
+                if reasons:
+                    row["na_reasons"] = reasons
+                    by_reason: dict[str, list[str]] = {}
+                    for key, why in reasons.items():
+                        by_reason.setdefault(why, []).append(key)
+                    said = "; ".join(f"{', '.join(keys)}: {why}" for why, keys in by_reason.items())
+                    print(f"{d.name} {s.name}: NA {said}", file=sys.stderr)
             results[d.name][s.name] = row
-            f = lambda v, digits=3: common.fmt(v, digits)  # noqa: E731
             rows.append([d.name, s.name, str(n), str(row["tracked_frames"]), f(row["ape_rmse_m"]),
                          f(row["rpe_trans_m"]), f(row["rpe_rot_deg"]), f(row["kitti_t_err_pct"], 2),
                          f(row["kitti_r_err_deg_per_100m"], 2), f(row["frames_per_s"], 2),
@@ -290,7 +501,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     seg = ",".join(f"{v:g}" for v in lengths)
     title = (f"stereo VO, {args.detector} keypoints ({args.max_keypoints} per image), window {args.window}; "
              f"APE after SE(3) alignment and RPE (1 frame) by evo; KITTI errors over {seg} m segments "
-             "(NA: no segment that long, or no poses)")
+             "(NA: not computable, the reason in odometry.json's na_reasons, or no poses)")
     print(title)
     print(common.text_table(HEADERS, rows))
     info = {"kitti_root": args.kitti_root, "segment_lengths_m": list(lengths),
@@ -306,16 +517,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     written = common.write_outputs(args.out, "odometry", info, "\n".join(md))
     if args.out:
         traj_dir = os.path.join(args.out, "trajectories")
-        os.makedirs(traj_dir, exist_ok=True)
-        for s in sequences:
-            png = os.path.join(args.out, f"odometry_{s.name}.png")
-            _top_view(png, f"sequence {s.name} (top view)", s.gt, estimates[s.name])
-            written.append(png)
-            for label, est in estimates[s.name].items():
-                safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", label)
-                path = os.path.join(traj_dir, f"{safe}_{s.name}.txt")
-                formats.write_kitti_poses(path, est)
-                written.append(path)
+        try:
+            os.makedirs(traj_dir, exist_ok=True)
+            for s in sequences:
+                png = os.path.join(args.out, f"odometry_{s.name}.png")
+                _top_view(png, f"sequence {s.name} (top view)", s.gt, estimates[s.name])
+                written.append(png)
+                for label, est in estimates[s.name].items():
+                    path = os.path.join(traj_dir, f"{_safe(label)}_{s.name}.txt")
+                    _atomic(path, lambda tmp, est=est: formats.write_kitti_poses(tmp, est))
+                    written.append(path)
+        except OSError as e:
+            raise common.EvalError(f"cannot write to --out {args.out}: {e}") from None
     for path in written:
         print(f"wrote {path}")
     return 0

@@ -43,17 +43,32 @@ from sand_jax import matching
 from sand_jax._api import sample
 
 __all__ = [
+    "BASELINE_RANGE_M",
     "DenseDescriber",
     "Describer",
+    "MAX_KEYPOINTS",
+    "MAX_WINDOW",
     "StereoRig",
     "Trajectory",
     "VOConfig",
     "KITTI_LENGTHS",
     "change_frame",
+    "check_poses",
     "kitti_errors",
     "run",
     "triangulate",
 ]
+
+# Bounds of the resource-sized settings (VOConfig refuses more): the matchers pad every frame's
+# keypoints to max_keypoints rows, and the window matches each frame to `window` earlier ones.
+MAX_KEYPOINTS = 20000
+MAX_WINDOW = 20
+# A stereo rig's plausible baseline, metres: phones' rigs are about 1 cm apart, KITTI's 0.54 m,
+# wide surveying rigs a few metres. Outside it the calibration is in other units (mm, px) or
+# corrupt, and every distance computed from it would be off by that factor.
+BASELINE_RANGE_M = (1e-3, 10.0)
+# |R^T R - I| of a rigid pose: poses printed with 6-7 significant digits are within ~1e-6.
+RIGID_TOLERANCE = 1e-4
 
 
 class Describer(Protocol):
@@ -101,31 +116,79 @@ class DenseDescriber:
 _sample_jit = jax.jit(sample)
 
 
-class StereoRig(NamedTuple):
-    """A rectified stereo pair.
+@dataclasses.dataclass(frozen=True, eq=False)
+class StereoRig:
+    """A rectified stereo pair (checked on construction: finite, plausible, rigid).
 
     Attributes:
-      K: ``(3, 3)`` intrinsics of both (rectified) cameras.
-      baseline: metres; the right camera sits at ``+baseline`` along the left camera's x axis.
+      K: ``(3, 3)`` intrinsics of both (rectified) cameras: ``fx, fy > 0``, last row
+        ``(0, 0, 1)``.
+      baseline: metres; the right camera sits at ``+baseline`` along the left camera's x axis,
+        within :data:`BASELINE_RANGE_M`.
       left_from_reference: ``(4, 4)`` rigid map from a reference camera's coordinates into the
         left camera's (for KITTI: cam0 -> the left camera used), to compare with poses given
         in the reference frame (:func:`change_frame`).
+
+    Raises:
+      ValueError: one line naming the attribute that is non-finite, of the wrong shape, or
+        implausible.
     """
 
     K: np.ndarray
     baseline: float
     left_from_reference: np.ndarray
 
+    def __post_init__(self):
+        k = np.array(self.K, np.float64)
+        if k.shape != (3, 3):
+            raise ValueError(f"StereoRig: K must be (3, 3), got shape {k.shape}")
+        if not np.all(np.isfinite(k)):
+            raise ValueError(f"StereoRig: K must be finite, got {k.tolist()}")
+        if not (k[0, 0] > 0 and k[1, 1] > 0) or not np.allclose(k[2], [0.0, 0.0, 1.0]) or k[1, 0] or k[2, :2].any():
+            raise ValueError(f"StereoRig: K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, "
+                             f"got {k.tolist()}")
+        try:
+            baseline = float(self.baseline)
+        except (TypeError, ValueError):
+            raise ValueError(f"StereoRig: baseline must be a number of metres, got {self.baseline!r}") from None
+        lo, hi = BASELINE_RANGE_M
+        if not lo <= baseline <= hi:  # NaN fails too
+            raise ValueError(
+                f"StereoRig: baseline {baseline:.4g} m is outside the plausible {lo:g}..{hi:g} m "
+                "(a calibration in other units, e.g. mm or px, or a right camera left of the left one)"
+            )
+        ref = np.array(self.left_from_reference, np.float64)
+        if ref.shape != (4, 4):
+            raise ValueError(f"StereoRig: left_from_reference must be (4, 4), got shape {ref.shape}")
+        problem = _rigid_problem(ref)
+        if problem:
+            raise ValueError(f"StereoRig: left_from_reference {problem}")
+        k.setflags(write=False)
+        ref.setflags(write=False)
+        object.__setattr__(self, "K", k)
+        object.__setattr__(self, "baseline", baseline)
+        object.__setattr__(self, "left_from_reference", ref)
+
     @classmethod
     def from_projections(cls, p_left: np.ndarray, p_right: np.ndarray) -> StereoRig:
         """From KITTI-style rectified projections ``P_k = K [I | t_k]`` acting on a reference
-        camera's coordinates (``calib.txt``'s P0..P3 act on cam0's)."""
+        camera's coordinates (``calib.txt``'s P0..P3 act on cam0's).
+
+        Raises:
+          ValueError: projections that are not ``(3, 4)``, not finite, not a rectified pair, or
+            give an implausible rig (see the class).
+        """
         p_left, p_right = np.asarray(p_left, np.float64), np.asarray(p_right, np.float64)
         if p_left.shape != (3, 4) or p_right.shape != (3, 4):
             raise ValueError(f"StereoRig: projections must be (3, 4), got {p_left.shape} and {p_right.shape}")
+        if not (np.all(np.isfinite(p_left)) and np.all(np.isfinite(p_right))):
+            raise ValueError("StereoRig: the projections must be finite")
         k = p_left[:, :3]
         if not np.allclose(p_right[:, :3], k, rtol=1e-6, atol=1e-6):
             raise ValueError("StereoRig: the two projections have different intrinsics (not a rectified pair)")
+        if not (k[0, 0] > 0 and k[1, 1] > 0 and np.allclose(k[2], [0.0, 0.0, 1.0])):
+            raise ValueError(f"StereoRig: the projections' K must have fx, fy > 0 and last row (0, 0, 1), "
+                             f"got {k.tolist()}")
         t_left = np.linalg.solve(k, p_left[:, 3])
         t_right = np.linalg.solve(k, p_right[:, 3])
         baseline = float(t_left[0] - t_right[0])
@@ -136,6 +199,41 @@ class StereoRig(NamedTuple):
         left_from_ref = np.eye(4)
         left_from_ref[:3, 3] = t_left
         return cls(k.copy(), baseline, left_from_ref)
+
+
+def _rigid_problem(m: np.ndarray) -> str | None:
+    """What makes ``m (4, 4)`` not a rigid transform (None when it is one)."""
+    if not np.all(np.isfinite(m)):
+        return "is not finite"
+    if not np.allclose(m[3], [0.0, 0.0, 0.0, 1.0], atol=RIGID_TOLERANCE):
+        return f"has bottom row {m[3].tolist()}, not (0, 0, 0, 1)"
+    r = m[:3, :3]
+    err = float(np.abs(r.T @ r - np.eye(3)).max())
+    if err > RIGID_TOLERANCE:
+        return f"is not rigid: its rotation is scaled or sheared (|R^T R - I| = {err:.3g})"
+    if np.linalg.det(r) <= 0:
+        return "is not rigid: its rotation is a reflection (det R < 0)"
+    return None
+
+
+def check_poses(poses: np.ndarray, name: str = "poses") -> np.ndarray:
+    """``poses`` as float64 ``(N, 4, 4)`` rigid transforms, or a ValueError naming ``name`` and the
+    first bad pose (non-finite, bottom row not ``(0, 0, 0, 1)``, rotation scaled, sheared or
+    reflected beyond :data:`RIGID_TOLERANCE`)."""
+    poses = np.asarray(poses, np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) == 0:
+        raise ValueError(f"{name} must be (N, 4, 4) with N >= 1, got shape {poses.shape}")
+    finite = np.all(np.isfinite(poses), axis=(1, 2))
+    if not finite.all():
+        raise ValueError(f"{name}[{int(np.argmin(finite))}] is not finite")
+    r = poses[:, :3, :3]
+    err = np.abs(np.swapaxes(r, 1, 2) @ r - np.eye(3)).max(axis=(1, 2))
+    bottom = np.abs(poses[:, 3] - [0.0, 0.0, 0.0, 1.0]).max(axis=1)
+    bad = (err > RIGID_TOLERANCE) | (bottom > RIGID_TOLERANCE) | (np.linalg.det(r) <= 0)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ValueError(f"{name}[{i}] {_rigid_problem(poses[i])}")
+    return poses
 
 
 def change_frame(poses: np.ndarray, a_from_b: np.ndarray) -> np.ndarray:
@@ -179,7 +277,7 @@ class VOConfig:
 
     Attributes:
       detector: ``'orb'`` (oriented FAST, the paper's) or ``'gftt'`` (Shi-Tomasi).
-      max_keypoints: keypoints per image after bucketing.
+      max_keypoints: keypoints per image after bucketing, 8 .. :data:`MAX_KEYPOINTS`.
       grid: ``(rows, cols)`` of the bucketing grid.
       stereo_mode, stereo_th: matcher and ratio threshold of left-right matching.
       stereo_band: largest row difference of a stereo match, pixels.
@@ -189,7 +287,8 @@ class VOConfig:
       ransac_threshold: PnP inlier threshold, pixels.
       ransac_iterations, ransac_confidence: ``cv2.solvePnPRansac`` settings.
       min_inliers: fewer PnP inliers and the frame is not tracked.
-      window: frames of the local refinement (1: frame to frame only).
+      window: frames of the local refinement (1: frame to frame only), at most
+        :data:`MAX_WINDOW`.
       subpixel: refine keypoint positions with ``cv2.cornerSubPix`` (for every method alike;
         descriptors are still computed where each method computes them). Off by default: on
         the 40-frame synthetic sequence it halved ORB's APE but raised SIFT's by 40 %.
@@ -221,13 +320,27 @@ class VOConfig:
         for name in ("stereo_mode", "temporal_mode"):
             if getattr(self, name) not in matching._MODES:
                 raise ValueError(f"VOConfig: {name} must be one of {matching._MODES}, got {getattr(self, name)!r}")
-        if self.max_keypoints < 8 or self.min_inliers < 4 or self.window < 1:
-            raise ValueError(
-                f"VOConfig: need max_keypoints >= 8, min_inliers >= 4 and window >= 1, got "
-                f"{self.max_keypoints}, {self.min_inliers}, {self.window}"
-            )
-        if self.grid[0] < 1 or self.grid[1] < 1:
-            raise ValueError(f"VOConfig: grid must be >= (1, 1), got {self.grid}")
+        for name, lo, hi in (("max_keypoints", 8, MAX_KEYPOINTS), ("min_inliers", 4, None),
+                             ("window", 1, MAX_WINDOW), ("ransac_iterations", 1, None)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo or (hi is not None and v > hi):
+                bound = f"an integer {lo}..{hi}" if hi is not None else f"an integer >= {lo}"
+                raise ValueError(f"VOConfig: {name} must be {bound}, got {v!r}")
+        if len(self.grid) != 2 or any(isinstance(g, bool) or not isinstance(g, (int, np.integer)) or g < 1
+                                      for g in self.grid):
+            raise ValueError(f"VOConfig: grid must be two integers >= 1, got {self.grid}")
+        for name in ("stereo_th", "temporal_th", "stereo_band", "min_disparity", "ransac_threshold"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float, np.floating, np.integer)) and np.isfinite(v) and v >= 0):
+                raise ValueError(f"VOConfig: {name} must be a finite number >= 0, got {v!r}")
+        if not self.ransac_threshold > 0:
+            raise ValueError(f"VOConfig: ransac_threshold must be > 0, got {self.ransac_threshold!r}")
+        if not 0 < self.ransac_confidence < 1:
+            raise ValueError(f"VOConfig: ransac_confidence must be in (0, 1), got {self.ransac_confidence!r}")
+        for name in ("max_disparity", "temporal_radius"):
+            v = getattr(self, name)
+            if v is not None and not (np.isfinite(v) and v > 0):
+                raise ValueError(f"VOConfig: {name} must be None or a finite number > 0, got {v!r}")
 
 
 class Trajectory(NamedTuple):
@@ -347,6 +460,22 @@ def _reprojection_inliers(T, object_points, image_points, K, threshold):
     return np.flatnonzero((cam[:, 2] > 0) & (err <= threshold))
 
 
+def _check_frame(t: int, side: str, image: Any) -> np.ndarray:
+    image = np.asarray(image)
+    if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (1, 3)) or min(image.shape[:2]) < 1:
+        raise ValueError(f"run: frame {t}: {side} image must be (H, W) or (H, W, 1|3), got shape {image.shape}")
+    if image.dtype == np.uint8:
+        return image
+    if not np.issubdtype(image.dtype, np.floating):
+        raise ValueError(f"run: frame {t}: {side} image must be uint8 or float in [0, 1], got {image.dtype}")
+    if not np.all(np.isfinite(image)):
+        raise ValueError(f"run: frame {t}: {side} image has non-finite pixels")
+    lo, hi = float(image.min()), float(image.max())
+    if lo < 0.0 or hi > 1.0:
+        raise ValueError(f"run: frame {t}: {side} float image must lie in [0, 1], got {lo:.4g}..{hi:.4g}")
+    return image
+
+
 def run(
     frames: Iterable[tuple[np.ndarray, np.ndarray]],
     rig: StereoRig,
@@ -356,13 +485,18 @@ def run(
     """Stereo VO over a sequence of rectified pairs (see the module docstring).
 
     Args:
-      frames: ``(left (H, W[, 3]), right (H, W[, 3]))`` per frame, uint8 or float in [0, 1].
+      frames: ``(left (H, W[, 3]), right (H, W[, 3]))`` per frame, uint8 or float in [0, 1];
+        every image of the sequence the same size.
       rig: the stereo rig.
       describer: the descriptor (:class:`Describer`).
       config: :class:`VOConfig`.
 
     Returns:
       :class:`Trajectory` of the left camera.
+
+    Raises:
+      ValueError: (one line naming the frame) left and right of different sizes, a frame of
+        another size than frame 0, an image that is not uint8 or finite float in [0, 1].
     """
     K = np.asarray(rig.K, np.float64)
     timings = dict(detect=0.0, describe=0.0, match=0.0, pose=0.0, total=0.0)
@@ -371,10 +505,16 @@ def run(
     history: list[_Frame] = []  # the last `window` frames
     motion = np.eye(4)  # last motion t-1 -> t as camera_t <- camera_{t-1}
     start_all = time.perf_counter()
+    size = None
     for t, (left, right) in enumerate(frames):
-        left, right = np.asarray(left), np.asarray(right)
+        left, right = _check_frame(t, "left", left), _check_frame(t, "right", right)
         if left.shape[:2] != right.shape[:2]:
             raise ValueError(f"run: frame {t}: left {left.shape} and right {right.shape} differ in size")
+        if size is None:
+            size = left.shape[:2]
+        elif left.shape[:2] != size:
+            raise ValueError(f"run: frame {t} is {left.shape[0]}x{left.shape[1]} but frame 0 is "
+                             f"{size[0]}x{size[1]}: every frame of a sequence must have one size")
         h, w = left.shape[:2]
         s = time.perf_counter()
         pl, pr = _detect(left, config), _detect(right, config)
@@ -493,12 +633,25 @@ def kitti_errors(
     Returns:
       ``{'t_err_pct', 'r_err_deg_per_100m', 'segments'}`` (``t`` in % of the length, ``r`` in
       degrees per 100 m), or None when no segment fits in the sequence.
+
+    Raises:
+      ValueError: poses of other shapes, or not finite and rigid (:func:`check_poses`: no
+        segment is silently dropped, no NaN returned); lengths that are not finite and
+        positive; ``step < 1``.
     """
     gt, est = np.asarray(gt_poses, np.float64), np.asarray(est_poses, np.float64)
     if gt.ndim != 3 or gt.shape[1:] != (4, 4) or gt.shape != est.shape:
         raise ValueError(f"kitti_errors: poses must be two (N, 4, 4) of the same N, got {gt.shape} and {est.shape}")
-    if step < 1 or not lengths or min(lengths) <= 0:
-        raise ValueError(f"kitti_errors: need step >= 1 and positive lengths, got {step} and {lengths}")
+    gt = check_poses(gt, "kitti_errors: gt_poses")
+    est = check_poses(est, "kitti_errors: est_poses")
+    try:
+        lengths = tuple(float(v) for v in lengths)
+    except (TypeError, ValueError):
+        raise ValueError(f"kitti_errors: lengths must be numbers of metres, got {lengths!r}") from None
+    if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 1:
+        raise ValueError(f"kitti_errors: step must be an integer >= 1, got {step!r}")
+    if not lengths or not all(np.isfinite(v) and v > 0 for v in lengths):
+        raise ValueError(f"kitti_errors: lengths must be finite and positive, got {lengths}")
     steps = np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1)
     dist = np.concatenate([[0.0], np.cumsum(steps)])
     t_errs, r_errs = [], []

@@ -50,6 +50,25 @@ def _pose(yaw: float, t) -> np.ndarray:
 # ------------------------------------------------------------------------------- geometry
 
 
+def test_rig_refuses_non_finite_and_implausible_values(kitti):
+    gt, _, rig = kitti
+    with pytest.raises(ValueError, match="baseline nan m is outside the plausible"):
+        odometry.StereoRig(rig.K, float("nan"), rig.left_from_reference)
+    with pytest.raises(ValueError, match="K must be finite"):
+        odometry.StereoRig(np.full((3, 3), np.nan), 0.5, np.eye(4))
+    shear = np.eye(4)
+    shear[0, 1] = 0.5
+    with pytest.raises(ValueError, match="left_from_reference is not rigid"):
+        odometry.StereoRig(rig.K, 0.5, shear)
+    # A calibration whose baseline is 1e12 px (f * b) gives a rig of 4e9 m: refused, not used.
+    p_right = gt.projections[2].copy()
+    p_right[0, 3] -= 1e12
+    with pytest.raises(ValueError, match="outside the plausible 0.001..10 m"):
+        odometry.StereoRig.from_projections(gt.projections[2], p_right)
+    with pytest.raises(ValueError, match="finite"):
+        odometry.StereoRig.from_projections(gt.projections[2], np.full((3, 4), np.nan))
+
+
 def test_rig_from_kitti_projections(kitti):
     gt, _, rig = kitti
     assert rig.baseline == pytest.approx(CAMERA_T[2][0] - CAMERA_T[3][0], abs=1e-9)
@@ -114,6 +133,48 @@ def test_kitti_errors_hand_computed():
     assert odometry.kitti_errors(gt[:50], est[:50]) is None  # shorter than 100 m
 
 
+def test_kitti_errors_refuse_non_finite_and_non_rigid_poses():
+    gt = np.stack([_pose(0.0, [0, 0, float(i)]) for i in range(40)])
+    assert odometry.kitti_errors(gt, gt, lengths=(10.0,))["t_err_pct"] == 0.0
+    nan = gt.copy()
+    nan[25, 0, 3] = np.nan  # would drop every segment through frame 25
+    scaled = gt.copy()
+    scaled[7, :3, :3] *= 3.0
+    sheared = gt.copy()
+    sheared[3, 0, 1] = 0.4
+    for est, truth, message in [
+        (nan, gt, r"est_poses\[25\] is not finite"),
+        (gt, nan, r"gt_poses\[25\] is not finite"),
+        (scaled, gt, r"est_poses\[7\] is not rigid: its rotation is scaled or sheared"),
+        (gt, sheared, r"gt_poses\[3\] is not rigid"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            odometry.kitti_errors(truth, est, lengths=(10.0,))
+    with pytest.raises(ValueError, match="lengths must be finite and positive"):
+        odometry.kitti_errors(gt, gt, lengths=(float("nan"),))
+    with pytest.raises(ValueError, match="lengths must be finite and positive"):
+        odometry.kitti_errors(gt, gt, lengths=(float("inf"),))
+
+
+def test_evo_errors_are_na_with_the_reason_where_no_alignment_exists():
+    """Two frames, a straight or a static path: evo's Umeyama alignment is degenerate, so APE
+    is NA with the reason; RPE, which needs no alignment, is still computed."""
+    pytest.importorskip("evo")
+    from eval.odometry import evo_errors
+
+    straight = np.stack([_pose(0.0, [0, 0, float(i)]) for i in range(6)])
+    static = np.stack([np.eye(4)] * 6)
+    for gt, est in ((straight[:2], straight[:2]), (straight, straight), (straight, static)):
+        values, reasons = evo_errors(gt, est)
+        assert values["ape_rmse_m"] is None and "no SE(3) alignment" in reasons["ape_rmse_m"]
+        assert set(reasons) == {"ape_rmse_m"} and np.isfinite(values["rpe_trans_m"])
+    assert evo_errors(straight, static)[0]["rpe_trans_m"] == pytest.approx(1.0)
+    with pytest.raises(ValueError, match=r"estimated poses\[2\] is not finite"):
+        bad = straight.copy()
+        bad[2, 1, 3] = np.inf
+        evo_errors(straight, bad)
+
+
 def test_evo_errors_hand_computed():
     """A planar arc (constant 1 m steps, fixed orientation), positions 10 % too far from the
     start. The best rigid alignment of 1.1 p onto p keeps the rotation (their covariance is
@@ -127,7 +188,8 @@ def test_evo_errors_hand_computed():
     p = np.stack([radius * np.sin(theta), np.zeros_like(theta), radius * (1 - np.cos(theta))], axis=1)
     gt = np.stack([_pose(0.0, v) for v in p])
     est = np.stack([_pose(0.0, 1.1 * v) for v in p])
-    e = evo_errors(gt, est)
+    e, reasons = evo_errors(gt, est)
+    assert reasons == {}
     want_ape = 0.1 * np.sqrt(np.mean(np.sum((p - p.mean(0)) ** 2, axis=1)))
     assert e["ape_rmse_m"] == pytest.approx(want_ape, rel=1e-7)
     assert e["rpe_trans_m"] == pytest.approx(0.1, rel=1e-7)
@@ -192,6 +254,25 @@ def test_dense_describer_window_refinement_and_lost_frames(kitti, trajectories):
     np.testing.assert_allclose(lost.poses[2], lost.poses[1] @ motion, atol=1e-12)
     with pytest.raises(ValueError, match="detector"):
         odometry.VOConfig(detector="fast")
+
+
+def test_run_and_config_refuse_bad_frames_and_unbounded_settings(kitti):
+    gt, frames, rig = kitti
+    small = (frames[1][0][:80], frames[1][1][:80])
+    with pytest.raises(ValueError, match="frame 1 is 80x320 but frame 0 is 96x320"):
+        odometry.run([frames[0], small], rig, baselines.ORB())
+    with pytest.raises(ValueError, match="frame 0: left .* and right .* differ in size"):
+        odometry.run([(frames[0][0], frames[0][1][:, :300])], rig, baselines.ORB())
+    nan = frames[0][0].copy()
+    nan[3, 4, 0] = np.nan
+    with pytest.raises(ValueError, match="frame 0: left image has non-finite pixels"):
+        odometry.run([(nan, frames[0][1])], rig, baselines.ORB())
+    with pytest.raises(ValueError, match=f"max_keypoints must be an integer 8..{odometry.MAX_KEYPOINTS}"):
+        odometry.VOConfig(max_keypoints=100_000_000)
+    with pytest.raises(ValueError, match="window must be an integer 1..20"):
+        odometry.VOConfig(window=10**6)
+    with pytest.raises(ValueError, match="ransac_threshold must be a finite number"):
+        odometry.VOConfig(ransac_threshold=float("nan"))
 
 
 # ---------------------------------------------------------------------------- the program
@@ -274,3 +355,123 @@ def test_program_bad_input_is_one_line_exit_2_nothing_written(kitti, tmp_path, c
     assert {"no camera": "missing camera folders", "counts": "has 5 images but image_3 has 4",
             "model": "no such run", "cameras": "--cameras"}[case] in err
     assert not out.exists()
+
+
+def _bad_root(gt, tmp_path, case):
+    """A copy of the synthetic sequence broken as ``case`` says, or extra arguments."""
+    root = _copy(gt.root, tmp_path / "k")
+    seq = os.path.join(root, "sequences", "00")
+    if case == "calib not utf-8":
+        with open(os.path.join(seq, "calib.txt"), "rb+") as f:
+            f.write(b"\xff\xfe")
+    elif case == "poses not utf-8":
+        with open(os.path.join(root, "poses", "00.txt"), "rb+") as f:
+            f.write(b"\xe9")
+    elif case == "left and right sizes":
+        image = formats.read_image(os.path.join(seq, "image_3", "000000.png"))
+        formats.write_image(os.path.join(seq, "image_3", "000000.png"), image[:, :300])
+    elif case == "a frame of another size":
+        for cam in (2, 3):
+            image = formats.read_image(os.path.join(seq, f"image_{cam}", "000003.png"))
+            formats.write_image(os.path.join(seq, f"image_{cam}", "000003.png"), image[:90])
+    elif case == "baseline 1e12 px":
+        calib = formats.read_kitti_calib(os.path.join(seq, "calib.txt"))
+        p = [calib[f"P{k}"] for k in range(4)]
+        p[3][0, 3] -= 1e12
+        formats.write_kitti_calib(os.path.join(seq, "calib.txt"), p, calib["Tr"])
+    return root
+
+
+@pytest.mark.parametrize("case, extra, message", [
+    ("calib not utf-8", [], "calib.txt: not a text file (byte b'\\xff' at offset 0 is not UTF-8)"),
+    ("poses not utf-8", [], "00.txt: not a text file (byte b'\\xe9' at offset 0 is not UTF-8)"),
+    ("left and right sizes", [], "is 96x320 but"),
+    ("a frame of another size", [], "000003.png is 90x320 but"),
+    ("baseline 1e12 px", [], "outside the plausible 0.001..10 m"),
+    ("", ["--max-keypoints", "100000000"], "--max-keypoints must be 8..20000"),
+    ("", ["--window", "100000"], "--window must be 1..20"),
+    ("", ["--segment-lengths", "nan"], "--segment-lengths must be finite positive"),
+    ("", ["--segment-lengths", "100,inf"], "--segment-lengths must be finite positive"),
+    ("", ["--ransac-threshold", "inf"], "--ransac-threshold must be a finite number"),
+    ("", ["--sequences", "00", "00"], "names a sequence twice"),
+    ("", ["--sequences", "../00"], "not a plain sequence name"),
+    ("", ["ORB=random:4"], "two methods are labelled 'ORB'"),
+    ("", ["a b=random:4", "a_b=random:4", "--no-random-init"], "name one file trajectories/a_b_<seq>.txt"),
+])
+def test_program_refuses_before_running_anything(kitti, tmp_path, capsys, monkeypatch, case, extra, message):
+    """Each refusal is one line, exit 2, before any method runs (the VO is never called) and
+    with nothing written."""
+    from eval import odometry as program
+
+    gt, _, _ = kitti
+    root = _bad_root(gt, tmp_path, case) if case else gt.root
+    monkeypatch.setattr(program.odometry, "run", lambda *a, **k: pytest.fail("a method ran"))
+    out = tmp_path / "out"
+    capsys.readouterr()
+    assert program.main(["--kitti-root", str(root), "--out", str(out), *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("python -m eval.odometry: error:") and "\n" not in err
+    assert message in err, err
+    assert not out.exists()
+
+
+def test_program_refuses_an_out_that_cannot_be_written_before_running(kitti, tmp_path, capsys, monkeypatch):
+    from eval import odometry as program
+
+    gt, _, _ = kitti
+    monkeypatch.setattr(program.odometry, "run", lambda *a, **k: pytest.fail("a method ran"))
+    blocker = tmp_path / "file"
+    blocker.write_text("the user's file")
+    trajectories_file = tmp_path / "o2"
+    (trajectories_file / "odometry.json").mkdir(parents=True)
+    for out, message in [(blocker / "out", "is a file"), (trajectories_file, "odometry.json is a folder")]:
+        assert program.main(["--kitti-root", gt.root, "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert message in err and "\n" not in err, err
+    assert blocker.read_text() == "the user's file"
+    assert "8..20000" in program.build_parser().format_help()  # the bound is stated
+
+
+def test_program_degrades_per_method(kitti, tmp_path, capsys, monkeypatch):
+    """A static ground truth (no SE(3) alignment: APE NA, RPE computed), a sequence of black
+    images (every method lost: APE NA) and a method that raises: each is NA with its reason in
+    that row only; every other number and file is written."""
+    pytest.importorskip("evo")
+    from eval import odometry as program
+
+    gt, _, _ = kitti
+    root = _copy(gt.root, tmp_path / "k")
+    formats.write_kitti_poses(os.path.join(root, "poses", "00.txt"), np.tile(np.eye(4), (N_FRAMES, 1, 1)))
+    dark = os.path.join(root, "sequences", "01")
+    shutil.copytree(os.path.join(root, "sequences", "00"), dark)
+    for cam in (2, 3):
+        for name in os.listdir(os.path.join(dark, f"image_{cam}")):
+            formats.write_image(os.path.join(dark, f"image_{cam}", name), np.zeros((96, 320, 3), np.float32))
+    shutil.copy(os.path.join(gt.root, "poses", "00.txt"), os.path.join(root, "poses", "01.txt"))
+
+    class Broken:
+        name, binary = "broken", False
+
+        def describe(self, image, points):
+            raise ValueError("this descriptor cannot")
+
+    real = program._describers
+    monkeypatch.setattr(program, "_describers", lambda args, models: [Broken()] + real(args, models))
+    out = tmp_path / "out"
+    assert program.main(["--kitti-root", str(root), "--sequences", "00", "01", "--frames", "3",
+                         "--segment-lengths", "1", "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "broken 00: failed (ValueError: this descriptor cannot)" in err
+    res = json.loads((out / "odometry.json").read_text())["results"]
+    assert res["broken"]["00"]["ape_rmse_m"] is None and "cannot" in res["broken"]["00"]["na_reasons"]["ape_rmse_m"]
+    for name in ("ORB", "SIFT"):
+        static, lost = res[name]["00"], res[name]["01"]
+        assert static["ape_rmse_m"] is None and "no SE(3) alignment" in static["na_reasons"]["ape_rmse_m"]
+        assert static["rpe_trans_m"] > 0.5  # the estimate moves 0.8 m per frame, the truth not
+        assert lost["tracked_frames"] == 1 and lost["ape_rmse_m"] is None
+        assert "no SE(3) alignment" in lost["na_reasons"]["ape_rmse_m"]
+        for seq in ("00", "01"):
+            assert formats.read_kitti_poses(out / "trajectories" / f"{name}_{seq}.txt").shape == (3, 4, 4)
+    assert not (out / "trajectories" / "broken_00.txt").exists()
+    assert "| broken | 00 | 3 | NA |" in (out / "odometry.md").read_text()
+    assert not [p for p in out.rglob("*") if "partial" in p.name]
