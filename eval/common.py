@@ -26,7 +26,9 @@ import json
 import logging
 import math
 import os
+import re
 import sys
+import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -147,6 +149,31 @@ def load_models(args: Sequence[str]) -> list[Model]:
         else:
             seen[m.label] = 1
     return models
+
+
+def safe_name(label: str) -> str:
+    """``label`` as a file-name part: runs of characters other than ``A-Za-z0-9_.-`` become ``_``."""
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", label)
+
+
+def check_labels(labels: Sequence[str], *, reserved: Sequence[str] = (), files: str = "{label}") -> None:
+    """Refuses (:class:`EvalError`, one line) labels that are not unique, that equal a
+    ``reserved`` one (a baseline's row), or that would name one output file (``files`` with
+    ``{label}`` replaced by :func:`safe_name`; compared without case, for case-insensitive
+    file systems). Rows and files of two methods are then never merged or overwritten."""
+    seen: dict[str, str] = {}
+    for label in [*labels, *reserved]:
+        if not label or label.startswith("."):
+            raise EvalError(f"label {label!r}: must be a non-empty name not starting with '.'")
+        key = safe_name(label).lower()
+        if key in seen:
+            other = seen[key]
+            what = (f"two methods are labelled {label!r}" if other == label else
+                    f"labels {other!r} and {label!r} name one file {files.format(label=safe_name(label))}")
+            hint = ("rename the model (LABEL=MODEL) or switch the baselines off (--no-baselines)" if {label, other} & set(reserved)
+                    else "give each MODEL its own LABEL=")
+            raise EvalError(f"{what}: labels must be unique; {hint}")
+        seen[key] = label
 
 
 def random_init_models(models: Sequence[Model]) -> list[Model]:
@@ -316,15 +343,41 @@ def check_out(out_dir: str | None) -> None:
         raise EvalError(f"--out {out_dir}: cannot be created or written: {ancestor} is not writable")
 
 
+def write_atomically(path: str | os.PathLike, write: Callable[[str], Any]) -> None:
+    """``write(tmp)`` into a fresh temporary file beside ``path``, then renamed onto ``path``:
+    never a half-written file under the final name (a reader sees the old file or the new), and
+    no fixed temporary name that could be a user's file. The file gets the mode a plain
+    ``open(path, 'w')`` would give it."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def write_text_atomically(path: str | os.PathLike, text: str) -> None:
+    """Writes ``text`` into ``path`` atomically (:func:`write_atomically`)."""
+    write_atomically(path, lambda tmp: Path(tmp).write_text(text))
+
+
 def write_outputs(out_dir: str | None, stem: str, results: dict[str, Any], markdown: str) -> list[str]:
-    """Writes ``<stem>.json`` and ``<stem>.md`` into ``out_dir`` (created); returns the paths."""
+    """Writes ``<stem>.json`` and ``<stem>.md`` into ``out_dir`` (created), each atomically
+    (:func:`write_text_atomically`); returns the paths."""
     if not out_dir:
         return []
     out = Path(out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)
-        (out / f"{stem}.json").write_text(json.dumps(_jsonable(results), indent=2) + "\n")
-        (out / f"{stem}.md").write_text(markdown + "\n")
+        write_text_atomically(out / f"{stem}.json", json.dumps(_jsonable(results), indent=2) + "\n")
+        write_text_atomically(out / f"{stem}.md", markdown + "\n")
     except OSError as e:
         raise EvalError(f"cannot write to --out {out_dir}: {e}") from None
     return [str(out / f"{stem}.json"), str(out / f"{stem}.md")]

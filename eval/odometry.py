@@ -47,7 +47,6 @@ import math
 import os
 import re
 import sys
-import tempfile
 from collections.abc import Sequence
 from typing import Any
 
@@ -92,7 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--random-init", action=argparse.BooleanOptionalAction, default=True,
                    help="add the network with random weights (default on, when models are given)")
     p.add_argument("--baselines", action=argparse.BooleanOptionalAction, default=True,
-                   help="add ORB and SIFT (default on)")
+                   help="add ORB and SIFT (default on; --no-baselines to switch off)")
     p.add_argument("--out", default=None, help="write odometry.json/.md, PNGs and trajectories here")
     return p
 
@@ -290,23 +289,8 @@ def _top_view(path: str, title: str, gt: np.ndarray | None, trajectories: dict[s
     ax.legend(fontsize=8)
     ax.set_title(title, fontsize=9)
     fig.tight_layout()
-    _atomic(path, lambda tmp: fig.savefig(tmp, format="png"))
+    common.write_atomically(path, lambda tmp: fig.savefig(tmp, format="png"))
     plt.close(fig)
-
-
-def _atomic(path: str, write) -> None:
-    """``write(tmp)`` into a fresh temporary file beside ``path``, then renamed onto it: never a
-    half-written file under the final name, and no fixed temporary name that could be a user's."""
-    folder = os.path.dirname(path) or "."
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".partial", dir=folder)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
 
 
 def _describers(args, models) -> list[odometry.Describer]:
@@ -319,33 +303,15 @@ def _describers(args, models) -> list[odometry.Describer]:
 
 
 def _safe(label: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.-]+", "_", label)
+    return common.safe_name(label)
 
 
-@dataclasses.dataclass(frozen=True)
-class _Label:
-    name: str
-
-
-def check_labels(describers: Sequence[odometry.Describer]) -> None:
-    """Labels must be unique, and so must the trajectory files they name (compared without
-    case, for case-insensitive file systems): a model labelled ``ORB=...`` would otherwise be
-    overwritten by the ORB baseline in the JSON and in ``trajectories/ORB_<seq>.txt``."""
-    baseline_names = {"ORB", "SIFT"}
-    seen: dict[str, str] = {}
-    for d in describers:
-        label = d.name
-        if not label or label.startswith("."):
-            raise common.EvalError(f"model label {label!r}: must be a non-empty name not starting with '.'")
-        key = _safe(label).lower()
-        if key in seen:
-            other = seen[key]
-            what = (f"two methods are labelled {label!r}" if other == label else
-                    f"labels {other!r} and {label!r} name one file trajectories/{_safe(label)}_<seq>.txt")
-            hint = ("rename the model (LABEL=MODEL) or pass --no-baselines" if baseline_names & {label, other}
-                    else "give each MODEL its own LABEL=")
-            raise common.EvalError(f"{what}: labels must be unique; {hint}")
-        seen[key] = label
+def check_labels(labels: Sequence[str], baselines_on: bool) -> None:
+    """Labels must be unique, and so must the trajectory files they name: a model labelled
+    ``ORB=...`` would otherwise be overwritten by the ORB baseline in the JSON and in
+    ``trajectories/ORB_<seq>.txt``."""
+    common.check_labels(labels, reserved=("ORB", "SIFT") if baselines_on else (),
+                        files="trajectories/{label}_<seq>.txt")
 
 
 def _destinations(out: str, sequences: Sequence[_Sequence], labels: Sequence[str]) -> list[str]:
@@ -427,14 +393,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     common.check_out(args.out)
     sequences = [_open_sequence(args.kitti_root, s, args.cameras, args.frames) for s in args.sequences]
     # Labels given as LABEL=MODEL are checked before the (slow) loading; all of them after it.
-    given = [a.partition("=")[0] for a in args.models if "=" in a]
-    check_labels([_Label(x) for x in given] + ([_Label("ORB"), _Label("SIFT")] if args.baselines else []))
+    check_labels([a.partition("=")[0] for a in args.models if "=" in a], args.baselines)
     models = common.load_models(args.models)
     extra = common.random_init_models(models) if (args.random_init and models) else []
     describers = _describers(args, models + extra)
     if not describers:
         raise common.EvalError("nothing to evaluate: give a MODEL or leave --baselines on")
-    check_labels(describers)
+    check_labels([m.label for m in models + extra], args.baselines)
     if args.out:
         _destinations(args.out, sequences, [d.name for d in describers])
     config = odometry.VOConfig(
@@ -525,7 +490,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 written.append(png)
                 for label, est in estimates[s.name].items():
                     path = os.path.join(traj_dir, f"{_safe(label)}_{s.name}.txt")
-                    _atomic(path, lambda tmp, est=est: formats.write_kitti_poses(tmp, est))
+                    common.write_atomically(path, lambda tmp, est=est: formats.write_kitti_poses(tmp, est))
                     written.append(path)
         except OSError as e:
             raise common.EvalError(f"cannot write to --out {args.out}: {e}") from None
