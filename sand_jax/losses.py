@@ -175,3 +175,159 @@ def batched_hierarchical_contrastive(
     out = {k: mean_over_pairs(v) for k, v in metrics.items() if k != "num_valid"}
     out["num_valid"] = jnp.sum(metrics["num_valid"])
     return mean_over_pairs(losses), out
+
+
+def whole_image_nce(
+    f1: jax.Array,
+    f2: jax.Array,
+    matches: jax.Array,
+    valid: jax.Array,
+    *,
+    annuli: Sequence[tuple[float, float]],
+    temperatures: jax.Array | Sequence[float],
+    stride: int = 4,
+    min_radius: float = 3.0,
+    group_sizes: Sequence[int] | None = None,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """A whole-image objective for one pair: per positive and channel group, a softmax over the
+    true match and every candidate pixel of image 2 in the group's annulus (InfoNCE, as dense
+    descriptors such as CAPS and LoFTR train; hierarchical as SAND is). Beyond the paper.
+
+    The paper's loss (:func:`hierarchical_contrastive`) sees ``n`` random negatives per positive;
+    the evaluation that separates dense descriptors most (the nearest neighbour over the whole
+    second image, PCK) asks *every* pixel to be farther than the true match. Here, with
+    ``a = f1_i(c1)`` and ``p = f2_i(c2)`` (bilinear) over group ``i``'s channels, ``d`` the
+    Euclidean distance and ``t_i`` the group's temperature, the term of one positive and group is
+
+        ``-log( exp(-d(a, p) / t_i) / (exp(-d(a, p) / t_i) + sum_q exp(-d(a, f2_i(q)) / t_i)) )``
+
+    over the candidates ``q``: the pixels ``(x, y) = (stride * u, stride * v)`` of image 2's map
+    with ``max(alpha_i, min_radius) <= ||q - c2|| <= beta_i``. ``min_radius`` keeps pixels
+    within the matching tolerance of the true match (default 3 px, PCK's) out of the
+    negatives: they are not wrong matches, and as negatives they would cap the softmax of the
+    true match near 1/2. Positives without any candidate contribute ``-log 1 = 0``.
+
+    The loss is the sum over groups of the mean over valid positives (padding rows may hold
+    anything, NaN included).
+
+    Args:
+      f1: ``(H1, W1, C)``; f2: ``(H2, W2, C)``.
+      matches: ``(N, 4)`` rows ``(x1, y1, x2, y2)``; valid: ``(N,)`` bool.
+      annuli: ``S`` static ``(alpha, beta)`` pairs in pixels (``beta`` may be ``inf``), one per
+        channel group, e.g. the run's mining strategies.
+      temperatures: ``(S,)`` positive temperatures (traced).
+      stride: candidate spacing in pixels (static, >= 1).
+      min_radius: candidates nearer than this to the true match are not negatives (static).
+      group_sizes: ``S`` channel counts (static); default as :func:`hierarchical_contrastive`.
+
+    Returns:
+      ``(loss, metrics)``: ``whole_image_loss`` (the scalar), ``whole_image_group_loss``
+      ``(S,)`` and ``whole_image_top1`` ``(S,)`` (the fraction of valid positives whose true
+      match is nearer than every candidate: nearest-neighbour accuracy inside the annulus).
+    """
+    if f1.ndim != 3 or f2.ndim != 3 or f1.shape[-1] != f2.shape[-1]:
+        raise ValueError(
+            f"f1 and f2 must be (H, W, C) with the same C; got {f1.shape} and {f2.shape}"
+        )
+    if matches.ndim != 2 or matches.shape[1] != 4:
+        raise ValueError(f"matches must be (N, 4) (x1, y1, x2, y2); got shape {matches.shape}")
+    if valid.shape != matches.shape[:1]:
+        raise ValueError(f"valid must be ({matches.shape[0]},) to match matches; got shape {valid.shape}")
+    annuli = tuple((float(a), float(b)) for a, b in annuli)
+    n_groups = len(annuli)
+    if n_groups < 1 or not all(0 <= a < b for a, b in annuli):
+        raise ValueError(f"annuli must be one or more (alpha, beta) with 0 <= alpha < beta; got {annuli}")
+    if int(stride) != stride or stride < 1:
+        raise ValueError(f"stride must be a positive integer; got {stride!r}")
+    if not (min_radius >= 0 and np.isfinite(min_radius)):
+        raise ValueError(f"min_radius must be finite and non-negative; got {min_radius!r}")
+    temperatures = jnp.asarray(temperatures, jnp.float32)
+    if temperatures.shape != (n_groups,):
+        raise ValueError(f"temperatures must be ({n_groups},), one per group; got shape {temperatures.shape}")
+    if not isinstance(temperatures, jax.core.Tracer) and not bool(
+        jnp.all(jnp.isfinite(temperatures) & (temperatures > 0))
+    ):
+        raise ValueError(f"temperatures must be finite and positive; got {np.asarray(temperatures).tolist()}")
+    bounds = _group_bounds(f1.shape[-1], n_groups, group_sizes)
+    stride = int(stride)
+
+    matches = jnp.where(valid[:, None], matches, 0.0)
+    w = valid.astype(jnp.float32)
+    denom = jnp.maximum(jnp.sum(w), 1.0)
+    d1 = sample(f1, matches[:, :2])  # (N, C)
+    d2 = sample(f2, matches[:, 2:])  # (N, C)
+    grid = f2[::stride, ::stride]  # (Hc, Wc, C): the candidates, at integer pixel centres
+    gy, gx = np.meshgrid(
+        np.arange(0, f2.shape[0], stride, dtype=np.float32),
+        np.arange(0, f2.shape[1], stride, dtype=np.float32),
+        indexing="ij",
+    )
+    cand = grid.reshape(-1, grid.shape[-1])  # (M, C)
+    radius = jnp.sqrt(
+        jnp.square(gx.reshape(1, -1) - matches[:, 2:3]) + jnp.square(gy.reshape(1, -1) - matches[:, 3:4])
+    )  # (N, M): each candidate's distance in pixels from the true match
+
+    group_losses, top1 = [], []
+    for i, ((alpha, beta), (lo, hi)) in enumerate(zip(annuli, bounds)):
+        a, c = d1[:, lo:hi], cand[:, lo:hi]
+        d_pos = safe_norm(a - d2[:, lo:hi])  # (N,)
+        # ||a - c||^2 as a matmul: the (N, M, C) difference is never formed.
+        sq = (
+            jnp.sum(jnp.square(a), axis=-1)[:, None]
+            + jnp.sum(jnp.square(c), axis=-1)[None, :]
+            - 2.0 * a @ c.T
+        )
+        # The clamp's gradient is 0 where it binds, so exact duplicates give no NaN.
+        d_neg = jnp.sqrt(jnp.maximum(sq, 1e-12))  # (N, M)
+        inside = (radius >= max(alpha, min_radius)) & (radius <= beta)
+        t = temperatures[i]
+        logit_pos = -d_pos / t
+        logits_neg = jnp.where(inside, -d_neg / t, -jnp.inf)
+        # The true match joins its candidates, so no softmax is empty (an empty logsumexp
+        # would have a NaN gradient); excluded candidates have exp(-inf) = 0 and no gradient.
+        lse = jax.nn.logsumexp(jnp.concatenate([logit_pos[:, None], logits_neg], axis=-1), axis=-1)
+        nll = lse - logit_pos  # (N,), >= 0
+        group_losses.append(jnp.sum(nll * w) / denom)
+        nearest_neg = jnp.min(jnp.where(inside, d_neg, jnp.inf), axis=-1)
+        top1.append(jnp.sum((d_pos < nearest_neg).astype(jnp.float32) * w) / denom)
+
+    group_loss = jnp.stack(group_losses)
+    loss = jnp.sum(group_loss)
+    return loss, {
+        "whole_image_loss": loss,
+        "whole_image_group_loss": group_loss,
+        "whole_image_top1": jnp.stack(top1),
+    }
+
+
+def batched_whole_image_nce(
+    f1: jax.Array,
+    f2: jax.Array,
+    matches: jax.Array,
+    valid: jax.Array,
+    *,
+    annuli: Sequence[tuple[float, float]],
+    temperatures: jax.Array | Sequence[float],
+    stride: int = 4,
+    min_radius: float = 3.0,
+    group_sizes: Sequence[int] | None = None,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """:func:`whole_image_nce` vmapped over a batch of pairs (shapes gain a leading ``B``);
+    averaged over the pairs with at least one valid positive, as
+    :func:`batched_hierarchical_contrastive`."""
+    if f1.ndim != 4:
+        raise ValueError(f"batched f1 must be (B, H, W, C); got shape {f1.shape}")
+    per_pair = jax.vmap(
+        lambda a, b, m, v: whole_image_nce(
+            a, b, m, v, annuli=annuli, temperatures=temperatures, stride=stride,
+            min_radius=min_radius, group_sizes=group_sizes,
+        )
+    )
+    losses, metrics = per_pair(f1, f2, matches, valid)
+    has_pos = jnp.any(valid, axis=-1).astype(jnp.float32)
+    pairs = jnp.maximum(jnp.sum(has_pos), 1.0)
+
+    def mean_over_pairs(x):
+        return jnp.sum(x * has_pos.reshape((-1,) + (1,) * (x.ndim - 1)), axis=0) / pairs
+
+    return mean_over_pairs(losses), {k: mean_over_pairs(v) for k, v in metrics.items()}

@@ -128,15 +128,38 @@ def _library() -> ctypes.CDLL:
     return lib
 
 
+def bf16_isa(isa: int) -> bool:
+    """Whether oneDNN 3.2 has bfloat16 convolutions on the instruction set ``isa`` (a
+    ``dnnl_cpu_isa_t`` bit mask): AVX-512 (``avx512_core`` and above, natively with
+    AVX512-BF16 or AMX) or AVX2-VNNI-2. On plain AVX2 (e.g. AMD Zen 2) it creates no bfloat16
+    convolution primitive at all."""
+    return (isa & 0x27) == 0x27 or isa == 0x1F
+
+
 @functools.cache
-def unavailable() -> str | None:
-    """None if the oneDNN convolutions can be used in this process, else the reason (one line)."""
+def build_problem() -> str | None:
+    """None if the custom calls build and load here, else the reason (one line)."""
     try:
         _library()
     except OneDNNUnavailable as e:
         return str(e)
     except OSError as e:  # the library or one of its dependencies does not load
         return f"loading the oneDNN custom calls failed: {e}"
+    return None
+
+
+@functools.cache
+def unavailable() -> str | None:
+    """None if the oneDNN bfloat16 convolutions can be used in this process, else the reason
+    (one line): the custom calls do not build or load, or the CPU's instruction set has no
+    bfloat16 convolutions in oneDNN."""
+    problem = build_problem()
+    if problem is not None:
+        return problem
+    isa = _library().sand_onednn_effective_isa()
+    if not bf16_isa(isa):
+        return (f"this CPU's instruction set ({_ISA_NAMES.get(isa, hex(isa))}) has no bfloat16 "
+                "convolutions in oneDNN 3.2 (they need AVX-512 or AVX2-VNNI-2)")
     return None
 
 

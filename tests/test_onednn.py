@@ -17,6 +17,12 @@ from sand_jax import conv, onednn
 # calls must build, so a broken build fails here instead of silently falling back.
 ONEDNN_PLATFORM = platform.system() == "Linux" and platform.machine() == "x86_64"
 pytestmark = pytest.mark.skipif(not ONEDNN_PLATFORM, reason="oneDNN wheels are x86-64 Linux only")
+# On CPUs without AVX-512 (e.g. AMD Zen 2: AVX2 only) oneDNN 3.2 creates no bfloat16
+# convolution; the custom calls must still build there, and the network falls back to XLA.
+needs_bf16_isa = pytest.mark.skipif(
+    ONEDNN_PLATFORM and onednn.build_problem() is None and onednn.unavailable() is not None,
+    reason="this CPU has no oneDNN bfloat16 convolutions (AVX2 only)",
+)
 
 
 def np_conv(x, w, stride, dilation, padding):
@@ -42,11 +48,22 @@ def _bf16(a):
 
 
 def test_custom_calls_build_and_load_here():
-    assert onednn.unavailable() is None
+    assert onednn.build_problem() is None
     info = onednn.info()
     assert info["version"].startswith("3.")
+    # unavailable() is None exactly where the instruction set has bfloat16 convolutions.
+    isa = onednn._library().sand_onednn_effective_isa()
+    assert (onednn.unavailable() is None) == onednn.bf16_isa(isa)
 
 
+def test_bf16_isa_table():
+    names = {v: k for k, v in onednn._ISA_NAMES.items()}
+    assert not onednn.bf16_isa(names["avx2"]) and not onednn.bf16_isa(names["avx2_vnni"])
+    assert onednn.bf16_isa(names["avx2_vnni_2"]) and onednn.bf16_isa(names["avx512_core"])
+    assert onednn.bf16_isa(names["avx512_core_amx"]) and onednn.bf16_isa(names["avx512_core_bf16"])
+
+
+@needs_bf16_isa
 def test_hand_computed_case():
     # A 3x3 ones kernel over a 3x3 image of 1..9 with zero padding: each output is the sum of
     # its neighbourhood (centre 45, corner 1+2+4+5 = 12).
@@ -62,6 +79,7 @@ CASES = [  # (k, stride, dilation, padding or None = PyTorch's)
 ]
 
 
+@needs_bf16_isa
 @pytest.mark.parametrize("k,stride,dilation,padding", CASES)
 def test_bf16_forward_and_gradients_match_numpy(k, stride, dilation, padding):
     k1, k2, k3 = jax.random.split(jax.random.key(k * 100 + stride * 10 + dilation), 3)
@@ -124,6 +142,7 @@ def _hlo(variables, dtype):
     return jax.jit(lambda v, x_: sand_jax.apply_train(v, x_, dtype=dtype)[0]).lower(variables, x).as_text()
 
 
+@needs_bf16_isa
 def test_bf16_network_runs_its_convolutions_in_onednn():
     variables = sand_jax.init(jax.random.key(0))
     assert "sand_onednn_conv_forward" in _hlo(variables, jnp.bfloat16)
@@ -161,6 +180,7 @@ def test_gpu_lowering_keeps_xla_bfloat16_convolutions():
     assert "stablehlo.convolution" in text and "bf16" in text
 
 
+@needs_bf16_isa
 def test_float32_result_is_the_unrounded_accumulator():
     """out_dtype=float32 (what the network uses for bfloat16 compute): bfloat16 operands,
     the float32 sum not rounded to bfloat16, so it matches float64 far inside bf16's ulp."""

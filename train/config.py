@@ -26,6 +26,8 @@ DATA_SOURCES = ("photos", "scenes", "kitti", "disparity", "flow", "depth")
 PRECISIONS = ("fp32", "bf16")  # compute dtype of the update step (--precision)
 
 
+WHOLE_IMAGE_TEMPERATURE = 0.1  # the default temperature of every group's whole-image softmax
+
 SECTIONS = ("model", "mining", "optim", "data", "run")
 # What the compiled update step depends on (with the crop size, which picks compiler options).
 STEP_SECTIONS = ("model", "mining", "optim")
@@ -85,6 +87,15 @@ class TrainConfig:
     # Hard-negative mining: draw this many annulus candidates per positive and strategy and
     # keep the `negatives` nearest in descriptor space. 0: the paper's uniform negatives.
     hard_negatives: int = _field("mining", 0)
+    # The whole-image objective (beyond the paper; sand_jax.losses.whole_image_nce): this weight
+    # times a softmax over every --whole-image-stride-th pixel of image 2 in each group's
+    # annulus, added to the paper's loss. 0: the paper's loss alone.
+    whole_image_weight: float = _field("mining", 0.0)
+    whole_image_stride: int = _field("mining", 4)
+    # One temperature per strategy (on descriptor distances); (): 0.1 for every group.
+    whole_image_temperatures: tuple[float, ...] = _field("mining", ())
+    # Candidates nearer than this (px) to the true match are not negatives (PCK's tolerance).
+    whole_image_min_radius: float = _field("mining", 3.0)
     # Strength of the photometric change between views (and, for photos, of the homography).
     augment: float = _field("data", 0.5)
 
@@ -197,6 +208,10 @@ def resolve(config: TrainConfig) -> TrainConfig:
         config = dataclasses.replace(
             config, margins=(strategies_lib.PAPER_MARGIN,) * len(config.strategies)
         )
+    if config.whole_image_weight > 0 and not config.whole_image_temperatures:
+        config = dataclasses.replace(
+            config, whole_image_temperatures=(WHOLE_IMAGE_TEMPERATURE,) * len(config.strategies)
+        )
     validate(config)
     return config
 
@@ -246,6 +261,12 @@ def validate(c: TrainConfig) -> None:
     need(c.negatives >= 1, "negatives", "must be at least 1")
     need(c.hard_negatives == 0 or c.hard_negatives >= c.negatives, "hard_negatives",
          f"must be 0 (off) or at least --negatives ({c.negatives})")
+    need(c.whole_image_weight >= 0, "whole_image_weight", "must be 0 (off) or positive")
+    need(c.whole_image_stride >= 1, "whole_image_stride", "must be at least 1 px")
+    need(not c.whole_image_temperatures or len(c.whole_image_temperatures) == len(strategies),
+         "whole_image_temperatures", f"needs one temperature per strategy ({len(strategies)})")
+    need(all(t > 0 for t in c.whole_image_temperatures), "whole_image_temperatures", "must be positive")
+    need(c.whole_image_min_radius >= 0, "whole_image_min_radius", "must be non-negative")
     need(0 <= c.augment < math.inf, "augment", "must be finite and non-negative")
     need(c.descriptor_init_scale > 0, "descriptor_init_scale", "must be positive")
     need(c.batch_size >= 1, "batch_size", "must be at least 1")

@@ -109,10 +109,21 @@ def pair_loss(
         negatives = jax.vmap(
             lambda f1, f2, m, c: hardest_negatives(f1, f2, m[:, :2], c, group_sizes=group_sizes, n=config.negatives)
         )(dense[:b], dense[b:], batch["matches"], negatives)
-    return losses.batched_hierarchical_contrastive(
+    loss, metrics = losses.batched_hierarchical_contrastive(
         dense[:b], dense[b:], batch["matches"], batch["valid"], negatives,
         margins=jnp.asarray(config.margins, jnp.float32), group_sizes=group_sizes,
     )
+    if config.whole_image_weight > 0:
+        whole, whole_metrics = losses.batched_whole_image_nce(
+            dense[:b], dense[b:], batch["matches"], batch["valid"],
+            annuli=[(s.alpha, s.beta) for s in config.strategy_list],
+            temperatures=jnp.asarray(config.whole_image_temperatures, jnp.float32),
+            stride=config.whole_image_stride, min_radius=config.whole_image_min_radius,
+            group_sizes=group_sizes,
+        )
+        loss = loss + config.whole_image_weight * whole
+        metrics = dict(metrics, **whole_metrics, contrastive_loss=metrics["loss"], loss=loss)
+    return loss, metrics
 
 
 def _step_fn(config: TrainConfig) -> Callable[[State, Batch, jax.Array], tuple[State, dict]]:
