@@ -144,7 +144,7 @@ def test_link_parser():
 # forked child (a few at a time) that imports the project's own modules afresh, so a project
 # import error or cycle is not masked, and a run costs the project's imports only.
 _HELP_RUNNER = r"""
-import json, os, runpy, sys, tempfile, traceback
+import json, os, runpy, shutil, sys, tempfile, traceback
 for name in ("numpy", "scipy", "cv2", "skimage", "jax", "flax", "optax", "orbax.checkpoint", "grain"):
     try:
         __import__(name)
@@ -186,6 +186,7 @@ while running:
     pid, status = os.wait()
     command_done, out, err = running.pop(pid)
     results[command_done] = (os.waitstatus_to_exitcode(status), open(out).read(), open(err).read())
+shutil.rmtree(tmp, ignore_errors=True)
 json.dump([[list(k), *v] for k, v in results.items()], sys.stdout)
 """
 
