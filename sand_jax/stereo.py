@@ -19,7 +19,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["WTAResult", "cost_volume", "wta_disparity"]
+__all__ = ["WTAResult", "cost_volume", "right_view_cost", "wta_disparity"]
 
 DEFAULT_MAX_ELEMENTS = 1 << 22  # 4 M floats = 16 MiB per block
 
@@ -73,6 +73,27 @@ def cost_volume(f1: np.ndarray, f2: np.ndarray, max_disparity: int) -> np.ndarra
     """
     f1, f2 = _check(f1, f2, max_disparity)
     return _block_cost(f1, f2, int(max_disparity))
+
+
+def right_view_cost(cost: np.ndarray) -> np.ndarray:
+    """The right view's volume of a left cost volume: ``C_R[y, x', d] = C_L[y, x' + d, d]``
+    (the cost of right pixel ``x'`` matching left pixel ``x' + d``), ``+inf`` where
+    ``x' + d >= W``.
+
+    Args:
+      cost: ``(H, W, D)`` left volume (:func:`cost_volume` or any cost of the same layout).
+
+    Returns:
+      ``(H, W, D)`` float32.
+    """
+    cost = np.asarray(cost, np.float32)
+    if cost.ndim != 3:
+        raise ValueError(f"right_view_cost: cost must be (H, W, D), got shape {cost.shape}")
+    w, n_disp = cost.shape[1], cost.shape[2]
+    out = np.full_like(cost, np.inf)
+    for d in range(min(n_disp, w)):
+        out[:, : w - d, d] = cost[:, d:, d]
+    return out
 
 
 def _subpixel(cost: np.ndarray, best: np.ndarray) -> np.ndarray:

@@ -1,0 +1,742 @@
+"""Semi-global matching on a matching-cost volume, with MC-CNN's refinement pipeline.
+
+Semi-global matching (Hirschmueller, PAMI 2008) regularises a cost volume ``C (H, W, D)`` (the
+matching cost of left pixel ``p = (y, x)`` at disparity ``d``, the match being right pixel
+``(y, x - d)``) along straight paths. For each direction ``r = (dy, dx)``, every pixel's path
+cost is
+
+    L_r(p, d) = C(p, d) + min(L_r(p - r, d), L_r(p - r, d - 1) + P1, L_r(p - r, d + 1) + P1,
+                              min_k L_r(p - r, k) + P2) - min_k L_r(p - r, k)
+
+(``L_r(p, d) = C(p, d)`` where ``p - r`` is outside the image: the path starts there), over 4
+directions (right, left, down, up; MC-CNN's choice) or 8 (and the diagonals). Each direction is
+one :func:`jax.lax.scan` along rows or columns, all of them in one jitted function; the
+aggregated cost is the *mean* of the path costs (MC-CNN divides their sum by 4; the mean keeps
+the volume on the scale of ``C``, which matters for the refinement steps after it) and the
+disparity its argmin.
+
+**Penalties adapted to the image** (MC-CNN's rule, ``adcensus.cu: sgm2``; chosen over
+Hirschmueller's ``P2 = P2' / |I(p) - I(p - r)|``, whose scale depends on the image's intensity
+range): with ``D1 = |I_L(p) - I_L(p - r)|`` in the reference image and
+``D2 = |I_R(p - d) - I_R(p - d - r)|`` at the match in the other image (intensities are
+standardised grey, mean 0 and std 1 per image, as MC-CNN feeds its network; ``D2 = 10`` where
+the match or its predecessor falls outside the image),
+
+    (P1, P2) = (pi1, pi2)                  if D1 < tau and D2 < tau
+               (pi1, pi2) / (q1 * q2)      if D1 > tau and D2 > tau
+               (pi1, pi2) / q1             otherwise,
+
+so that disparity changes are cheap across intensity edges. On paths going down (``dy = +1``)
+the step ``d - 1 -> d`` costs ``P1 / V``, on paths going up the step ``d + 1 -> d`` (MC-CNN's
+``alpha1``: disparity growing towards the bottom of the image, as on a ground plane or a floor).
+Without images the penalties are the constants ``(pi1, pi2)``.
+
+**The cost from SAND features** (:func:`sand_cost`): the descriptor groups are scaled to unit
+length (:func:`sand_jax.normalize_groups`) and ``C(p, d) = -(1/G) sum_g <F1_g(p), F2_g(p - d)>``,
+the negative mean cosine over the ``G`` groups, in ``[-1, 1]`` whatever the network. For one
+group it is exactly MC-CNN-fst's cost (the negative dot product of normalised features), so its
+published penalties apply without rescaling. It is computed from the WTA distance volume
+(:func:`sand_jax.stereo.cost_volume`): ``-cos = ||F1 - F2||^2 / 2 - 1`` per group. Disparities
+without a candidate (``x - d < 0``) cost ``+inf`` and never win; SGM is exact with them as long as
+every pixel has one finite cost (``d = 0`` always has).
+
+**MC-CNN's refinement** (Zbontar and LeCun, JMLR 2016, section 3.3; as in their ``main.lua`` and
+``adcensus.cu``), every step an option of :class:`SGMParams`:
+
+1. cross-based cost aggregation (:func:`cross_arms`, :func:`cbca`; Zhang et al. 2009) before and
+   after SGM;
+2. SGM (:func:`aggregate`);
+3. the left-right consistency check (:func:`lr_outliers`) against the right view's own SGM
+   disparity, with MC-CNN's interpolation (:func:`interpolate_outliers`): an occluded pixel
+   takes the nearest reliable disparity to its left (the background), a mismatched pixel the
+   median of the nearest reliable or occlusion-filled pixels in 16 directions;
+4. subpixel enhancement (:func:`subpixel`): the vertex of the parabola through the aggregated
+   costs at ``d - 1, d, d + 1``;
+5. a median filter (:func:`median_filter`, 5 x 5);
+6. MC-CNN's "bilateral" filter (:func:`bilateral_filter`): a Gaussian-weighted mean over the
+   pixels whose disparity is within a threshold of the centre's.
+
+**The defaults** (:data:`DEFAULT_PARAMS`) are MC-CNN-fst's published Middlebury values (its
+``main.lua``, ``mb`` / ``fast``): ``pi1 = 2.3``, ``pi2 = 24.3`` (``adcensus.cu``'s ``sgm2`` uses
+``pi2`` itself as ``P2``), ``tau = 0.08``, ``q1 = 4``, ``q2 = 2``, ``V = 1.5``, no cross-based
+aggregation, subpixel enhancement, a 5 x 5 median and the bilateral filter with ``sigma = 6``,
+threshold 2. MC-CNN runs the left-right check on KITTI only; here it is on by default (it was
+better on held-out rendered pairs: docs/stereo.md). None of them was tuned on the Middlebury
+evaluation pair.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sand_jax import stereo
+
+__all__ = [
+    "DEFAULT_PARAMS",
+    "DIRECTIONS",
+    "EDGE_GRADIENT",
+    "SGMParams",
+    "SGMResult",
+    "aggregate",
+    "bilateral_filter",
+    "cbca",
+    "cross_arms",
+    "interpolate_outliers",
+    "lr_outliers",
+    "match",
+    "median_filter",
+    "path_gradient",
+    "sand_cost",
+    "standardized_gray",
+    "subpixel",
+]
+
+# (dy, dx) of the path direction r; the predecessor of p is p - r.
+DIRECTIONS: dict[int, tuple[tuple[int, int], ...]] = {
+    4: ((0, 1), (0, -1), (1, 0), (-1, 0)),
+    8: ((0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (1, -1), (-1, 1), (-1, -1)),
+}
+EDGE_GRADIENT = 10.0  # MC-CNN's D2 where the match or its predecessor is outside the image
+
+OUTLIER_MATCH, OUTLIER_OCCLUSION, OUTLIER_MISMATCH = 0, 1, 2
+
+
+@dataclasses.dataclass(frozen=True)
+class SGMParams:
+    """The stereo pipeline's parameters (module docstring); defaults: MC-CNN-fst, Middlebury.
+
+    Attributes:
+      directions: 4 or 8 SGM paths.
+      p1, p2: the penalties ``pi1``, ``pi2`` (on the cost's scale, ``[-1, 1]`` for
+        :func:`sand_cost`).
+      tau: intensity-difference threshold of the penalty rule (standardised grey levels);
+        ``inf`` keeps the penalties constant.
+      q1, q2: the penalty divisors at intensity edges.
+      slant: ``V``, the divisor of ``P1`` for disparity growing downwards (1: off).
+      cbca_before, cbca_after: iterations of cross-based aggregation before / after SGM.
+      cbca_distance, cbca_intensity: the cross arms' length limit ``L1`` and intensity
+        threshold ``tau1`` (MC-CNN-acrt's Middlebury values).
+      lr_check: the left-right check with MC-CNN's interpolation (needs the right view's SGM).
+      subpixel: parabola subpixel enhancement.
+      median: median filter size (odd; 0 or 1: off).
+      blur_sigma, blur_threshold: the bilateral filter (``blur_sigma = 0``: off).
+    """
+
+    directions: int = 4
+    p1: float = 2.3
+    p2: float = 24.3
+    tau: float = 0.08
+    q1: float = 4.0
+    q2: float = 2.0
+    slant: float = 1.5
+    cbca_before: int = 0
+    cbca_after: int = 0
+    cbca_distance: int = 14
+    cbca_intensity: float = 0.02
+    lr_check: bool = True
+    subpixel: bool = True
+    median: int = 5
+    blur_sigma: float = 6.0
+    blur_threshold: float = 2.0
+
+    def __post_init__(self):
+        if self.directions not in DIRECTIONS:
+            raise ValueError(f"SGMParams: directions must be 4 or 8, got {self.directions}")
+        for name in ("p1", "p2", "q1", "q2", "slant"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= (1.0 if name in ("q1", "q2", "slant") else 0.0)):
+                raise ValueError(f"SGMParams: {name} must be finite and >= "
+                                 f"{1 if name in ('q1', 'q2', 'slant') else 0}, got {v}")
+        if not self.tau > 0:
+            raise ValueError(f"SGMParams: tau must be > 0 (inf: constant penalties), got {self.tau}")
+        if min(self.cbca_before, self.cbca_after) < 0 or self.cbca_distance < 1 or not self.cbca_intensity > 0:
+            raise ValueError("SGMParams: cbca iterations must be >= 0, cbca_distance >= 1 and cbca_intensity > 0")
+        if self.median < 0 or (self.median > 1 and self.median % 2 == 0):
+            raise ValueError(f"SGMParams: median must be 0, 1 or an odd size, got {self.median}")
+        if not (self.blur_sigma >= 0 and math.isfinite(self.blur_sigma) and self.blur_threshold > 0):
+            raise ValueError("SGMParams: blur_sigma must be finite and >= 0, blur_threshold > 0")
+
+
+DEFAULT_PARAMS = SGMParams()
+
+
+class SGMResult(NamedTuple):
+    """The pipeline's output.
+
+    Attributes:
+      disparity: ``(H, W)`` float32 left disparity (dense; ``x_right = x_left - disparity``).
+      valid: ``(H, W)`` bool, all True (every pixel gets an estimate; kept for the scorers).
+      outliers: ``(H, W)`` uint8 left-right labels before interpolation (0 match, 1 occlusion,
+        2 mismatch; all 0 without the check).
+      raw: ``(H, W)`` int32 argmin of the aggregated left cost, before any refinement.
+    """
+
+    disparity: np.ndarray
+    valid: np.ndarray
+    outliers: np.ndarray
+    raw: np.ndarray
+
+
+# ----------------------------------------------------------------------------------- costs
+
+
+def sand_cost(
+    f1: np.ndarray,
+    f2: np.ndarray,
+    *,
+    max_disparity: int,
+    group_sizes: Sequence[int] | None = None,
+) -> np.ndarray:
+    """The left cost volume of dense descriptors, ``-(1/G) sum_g cos_g`` (module docstring).
+
+    Args:
+      f1, f2: ``(H, W, C)`` left and right features (any scale: each group is normalised).
+      max_disparity: ``D``, levels ``0 .. D - 1``.
+      group_sizes: channels per group (None: one group of ``C``).
+
+    Returns:
+      ``(H, W, D)`` float32 in ``[-1, 1]``, ``+inf`` where ``x - d < 0``.
+    """
+    from sand_jax._api import normalize_groups
+
+    f1 = np.asarray(f1, np.float32)
+    f2 = np.asarray(f2, np.float32)
+    if f1.ndim != 3 or f1.shape != f2.shape:
+        raise ValueError(f"sand_cost: features must be two (H, W, C) maps of one shape, got {f1.shape} and {f2.shape}")
+    sizes = tuple(int(s) for s in (group_sizes or (f1.shape[-1],)))
+    n1 = np.asarray(normalize_groups(f1, sizes))
+    n2 = np.asarray(normalize_groups(f2, sizes))
+    dist = stereo.cost_volume(n1, n2, max_disparity)
+    return (dist * dist / np.float32(2 * len(sizes)) - np.float32(1.0)).astype(np.float32)
+
+
+def standardized_gray(image: np.ndarray) -> np.ndarray:
+    """``(H, W)`` or ``(H, W, 3)`` image -> float32 ``(H, W)`` grey (``0.299 R + 0.587 G + 0.114 B``
+    for colour), standardised to mean 0 and std 1 (all zeros for a constant image), as MC-CNN
+    prepares its inputs."""
+    x = np.asarray(image, np.float64)
+    if x.ndim == 3 and x.shape[-1] == 3:
+        x = x @ np.array([0.299, 0.587, 0.114])
+    elif x.ndim == 3 and x.shape[-1] == 1:
+        x = x[..., 0]
+    if x.ndim != 2:
+        raise ValueError(f"standardized_gray: image must be (H, W) or (H, W, 1|3), got {np.shape(image)}")
+    std = x.std()
+    return ((x - x.mean()) / std if std > 0 else np.zeros_like(x)).astype(np.float32)
+
+
+def path_gradient(gray: np.ndarray, dy: int, dx: int) -> np.ndarray:
+    """``|I(y, x) - I(y - dy, x - dx)|`` ``(H, W)`` float32 along direction ``(dy, dx)``;
+    :data:`EDGE_GRADIENT` where ``(y - dy, x - dx)`` is outside the image."""
+    g = np.asarray(gray, np.float32)
+    h, w = g.shape
+    out = np.full((h, w), EDGE_GRADIENT, np.float32)
+    ys = slice(max(dy, 0), h + min(dy, 0))
+    xs = slice(max(dx, 0), w + min(dx, 0))
+    ps = slice(max(-dy, 0), h + min(-dy, 0))
+    px = slice(max(-dx, 0), w + min(-dx, 0))
+    out[ys, xs] = np.abs(g[ys, xs] - g[ps, px])
+    return out
+
+
+# ------------------------------------------------------------------------------------ SGM
+
+
+def _penalties(d1: jax.Array, d2: jax.Array, p: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """MC-CNN's penalty rule: ``d1 (N, 1)``, ``d2 (N, D)`` -> ``(P1, P2)`` each ``(N, D)``."""
+    p1, p2, tau, q1, q2 = p[0], p[1], p[2], p[3], p[4]
+    low = (d1 < tau) & (d2 < tau)
+    high = (d1 > tau) & (d2 > tau)
+    div = jnp.where(low, 1.0, jnp.where(high, q1 * q2, q1))
+    return p1 / div, p2 / div
+
+
+def _step(prev: jax.Array, c: jax.Array, d1: jax.Array, d2: jax.Array, p: jax.Array, dy: int) -> jax.Array:
+    """One step of the recursion: ``prev (N, D)`` (the predecessors' path costs; zeros at path
+    starts, which gives ``L = C`` there), ``c (N, D)`` -> ``L (N, D)``."""
+    p1, p2 = _penalties(d1[:, None], d2, p)
+    slant = p[5]
+    p1_up = p1 / slant if dy == 1 else p1  # from d - 1 (disparity grows along a downward path)
+    p1_down = p1 / slant if dy == -1 else p1  # from d + 1
+    fill = jnp.full_like(prev[:, :1], jnp.inf)
+    from_lower = jnp.concatenate([fill, prev[:, :-1]], axis=1)  # prev at d - 1
+    from_upper = jnp.concatenate([prev[:, 1:], fill], axis=1)  # prev at d + 1
+    m = jnp.min(prev, axis=1, keepdims=True)
+    best = jnp.minimum(jnp.minimum(prev, m + p2), jnp.minimum(from_lower + p1_up, from_upper + p1_down))
+    return c + best - m
+
+
+def _path(total, cost, gl, gr, p, dy: int, dx: int, sign: int):
+    """Adds one direction's path costs to ``total (H, W, D)``."""
+    h, w, n_disp = cost.shape
+    ds = jnp.arange(n_disp)
+    if dy == 0:  # along rows: scan over the columns, one (H, D) slice per step
+        def body(carry, x):
+            prev, total = carry
+            c = jax.lax.dynamic_index_in_dim(cost, x, 1, keepdims=False)
+            d1 = jax.lax.dynamic_index_in_dim(gl, x, 1, keepdims=False)
+            idx = x + sign * ds
+            ok = (idx >= 0) & (idx < w)
+            d2 = jnp.where(ok[None, :], jnp.take(gr, jnp.clip(idx, 0, w - 1), axis=1), EDGE_GRADIENT)
+            cur = _step(prev, c, d1, d2, p, 0)
+            old = jax.lax.dynamic_index_in_dim(total, x, 1, keepdims=False)
+            total = jax.lax.dynamic_update_index_in_dim(total, old + cur, x, 1)
+            return (cur, total), None
+
+        init = (jnp.zeros((h, n_disp), cost.dtype), total)
+        (_, total), _ = jax.lax.scan(body, init, jnp.arange(w), reverse=dx < 0)
+        return total
+
+    xs = jnp.arange(w)
+    idx = xs[:, None] + sign * ds[None, :]
+    ok = (idx >= 0) & (idx < w)
+    idx = jnp.clip(idx, 0, w - 1)
+    zero = jnp.zeros((1, n_disp), cost.dtype)
+
+    def body(carry, y):  # along columns or diagonals: scan over the rows, one (W, D) slice per step
+        prev, total = carry
+        if dx == 1:
+            prev = jnp.concatenate([zero, prev[:-1]], axis=0)  # predecessor of x is x - 1
+        elif dx == -1:
+            prev = jnp.concatenate([prev[1:], zero], axis=0)  # predecessor of x is x + 1
+        c = jax.lax.dynamic_index_in_dim(cost, y, 0, keepdims=False)
+        d1 = jax.lax.dynamic_index_in_dim(gl, y, 0, keepdims=False)
+        row = jax.lax.dynamic_index_in_dim(gr, y, 0, keepdims=False)
+        d2 = jnp.where(ok, row[idx], EDGE_GRADIENT)
+        cur = _step(prev, c, d1, d2, p, dy)
+        old = jax.lax.dynamic_index_in_dim(total, y, 0, keepdims=False)
+        total = jax.lax.dynamic_update_index_in_dim(total, old + cur, y, 0)
+        return (cur, total), None
+
+    init = (jnp.zeros((w, n_disp), cost.dtype), total)
+    (_, total), _ = jax.lax.scan(body, init, jnp.arange(h), reverse=dy < 0)
+    return total
+
+
+def _aggregate_impl(cost, gls, grs, p, directions: tuple[tuple[int, int], ...], sign: int):
+    """``cost (H, W, D)``, per-direction gradients ``gls, grs (R, H, W)``, ``p (6,)`` -> the mean
+    of the path costs ``(H, W, D)``. Penalty values are traced: changing them does not recompile."""
+    total = jnp.zeros_like(cost)
+    for k, (dy, dx) in enumerate(directions):
+        total = _path(total, cost, gls[k], grs[k], p, dy, dx, sign)
+    return total / len(directions)
+
+
+_aggregate = jax.jit(_aggregate_impl, static_argnames=("directions", "sign"))
+
+
+def _check_cost(name: str, cost: np.ndarray) -> np.ndarray:
+    cost = np.asarray(cost, np.float32)
+    if cost.ndim != 3 or min(cost.shape) < 1:
+        raise ValueError(f"{name}: cost must be a non-empty (H, W, D) volume, got shape {cost.shape}")
+    if np.isnan(cost).any() or (cost == -np.inf).any():
+        raise ValueError(f"{name}: cost holds NaN or -inf (use +inf for impossible disparities)")
+    if not np.isfinite(cost).any(axis=-1).all():
+        raise ValueError(f"{name}: every pixel needs at least one finite cost")
+    return cost
+
+
+def aggregate(
+    cost: np.ndarray,
+    *,
+    p1: float = DEFAULT_PARAMS.p1,
+    p2: float = DEFAULT_PARAMS.p2,
+    directions: int = DEFAULT_PARAMS.directions,
+    reference_image: np.ndarray | None = None,
+    matched_image: np.ndarray | None = None,
+    tau: float = DEFAULT_PARAMS.tau,
+    q1: float = DEFAULT_PARAMS.q1,
+    q2: float = DEFAULT_PARAMS.q2,
+    slant: float = 1.0,
+    view: str = "left",
+) -> np.ndarray:
+    """Semi-global matching: the mean over ``directions`` paths of ``L_r`` (module docstring).
+
+    Args:
+      cost: ``(H, W, D)`` matching costs, ``+inf`` for impossible disparities (at least one
+        finite cost per pixel, no NaN).
+      p1, p2: penalties ``pi1``, ``pi2``.
+      directions: 4 (horizontal and vertical) or 8 (and the diagonals).
+      reference_image, matched_image: ``(H, W[, 3])`` images of the volume's own view and of
+        the other view, for the adaptive penalties (both or neither; standardised here with
+        :func:`standardized_gray`). Without them the penalties are constant.
+      tau, q1, q2: MC-CNN's penalty rule (ignored without images).
+      slant: ``V``, the divisor of ``P1`` for disparity growing downwards (1: off).
+      view: ``'left'`` (the match of ``x`` at ``d`` is ``x - d`` in the other image) or
+        ``'right'`` (``x + d``, a right-view volume as :func:`sand_jax.stereo.right_view_cost`).
+
+    Returns:
+      ``(H, W, D)`` float32 aggregated costs (``+inf`` where ``cost`` is).
+    """
+    cost = _check_cost("aggregate", cost)
+    if directions not in DIRECTIONS:
+        raise ValueError(f"aggregate: directions must be 4 or 8, got {directions}")
+    if view not in ("left", "right"):
+        raise ValueError(f"aggregate: view must be 'left' or 'right', got {view!r}")
+    if (reference_image is None) != (matched_image is None):
+        raise ValueError("aggregate: give both reference_image and matched_image, or neither")
+    h, w, _ = cost.shape
+    dirs = DIRECTIONS[directions]
+    if reference_image is None:
+        gl = gr = np.zeros((len(dirs), h, w), np.float32)
+        tau = math.inf
+    else:
+        a, b = standardized_gray(reference_image), standardized_gray(matched_image)
+        if a.shape != (h, w) or b.shape != (h, w):
+            raise ValueError(f"aggregate: images {a.shape} and {b.shape} do not match the cost's {(h, w)}")
+        gl = np.stack([path_gradient(a, dy, dx) for dy, dx in dirs])
+        gr = np.stack([path_gradient(b, dy, dx) for dy, dx in dirs])
+    p = np.array([p1, p2, tau, q1, q2, slant], np.float32)
+    if not (np.all(np.isfinite(p[[0, 1, 3, 4, 5]])) and p[0] >= 0 and p[1] >= 0 and min(q1, q2, slant) >= 1):
+        raise ValueError(f"aggregate: need finite p1, p2 >= 0 and q1, q2, slant >= 1, got {p1}, {p2}, {q1}, {q2}, {slant}")
+    out = _aggregate(jnp.asarray(cost), jnp.asarray(gl), jnp.asarray(gr), jnp.asarray(p),
+                     directions=dirs, sign=-1 if view == "left" else 1)
+    return np.asarray(out)
+
+
+# ------------------------------------------------------------------- cross-based aggregation
+
+
+def cross_arms(gray: np.ndarray, *, distance: int, intensity: float) -> np.ndarray:
+    """MC-CNN's crosses (``adcensus.cu: cross``): for every pixel the first *excluded* coordinate
+    of its left, right, up and down arms, ``(4, H, W)`` int32 (``-1`` / ``W`` / ``-1`` / ``H`` at
+    the border). An arm always holds the adjacent pixel and then grows while the intensity
+    differs from the centre's by less than ``intensity`` and the distance stays below
+    ``distance``."""
+    g = np.asarray(gray, np.float32)
+    if g.ndim != 2:
+        raise ValueError(f"cross_arms: gray must be (H, W), got {g.shape}")
+    h, w = g.shape
+    out = np.empty((4, h, w), np.int32)
+    ys, xs = np.mgrid[0:h, 0:w]
+    for k, (dy, dx) in enumerate(((0, -1), (0, 1), (-1, 0), (1, 0))):
+        coord, limit, step = (xs, w, dx) if dx else (ys, h, dy)
+        end = coord + step  # the adjacent pixel: always in the arm when inside the image
+        alive = (end >= 0) & (end < limit)
+        for dist in range(2, max(h, w) + 2):
+            if not alive.any():
+                break
+            pos = coord + dist * step
+            inside = (pos >= 0) & (pos < limit)
+            yy = np.clip(ys + dist * dy, 0, h - 1)
+            xx = np.clip(xs + dist * dx, 0, w - 1)
+            ok = inside & (np.abs(g - g[yy, xx]) < intensity) & (dist < distance)
+            end = np.where(alive, pos, end)  # a live arm's candidate; kept as the end if it fails
+            alive &= ok
+        out[k] = end
+    return out
+
+
+def cbca(
+    cost: np.ndarray, arms_ref: np.ndarray, arms_match: np.ndarray, *, view: str = "left"
+) -> np.ndarray:
+    """One iteration of MC-CNN's cross-based cost aggregation (``adcensus.cu: cbca``).
+
+    For a voxel ``(y, x, d)`` whose match ``x' = x -+ d`` is inside the image, the support is
+    the rows strictly between the larger of the two pixels' upper arms and the smaller of their
+    lower arms, and on each row ``yy`` the columns strictly inside the intersection of the
+    reference pixel ``(yy, x)``'s horizontal arms with the match ``(yy, x')``'s (shifted back by
+    the disparity); the new cost is the mean of the costs at ``d`` over the support. Voxels
+    without a match keep their cost. Computed with running sums along each row, then along
+    each column (Zhang et al.'s orthogonal integral images), per disparity.
+
+    Args:
+      cost: ``(H, W, D)`` costs (``+inf`` outside the image's matches).
+      arms_ref, arms_match: ``(4, H, W)`` :func:`cross_arms` of the volume's own view and of
+        the other view.
+      view: ``'left'`` (match ``x - d``) or ``'right'`` (``x + d``).
+
+    Returns:
+      ``(H, W, D)`` float32.
+    """
+    cost = np.asarray(cost, np.float32)
+    if cost.ndim != 3:
+        raise ValueError(f"cbca: cost must be (H, W, D), got {cost.shape}")
+    h, w, n_disp = cost.shape
+    for name, a in (("arms_ref", arms_ref), ("arms_match", arms_match)):
+        if np.shape(a) != (4, h, w):
+            raise ValueError(f"cbca: {name} must be (4, {h}, {w}), got {np.shape(a)}")
+    if view not in ("left", "right"):
+        raise ValueError(f"cbca: view must be 'left' or 'right', got {view!r}")
+    sign = -1 if view == "left" else 1
+    out = cost.copy()
+    xs = np.arange(w)[None, :]
+    rows = np.arange(h)[:, None]
+    for d in range(n_disp):
+        xm = xs + sign * d  # the match's column
+        has = ((xm >= 0) & (xm < w))[0]
+        if not has.any():
+            continue
+        xmc = np.clip(xm, 0, w - 1)
+        lo = np.maximum(arms_ref[0], arms_match[0][:, xmc[0]] - sign * d)
+        hi = np.minimum(arms_ref[1], arms_match[1][:, xmc[0]] - sign * d)
+        vals = np.where(np.isfinite(cost[:, :, d]), cost[:, :, d], 0.0).astype(np.float64)
+        run = np.concatenate([np.zeros((h, 1)), np.cumsum(vals, axis=1)], axis=1)  # run[:, k] = sum of cols < k
+        lo_c, hi_c = np.clip(lo + 1, 0, w), np.clip(hi, 0, w)
+        row_sum = np.where(hi_c > lo_c, run[rows, hi_c] - run[rows, lo_c], 0.0)
+        row_cnt = np.maximum(hi_c - lo_c, 0).astype(np.float64)
+        top = np.maximum(arms_ref[2], arms_match[2][:, xmc[0]])
+        bottom = np.minimum(arms_ref[3], arms_match[3][:, xmc[0]])
+        col_sum = np.concatenate([np.zeros((1, w)), np.cumsum(row_sum, axis=0)], axis=0)
+        col_cnt = np.concatenate([np.zeros((1, w)), np.cumsum(row_cnt, axis=0)], axis=0)
+        t, b = np.clip(top + 1, 0, h), np.clip(bottom, 0, h)
+        cols = np.arange(w)[None, :]
+        s = np.where(b > t, col_sum[b, cols] - col_sum[t, cols], 0.0)
+        n = np.where(b > t, col_cnt[b, cols] - col_cnt[t, cols], 0.0)
+        new = np.where(n > 0, s / np.maximum(n, 1.0), cost[:, :, d])
+        out[:, :, d] = np.where(has[None, :], new, cost[:, :, d]).astype(np.float32)
+    return out
+
+
+# ------------------------------------------------------------------------ left-right check
+
+
+def lr_outliers(disp_left: np.ndarray, disp_right: np.ndarray, max_disparity: int) -> np.ndarray:
+    """MC-CNN's outlier labels (``adcensus.cu: outlier_detection``) of integer disparities.
+
+    A left pixel ``x`` with disparity ``d`` is a *match* (0) when ``|d - d_R(x - d)| < 1.1``;
+    otherwise a *mismatch* (2) when some ``d'`` has ``|d' - d_R(x - d')| < 1.1`` (a consistent
+    disparity exists, it was just not chosen), else an *occlusion* (1); ``x - d < 0`` is an
+    occlusion.
+
+    Args:
+      disp_left, disp_right: ``(H, W)`` integer-valued disparities of the two views.
+      max_disparity: ``D``.
+
+    Returns:
+      ``(H, W)`` uint8 labels.
+    """
+    dl = np.asarray(disp_left)
+    dr = np.asarray(disp_right, np.float64)
+    if dl.ndim != 2 or dl.shape != dr.shape:
+        raise ValueError(f"lr_outliers: need two (H, W) maps of one shape, got {dl.shape} and {dr.shape}")
+    h, w = dl.shape
+    di = dl.astype(np.int64)
+    xs = np.arange(w)[None, :]
+    rows = np.arange(h)[:, None]
+    src = xs - di
+    inside = src >= 0
+    back = dr[rows, np.clip(src, 0, w - 1)]
+    match = inside & (np.abs(dl - back) < 1.1)
+    consistent_any = np.zeros((h, w), bool)
+    for d in range(int(max_disparity)):
+        s = xs - d
+        ok = s >= 0
+        consistent_any |= ok & (np.abs(d - dr[rows, np.clip(s, 0, w - 1)]) < 1.1)
+    out = np.full((h, w), OUTLIER_OCCLUSION, np.uint8)
+    out[inside & ~match & consistent_any] = OUTLIER_MISMATCH
+    out[match] = OUTLIER_MATCH
+    return out
+
+
+_MISMATCH_DIRECTIONS = np.array([
+    (0, 1), (-0.5, 1), (-1, 1), (-1, 0.5), (-1, 0), (-1, -0.5), (-1, -1), (-0.5, -1),
+    (0, -1), (0.5, -1), (1, -1), (1, -0.5), (1, 0), (1, 0.5), (1, 1), (0.5, 1)], np.float64)  # (dx, dy)
+
+
+def interpolate_outliers(disparity: np.ndarray, outliers: np.ndarray) -> np.ndarray:
+    """MC-CNN's interpolation (``interpolate_occlusion`` then ``interpolate_mismatch``).
+
+    An occluded pixel takes the disparity of the nearest match (label 0) to its left in its row
+    (the background side), or to its right when there is none, and keeps its own when the row
+    has none. A mismatched pixel then walks from itself in 16 directions (steps of 1 or 1/2 px,
+    rounded half away from zero as CUDA's ``round``) to the first pixel that is not a mismatch,
+    and takes the upper median (``sorted[n // 2]``) of the disparities found; it keeps its own
+    when every walk leaves the image.
+
+    Args:
+      disparity: ``(H, W)`` disparities.
+      outliers: ``(H, W)`` labels of :func:`lr_outliers`.
+
+    Returns:
+      ``(H, W)`` float32.
+    """
+    d = np.asarray(disparity, np.float32)
+    o = np.asarray(outliers)
+    if d.ndim != 2 or o.shape != d.shape:
+        raise ValueError(f"interpolate_outliers: need (H, W) disparity and labels, got {d.shape} and {o.shape}")
+    h, w = d.shape
+    filled = d.copy()
+    for y in range(h):
+        occ = np.flatnonzero(o[y] == OUTLIER_OCCLUSION)
+        if not occ.size:
+            continue
+        good = np.flatnonzero(o[y] == OUTLIER_MATCH)
+        if not good.size:
+            continue
+        k = np.searchsorted(good, occ) - 1  # the last match left of each occlusion
+        left = np.where(k >= 0, good[np.maximum(k, 0)], -1)
+        right = good[np.minimum(k + 1, good.size - 1)]
+        src = np.where(left >= 0, left, right)
+        filled[y, occ] = d[y, src]
+    out = filled.copy()
+    mism = np.argwhere(o == OUTLIER_MISMATCH)
+    if not len(mism):
+        return out
+    is_mism = o == OUTLIER_MISMATCH
+    rnd = lambda v: np.where(v >= 0, np.floor(v + 0.5), np.ceil(v - 0.5)).astype(np.int64)  # noqa: E731
+    vals = np.full((len(mism), 16), np.nan, np.float64)
+    for j, (ddx, ddy) in enumerate(_MISMATCH_DIRECTIONS):
+        xx = mism[:, 1].astype(np.float64)
+        yy = mism[:, 0].astype(np.float64)
+        active = np.ones(len(mism), bool)
+        found = np.zeros(len(mism), bool)
+        while active.any():
+            xi, yi = rnd(xx), rnd(yy)
+            inside = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+            stop_out = active & ~inside
+            hit = active & inside & ~is_mism[np.clip(yi, 0, h - 1), np.clip(xi, 0, w - 1)]
+            vals[hit, j] = filled[yi[hit], xi[hit]]
+            found |= hit
+            active &= ~(stop_out | hit)
+            xx = np.where(active, xx + ddx, xx)
+            yy = np.where(active, yy + ddy, yy)
+    for i, (y, x) in enumerate(mism):
+        v = np.sort(vals[i][np.isfinite(vals[i])])
+        if v.size:
+            out[y, x] = v[v.size // 2]
+    return out
+
+
+# --------------------------------------------------------------------- subpixel and filters
+
+
+def subpixel(disparity: np.ndarray, cost: np.ndarray) -> np.ndarray:
+    """MC-CNN's subpixel enhancement: ``d - (C+ - C-) / (2 (C+ + C- - 2 C0))`` clipped to
+    ``[-1, 1]``, from the costs at ``d - 1, d, d + 1`` of the integer ``d``; ``d`` stays where
+    ``d`` is 0 or ``D - 1``, the curvature is at most ``1e-5`` or a neighbour is infinite.
+
+    Args:
+      disparity: ``(H, W)`` integer-valued disparities.
+      cost: ``(H, W, D)`` the (aggregated) costs.
+
+    Returns:
+      ``(H, W)`` float32.
+    """
+    di = np.asarray(disparity).astype(np.int64)
+    cost = np.asarray(cost, np.float32)
+    if cost.ndim != 3 or di.shape != cost.shape[:2]:
+        raise ValueError(f"subpixel: need (H, W) disparity and (H, W, D) cost, got {di.shape} and {cost.shape}")
+    n = cost.shape[-1]
+    if di.min(initial=0) < 0 or di.max(initial=0) >= n:
+        raise ValueError(f"subpixel: disparities must lie in [0, {n})")
+    take = lambda i: np.take_along_axis(cost, np.clip(i, 0, n - 1)[..., None], axis=-1)[..., 0].astype(np.float64)  # noqa: E731
+    cn, cz, cp = take(di - 1), take(di), take(di + 1)
+    with np.errstate(invalid="ignore", over="ignore"):
+        denom = 2.0 * (cp + cn - 2.0 * cz)
+        ok = (di >= 1) & (di < n - 1) & np.isfinite(cn) & np.isfinite(cp) & np.isfinite(cz) & (denom > 1e-5)
+        step = np.clip((cp - cn) / np.where(ok, denom, 1.0), -1.0, 1.0)
+    return np.where(ok, di - step, di).astype(np.float32)
+
+
+def median_filter(disparity: np.ndarray, size: int = 5) -> np.ndarray:
+    """MC-CNN's ``median2d``: the upper median (``sorted[n // 2]``) of the ``size x size``
+    window's pixels inside the image. ``(H, W)`` -> float32 ``(H, W)``."""
+    d = np.asarray(disparity, np.float32)
+    if d.ndim != 2 or size < 1 or size % 2 == 0:
+        raise ValueError(f"median_filter: need an (H, W) map and an odd size, got {d.shape} and {size}")
+    r = size // 2
+    padded = np.pad(d, r, constant_values=np.nan)
+    win = np.lib.stride_tricks.sliding_window_view(padded, (size, size)).reshape(*d.shape, -1)
+    srt = np.sort(win, axis=-1)  # NaN (outside the image) sorts last
+    count = np.isfinite(win).sum(axis=-1)
+    return np.take_along_axis(srt, (count // 2)[..., None], axis=-1)[..., 0].astype(np.float32)
+
+
+def bilateral_filter(disparity: np.ndarray, *, sigma: float, threshold: float) -> np.ndarray:
+    """MC-CNN's ``mean2d`` (its "bilateral filter"): per pixel the mean of the disparities in a
+    ``(2 ceil(3 sigma) + 1)^2`` window weighted by ``exp(-(dx^2 + dy^2) / (2 sigma^2))``, over
+    the pixels inside the image whose disparity differs from the centre's by less than
+    ``threshold``. ``(H, W)`` -> float32 ``(H, W)``."""
+    d = np.asarray(disparity, np.float64)
+    if d.ndim != 2 or not sigma > 0 or not threshold > 0:
+        raise ValueError(f"bilateral_filter: need an (H, W) map, sigma > 0 and threshold > 0, got {d.shape}, {sigma}, {threshold}")
+    r = int(math.ceil(3 * sigma))
+    h, w = d.shape
+    padded = np.pad(d, r, constant_values=np.nan)
+    total = np.zeros((h, w))
+    weight = np.zeros((h, w))
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            k = math.exp(-(dx * dx + dy * dy) / (2 * sigma * sigma))
+            q = padded[r + dy: r + dy + h, r + dx: r + dx + w]
+            with np.errstate(invalid="ignore"):
+                ok = np.abs(q - d) < threshold  # False for NaN (outside)
+            total += np.where(ok, q, 0.0) * k
+            weight += ok * k
+    return (total / weight).astype(np.float32)  # the centre always counts
+
+
+# -------------------------------------------------------------------------------- pipeline
+
+
+def match(
+    f1: np.ndarray,
+    f2: np.ndarray,
+    left: np.ndarray,
+    right: np.ndarray,
+    *,
+    max_disparity: int,
+    group_sizes: Sequence[int] | None = None,
+    params: SGMParams = DEFAULT_PARAMS,
+) -> SGMResult:
+    """MC-CNN's stereo method on SAND features (module docstring): cost, cross-based
+    aggregation, SGM, the left-right check and interpolation, subpixel enhancement, median and
+    bilateral filters, each as ``params`` says.
+
+    Args:
+      f1, f2: ``(H, W, C)`` left and right dense features.
+      left, right: ``(H, W[, 3])`` the images (for the adaptive penalties and the crosses).
+      max_disparity: ``D``.
+      group_sizes: the features' channel groups (None: one group).
+      params: :class:`SGMParams`.
+
+    Returns:
+      :class:`SGMResult` (dense).
+    """
+    if not isinstance(params, SGMParams):
+        raise ValueError(f"match: params must be an SGMParams, got {type(params).__name__}")
+    cost_l = sand_cost(f1, f2, max_disparity=max_disparity, group_sizes=group_sizes)
+    h, w, n_disp = cost_l.shape
+    gray_l, gray_r = standardized_gray(left), standardized_gray(right)
+    if gray_l.shape != (h, w) or gray_r.shape != (h, w):
+        raise ValueError(f"match: images {gray_l.shape} and {gray_r.shape} do not match the features' {(h, w)}")
+    views = [("left", cost_l, left, right, gray_l, gray_r)]
+    if params.lr_check:
+        views.append(("right", stereo.right_view_cost(cost_l), right, left, gray_r, gray_l))
+    use_cbca = params.cbca_before or params.cbca_after
+    results = {}
+    for view, cost, ref, other, g_ref, g_other in views:
+        if use_cbca:
+            arms_ref = cross_arms(g_ref, distance=params.cbca_distance, intensity=params.cbca_intensity)
+            arms_other = cross_arms(g_other, distance=params.cbca_distance, intensity=params.cbca_intensity)
+            for _ in range(params.cbca_before):
+                cost = cbca(cost, arms_ref, arms_other, view=view)
+        cost = aggregate(cost, p1=params.p1, p2=params.p2, directions=params.directions,
+                         reference_image=ref, matched_image=other, tau=params.tau, q1=params.q1,
+                         q2=params.q2, slant=params.slant, view=view)
+        if use_cbca:
+            for _ in range(params.cbca_after):
+                cost = cbca(cost, arms_ref, arms_other, view=view)
+        results[view] = (cost, np.argmin(cost, axis=-1).astype(np.int32))
+    cost, raw = results["left"]
+    disparity = raw.astype(np.float32)
+    outliers = np.zeros((h, w), np.uint8)
+    if params.lr_check:
+        outliers = lr_outliers(raw, results["right"][1], n_disp)
+        disparity = interpolate_outliers(disparity, outliers)
+    if params.subpixel:
+        disparity = subpixel(np.rint(disparity), cost)
+    if params.median > 1:
+        disparity = median_filter(disparity, params.median)
+    if params.blur_sigma > 0:
+        disparity = bilateral_filter(disparity, sigma=params.blur_sigma, threshold=params.blur_threshold)
+    return SGMResult(disparity.astype(np.float32), np.ones((h, w), bool), outliers, raw)
