@@ -62,15 +62,29 @@ def mutual_nearest_neighbours(
       binary: Hamming distance on packed bits instead of Euclidean.
 
     Returns:
-      ``(M, 2)`` int64, in increasing ``i``.
+      ``(M, 2)`` int64, in increasing ``i``. A row holding a NaN or inf (in either set) never
+      matches, and the other rows match as if it were absent.
     """
-    if d1.shape[0] == 0 or d2.shape[0] == 0:
+    d1, d2 = np.asarray(d1), np.asarray(d2)
+    if d1.ndim != 2 or d2.ndim != 2 or d1.shape[1] != d2.shape[1]:
+        raise ValueError(f"mutual_nearest_neighbours: d1 (K1, D) and d2 (K2, D) must share D, "
+                         f"got {d1.shape} and {d2.shape}")
+    rows1, rows2 = _finite_rows(d1, binary), _finite_rows(d2, binary)
+    if rows1.size == 0 or rows2.size == 0:
         return np.zeros((0, 2), np.int64)
-    fwd, _ = nearest_neighbours(d1, d2, binary=binary)
-    bwd, _ = nearest_neighbours(d2, d1, binary=binary)
-    i = np.arange(d1.shape[0])
+    f1, f2 = d1[rows1], d2[rows2]
+    fwd, _ = nearest_neighbours(f1, f2, binary=binary)
+    bwd, _ = nearest_neighbours(f2, f1, binary=binary)
+    i = np.arange(f1.shape[0])
     keep = bwd[fwd] == i
-    return np.stack([i[keep], fwd[keep]], axis=1)
+    return np.stack([rows1[keep], rows2[fwd[keep]]], axis=1).astype(np.int64)
+
+
+def _finite_rows(d: np.ndarray, binary: bool) -> np.ndarray:
+    """Indices of the rows without NaN or inf (every row of packed binary descriptors)."""
+    if binary or not np.issubdtype(d.dtype, np.floating):
+        return np.arange(d.shape[0])
+    return np.flatnonzero(np.all(np.isfinite(d), axis=1))
 
 
 def fit_homography(record: PairRecord, *, tolerance: float = 0.05) -> np.ndarray:

@@ -35,6 +35,11 @@ Additions for sparse pipelines (keyword-only, off by default):
   do not exist for that row: a row without candidates never matches, one with a single candidate
   fails the ratio tests, and "mutual" is judged among the allowed pairs.
 
+Non-finite descriptors: a row of ``desc1`` or ``desc2`` holding a NaN or inf is treated as a
+masked row (it does not exist): it never matches, and every other row matches exactly as if it
+were absent. (Unmasked, one NaN row would make every distance comparison NaN and every row
+fail.) A NaN keypoint position under a ``window`` is never inside it.
+
 Memory: the distances are computed ``chunk_rows`` rows of ``desc1`` at a time (by default as
 many as keep a chunk under ``max_elements`` floats, 4 M), with the column-wise nearest and
 second-nearest carried through a ``lax.scan``, so 20k x 20k descriptors never form the full
@@ -78,18 +83,52 @@ ArrayLike = jax.Array | np.ndarray
 _MODES = ("nn", "mnn", "snn", "smnn")
 
 
-class Window(NamedTuple):
-    """Allowed displacements ``points2[j] - points1[i]``: ``dx_lo <= dx <= dx_hi`` and
-    ``dy_lo <= dy <= dy_hi``, in pixels (inclusive).
-
-    For a rectified stereo pair (left = 1, right = 2), disparities ``d = x1 - x2`` in
-    ``[d_min, d_max]`` within ``b`` rows are ``Window(-d_max, -d_min, -b, b)``.
-    """
-
+class _WindowFields(NamedTuple):
     dx_lo: float
     dx_hi: float
     dy_lo: float
     dy_hi: float
+
+
+class Window(_WindowFields):
+    """Allowed displacements ``points2[j] - points1[i]``: ``dx_lo <= dx <= dx_hi`` and
+    ``dy_lo <= dy <= dy_hi``, in pixels (inclusive; ``-inf``/``inf`` leave a side open).
+
+    For a rectified stereo pair (left = 1, right = 2), disparities ``d = x1 - x2`` in
+    ``[d_min, d_max]`` within ``b`` rows are ``Window(-d_max, -d_min, -b, b)``.
+
+    Raises:
+      ValueError: a bound that is NaN or not a number, or ``lo > hi`` (an empty window, which
+        would silently match nothing), naming the bound. Traced bounds (under ``jax.jit``) are
+        not checked.
+    """
+
+    __slots__ = ()
+
+    def __new__(cls, dx_lo: float, dx_hi: float, dy_lo: float, dy_hi: float) -> Window:
+        _check_window((dx_lo, dx_hi, dy_lo, dy_hi))
+        return super().__new__(cls, dx_lo, dx_hi, dy_lo, dy_hi)
+
+
+def _check_window(bounds) -> None:
+    """The checks of :class:`Window` on concrete ``(dx_lo, dx_hi, dy_lo, dy_hi)``."""
+    if len(bounds) != 4:
+        raise ValueError(f"window must be (dx_lo, dx_hi, dy_lo, dy_hi), got {len(bounds)} values")
+    if any(isinstance(v, jax.core.Tracer) for v in bounds):
+        return
+    values = []
+    for name, v in zip(_WindowFields._fields, bounds):
+        try:
+            f = float(v)
+        except (TypeError, ValueError):
+            raise ValueError(f"window: {name} must be a number, got {v!r}") from None
+        if np.isnan(f):
+            raise ValueError(f"window: {name} must be a number or +-inf, got nan")
+        values.append(f)
+    for axis in (0, 2):
+        if values[axis] > values[axis + 1]:
+            lo, hi = _WindowFields._fields[axis], _WindowFields._fields[axis + 1]
+            raise ValueError(f"window: {lo} {values[axis]:g} > {hi} {values[axis + 1]:g}, an empty window")
 
 
 # ------------------------------------------------------------------------------ keypoints
@@ -401,7 +440,8 @@ def match_masked(
       th: ratio threshold of ``snn``/``smnn`` (kept when ``ratio <= th``).
       binary: Hamming distance on packed bits.
       mask1, mask2: optional ``(N1,)``, ``(N2,)`` bool: rows that are False do not exist
-        (padding; kornia's ``match_smnn_batched`` masks).
+        (padding; kornia's ``match_smnn_batched`` masks). Rows with a NaN or inf value are
+        masked the same way: they never match, and the other rows match as without them.
       points1, points2: ``(N1, 2)``, ``(N2, 2)`` keypoint positions, needed with ``window``.
       window: allowed displacements ``points2[j] - points1[i]`` (:class:`Window`).
       chunk_rows: rows of desc1 per distance chunk; default ``max_elements // N2``.
@@ -424,9 +464,11 @@ def match_masked(
                 f"match_masked: points1 must be ({n1}, 2) and points2 ({n2}, 2), got "
                 f"{points1.shape} and {points2.shape}"
             )
+        try:
+            _check_window(tuple(window))
+        except ValueError as e:
+            raise ValueError(f"match_masked: {e}") from None
         window = jnp.asarray(tuple(window), jnp.float32)
-        if window.shape != (4,):
-            raise ValueError(f"match_masked: window must be (dx_lo, dx_hi, dy_lo, dy_hi), got {window.shape}")
     else:
         points1 = points2 = None
     valid1 = jnp.ones((n1,), bool) if mask1 is None else jnp.asarray(mask1, bool)
@@ -460,6 +502,9 @@ def _match_all(desc1, desc2, valid1, valid2, points1, points2, window, th, *, bi
     (so that the host does no per-op dispatch): ``scores (4, N1, 1)``, ``indices (N1, 2)``,
     ``valid (4, N1)`` in the order of ``_MODES``."""
     n1 = desc1.shape[0]
+    if not binary:  # a non-finite row never matches; zeroed, it cannot turn others' distances NaN
+        desc1, valid1 = _mask_non_finite(desc1, valid1)
+        desc2, valid2 = _mask_non_finite(desc2, valid2)
     desc1, valid1 = _pad_rows(desc1, m1), _pad_rows(valid1, m1)
     desc2, valid2 = _pad_rows(desc2, m2), _pad_rows(valid2, m2)
     if points1 is not None:
@@ -472,6 +517,11 @@ def _match_all(desc1, desc2, valid1, valid2, points1, points2, window, th, *, bi
     valid = jnp.stack([v[:n1] for _, v in selected])
     indices = jnp.stack([jnp.arange(n1, dtype=jnp.int32), c.index[:n1]], axis=1)
     return scores, indices, valid
+
+
+def _mask_non_finite(desc: jax.Array, valid: jax.Array) -> tuple[jax.Array, jax.Array]:
+    finite = jnp.all(jnp.isfinite(desc), axis=1)
+    return jnp.where(finite[:, None], desc, jnp.zeros((), desc.dtype)), valid & finite
 
 
 def _bucket(n: int) -> int:

@@ -341,6 +341,9 @@ class VOConfig:
             v = getattr(self, name)
             if v is not None and not (np.isfinite(v) and v > 0):
                 raise ValueError(f"VOConfig: {name} must be None or a finite number > 0, got {v!r}")
+        if self.max_disparity is not None and self.max_disparity <= self.min_disparity:
+            raise ValueError(f"VOConfig: max_disparity {self.max_disparity} must exceed min_disparity "
+                             f"{self.min_disparity}")
 
 
 class Trajectory(NamedTuple):

@@ -193,6 +193,46 @@ def test_bad_inputs_name_the_problem():
         matching.match_masked(a, a, mode="knn")
 
 
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_rows_never_match_and_leave_the_others_unchanged(bad):
+    """One NaN or inf row in either set is a masked row: it never matches, and every other
+    row's match is the one it has without it (unmasked, one NaN made every row fail)."""
+    from sand_jax.keypoint_matching import mutual_nearest_neighbours
+
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(40, 16)).astype(np.float32)
+    b = np.concatenate([a[rng.permutation(40)] + 0.1 * rng.normal(size=(40, 16)),
+                        rng.normal(size=(10, 16))]).astype(np.float32)  # most rows have a twin
+    a_bad, b_bad = a.copy(), b.copy()
+    a_bad[3, 5] = bad
+    b_bad[7, 0] = bad
+    keep_a, keep_b = np.delete(np.arange(40), 3), np.delete(np.arange(50), 7)
+    for mode in MODES:
+        dist, idx = call(mode, a_bad, b_bad)
+        want_dist, want_idx = call(mode, a[keep_a], b[keep_b])
+        assert len(want_idx) > 5
+        np.testing.assert_array_equal(idx, np.stack([keep_a[want_idx[:, 0]], keep_b[want_idx[:, 1]]], axis=1))
+        np.testing.assert_allclose(dist, want_dist, rtol=1e-5)
+    got = mutual_nearest_neighbours(a_bad, b_bad)
+    want = mutual_nearest_neighbours(a[keep_a], b[keep_b])
+    assert len(want) > 5
+    np.testing.assert_array_equal(got, np.stack([keep_a[want[:, 0]], keep_b[want[:, 1]]], axis=1))
+
+
+def test_bad_windows_are_refused_naming_the_bound():
+    a = np.zeros((4, 8), np.float32)
+    p = np.zeros((4, 2), np.float32)
+    with pytest.raises(ValueError, match="window: dx_lo must be a number or \\+-inf, got nan"):
+        matching.Window(np.nan, 1, 0, 1)
+    with pytest.raises(ValueError, match="window: dy_lo 2 > dy_hi 1, an empty window"):
+        matching.Window(0, 1, 2, 1)
+    with pytest.raises(ValueError, match="match_masked: window: dx_hi must be a number or"):
+        matching.match_nn(a, a, points1=p, points2=p, window=(0, np.nan, 0, 1))
+    with pytest.raises(ValueError, match="window must be"):
+        matching.match_nn(a, a, points1=p, points2=p, window=(0, 1, 0))
+    assert matching.Window(-np.inf, np.inf, 0, 0).dx_hi == np.inf  # open sides are fine
+
+
 def test_kornia_gives_the_same_matches(float_sets, hamming_sets):
     torch = pytest.importorskip("torch")
     kf = pytest.importorskip("kornia.feature")
