@@ -13,33 +13,48 @@ layout of :class:`sand_jax.data.DisparityPairs`: ``image_2/ image_3/ disp_occ_0/
 PFM). With no arguments: about 20 minutes on a 2-core CPU, then a closing evaluation on
 held-out rendered pairs against WTA on the same features (``RUN/evaluation.json``).
 
+``--features`` is any MODEL (:mod:`sand_jax.models`; ``""``: ``random:--n-dims`` seeded by
+``--seed``). The loop (resume from the newest intact checkpoint, metrics, guards, checkpoints)
+is :mod:`train.finetune`'s; this module is the task: the data, the head, its loss and the
+closing evaluation.
+
 Data and keys depend only on ``(seed, step)``: the pairs of step ``s`` are records
 ``s * batch_size + b``, so a resumed run (the same command and ``--workdir``) continues exactly.
+A record that cannot be read (a corrupt or mismatched pair) or whose crop has no valid disparity
+pixel is replaced by the next candidate of a deterministic sequence (as ``train.main`` does,
+:func:`sand_jax.data.loader.candidate_index`) and counted in ``metrics.jsonl``; the first
+record is checked before anything is written, so data that yields none is refused (exit 2).
 
-Exit codes: 0 done, 2 bad settings (nothing written), 3 the run stopped on a non-finite loss or
-non-finite state at a checkpoint (a batch norm's running variance can overflow under a finite loss).
+Exit codes: 0 done, 2 bad settings or data (nothing written), 3 the run stopped on a non-finite
+loss or non-finite state at a checkpoint (a batch norm's running variance can overflow under a
+finite loss).
 """
 
 from __future__ import annotations
 
-import concurrent.futures
 import dataclasses
 import functools
-import json
-import math
 import os
 import sys
 import time
 from pathlib import Path
 from typing import Any, Callable
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from sand_jax import heads, protocol, stereo
+from sand_jax.data import formats
+from sand_jax.data.dense_maps import DisparityPairs, read_disparity
+from sand_jax.data.loader import candidate_index
 from sand_jax.data.record import DataError
-from train import rundir
-from train.rundir import METRICS_FILE, TrainingError
+from sand_jax.data.rendered_stereo import CLASSES, RenderedStereo
+from train import finetune, rundir
 from train.disparity_config import ConfigError, DisparityConfig, parse_args
+from train.rundir import METRICS_FILE, TrainingError  # noqa: F401 (re-exported)
 
+MAX_CANDIDATES = 16  # records tried for one batch slot before the data is declared unusable
 
 
 # ----------------------------------------------------------------------------------- data
@@ -54,22 +69,14 @@ class KittiStereoCrops:
     """
 
     def __init__(self, config: DisparityConfig) -> None:
-        from sand_jax.data.dense_maps import DisparityPairs
-
         self.pairs = DisparityPairs(config.data_root, left_dir=config.left_dir, right_dir=config.right_dir,
                                     disparity_dir=config.disparity_dir)
         self.crop_hw = config.crop_hw
 
     def get(self, seed: int, index: int) -> dict[str, np.ndarray]:
-        from sand_jax.data import formats
-
         left_path, right_path, map_path = self.pairs.paths(index)
         left, right = formats.read_image(left_path), formats.read_image(right_path)
-        if map_path.lower().endswith(".png"):
-            disparity, valid = formats.read_kitti_disparity(map_path)
-        else:
-            disparity = formats.read_pfm(map_path)
-            valid = np.isfinite(disparity) & (disparity > 0)
+        disparity, valid = read_disparity(map_path)
         h, w = self.crop_hw
         if left.shape != right.shape or disparity.shape != left.shape[:2] or left.shape[0] < h or left.shape[1] < w:
             raise DataError(f"{left_path}: images {left.shape}, {right.shape} and map {disparity.shape} "
@@ -85,8 +92,6 @@ class RenderedPairs:
     """:class:`sand_jax.data.rendered_stereo.RenderedStereo` records as training examples."""
 
     def __init__(self, config: DisparityConfig, *, strength: float | None = None) -> None:
-        from sand_jax.data.rendered_stereo import RenderedStereo
-
         self.source = RenderedStereo(image_hw=config.crop_hw, max_disparity=config.data_disparity or config.max_disparity,
                                      strength=config.augment if strength is None else strength)
 
@@ -100,46 +105,74 @@ def build_source(config: DisparityConfig):
     return RenderedPairs(config) if config.data == "rendered" else KittiStereoCrops(config)
 
 
-def make_batch(source, config: DisparityConfig, step: int) -> dict[str, np.ndarray]:
-    """The batch of ``step``: records ``step * batch_size + b`` of the run's seed, stacked; the
-    loss's valid pixels are PSMNet's ``0 < d < max_disparity``."""
-    records = [source.get(config.seed, step * config.batch_size + b) for b in range(config.batch_size)]
+def usable_record(source, config: DisparityConfig, index: int, stats: dict[str, Any]) -> dict[str, np.ndarray]:
+    """The record used for batch slot ``index``: the first candidate
+    (:func:`sand_jax.data.loader.candidate_index`) that reads and, for ``--task disparity``,
+    has a valid pixel ``0 < d < max_disparity``. Skips are counted in ``stats``
+    (``skipped_corrupt``, ``skipped_no_valid``, ``errors``). Raises :class:`DataError` (one
+    line) when none of :data:`MAX_CANDIDATES` is usable."""
+    corrupt = no_valid = 0
+    last = ""
+    for attempt in range(MAX_CANDIDATES):
+        candidate = candidate_index(config.seed, index, attempt)
+        try:
+            record = source.get(config.seed, candidate)
+        except DataError as e:
+            corrupt += 1
+            last = str(e)
+            stats["errors"].append(f"record {candidate}: {e}")
+            continue
+        d = np.asarray(record["disparity"])
+        with np.errstate(invalid="ignore"):
+            if config.task == "disparity" and not np.any(np.isfinite(d) & (d > 0) & (d < config.max_disparity)):
+                no_valid += 1
+                continue
+        stats["skipped_corrupt"] += corrupt
+        stats["skipped_no_valid"] += no_valid
+        return record
+    why = [f"{corrupt} could not be read" + (f" (last: {last})" if corrupt else "")]
+    if no_valid:
+        why.append(f"{no_valid} have no valid disparity pixel (0 < d < {config.max_disparity}) in the crop")
+    raise DataError(f"no usable pair for record {index} after {MAX_CANDIDATES} candidates: {'; '.join(why)}")
+
+
+def new_stats() -> dict[str, Any]:
+    return {"skipped_corrupt": 0, "skipped_no_valid": 0, "errors": []}
+
+
+def make_batch(source, config: DisparityConfig, step: int, stats: dict[str, Any] | None = None) -> dict[str, np.ndarray]:
+    """The batch of ``step``: the usable records (:func:`usable_record`) of slots
+    ``step * batch_size + b`` of the run's seed, stacked; the loss's valid pixels are PSMNet's
+    ``0 < d < max_disparity``. Skips are counted in ``stats``."""
+    stats = new_stats() if stats is None else stats
+    records = [usable_record(source, config, step * config.batch_size + b, stats) for b in range(config.batch_size)]
     batch = {k: np.stack([r[k] for r in records]) for k in ("left", "right", "disparity", "labels")}
     d = batch["disparity"]
-    batch["valid"] = np.isfinite(d) & (d > 0) & (d < config.max_disparity)
+    with np.errstate(invalid="ignore"):
+        batch["valid"] = np.isfinite(d) & (d > 0) & (d < config.max_disparity)
     batch["disparity"] = np.where(batch["valid"], d, 0.0).astype(np.float32)
     return batch
 
 
-# ------------------------------------------------------------------------------- features
+def check_source(source, config: DisparityConfig) -> None:
+    """Reads the first batch slot's record as training will: data that yields no usable record
+    is a :class:`ConfigError` before anything is written."""
+    try:
+        usable_record(source, config, 0, new_stats())
+    except DataError as e:
+        raise ConfigError(f"data ({config.data}): {e}") from None
 
 
-def load_features(config: DisparityConfig, key) -> tuple[dict, tuple[int, ...], bool, str]:
-    """``(variables, group_sizes, l2_normalize, description)`` of the SAND branch to start from."""
-    import sand_jax
-    from sand_jax import checkpoint, protocol
-
-    if not config.features:
-        return sand_jax.init(key, config.n_dims), (config.n_dims,), False, f"random {config.n_dims}D SAND network"
-    path = Path(config.features)
-    if not path.exists():
-        raise ConfigError(f"features: no such run directory or checkpoint (got {config.features!r})")
-    if path.is_file():
-        variables = checkpoint.load_torch(path)
-        n = sand_jax.n_dims_of(variables)
-        return variables, (n,), False, f"published checkpoint {path}"
-    variables, stored = checkpoint.load(path)
-    n = sand_jax.n_dims_of(variables)
-    sizes, names = protocol.channel_groups(stored, n)
-    return variables, sizes, bool(stored.get("l2_normalize")), f"run {path} step {stored['step']} ({'+'.join(names) or n})"
+# ------------------------------------------------------------------------------- the head
 
 
-# ------------------------------------------------------------------------------ the steps
+def load_features(config: DisparityConfig, key) -> finetune.Branch:
+    """The SAND branch ``(variables, group_sizes, l2_normalize, description)`` to start from:
+    ``--features`` (``""``: ``random:--n-dims``, drawn with ``key``)."""
+    return finetune.load_branch(config.features or f"random:{config.n_dims}", key)
 
 
 def n_classes_of(config: DisparityConfig) -> int:
-    from sand_jax.data.rendered_stereo import CLASSES
-
     return len(CLASSES) if config.task == "segmentation" else 0
 
 
@@ -151,13 +184,6 @@ def head_config(config: DisparityConfig) -> dict[str, Any]:
             "disparity_levels": config.disparity_levels}
 
 
-def _optimizer(lr: float, clip: float):
-    import optax
-
-    parts = [optax.clip_by_global_norm(clip)] if clip > 0 else []
-    return optax.chain(*parts, optax.adam(lr))
-
-
 def step_key(config: DisparityConfig) -> DisparityConfig:
     """``config`` with every field the steps do not depend on (all but the model and optim
     sections and the crop size) at its default: equal keys, equal compiled steps."""
@@ -166,50 +192,49 @@ def step_key(config: DisparityConfig) -> DisparityConfig:
     return dataclasses.replace(config, **{f.name: f.default for f in dataclasses.fields(config) if f.name not in keep})
 
 
-def make_steps(config: DisparityConfig, group_sizes: tuple[int, ...], l2_normalize: bool,
-               compiler_options: tuple[tuple[str, Any], ...] = ()):
-    """``(init_state, frozen_step, finetune_step)``; both steps are ``(state, batch) -> (state,
-    metrics)``, jitted with the state donated. The frozen step takes no gradient through the
-    SAND branch; the fine-tuning step updates it with its own Adam (started at fine-tuning).
-    Cached: runs in one process whose configs differ only in data or bookkeeping (tests,
-    resumed runs) share the compiled steps."""
-    return _make_steps(step_key(config), tuple(group_sizes), bool(l2_normalize), tuple(compiler_options))
+@dataclasses.dataclass(frozen=True)
+class CostVolumeHead:
+    """The cost-volume head as :func:`train.finetune.make_steps` sees it (a
+    :class:`train.finetune.Head`): built from a :func:`step_key` config. The batch holds
+    ``left``, ``right`` ``(B, H, W, 3)``, ``disparity`` and ``valid`` ``(B, H, W)`` and ``labels``
+    ``(B, H, W)``; the branch's input stacks the left views over the right ones."""
 
+    config: DisparityConfig
+    finetunes: bool = True
 
-@functools.lru_cache(maxsize=4)
-def _make_steps(config: DisparityConfig, group_sizes: tuple[int, ...], l2_normalize: bool,
-                compiler_options: tuple[tuple[str, Any], ...]):
-    import jax
-    import jax.numpy as jnp
-    import optax
+    @property
+    def learning_rate(self) -> float:
+        return self.config.learning_rate
 
-    import sand_jax
-    from sand_jax import heads
+    @property
+    def feature_lr_scale(self) -> float:
+        return self.config.feature_lr_scale
 
-    net = heads.head_from_config(head_config(config))
-    tx_head = _optimizer(config.learning_rate, config.grad_clip)
-    tx_sand = _optimizer(config.learning_rate * config.feature_lr_scale, config.grad_clip)
-    b = config.batch_size
+    @property
+    def grad_clip(self) -> float:
+        return self.config.grad_clip
 
-    def dense_of(sand_variables, images):
-        d = sand_jax.features(sand_variables, images)
-        return sand_jax.normalize_groups(d, group_sizes) if l2_normalize else d
+    @functools.cached_property
+    def net(self):
+        return heads.head_from_config(head_config(self.config))
 
-    def skip_of(f1):
-        return heads.downsample_features(f1, net.downsample, pooling=net.pooling) if config.skip else None
+    def _skip(self, f1):
+        return heads.downsample_features(f1, self.net.downsample, pooling=self.net.pooling) if self.config.skip else None
 
-    def init_state(key, sand_variables):
-        h, w = config.crop_hw
-        x = jnp.zeros((b, h, w, sum(group_sizes)), jnp.float32)
-        head = heads.init_net(key, net, x, x, skip_of(x))
-        return {"step": jnp.zeros((), jnp.int32), "variables": sand_variables, "head": head,
-                "opt_head": tx_head.init(head["params"]), "opt_sand": tx_sand.init(sand_variables["params"])}
+    def init(self, key, n_channels: int) -> dict:
+        h, w = self.config.crop_hw
+        x = jnp.zeros((self.config.batch_size, h, w, n_channels), jnp.float32)
+        return heads.init_net(key, self.net, x, x, self._skip(x))
 
-    def head_loss(head_params, head_stats, dense, batch):
-        f1, f2 = dense[:b], dense[b:]
-        out, updates = net.apply({"params": head_params, "batch_stats": head_stats}, f1, f2, skip_of(f1),
-                                 train=True, mutable=["batch_stats"])
-        if config.task == "disparity":
+    def images(self, batch):
+        return jnp.concatenate([batch["left"], batch["right"]], axis=0)
+
+    def loss(self, params, batch_stats, inputs, batch, state):
+        b = self.config.batch_size
+        f1, f2 = inputs[:b], inputs[b:]
+        out, updates = self.net.apply({"params": params, "batch_stats": batch_stats}, f1, f2, self._skip(f1),
+                                      train=True, mutable=["batch_stats"])
+        if self.config.task == "disparity":
             loss = heads.disparity_loss(out, batch["disparity"], batch["valid"])
             err = jnp.abs(out[-1] - batch["disparity"])
             n = jnp.maximum(batch["valid"].sum(), 1)
@@ -222,41 +247,49 @@ def _make_steps(config: DisparityConfig, group_sizes: tuple[int, ...], l2_normal
             metrics = {"pixel_accuracy": 100.0 * hit.sum() / jnp.maximum(labelled.sum(), 1)}
         return loss, (metrics, updates["batch_stats"])
 
-    def images_of(batch):
-        return jnp.concatenate([batch["left"], batch["right"]], axis=0)
 
-    def frozen_step(state, batch):
-        dense = jax.lax.stop_gradient(dense_of(state["variables"], images_of(batch)))
-        head = state["head"]
-        (loss, (metrics, stats)), g = jax.value_and_grad(head_loss, has_aux=True)(
-            head["params"], head["batch_stats"], dense, batch)
-        updates, opt_head = tx_head.update(g, state["opt_head"], head["params"])
-        new = {**state, "step": state["step"] + 1, "opt_head": opt_head,
-               "head": {"params": optax.apply_updates(head["params"], updates), "batch_stats": stats}}
-        return new, {**metrics, "loss": loss, "grad_norm": optax.tree.norm(g)}
-
-    def finetune_step(state, batch):
-        head, sand = state["head"], state["variables"]
-
-        def full_loss(head_params, sand_params):
-            dense = dense_of({"params": sand_params, "batch_stats": sand["batch_stats"]}, images_of(batch))
-            return head_loss(head_params, head["batch_stats"], dense, batch)
-
-        (loss, (metrics, stats)), (g_head, g_sand) = jax.value_and_grad(full_loss, argnums=(0, 1), has_aux=True)(
-            head["params"], sand["params"])
-        up_head, opt_head = tx_head.update(g_head, state["opt_head"], head["params"])
-        up_sand, opt_sand = tx_sand.update(g_sand, state["opt_sand"], sand["params"])
-        new = {"step": state["step"] + 1, "opt_head": opt_head, "opt_sand": opt_sand,
-               "head": {"params": optax.apply_updates(head["params"], up_head), "batch_stats": stats},
-               "variables": {"params": optax.apply_updates(sand["params"], up_sand), "batch_stats": sand["batch_stats"]}}
-        return new, {**metrics, "loss": loss, "grad_norm": optax.tree.norm((g_head, g_sand))}
-
-    options = dict(compiler_options) or None
-    return (init_state, jax.jit(frozen_step, donate_argnums=0, compiler_options=options),
-            jax.jit(finetune_step, donate_argnums=0, compiler_options=options))
+def make_steps(config: DisparityConfig, group_sizes: tuple[int, ...], l2_normalize: bool,
+               compiler_options: tuple[tuple[str, Any], ...] = ()):
+    """``(init_state, frozen_step, finetune_step)`` of :func:`train.finetune.make_steps` for this
+    config's head (``init_state(key, sand_variables)``; the steps take the batches of
+    :func:`make_batch` restricted to ``left, right, disparity, valid, labels``)."""
+    return finetune.make_steps(CostVolumeHead(step_key(config)), tuple(group_sizes), bool(l2_normalize),
+                               tuple(compiler_options))
 
 
-# ------------------------------------------------------------------------------ run folder
+# -------------------------------------------------------------------------------- the task
+
+
+BATCH_KEYS = ("left", "right", "disparity", "valid", "labels")
+
+
+class DisparityTask(finetune.Task):
+    """A ``train.disparity`` run for :func:`train.finetune.train`."""
+
+    kind = "disparity"
+    what = "a train.disparity config"
+    shown = ("loss", "epe", "bad_3", "pixel_accuracy")
+
+    def __init__(self, config: DisparityConfig, source, branch: finetune.Branch) -> None:
+        super().__init__(config, CostVolumeHead(step_key(config)), branch, finetune_from=config.finetune_after,
+                         stored=head_config(config))
+        self.source = source
+
+    def describe(self) -> str:
+        c = self.config
+        return (f"a {c.task} head (width {c.width}, D {c.max_disparity}) on {self.branch.description}, "
+                f"'{c.data}' {c.crop_hw[0]}x{c.crop_hw[1]}")
+
+    def batch(self, step: int, phase: str):
+        stats = new_stats()
+        batch = make_batch(self.source, self.config, step, stats)
+        return {k: batch[k] for k in BATCH_KEYS}, stats
+
+    def evaluate(self, state: dict, seconds: dict[str, float]) -> dict[str, Any] | None:
+        if self.config.eval_pairs <= 0:
+            return None
+        return evaluate_rendered(state, self.config, self.branch.group_sizes, self.branch.l2_normalize,
+                                 seed=protocol.EVAL_SEED)
 
 
 def default_workdir(config: DisparityConfig) -> Path:
@@ -264,15 +297,8 @@ def default_workdir(config: DisparityConfig) -> Path:
 
 
 def prepare_workdir(config, workdir: Path) -> bool:
-    """:func:`train.rundir.prepare_workdir` for this trainer's config."""
-    return rundir.prepare_workdir(config, workdir, what="a train.disparity config")
-
-
-def _fmt_time(seconds: float) -> str:
-    return "--:--" if not math.isfinite(seconds) else f"{int(seconds) // 60:d}:{int(seconds) % 60:02d}"
-
-
-# ------------------------------------------------------------------------------ the loop
+    """:func:`train.rundir.prepare_workdir` for this trainer's config and kind."""
+    return rundir.prepare_workdir(config, workdir, what=DisparityTask.what, kind=DisparityTask.kind)
 
 
 def train_and_evaluate(
@@ -298,92 +324,18 @@ def train_and_evaluate(
     Returns:
       ``{'workdir', 'step', 'metrics' (last logged), 'evaluation' (or None)}``.
     """
-    import jax
-
-    from sand_jax import checkpoint as ckpt
-    from sand_jax import protocol
-
     workdir = Path(workdir) if workdir is not None else default_workdir(config)
     if source is None:
         source = build_source(config)  # data paths are checked before anything is written
-    init_key, head_key = jax.random.split(jax.random.key(config.seed))
-    sand_variables, group_sizes, l2, described = load_features(config, init_key)
-    resumed = prepare_workdir(config, workdir)
-    init_state, frozen_step, finetune_step = make_steps(config, group_sizes, l2, compiler_options)
-    # Committed to the device, as a restored state is: both then hit one compiled step.
-    state = jax.device_put(init_state(head_key, sand_variables), jax.devices()[0])
-    mngr = ckpt.manager(workdir, keep=config.keep_checkpoints)
-    start = 0
-    if resumed and mngr.latest_step() is not None:
-        start = int(mngr.latest_step())
-        # The initial state's shardings and weak types: the restored state then hits the
-        # steps' compile cache.
-        abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=a.sharding,
-                                                               weak_type=a.weak_type), state)
-        state = ckpt.read_step(mngr, start, abstract)
-        log(f"resumed {workdir} from step {start}")
-    stored_config = ckpt.checkpoint_config({**config.to_json(), **head_config(config),
-                                            "group_sizes": list(group_sizes), "l2_normalize": l2}, state["variables"])
-    end = config.steps if stop_after is None else min(config.steps, stop_after)
-    log(f"training a {config.task} head (width {config.width}, D {config.max_disparity}) on {described}, "
-        f"'{config.data}' {config.crop_hw[0]}x{config.crop_hw[1]}, steps {start}..{config.steps} "
-        f"(SAND frozen until {config.finetune_after}); run: {workdir}")
-    last: dict[str, Any] = {}
-    pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)  # renders the next batch during a step
-    try:
-        pending = pool.submit(make_batch, source, config, start) if start < end else None
-        t0, window_t0, window = time.perf_counter(), time.perf_counter(), 0
-        for step in range(start, end):
-            batch = pending.result()
-            pending = pool.submit(make_batch, source, config, step + 1) if step + 1 < end else None
-            step_fn = frozen_step if step < config.finetune_after else finetune_step
-            new_state, metrics = step_fn(state, {k: batch[k] for k in ("left", "right", "disparity", "valid", "labels")})
-            host = {k: float(v) for k, v in jax.device_get(metrics).items()}
-            if not math.isfinite(host["loss"]):
-                raise TrainingError(f"non-finite loss ({host['loss']}) at step {step}; stopped without saving it. "
-                                    f"The last good checkpoint is step {mngr.latest_step()} in {workdir}")
-            state, done = new_state, step + 1
-            window += 1
-            if done % config.log_every == 0 or done == end:
-                now = time.perf_counter()
-                host.update(step=done, steps_per_second=window / max(now - window_t0, 1e-9),
-                            phase="frozen" if step < config.finetune_after else "finetune")
-                window_t0, window = now, 0
-                with (workdir / METRICS_FILE).open("a") as f:
-                    f.write(json.dumps(host) + "\n")
-                rate = (done - start) / max(now - t0, 1e-9)
-                shown = " ".join(f"{k} {host[k]:.3f}" for k in ("loss", "epe", "bad_3", "pixel_accuracy") if k in host)
-                log(f"[{done}/{config.steps}] {host['phase']} {shown} {rate:.2f} steps/s "
-                    f"ETA {_fmt_time((config.steps - done) / rate if rate > 0 else math.inf)}")
-                last = host
-            if (done % config.checkpoint_every == 0 or done == end) and done not in mngr.all_steps():
-                # A finite loss does not mean finite state: a batch norm's running variance can
-                # overflow while its normalised output (x / sqrt(inf) = 0) keeps the loss finite.
-                bad = ckpt.first_non_finite(state)
-                if bad is not None:
-                    raise TrainingError(f"non-finite values in {bad} at step {done}; stopped without saving it. "
-                                        f"The last good checkpoint is step {mngr.latest_step()} in {workdir}")
-                ckpt.write_step(mngr, done, state, stored_config)
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
-        mngr.close()
-    final_step = int(jax.device_get(state["step"]))
-    log(f"saved step {final_step} to {workdir / ckpt.CHECKPOINT_SUBDIR}")
-    evaluation = None
-    if final_step >= config.steps and config.eval_pairs > 0:
-        evaluation = evaluate_rendered(jax.device_get(state), config, group_sizes, l2, seed=protocol.EVAL_SEED)
-        (workdir / "evaluation.json").write_text(json.dumps(evaluation, indent=2))
-        log("held-out rendered pairs: " + json.dumps(evaluation["summary"]))
-    log(f"run directory: {workdir}")
-    return {"workdir": str(workdir), "step": final_step, "metrics": last, "evaluation": evaluation}
+    check_source(source, config)
+    branch = load_features(config, finetune.run_keys(config.seed)[0])
+    return finetune.train(DisparityTask(config, source, branch), workdir, log=log, stop_after=stop_after,
+                          compiler_options=compiler_options)
 
 
 def evaluate_rendered(state: dict, config: DisparityConfig, group_sizes, l2: bool, *, seed: int) -> dict[str, Any]:
     """The head (and, for disparity, WTA on the same features) on ``config.eval_pairs`` held-out
     rendered pairs of the training size (drawn with ``seed``, which training never uses)."""
-    from sand_jax import heads, protocol, stereo
-    from sand_jax.data.rendered_stereo import CLASSES
-
     source = RenderedPairs(config, strength=config.augment)
     net = heads.head_from_config(head_config(config))
     dense = protocol.dense_function(state["variables"], group_sizes=group_sizes, l2_normalize=l2)

@@ -5,26 +5,20 @@ anything is written (:class:`ConfigError` names the first impossible setting; ex
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
 import math
-import typing
 from typing import Any
 
-from train.config import ConfigError, dataclass_from_json, dataclass_to_json, field_parser
+from train import config_base
+from train.config_base import SECTIONS, ConfigError, SectionedConfig, checker, validate_loop  # noqa: F401 (re-exported)
+from train.config_base import field as _field
 
 TASKS = ("disparity", "segmentation")
 DATA_SOURCES = ("rendered", "disparity")
-SECTIONS = ("model", "optim", "data", "run")
-
-
-def _field(section: str, default: Any) -> Any:
-    return dataclasses.field(default=default, metadata={"section": section})
 
 
 @dataclasses.dataclass(frozen=True)
-class DisparityConfig:
+class DisparityConfig(SectionedConfig):
     """Every knob of a cost-volume head run (defaults: the ~20-CPU-minute disparity run).
 
     Sections: ``model`` (the SAND branch it starts from and the head), ``optim`` (the update
@@ -32,8 +26,9 @@ class DisparityConfig:
     """
 
     task: str = _field("model", "disparity")  # disparity | segmentation
-    # The SAND branch: a train.main run directory (or one of its checkpoints), a published
-    # PyTorch checkpoint (.pt/.pth), or "" for a random SAND network of n_dims channels.
+    # The SAND branch: a MODEL (sand_jax.models: a run directory or step folder, a .pt/.pth
+    # file, random:N[:SEED], init:RUN, pretrained:NAME), or "" for random:n_dims (random:N
+    # without a SEED is seeded by --seed, train.finetune.load_branch).
     features: str = _field("model", "")
     n_dims: int = _field("model", 32)  # only for features = "" (random)
     max_disparity: int = _field("model", 32)  # D at training resolution; a multiple of 16
@@ -77,23 +72,13 @@ class DisparityConfig:
     keep_checkpoints: int = _field("run", 2)
     eval_pairs: int = _field("run", 8)  # held-out rendered pairs of the closing evaluation (0: skip)
 
-    def section(self, name: str) -> dict[str, Any]:
-        if name not in SECTIONS:
-            raise ValueError(f"unknown config section {name!r}; choose from {SECTIONS}")
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.metadata["section"] == name}
-
-    def to_json(self) -> dict[str, Any]:
-        return dataclass_to_json(self)
-
 
 def validate(c: DisparityConfig) -> None:
     """Raises :class:`ConfigError` naming the first impossible setting (paths are checked when
     the source and the features are built, still before anything is written)."""
 
-    def need(ok: bool, field: str, why: str) -> None:
-        if not ok:
-            raise ConfigError(f"{field.replace('_', '-')}: {why} (got {getattr(c, field)!r})")
-
+    need = checker(c)
+    validate_loop(c, need)
     need(c.task in TASKS, "task", f"must be one of {', '.join(TASKS)}")
     need(c.data in DATA_SOURCES, "data", f"must be one of {', '.join(DATA_SOURCES)}")
     need(c.data != "disparity" or bool(c.data_root), "data_root", "--data disparity needs --data-root DIR")
@@ -111,49 +96,26 @@ def validate(c: DisparityConfig) -> None:
     need(c.width >= 1, "width", "must be at least 1")
     need(c.pooling in ("average", "strided"), "pooling", "must be average or strided")
     need(c.conv_impl in ("matmul", "lax"), "conv_impl", "must be matmul or lax")
-    need(c.steps >= 1, "steps", "must be at least 1")
-    need(0 < c.learning_rate < math.inf, "learning_rate", "must be finite and positive")
     need(0 <= c.finetune_after <= c.steps, "finetune_after", f"must be in [0, steps = {c.steps}] (steps: never)")
-    need(0 <= c.feature_lr_scale < math.inf, "feature_lr_scale", "must be finite and non-negative")
-    need(c.batch_size >= 1, "batch_size", "must be at least 1")
     need(c.grad_clip >= 0, "grad_clip", "must be non-negative (0 disables)")
     need(0 <= c.augment < math.inf, "augment", "must be finite and non-negative")
-    need(0 <= c.seed < 2**32, "seed", "must be in [0, 2**32)")
-    need(c.log_every >= 1, "log_every", "must be at least 1")
-    need(c.checkpoint_every >= 1, "checkpoint_every", "must be at least 1")
-    need(c.keep_checkpoints >= 1, "keep_checkpoints", "must be at least 1")
     need(c.eval_pairs >= 0, "eval_pairs", "must be non-negative")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="python -m train.disparity",
-        description="Train a cost-volume head (disparity or segmentation) on SAND features.",
-    )
-    parser.add_argument("--workdir", default=None, help="run directory (default: runs/disparity-<task>-<time>); "
-                        "an existing run with the same config is resumed")
-    hints = typing.get_type_hints(DisparityConfig)
-    for f in dataclasses.fields(DisparityConfig):
-        shown = ",".join(map(str, f.default)) if isinstance(f.default, tuple) else f.default
-        parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=field_parser(hints[f.name]),
-                            default=None, metavar=f.name.upper(), help=f"(default: {shown!r})")
-    return parser
+def build_parser():
+    return config_base.build_parser(
+        DisparityConfig, prog="python -m train.disparity", workdir_default="runs/disparity-<task>-<time>",
+        description="Train a cost-volume head (disparity or segmentation) on SAND features.")
 
 
 def parse_args(argv: list[str] | None) -> tuple[DisparityConfig, str | None]:
     """Flags -> a validated config and the workdir (None: default). Bad flags exit 2 (argparse)."""
-    ns = build_parser().parse_args(argv)
-    values = {k: v for k, v in vars(ns).items() if k != "workdir" and v is not None}
-    config = DisparityConfig(**values)
-    validate(config)
-    return config, ns.workdir
+    return config_base.parse_args(build_parser(), DisparityConfig, validate, argv)
 
 
 def from_json(data: dict[str, Any]) -> DisparityConfig:
     """The config saved by :meth:`DisparityConfig.to_json` (other keys are ignored; types checked)."""
-    return dataclass_from_json(DisparityConfig, data)
+    return config_base.from_json(DisparityConfig, data)
 
 
-def dumps(config: DisparityConfig) -> str:
-    return json.dumps(config.to_json(), indent=2, sort_keys=True)
-
+dumps = config_base.dumps

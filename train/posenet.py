@@ -5,8 +5,10 @@ Trains PoseNet (paper section 5.3; Kendall et al. 2015) on one scene: a ResNet r
 ResNet34, the default a small one for CPU runs) of camera position and orientation from the
 SAND features of an image, or from the image itself (``--features none``, PoseNet's baseline),
 with PoseNet's loss ``||x - x_hat|| + beta ||q - q_hat / |q_hat| ||`` (sign-invariant in q) and
-a constant learning rate, as the paper. ``--features`` is a ``train.main`` run, a published
-PyTorch checkpoint, or ``random:N`` (a random N-channel SAND network seeded by ``--seed``).
+a constant learning rate, as the paper. ``--features`` is any MODEL (:mod:`sand_jax.models`: a
+run, a published PyTorch checkpoint, ``init:RUN``, ``random:N[:SEED]``; ``random:N`` alone is
+seeded by ``--seed``) or ``none``. The loop (resume from the newest intact checkpoint, metrics,
+guards, checkpoints) is :mod:`train.finetune`'s; this module is the task.
 Frozen features are computed once for the whole training split (inference-mode batch norm);
 ``--finetune`` trains the SAND branch too from step ``--finetune-after`` at
 ``--feature-lr-scale`` times the learning rate (its batch norm keeps its running statistics).
@@ -24,15 +26,14 @@ The batch of step ``s`` is ``batch_size`` training images drawn without replacem
 exactly. The run closes with the median position (m) and rotation (deg) errors on the test split
 (``RUN/evaluation.json``); ``python -m eval.posenet`` compares runs.
 
-Exit codes: 0 done, 2 bad settings (nothing written), 3 the run stopped on a non-finite loss.
+Exit codes: 0 done, 2 bad settings or data (nothing written), 3 the run stopped on a non-finite
+loss or non-finite state at a checkpoint.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-import json
-import math
 import os
 import shutil
 import sys
@@ -40,12 +41,16 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from sand_jax.data import cambridge
 from sand_jax.data.record import DataError
-from train import rundir
-from train.rundir import METRICS_FILE, TrainingError
-from train.posenet_config import ConfigError, PoseNetConfig, parse_args, random_dims
+from sand_jax.heads import posenet
+from train import finetune, rundir
+from train.posenet_config import ConfigError, PoseNetConfig, parse_args
+from train.rundir import METRICS_FILE, TrainingError  # noqa: F401 (re-exported)
 
 SCENES_DIR = Path("runs") / "posenet-scenes"
 FEATURE_CHUNK = 8  # images per forward pass when computing frozen features
@@ -66,8 +71,6 @@ def load_data(config: PoseNetConfig, log: Callable[[str], None] = lambda s: None
     """``{'train', 'test'}`` :class:`sand_jax.data.cambridge.PoseSplit` of the run's scene.
     The rendered default is written once (into a temporary folder renamed into place, so two
     runs starting together never read half a scene) and then read like any scene folder."""
-    from sand_jax.data import cambridge
-
     root = scene_folder(config)
     if config.data_root:
         if not root.is_dir():
@@ -103,41 +106,16 @@ def batch_indices(config: PoseNetConfig, step: int, n: int) -> np.ndarray:
 # ------------------------------------------------------------------------------- features
 
 
-def load_features(config: PoseNetConfig, key) -> tuple[dict | None, tuple[int, ...], bool, str]:
-    """``(variables, group_sizes, l2_normalize, description)`` of the SAND branch (None for
-    ``--features none``)."""
-    import sand_jax
-    from sand_jax import checkpoint, protocol
-
-    if config.raw:
-        return None, (), False, "raw images"
-    n = random_dims(config.features)
-    if n is not None:
-        return sand_jax.init(key, n), (n,), False, f"random {n}D SAND network"
-    path = Path(config.features)
-    if not path.exists():
-        raise ConfigError(f"features: no such run directory or checkpoint, nor random:N or none (got {config.features!r})")
-    if path.is_file():
-        variables = checkpoint.load_torch(path)
-        n = sand_jax.n_dims_of(variables)
-        return variables, (n,), False, f"published checkpoint {path}"
-    variables, stored = checkpoint.load(path)
-    n = sand_jax.n_dims_of(variables)
-    sizes, names = protocol.channel_groups(stored, n)
-    return variables, sizes, bool(stored.get("l2_normalize")), f"run {path} step {stored['step']} ({'+'.join(names) or n})"
+def load_features(config: PoseNetConfig, key) -> finetune.Branch:
+    """The SAND branch ``(variables (None for --features none), group_sizes, l2_normalize,
+    description)``."""
+    return finetune.load_branch(config.features, key, allow_none=True)
 
 
 @functools.lru_cache(maxsize=4)
 def _dense_fn(group_sizes: tuple[int, ...], l2: bool, compiler_options: tuple[tuple[str, Any], ...]):
-    import jax
-
-    import sand_jax
-
-    def dense(variables, images):
-        d = sand_jax.features(variables, images)
-        return sand_jax.normalize_groups(d, group_sizes) if l2 else d
-
-    return jax.jit(dense, compiler_options=dict(compiler_options) or None)
+    return jax.jit(functools.partial(finetune.dense, group_sizes=group_sizes, l2_normalize=l2),
+                   compiler_options=dict(compiler_options) or None)
 
 
 def inputs_of(variables: dict | None, images: np.ndarray, group_sizes: tuple[int, ...], l2: bool,
@@ -169,87 +147,67 @@ def step_key(config: PoseNetConfig) -> PoseNetConfig:
                                           if f.name not in keep or f.name in drop})
 
 
-def make_steps(config: PoseNetConfig, n_channels: int, group_sizes: tuple[int, ...] = (), l2_normalize: bool = False,
-               compiler_options: tuple[tuple[str, Any], ...] = ()):
-    """``(init_state, frozen_step, finetune_step)``. ``init_state(key, sand_variables,
-    reference)``; both steps are ``(state, batch) -> (state, metrics)``, jitted with the state
-    donated. The frozen step trains the regressor on precomputed ``batch['inputs']``; the
-    fine-tuning step runs the SAND branch on ``batch['images']`` (uint8) and updates it with its
-    own Adam. Cached: configs that differ only in data or bookkeeping share compiled steps."""
-    return _make_steps(step_key(config), int(n_channels), tuple(group_sizes), bool(l2_normalize), tuple(compiler_options))
+@dataclasses.dataclass(frozen=True)
+class PoseHead:
+    """The PoseNet regressor as :func:`train.finetune.make_steps` sees it (a
+    :class:`train.finetune.Head`), built from a :func:`step_key` config. The batch holds
+    ``position (B, 3)``, ``quaternion (B, 4)`` and either ``inputs (B, H, W, C)`` (precomputed
+    frozen features, or images in [0, 1]) or uint8 ``images (B, H, W, 3)`` (fine-tuning); the
+    state holds the scene's ``reference`` pose."""
 
+    config: PoseNetConfig
+    grad_clip: float = 0.0
 
-@functools.lru_cache(maxsize=4)
-def _make_steps(config: PoseNetConfig, n_channels: int, group_sizes: tuple[int, ...], l2_normalize: bool,
-                compiler_options: tuple[tuple[str, Any], ...]):
-    import jax
-    import jax.numpy as jnp
-    import optax
+    @property
+    def learning_rate(self) -> float:
+        return self.config.learning_rate
 
-    import sand_jax
-    from sand_jax.heads import posenet
+    @property
+    def feature_lr_scale(self) -> float:
+        return self.config.feature_lr_scale
 
-    net = posenet.PoseNet(config.blocks, config.width)
-    tx_head = optax.adam(config.learning_rate)
-    tx_sand = optax.adam(config.learning_rate * config.feature_lr_scale)
-    h, w = config.image_hw
+    @property
+    def finetunes(self) -> bool:
+        return self.config.finetune
 
-    # Run once per process: XLA's cheap backend passes compile the random draws in a fraction of
-    # the time (their values are integer hashing and one scaling, the same either way).
-    @functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0,
-                                                  "xla_llvm_disable_expensive_passes": True})
-    def _init_head(key):
-        return net.init(key, jnp.zeros((1, h, w, n_channels), jnp.float32), train=False)
+    @functools.cached_property
+    def net(self) -> posenet.PoseNet:
+        return posenet.PoseNet(self.config.blocks, self.config.width)
 
-    def init_state(key, sand_variables, reference):
-        head = _init_head(key)
-        state = {"step": jnp.zeros((), jnp.int32), "head": {"params": head["params"], "batch_stats": head["batch_stats"]},
-                 "opt_head": tx_head.init(head["params"]),
-                 "reference": {k: jnp.asarray(v, jnp.float32) for k, v in reference.items()}}
-        if sand_variables is not None:
-            state["variables"] = sand_variables
-        if config.finetune:
-            state["opt_sand"] = tx_sand.init(sand_variables["params"])
-        return state
+    def init(self, key, n_channels: int) -> dict:
+        h, w = self.config.image_hw
+        return _init_head(self.net, h, w, n_channels)(key)
 
-    def head_loss(head_params, head_stats, inputs, batch, reference):
-        out, updates = net.apply({"params": head_params, "batch_stats": head_stats}, inputs, train=True,
-                                 mutable=["batch_stats"])
+    def images(self, batch):
+        return batch["images"].astype(jnp.float32) / 255.0
+
+    def loss(self, params, batch_stats, inputs, batch, state):
+        out, updates = self.net.apply({"params": params, "batch_stats": batch_stats}, inputs, train=True,
+                                      mutable=["batch_stats"])
+        reference = state["reference"]
         x_hat, q_hat = posenet.split_output(out, reference["position"], reference["quaternion"])
-        loss, terms = posenet.pose_loss(x_hat, q_hat, batch["position"], batch["quaternion"], beta=config.beta)
+        loss, terms = posenet.pose_loss(x_hat, q_hat, batch["position"], batch["quaternion"], beta=self.config.beta)
         return loss, (terms, updates["batch_stats"])
 
-    def frozen_step(state, batch):
-        head = state["head"]
-        (loss, (terms, stats)), g = jax.value_and_grad(head_loss, has_aux=True)(
-            head["params"], head["batch_stats"], batch["inputs"], batch, state["reference"])
-        updates, opt_head = tx_head.update(g, state["opt_head"], head["params"])
-        new = {**state, "step": state["step"] + 1, "opt_head": opt_head,
-               "head": {"params": optax.apply_updates(head["params"], updates), "batch_stats": stats}}
-        return new, {**terms, "loss": loss, "grad_norm": optax.tree.norm(g)}
 
-    def finetune_step(state, batch):
-        head, sand = state["head"], state["variables"]
-        images = batch["images"].astype(jnp.float32) / 255.0
+@functools.lru_cache(maxsize=8)
+def _init_head(net: posenet.PoseNet, h: int, w: int, n_channels: int):
+    # XLA's cheap backend passes compile the random draws in a fraction of the time (their
+    # values are integer hashing and one scaling, the same either way).
+    @functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 0,
+                                                  "xla_llvm_disable_expensive_passes": True})
+    def init(key):
+        return net.init(key, jnp.zeros((1, h, w, n_channels), jnp.float32), train=False)
 
-        def full_loss(head_params, sand_params):
-            dense = sand_jax.features({"params": sand_params, "batch_stats": sand["batch_stats"]}, images)
-            if l2_normalize:
-                dense = sand_jax.normalize_groups(dense, group_sizes)
-            return head_loss(head_params, head["batch_stats"], dense, batch, state["reference"])
+    return init
 
-        (loss, (terms, stats)), (g_head, g_sand) = jax.value_and_grad(full_loss, argnums=(0, 1), has_aux=True)(
-            head["params"], sand["params"])
-        up_head, opt_head = tx_head.update(g_head, state["opt_head"], head["params"])
-        up_sand, opt_sand = tx_sand.update(g_sand, state["opt_sand"], sand["params"])
-        new = {**state, "step": state["step"] + 1, "opt_head": opt_head, "opt_sand": opt_sand,
-               "head": {"params": optax.apply_updates(head["params"], up_head), "batch_stats": stats},
-               "variables": {"params": optax.apply_updates(sand["params"], up_sand), "batch_stats": sand["batch_stats"]}}
-        return new, {**terms, "loss": loss, "grad_norm": optax.tree.norm((g_head, g_sand))}
 
-    options = dict(compiler_options) or None
-    return (init_state, jax.jit(frozen_step, donate_argnums=0, compiler_options=options),
-            jax.jit(finetune_step, donate_argnums=0, compiler_options=options))
+def make_steps(config: PoseNetConfig, group_sizes: tuple[int, ...] = (), l2_normalize: bool = False,
+               compiler_options: tuple[tuple[str, Any], ...] = ()):
+    """``(init_state, frozen_step, finetune_step)`` of :func:`train.finetune.make_steps` for this
+    config's regressor; ``init_state(key, sand_variables, {'reference': ...})``."""
+    return finetune.make_steps(PoseHead(step_key(config)), tuple(group_sizes), bool(l2_normalize),
+                               tuple(compiler_options))
 
 
 def bn_order(config: PoseNetConfig, n: int) -> np.ndarray:
@@ -270,10 +228,6 @@ def recompute_head_stats(state: dict, config: PoseNetConfig, train, inputs: np.n
     default run's by 23 %), while the running averages (momentum 0.9) are a mean over the features
     of the last ~10 steps: evaluated with them, the regressor's inputs are normalised off-centre
     (README, PoseNet: 0.49 m with the running averages, 0.37 m with recomputed statistics)."""
-    import jax
-
-    from sand_jax.heads import posenet
-
     if inputs is None:
         inputs = inputs_of(state.get("variables"), train.images, group_sizes, l2, compiler_options)
     head = posenet.recompute_batch_stats(state["head"], inputs, blocks=config.blocks, width=config.width,
@@ -285,7 +239,68 @@ def recompute_head_stats(state: dict, config: PoseNetConfig, train, inputs: np.n
     return {**state, "head": head}, float(np.mean(gaps))
 
 
-# ------------------------------------------------------------------------------ run folder
+# -------------------------------------------------------------------------------- the task
+
+
+class PoseNetTask(finetune.Task):
+    """A ``train.posenet`` run for :func:`train.finetune.train`."""
+
+    kind = "posenet"
+    what = "a train.posenet config"
+    shown = ("loss", "position", "orientation")
+
+    def __init__(self, config: PoseNetConfig, data: dict[str, Any], branch: finetune.Branch, scene: str,
+                 compiler_options: tuple[tuple[str, Any], ...] = ()) -> None:
+        train = data["train"]
+        reference = reference_pose(train.positions, train.quaternions)
+        super().__init__(config, PoseHead(step_key(config)), branch,
+                         finetune_from=config.finetune_after if config.finetune else config.steps,
+                         stored={"scene": scene},
+                         extra_state={"reference": {k: jnp.asarray(v, jnp.float32) for k, v in reference.items()}})
+        self.data, self.train = data, train
+        self.positions, self.quaternions = train.positions.astype(np.float32), train.quaternions.astype(np.float32)
+        self.compiler_options = tuple(compiler_options)
+        self.inputs: np.ndarray | None = None
+        self.seconds_features = 0.0
+        self.bn_gap: float | None = None
+
+    def describe(self) -> str:
+        c = self.config
+        return (f"PoseNet (blocks {','.join(map(str, c.blocks))}, width {c.width}) on {self.branch.description}, "
+                f"{len(self.train.names)} training images {c.image_hw[0]}x{c.image_hw[1]}, beta {c.beta}")
+
+    def prepare(self, start: int) -> None:
+        if start < self.finetune_from:
+            # Frozen steps remain: the features of the run's starting SAND branch, computed once.
+            t = time.perf_counter()
+            self.inputs = inputs_of(self.branch.variables, self.train.images, self.branch.group_sizes,
+                                    self.branch.l2_normalize, self.compiler_options)
+            self.seconds_features = time.perf_counter() - t
+
+    def batch(self, step: int, phase: str):
+        idx = batch_indices(self.config, step, len(self.train.names))
+        batch = {"position": self.positions[idx], "quaternion": self.quaternions[idx]}
+        if phase == "frozen":
+            return {**batch, "inputs": self.inputs[idx]}, {}
+        return {**batch, "images": self.train.images[idx]}, {}
+
+    def at_last_step(self, state: dict, phase: str) -> dict:
+        if not self.config.recompute_bn:
+            return state
+        # Part of the last step: the stored final state carries the recomputed statistics.
+        state, self.bn_gap = recompute_head_stats(state, self.config, self.train,
+                                                  None if phase == "finetune" else self.inputs,
+                                                  self.branch.group_sizes, self.branch.l2_normalize,
+                                                  self.compiler_options)
+        return state
+
+    def evaluate(self, state: dict, seconds: dict[str, float]) -> dict[str, Any]:
+        evaluation = evaluate(state, self.config, self.branch.group_sizes, self.branch.l2_normalize,
+                              self.data["test"], self.compiler_options)
+        evaluation["seconds"] = {"features": self.seconds_features, **seconds}
+        if self.bn_gap is not None:  # None on a resumed finished run: its stored state already has them
+            evaluation["bn_recomputed_relative_change"] = self.bn_gap
+        return evaluation
 
 
 def default_workdir(config: PoseNetConfig) -> Path:
@@ -295,28 +310,8 @@ def default_workdir(config: PoseNetConfig) -> Path:
 
 
 def prepare_workdir(config, workdir: Path) -> bool:
-    """:func:`train.rundir.prepare_workdir` for this trainer's config."""
-    return rundir.prepare_workdir(config, workdir, what="a train.posenet config")
-
-
-def stored_config(config: PoseNetConfig, variables: dict | None, group_sizes, l2: bool, scene: str) -> dict[str, Any]:
-    """What every checkpoint carries: the flags, the SAND groups, the scene folder (``""``: data
-    given in memory), ``kind: posenet`` (what :func:`sand_jax.heads.posenet.load_run` checks)
-    and the checkpoint format version."""
-    from sand_jax import checkpoint as ckpt
-
-    extra = {**config.to_json(), "kind": "posenet", "group_sizes": list(group_sizes), "l2_normalize": l2,
-             "scene": scene}
-    if variables is None:
-        return {**extra, "format_version": ckpt.FORMAT_VERSION, "n_dims": 0}
-    return ckpt.checkpoint_config(extra, variables)
-
-
-def _fmt_time(seconds: float) -> str:
-    return "--:--" if not math.isfinite(seconds) else f"{int(seconds) // 60:d}:{int(seconds) % 60:02d}"
-
-
-# ------------------------------------------------------------------------------ the loop
+    """:func:`train.rundir.prepare_workdir` for this trainer's config and kind."""
+    return rundir.prepare_workdir(config, workdir, what=PoseNetTask.what, kind=PoseNetTask.kind)
 
 
 def train_and_evaluate(
@@ -342,106 +337,21 @@ def train_and_evaluate(
     Returns:
       ``{'workdir', 'step', 'metrics' (last logged), 'evaluation' (or None when stopped early)}``.
     """
-    import jax
-
-    from sand_jax import checkpoint as ckpt
-
     workdir = Path(workdir) if workdir is not None else default_workdir(config)
-    init_key, head_key = jax.random.split(jax.random.key(config.seed))
-    sand_variables, group_sizes, l2, described = load_features(config, init_key)  # ConfigError before writing
+    branch = load_features(config, finetune.run_keys(config.seed)[0])  # ConfigError before writing
     scene = ""
-    if data is None:
-        data, scene = load_data(config, log), str(scene_folder(config).absolute())  # DataError before the run directory is written
-    train = data["train"]
-    if len(train.names) < config.batch_size:
-        raise ConfigError(f"batch-size: the training split has {len(train.names)} images, fewer than the batch")
-    resumed = prepare_workdir(config, workdir)
-    positions, quaternions = train.positions.astype(np.float32), train.quaternions.astype(np.float32)
-    n_channels = sum(group_sizes) if sand_variables is not None else 3
-    init_state, frozen_step, finetune_step = make_steps(config, n_channels, group_sizes, l2, compiler_options)
-    reference = reference_pose(train.positions, train.quaternions)
-    # Committed to the device, as a restored state is: both then hit one compiled step.
-    state = jax.device_put(init_state(head_key, sand_variables, reference), jax.devices()[0])
-    mngr = ckpt.manager(workdir, keep=config.keep_checkpoints)
-    start = 0
-    if resumed and mngr.latest_step() is not None:
-        start = int(mngr.latest_step())
-        abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=a.sharding,
-                                                               weak_type=a.weak_type), state)
-        state = ckpt.read_step(mngr, start, abstract)
-        log(f"resumed {workdir} from step {start}")
-    inputs, t_features = None, time.perf_counter()
-    if not config.finetune or start < config.finetune_after:
-        # Frozen steps remain: the features of the run's starting SAND branch, computed once.
-        inputs = inputs_of(sand_variables, train.images, group_sizes, l2, compiler_options)
-    t_features = time.perf_counter() - t_features
-    meta = stored_config(config, sand_variables, group_sizes, l2, scene)
-    end = config.steps if stop_after is None else min(config.steps, stop_after)
-    phase_of = lambda s: "finetune" if config.finetune and s >= config.finetune_after else "frozen"  # noqa: E731
-    log(f"training PoseNet (blocks {','.join(map(str, config.blocks))}, width {config.width}) on {described}, "
-        f"{len(train.names)} training images {config.image_hw[0]}x{config.image_hw[1]}, beta {config.beta}, "
-        f"steps {start}..{config.steps}" + (f" (SAND fine-tuned from {config.finetune_after})" if config.finetune else "")
-        + f"; run: {workdir}")
-    last: dict[str, Any] = {}
-    bn_gap = None
-    t_train = time.perf_counter()
-    try:
-        t0, window_t0, window = time.perf_counter(), time.perf_counter(), 0
-        for step in range(start, end):
-            idx = batch_indices(config, step, len(train.names))
-            batch = {"position": positions[idx], "quaternion": quaternions[idx]}
-            if phase_of(step) == "frozen":
-                new_state, metrics = frozen_step(state, {**batch, "inputs": inputs[idx]})
-            else:
-                new_state, metrics = finetune_step(state, {**batch, "images": train.images[idx]})
-            host = {k: float(v) for k, v in jax.device_get(metrics).items()}
-            if not math.isfinite(host["loss"]):
-                raise TrainingError(f"non-finite loss ({host['loss']}) at step {step}; stopped without saving it. "
-                                    f"The last good checkpoint is step {mngr.latest_step()} in {workdir}")
-            state, done = new_state, step + 1
-            window += 1
-            if done % config.log_every == 0 or done == end:
-                now = time.perf_counter()
-                host.update(step=done, steps_per_second=window / max(now - window_t0, 1e-9), phase=phase_of(step))
-                window_t0, window = now, 0
-                with (workdir / METRICS_FILE).open("a") as f:
-                    f.write(json.dumps(host) + "\n")
-                rate = (done - start) / max(now - t0, 1e-9)
-                log(f"[{done}/{config.steps}] {host['phase']} loss {host['loss']:.3f} position {host['position']:.3f} "
-                    f"orientation {host['orientation']:.4f} {rate:.2f} steps/s "
-                    f"ETA {_fmt_time((config.steps - done) / rate if rate > 0 else math.inf)}")
-                last = host
-            if done == config.steps and config.recompute_bn:
-                # Part of the last step: the stored final state carries the recomputed statistics.
-                state, bn_gap = recompute_head_stats(state, config, train, None if phase_of(step) == "finetune" else inputs,
-                                                     group_sizes, l2, compiler_options)
-                log(f"recomputed the regressor's batch-norm statistics over the training split "
-                    f"(the running averages differed by {100 * bn_gap:.1f} % on average)")
-            if (done % config.checkpoint_every == 0 or done == end) and done not in mngr.all_steps():
-                ckpt.write_step(mngr, done, state, meta)
-    finally:
-        mngr.close()
-    t_train = time.perf_counter() - t_train
-    final_step = int(jax.device_get(state["step"]))
-    log(f"saved step {final_step} to {workdir / ckpt.CHECKPOINT_SUBDIR}")
-    evaluation = None
-    if final_step >= config.steps:
-        host_state = jax.device_get(state)
-        evaluation = evaluate(host_state, config, group_sizes, l2, data["test"], compiler_options)
-        evaluation["seconds"] = {"features": t_features, "training": t_train}
-        if bn_gap is not None:  # None on a resumed finished run: its stored state already has them
-            evaluation["bn_recomputed_relative_change"] = bn_gap
-        (workdir / "evaluation.json").write_text(json.dumps(evaluation, indent=2))
-        log("test split: " + json.dumps(evaluation["summary"]))
-    log(f"run directory: {workdir}")
-    return {"workdir": str(workdir), "step": final_step, "metrics": last, "evaluation": evaluation}
+    if data is None:  # DataError before the run directory is written
+        data, scene = load_data(config, log), str(scene_folder(config).absolute())
+    n = len(data["train"].names)
+    if n < config.batch_size:
+        raise ConfigError(f"batch-size: the training split has {n} images, fewer than the batch {config.batch_size}")
+    task = PoseNetTask(config, data, branch, scene, compiler_options)
+    return finetune.train(task, workdir, log=log, stop_after=stop_after, compiler_options=compiler_options)
 
 
 def evaluate(state: dict, config: PoseNetConfig, group_sizes, l2: bool, test,
              compiler_options: tuple[tuple[str, Any], ...] = ()) -> dict[str, Any]:
     """Median (and mean) position (m) and rotation (deg) errors of ``state`` on ``test``."""
-    from sand_jax.heads import posenet
-
     inputs = inputs_of(state.get("variables"), test.images, group_sizes, l2, compiler_options)
     x_hat, q_hat = posenet.predict(state["head"], state["reference"], inputs, blocks=config.blocks, width=config.width)
     dx = posenet.position_error(x_hat, test.positions)

@@ -35,7 +35,7 @@ from sand_jax.data import formats
 from sand_jax.data.record import DataError, PairRecord, make_record, random_crop, rescale_pair
 from sand_jax.geometry import disparity_correspondences, flow_correspondences
 
-__all__ = ["DisparityPairs", "FlowPairs"]
+__all__ = ["DisparityPairs", "FlowPairs", "read_disparity"]
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".ppm", ".bmp", ".tif", ".tiff")
 
@@ -121,6 +121,22 @@ class _DenseMaps:
         return make_record(rng, image1, image2, matches, self.n_positives)
 
 
+def read_disparity(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """A disparity map: ``(disparity (H, W) float32, valid (H, W) bool)``. A KITTI uint16 PNG
+    (stored 0 is invalid; disparity 0 there) or a one-channel PFM (values as stored; non-finite
+    or non-positive ones invalid). Raises :class:`DataError` (one line naming the file) for an
+    unreadable, truncated, 8-bit or multi-channel map."""
+    path = os.fspath(path)
+    if path.lower().endswith(".png"):
+        disparity, valid = formats.read_kitti_disparity(path)
+        return np.where(valid, disparity, 0.0).astype(np.float32), valid
+    disparity = formats.read_pfm(path)
+    if disparity.ndim != 2:
+        raise DataError(f"{path}: a disparity PFM must have one channel; got {disparity.shape}")
+    with np.errstate(invalid="ignore"):
+        return disparity, np.isfinite(disparity) & (disparity > 0)
+
+
 def _check_map_shape(path: str, shape: tuple[int, ...], image_hw: tuple[int, int]) -> None:
     if tuple(shape[:2]) != tuple(image_hw):
         raise DataError(f"{path}: map of size {shape[:2]} for images of size {image_hw}")
@@ -166,13 +182,7 @@ class DisparityPairs(_DenseMaps):
         self.occlusion_radius, self.depth_tolerance = occlusion_radius, depth_tolerance
 
     def _matches(self, path: str, image_hw: tuple[int, int]) -> np.ndarray:
-        if path.lower().endswith(".png"):
-            disparity, valid = formats.read_kitti_disparity(path)
-            disparity = np.where(valid, disparity, 0.0)
-        else:
-            disparity = formats.read_pfm(path)
-            if disparity.ndim != 2:
-                raise DataError(f"{path}: a disparity PFM must have one channel; got {disparity.shape}")
+        disparity, _ = read_disparity(path)
         _check_map_shape(path, disparity.shape, image_hw)
         return disparity_correspondences(
             disparity, occlusion_radius=self.occlusion_radius, depth_tolerance=self.depth_tolerance

@@ -114,8 +114,8 @@ def safe_norm(v: jax.Array, axis: int = -1) -> jax.Array:
     norm's is ``v / ||v|| = 0 / 0``): the same values, and an exact prediction (a scene whose
     cameras share one centre, a one-image split) trains on."""
     sq = jnp.sum(jnp.square(v), axis=axis)
-    positive = sq > 0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+    zero = sq == 0  # NaN is not zero: a NaN input stays NaN
+    return jnp.where(zero, 0.0, jnp.sqrt(jnp.where(zero, 1.0, sq)))
 
 
 def pose_loss(
