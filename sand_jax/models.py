@@ -9,7 +9,9 @@ take the same MODEL strings:
 * ``random:N``: the network with random weights and N descriptor channels (``random:N:SEED``
   for another seed), the "random-init" baseline;
 * ``init:RUN``: the step-0 network of the training run ``RUN``, rebuilt from its config and
-  seed exactly as ``train.main`` initialised it (:mod:`sand_jax.protocol`).
+  seed exactly as ``train.main`` initialised it (:mod:`sand_jax.protocol`);
+* ``pretrained:NAME``: a model shipped inside the package (:mod:`sand_jax.pretrained`, e.g.
+  ``pretrained:32D-GL``), its SHA-256 checked on load.
 
 :func:`load_model_spec` returns the variables and a :class:`ModelInfo` (config, channel groups,
 a default label). Problems with the string itself raise :class:`ModelSpecError`; problems
@@ -26,12 +28,12 @@ from typing import Any
 
 import jax
 
-from sand_jax import checkpoint, protocol
+from sand_jax import checkpoint, pretrained, protocol
 from sand_jax._api import init, n_dims_of
 
 __all__ = ["ModelInfo", "ModelSpecError", "load_model_spec", "random_variables", "MODEL_HELP"]
 
-MODEL_HELP = "run directory, checkpoint step folder, .pt/.pth file, random:N or init:RUN"
+MODEL_HELP = "run directory, checkpoint step folder, .pt/.pth file, random:N, init:RUN or pretrained:NAME"
 
 
 class ModelSpecError(ValueError):
@@ -43,8 +45,8 @@ class ModelInfo:
     """What a MODEL string resolved to.
 
     Attributes:
-      kind: ``'run'`` (an Orbax checkpoint), ``'torch'`` (a published file), ``'random'`` or
-        ``'init'``.
+      kind: ``'run'`` (an Orbax checkpoint), ``'torch'`` (a published file), ``'random'``,
+        ``'init'`` or ``'pretrained'`` (shipped in the package).
       spec: the string.
       label: a default row label (the run and step, the file's stem, ``random-init ND``, ...).
       config: the checkpoint's config (for random weights and PyTorch files only ``n_dims``
@@ -79,7 +81,7 @@ def load_model_spec(spec: str) -> tuple[dict[str, Any], ModelInfo]:
         exist, an ``init:`` run whose config cannot be rebuilt.
       sand_jax.checkpoint.CheckpointError: a path that is not a readable checkpoint.
     """
-    if not spec.strip() or spec.strip() in ("init:", "random:"):
+    if not spec.strip() or spec.strip() in ("init:", "random:", "pretrained:"):
         # An empty path would silently mean the current directory.
         raise ModelSpecError(f"{spec!r}: empty MODEL (expected a {MODEL_HELP})")
     if spec.startswith("random:"):
@@ -95,6 +97,15 @@ def load_model_spec(spec: str) -> tuple[dict[str, Any], ModelInfo]:
         return variables, ModelInfo("random", spec, f"random-init {n_dims}D", {"n_dims": n_dims}, (n_dims,), ())
     if spec.startswith("init:"):
         return _initial_model(spec)
+    if spec.startswith("pretrained:"):
+        name = spec[len("pretrained:"):]
+        try:
+            variables, config = pretrained.load(name)
+        except pretrained.PretrainedError as e:
+            raise ModelSpecError(f"{spec}: {e}") from None
+        n_dims = n_dims_of(variables)
+        sizes, names = protocol.channel_groups(config, n_dims)
+        return variables, ModelInfo("pretrained", spec, f"pretrained {name}", config, sizes, names)
     path = Path(spec)
     if not path.exists():
         raise ModelSpecError(f"{spec}: no such run directory, checkpoint or file")
