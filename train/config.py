@@ -12,6 +12,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import typing
 from typing import Any
 
@@ -31,6 +32,28 @@ WHOLE_IMAGE_TEMPERATURE = 0.1  # the default temperature of every group's whole-
 SECTIONS = ("model", "mining", "optim", "data", "run")
 # What the compiled update step depends on (with the crop size, which picks compiler options).
 STEP_SECTIONS = ("model", "mining", "optim")
+
+
+# Bounds of the resource-sized options (memory grows with their product; stated in --help).
+MAX_NEGATIVES = 1024  # --negatives and --hard-negatives, per positive and strategy
+MAX_POSITIVES = 65536  # per pair
+MAX_DISTRIBUTED_TIMEOUT = 86400
+
+
+def max_data_workers() -> int:
+    """The most --data-workers this machine takes: one per CPU (more only contend for cores
+    with the training step and each other)."""
+    return max(os.cpu_count() or 1, 1)
+
+
+FIELD_HELP = {
+    "negatives": f"at most {MAX_NEGATIVES}",
+    "hard_negatives": f"0 or --negatives..{MAX_NEGATIVES}",
+    "positives": f"at most {MAX_POSITIVES}",
+    "data_workers": "at most the CPU count",
+    "distributed_timeout": f"seconds, 1..{MAX_DISTRIBUTED_TIMEOUT}",
+    "coordinator_address": "HOST:PORT, port 1..65535",
+}
 
 
 def _field(section: str, default: Any) -> Any:
@@ -130,6 +153,8 @@ class TrainConfig:
     coordinator_address: str = _field("run", "")  # HOST:PORT of process 0
     num_processes: int = _field("run", 0)  # 0: auto-detect
     process_id: int = _field("run", -1)  # -1: auto-detect
+    # Seconds to wait for the coordinator and the other processes (--distributed true).
+    distributed_timeout: int = _field("run", 300)
     # Input pipeline: worker processes preparing pairs (0: in this process).
     data_workers: int = _field("data", 0)
 
@@ -256,11 +281,12 @@ def validate(c: TrainConfig) -> None:
             need(bool(c.data_root), "data_root", f"--data {name} needs --data-root DIR")
     need(c.depth_scale >= 0, "depth_scale", "must be 0 (float depth files) or PNG units per metre")
     need(len(c.crop_hw) == 2 and min(c.crop_hw) >= 16, "crop_hw", "must be H,W of at least 16 px")
-    need(c.positives >= 1, "positives", "must be at least 1")
+    need(1 <= c.positives <= MAX_POSITIVES, "positives", f"must be in 1..{MAX_POSITIVES}")
     need(0 <= c.min_positives <= c.positives, "min_positives", "must be in [0, positives]")
-    need(c.negatives >= 1, "negatives", "must be at least 1")
-    need(c.hard_negatives == 0 or c.hard_negatives >= c.negatives, "hard_negatives",
-         f"must be 0 (off) or at least --negatives ({c.negatives})")
+    need(1 <= c.negatives <= MAX_NEGATIVES, "negatives", f"must be in 1..{MAX_NEGATIVES}")
+    need(c.hard_negatives == 0 or c.negatives <= c.hard_negatives <= MAX_NEGATIVES, "hard_negatives",
+         f"must be 0 (off) or in --negatives..{MAX_NEGATIVES} ({c.negatives}..{MAX_NEGATIVES}: the "
+         "candidates' descriptors are held in memory for every positive)")
     need(c.whole_image_weight >= 0, "whole_image_weight", "must be 0 (off) or positive")
     need(c.whole_image_stride >= 1, "whole_image_stride", "must be at least 1 px")
     need(not c.whole_image_temperatures or len(c.whole_image_temperatures) == len(strategies),
@@ -281,13 +307,18 @@ def validate(c: TrainConfig) -> None:
     need(c.weight_decay >= 0, "weight_decay", "must be non-negative")
     need(0 <= c.bn_momentum < 1, "bn_momentum", "must be in [0, 1)")
     need(c.precision in PRECISIONS, "precision", f"must be one of {', '.join(PRECISIONS)}")
-    need(c.data_workers >= 0, "data_workers", "must be non-negative (0: prepare pairs in this process)")
+    need(0 <= c.data_workers <= max_data_workers(), "data_workers",
+         f"must be 0 (prepare pairs in this process) up to this machine's {max_data_workers()} CPUs")
+    need(1 <= c.distributed_timeout <= MAX_DISTRIBUTED_TIMEOUT, "distributed_timeout",
+         f"must be 1..{MAX_DISTRIBUTED_TIMEOUT} seconds")
     manual = (bool(c.coordinator_address), c.num_processes != 0, c.process_id != -1)
     need(all(manual) or not any(manual), "coordinator_address",
          "--coordinator-address, --num-processes and --process-id go together (or none: auto-detect)")
     need(not any(manual) or c.distributed, "distributed", "--coordinator-address etc. need --distributed true")
     if all(manual):
-        need(":" in c.coordinator_address, "coordinator_address", "must be HOST:PORT")
+        host, _, port = c.coordinator_address.rpartition(":")
+        need(bool(host) and port.isdigit() and 1 <= int(port) <= 65535, "coordinator_address",
+             "must be HOST:PORT with a port in 1..65535")
         need(c.num_processes >= 1, "num_processes", "must be at least 1")
         need(0 <= c.process_id < c.num_processes, "process_id", "must be in [0, num_processes)")
     need(c.log_every >= 1, "log_every", "must be at least 1")
@@ -337,8 +368,9 @@ def build_parser() -> argparse.ArgumentParser:
         flag = "--" + f.name.replace("_", "-")
         default = f.default
         shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
+        bound = f"; {FIELD_HELP[f.name]}" if f.name in FIELD_HELP else ""
         parser.add_argument(flag, dest=f.name, type=_field_parser(tp), default=None,
-                            metavar=f.name.upper(), help=f"(default: {shown or 'from preset'})")
+                            metavar=f.name.upper(), help=f"(default: {shown or 'from preset'}{bound})")
     return parser
 
 

@@ -20,8 +20,8 @@ from typing import Any, TypeVar
 
 from train.config import SEED_LIMIT, ConfigError, dataclass_from_json, dataclass_to_json, field_parser
 
-__all__ = ["SECTIONS", "ConfigError", "SectionedConfig", "build_parser", "checker", "dumps", "field", "from_json",
-           "parse_args", "validate_loop"]
+__all__ = ["SECTIONS", "ConfigError", "SectionedConfig", "build_parser", "checker", "command_line", "dumps", "field",
+           "validate_loop"]
 
 SECTIONS = ("model", "optim", "data", "run")
 
@@ -88,20 +88,30 @@ def build_parser(cls: type, *, prog: str, description: str, workdir_default: str
     return parser
 
 
-def parse_args(parser: argparse.ArgumentParser, cls: type[C], validate: Callable[[C], None],
-               argv: list[str] | None) -> tuple[C, str | None]:
-    """Flags -> a validated ``cls`` config and the workdir (None: default). Bad flags exit 2
-    (argparse); an impossible config is a :class:`ConfigError`."""
-    ns = parser.parse_args(argv)
-    values = {k: v for k, v in vars(ns).items() if k != "workdir" and v is not None}
-    config = cls(**values)
-    validate(config)
-    return config, ns.workdir
+def command_line(cls: type[C], validate: Callable[[C], None], *, prog: str, description: str,
+                 workdir_default: str) -> tuple[Callable[[], argparse.ArgumentParser],
+                                                Callable[[list[str] | None], tuple[C, str | None]],
+                                                Callable[[dict[str, Any]], C]]:
+    """``(build_parser, parse_args, from_json)`` of a trainer's config dataclass ``cls``:
+    ``parse_args(argv)`` turns flags into a validated config and the workdir (None: default;
+    bad flags exit 2, an impossible config is a :class:`ConfigError`); ``from_json(data)`` reads
+    the config saved by its ``to_json`` (other keys ignored, types checked)."""
 
+    def build() -> argparse.ArgumentParser:
+        return build_parser(cls, prog=prog, description=description, workdir_default=workdir_default)
 
-def from_json(cls: type[C], data: dict[str, Any]) -> C:
-    """The ``cls`` config saved by its ``to_json`` (other keys are ignored; types checked)."""
-    return dataclass_from_json(cls, data)
+    def parse_args(argv: list[str] | None) -> tuple[C, str | None]:
+        ns = build().parse_args(argv)
+        config = cls(**{k: v for k, v in vars(ns).items() if k != "workdir" and v is not None})
+        validate(config)
+        return config, ns.workdir
+
+    def from_json(data: dict[str, Any]) -> C:
+        return dataclass_from_json(cls, data)
+
+    parse_args.__doc__ = f"Flags of ``{prog}`` -> a validated {cls.__name__} and the workdir (None: default)."
+    from_json.__doc__ = f"The {cls.__name__} saved by its ``to_json`` (other keys are ignored; types checked)."
+    return build, parse_args, from_json
 
 
 def dumps(config: Any) -> str:

@@ -193,26 +193,13 @@ def step_key(config: DisparityConfig) -> DisparityConfig:
 
 
 @dataclasses.dataclass(frozen=True)
-class CostVolumeHead:
+class CostVolumeHead(finetune.ConfigHead):
     """The cost-volume head as :func:`train.finetune.make_steps` sees it (a
     :class:`train.finetune.Head`): built from a :func:`step_key` config. The batch holds
     ``left``, ``right`` ``(B, H, W, 3)``, ``disparity`` and ``valid`` ``(B, H, W)`` and ``labels``
     ``(B, H, W)``; the branch's input stacks the left views over the right ones."""
 
     config: DisparityConfig
-    finetunes: bool = True
-
-    @property
-    def learning_rate(self) -> float:
-        return self.config.learning_rate
-
-    @property
-    def feature_lr_scale(self) -> float:
-        return self.config.feature_lr_scale
-
-    @property
-    def grad_clip(self) -> float:
-        return self.config.grad_clip
 
     @functools.cached_property
     def net(self):
@@ -301,29 +288,14 @@ def prepare_workdir(config, workdir: Path) -> bool:
     return rundir.prepare_workdir(config, workdir, what=DisparityTask.what, kind=DisparityTask.kind)
 
 
-def train_and_evaluate(
-    config: DisparityConfig,
-    workdir: str | os.PathLike | None = None,
-    *,
-    log: Callable[[str], None] = lambda s: print(s, file=sys.stderr),
-    stop_after: int | None = None,
-    source: Any = None,
-    compiler_options: tuple[tuple[str, Any], ...] = (),
-) -> dict[str, Any]:
-    """Trains (or resumes) a run, then evaluates it on held-out rendered pairs.
-
-    Args:
-      config: a validated config.
-      workdir: the run directory (default ``runs/disparity-<task>-<time>``).
-      log: where progress goes.
-      stop_after: stop (with a checkpoint) after this global step, as if interrupted (tests).
-      source: an object with ``get(seed, index) -> {'left', 'right', 'disparity', 'labels'}``
-        to train on instead of the one ``config.data`` names.
-      compiler_options: XLA options for the compiled steps (tests use cheaper backend passes).
-
-    Returns:
-      ``{'workdir', 'step', 'metrics' (last logged), 'evaluation' (or None)}``.
-    """
+def train_and_evaluate(config: DisparityConfig, workdir: str | os.PathLike | None = None, *,
+                       log: Callable[[str], None] = lambda s: print(s, file=sys.stderr), stop_after: int | None = None,
+                       source: Any = None, compiler_options: tuple[tuple[str, Any], ...] = ()) -> dict[str, Any]:
+    """Trains (or resumes) a run of the validated ``config`` in ``workdir`` (default
+    ``runs/disparity-<task>-<time>``), then evaluates it on held-out rendered pairs;
+    ``source``: an object with ``get(seed, index) -> {'left', 'right', 'disparity', 'labels'}``
+    to train on instead of the one ``config.data`` names. The rest as :func:`train.finetune.train`
+    (which returns ``{'workdir', 'step', 'metrics', 'evaluation'}``)."""
     workdir = Path(workdir) if workdir is not None else default_workdir(config)
     if source is None:
         source = build_source(config)  # data paths are checked before anything is written

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
 
 from train import config_base
 from train.config_base import SECTIONS, ConfigError, SectionedConfig, checker, validate_loop  # noqa: F401 (re-exported)
@@ -102,20 +101,8 @@ def validate(c: DisparityConfig) -> None:
     need(c.eval_pairs >= 0, "eval_pairs", "must be non-negative")
 
 
-def build_parser():
-    return config_base.build_parser(
-        DisparityConfig, prog="python -m train.disparity", workdir_default="runs/disparity-<task>-<time>",
-        description="Train a cost-volume head (disparity or segmentation) on SAND features.")
-
-
-def parse_args(argv: list[str] | None) -> tuple[DisparityConfig, str | None]:
-    """Flags -> a validated config and the workdir (None: default). Bad flags exit 2 (argparse)."""
-    return config_base.parse_args(build_parser(), DisparityConfig, validate, argv)
-
-
-def from_json(data: dict[str, Any]) -> DisparityConfig:
-    """The config saved by :meth:`DisparityConfig.to_json` (other keys are ignored; types checked)."""
-    return config_base.from_json(DisparityConfig, data)
-
-
+# build_parser(), parse_args(argv) -> (config, workdir), from_json(data) -> config
+build_parser, parse_args, from_json = config_base.command_line(
+    DisparityConfig, validate, prog="python -m train.disparity", workdir_default="runs/disparity-<task>-<time>",
+    description="Train a cost-volume head (disparity or segmentation) on SAND features.")
 dumps = config_base.dumps

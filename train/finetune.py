@@ -30,6 +30,7 @@ Data and keys depend only on ``(seed, step)``: a resumed run continues exactly.
 from __future__ import annotations
 
 import concurrent.futures
+import dataclasses
 import functools
 import json
 import math
@@ -51,7 +52,7 @@ from train.config import ConfigError
 from train.rundir import METRICS_FILE, TrainingError
 from train.trainer import check_workdir, restore_run, trim_metrics
 
-__all__ = ["Branch", "Head", "Task", "load_branch", "make_steps", "run_keys", "train"]
+__all__ = ["Branch", "ConfigHead", "Head", "Task", "load_branch", "make_steps", "run_keys", "train"]
 
 PHASES = ("frozen", "finetune")
 
@@ -145,6 +146,31 @@ class Head(Protocol):
 
     def images(self, batch: dict) -> jax.Array:
         """The branch's input: float ``(N, H, W, 3)`` images in [0, 1] of ``batch``."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ConfigHead:
+    """A base for :class:`Head` s built from a trainer's (step-key) config: the optimiser
+    settings are the config's ``learning_rate``, ``feature_lr_scale`` and ``grad_clip`` (0 when
+    it has none); the branch is fine-tuned unless a subclass says otherwise."""
+
+    config: Any
+
+    @property
+    def learning_rate(self) -> float:
+        return self.config.learning_rate
+
+    @property
+    def feature_lr_scale(self) -> float:
+        return self.config.feature_lr_scale
+
+    @property
+    def grad_clip(self) -> float:
+        return getattr(self.config, "grad_clip", 0.0)
+
+    @property
+    def finetunes(self) -> bool:
+        return True
 
 
 def _optimizer(learning_rate: float, clip: float) -> optax.GradientTransformation:

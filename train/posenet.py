@@ -148,7 +148,7 @@ def step_key(config: PoseNetConfig) -> PoseNetConfig:
 
 
 @dataclasses.dataclass(frozen=True)
-class PoseHead:
+class PoseHead(finetune.ConfigHead):
     """The PoseNet regressor as :func:`train.finetune.make_steps` sees it (a
     :class:`train.finetune.Head`), built from a :func:`step_key` config. The batch holds
     ``position (B, 3)``, ``quaternion (B, 4)`` and either ``inputs (B, H, W, C)`` (precomputed
@@ -156,15 +156,6 @@ class PoseHead:
     state holds the scene's ``reference`` pose."""
 
     config: PoseNetConfig
-    grad_clip: float = 0.0
-
-    @property
-    def learning_rate(self) -> float:
-        return self.config.learning_rate
-
-    @property
-    def feature_lr_scale(self) -> float:
-        return self.config.feature_lr_scale
 
     @property
     def finetunes(self) -> bool:
@@ -314,29 +305,14 @@ def prepare_workdir(config, workdir: Path) -> bool:
     return rundir.prepare_workdir(config, workdir, what=PoseNetTask.what, kind=PoseNetTask.kind)
 
 
-def train_and_evaluate(
-    config: PoseNetConfig,
-    workdir: str | os.PathLike | None = None,
-    *,
-    log: Callable[[str], None] = lambda s: print(s, file=sys.stderr),
-    stop_after: int | None = None,
-    data: dict[str, Any] | None = None,
-    compiler_options: tuple[tuple[str, Any], ...] = (),
-) -> dict[str, Any]:
-    """Trains (or resumes) a run, then scores it on the test split.
-
-    Args:
-      config: a validated config.
-      workdir: the run directory (default ``runs/posenet-<features>-<time>``).
-      log: where progress goes.
-      stop_after: stop (with a checkpoint) after this global step, as if interrupted (tests).
-      data: ``{'train', 'test'}`` :class:`sand_jax.data.cambridge.PoseSplit` to use instead of
-        the scene ``config`` names (tests).
-      compiler_options: XLA options for the compiled steps (tests use cheaper backend passes).
-
-    Returns:
-      ``{'workdir', 'step', 'metrics' (last logged), 'evaluation' (or None when stopped early)}``.
-    """
+def train_and_evaluate(config: PoseNetConfig, workdir: str | os.PathLike | None = None, *,
+                       log: Callable[[str], None] = lambda s: print(s, file=sys.stderr), stop_after: int | None = None,
+                       data: dict[str, Any] | None = None,
+                       compiler_options: tuple[tuple[str, Any], ...] = ()) -> dict[str, Any]:
+    """Trains (or resumes) a run of the validated ``config`` in ``workdir`` (default
+    ``runs/posenet-<features>-<time>``), then scores it on the test split; ``data``: ``{'train',
+    'test'}`` :class:`sand_jax.data.cambridge.PoseSplit` to use instead of the scene ``config``
+    names. The rest as :func:`train.finetune.train` (``evaluation`` None when stopped early)."""
     workdir = Path(workdir) if workdir is not None else default_workdir(config)
     branch = load_features(config, finetune.run_keys(config.seed)[0])  # ConfigError before writing
     scene = ""

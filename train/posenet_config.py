@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
 
 from train import config_base
 from train.config_base import SECTIONS, ConfigError, SectionedConfig, checker, validate_loop  # noqa: F401 (re-exported)
@@ -87,20 +86,8 @@ def validate(c: PoseNetConfig) -> None:
     need(0 <= c.scene_seed < 2**32, "scene_seed", "must be in [0, 2**32)")
 
 
-def build_parser():
-    return config_base.build_parser(
-        PoseNetConfig, prog="python -m train.posenet", workdir_default="runs/posenet-<features>-<time>",
-        description="Train a PoseNet regressor of camera pose on SAND features (or raw images).")
-
-
-def parse_args(argv: list[str] | None) -> tuple[PoseNetConfig, str | None]:
-    """Flags -> a validated config and the workdir (None: default). Bad flags exit 2 (argparse)."""
-    return config_base.parse_args(build_parser(), PoseNetConfig, validate, argv)
-
-
-def from_json(data: dict[str, Any]) -> PoseNetConfig:
-    """The config saved by :meth:`PoseNetConfig.to_json` (other keys are ignored; types checked)."""
-    return config_base.from_json(PoseNetConfig, data)
-
-
+# build_parser(), parse_args(argv) -> (config, workdir), from_json(data) -> config
+build_parser, parse_args, from_json = config_base.command_line(
+    PoseNetConfig, validate, prog="python -m train.posenet", workdir_default="runs/posenet-<features>-<time>",
+    description="Train a PoseNet regressor of camera pose on SAND features (or raw images).")
 dumps = config_base.dumps

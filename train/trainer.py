@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import socket
 import sys
 import time
 from pathlib import Path
@@ -175,6 +176,26 @@ def choose_devices(config: TrainConfig) -> int:
     return n
 
 
+def wait_for_coordinator(address: str, timeout: float, *, poll: float = 0.5) -> None:
+    """Waits up to ``timeout`` seconds for a TCP listener at ``address`` (``HOST:PORT``, the
+    coordinator of ``--distributed true``); raises :class:`ConfigError` naming it otherwise."""
+    host, _, port = address.rpartition(":")
+    deadline = time.monotonic() + timeout
+    last = None
+    while True:
+        try:
+            with socket.create_connection((host.strip("[]"), int(port)), timeout=min(poll * 4, timeout)):
+                return
+        except OSError as e:
+            last = e
+        if time.monotonic() >= deadline:
+            raise ConfigError(
+                f"coordinator-address: nothing answered at {address} within --distributed-timeout "
+                f"{timeout:g} s ({type(last).__name__}: {last}); start process 0 first"
+            )
+        time.sleep(poll)
+
+
 def initialize_distributed(config: TrainConfig) -> None:
     """``jax.distributed.initialize`` for ``--distributed true``: with the coordinator, process
     count and id of the flags when they are given, else detected from the environment (SLURM,
@@ -185,8 +206,12 @@ def initialize_distributed(config: TrainConfig) -> None:
     if config.coordinator_address:
         manual = dict(coordinator_address=config.coordinator_address,
                       num_processes=config.num_processes, process_id=config.process_id)
+        if config.process_id != 0:
+            # JAX's client aborts the process (SIGABRT, a C++ stack) when the coordinator never
+            # answers; a plain TCP probe first turns that into one line after a stated wait.
+            wait_for_coordinator(config.coordinator_address, config.distributed_timeout)
     try:
-        jax.distributed.initialize(**manual)
+        jax.distributed.initialize(**manual, initialization_timeout=config.distributed_timeout)
     except (RuntimeError, ValueError) as e:  # no coordinator found, or a bad address
         raise ConfigError(f"distributed: jax.distributed.initialize() failed: {' '.join(str(e).split())[:300]}") from None
 
