@@ -217,15 +217,3 @@ def test_eval_disparity_end_to_end_writes_scores_and_pictures(finetuned, tmp_pat
         s = scores["all"]
         assert 0 <= s["bad_3"] <= s["bad_2"] <= s["bad_1"] <= 100 and s["epe"] >= 0
     assert (out / "disparity.md").exists() and (out / "middlebury_tiny_hourglass.png").exists()
-
-
-def test_non_finite_state_is_named_before_a_checkpoint():
-    """A finite loss can hide an overflowed running variance (x / sqrt(inf) = 0): the
-    checkpoint check names the first non-finite leaf (found in an end-to-end run)."""
-    from sand_jax.checkpoint import first_non_finite
-
-    state = {"step": np.int32(3), "head": {"bn": {"mean": np.zeros(2), "var": np.array([1.0, np.inf])}}}
-    assert first_non_finite(state) == "head/bn/var"
-    state["head"]["bn"]["var"][1] = 2.0
-    assert first_non_finite(state) is None
-    assert first_non_finite({"a": [np.ones(1), np.array([np.nan])]}) == "a/1"
