@@ -88,6 +88,7 @@ __all__ = [
     "aggregate",
     "bilateral_filter",
     "cbca",
+    "cost_contrast",
     "cross_arms",
     "interpolate_outliers",
     "lr_outliers",
@@ -115,6 +116,8 @@ class SGMParams:
 
     Attributes:
       directions: 4 or 8 SGM paths.
+      normalize_cost: divide the cost by its contrast (:func:`cost_contrast`), so that the
+        penalties are in units of the typical gap between a pixel's best and median cost.
       p1, p2: the penalties ``pi1``, ``pi2`` (on the cost's scale, ``[-1, 1]`` for
         :func:`sand_cost`).
       tau: intensity-difference threshold of the penalty rule (standardised grey levels);
@@ -131,6 +134,7 @@ class SGMParams:
     """
 
     directions: int = 4
+    normalize_cost: bool = True
     p1: float = 2.3
     p2: float = 24.3
     tau: float = 0.08
@@ -216,6 +220,28 @@ def sand_cost(
     n2 = np.asarray(normalize_groups(f2, sizes))
     dist = stereo.cost_volume(n1, n2, max_disparity)
     return (dist * dist / np.float32(2 * len(sizes)) - np.float32(1.0)).astype(np.float32)
+
+
+def cost_contrast(cost: np.ndarray, *, stride: int = 4) -> float:
+    """The typical contrast of a cost volume: the median over pixels (every ``stride``-th row
+    and column) of ``median_d C(p, d) - min_d C(p, d)`` over the finite costs; 1 where that is
+    not positive (a constant volume).
+
+    Args:
+      cost: ``(H, W, D)`` costs (``+inf`` for impossible disparities).
+
+    Returns:
+      A positive float.
+    """
+    c = np.asarray(cost, np.float64)[::stride, ::stride]
+    if c.ndim != 3:
+        raise ValueError(f"cost_contrast: cost must be (H, W, D), got shape {np.shape(cost)}")
+    c = np.where(np.isfinite(c), c, np.nan).reshape(-1, c.shape[-1])
+    c = c[np.isfinite(c).sum(axis=1) >= 2]
+    if not len(c):
+        return 1.0
+    gap = float(np.median(np.nanmedian(c, axis=1) - np.nanmin(c, axis=1)))
+    return gap if gap > 0 else 1.0
 
 
 def standardized_gray(image: np.ndarray) -> np.ndarray:
@@ -705,6 +731,8 @@ def match(
     if not isinstance(params, SGMParams):
         raise ValueError(f"match: params must be an SGMParams, got {type(params).__name__}")
     cost_l = sand_cost(f1, f2, max_disparity=max_disparity, group_sizes=group_sizes)
+    if params.normalize_cost:
+        cost_l /= np.float32(cost_contrast(cost_l))
     h, w, n_disp = cost_l.shape
     gray_l, gray_r = standardized_gray(left), standardized_gray(right)
     if gray_l.shape != (h, w) or gray_r.shape != (h, w):
