@@ -217,3 +217,82 @@ def test_eval_disparity_end_to_end_writes_scores_and_pictures(finetuned, tmp_pat
         s = scores["all"]
         assert 0 <= s["bad_3"] <= s["bad_2"] <= s["bad_1"] <= 100 and s["epe"] >= 0
     assert (out / "disparity.md").exists() and (out / "middlebury_tiny_hourglass.png").exists()
+
+
+# ------------------------------------------------ issue 29 D1/D2: data checked before the first write
+
+
+def _kitti_pair(root, stem="000000_10", *, left_hw=(32, 64), right_hw=(32, 64), disparity=None, ext=".pfm"):
+    """One pair of a KITTI-layout folder: textured images and a disparity map (default 4 px)."""
+    from sand_jax.data import formats
+
+    rng = np.random.default_rng(len(stem))
+    formats.write_image(root / "image_2" / f"{stem}.png", rng.uniform(size=(*left_hw, 3)))
+    formats.write_image(root / "image_3" / f"{stem}.png", rng.uniform(size=(*right_hw, 3)))
+    d = np.full(left_hw, 4.0, np.float32) if disparity is None else disparity
+    (root / "disp_occ_0").mkdir(parents=True, exist_ok=True)
+    if ext == ".png":
+        formats.write_kitti_disparity(root / "disp_occ_0" / f"{stem}.png", d)
+    else:
+        formats.write_pfm(root / "disp_occ_0" / f"{stem}.pfm", d)
+    return root / "disp_occ_0" / f"{stem}{ext}"
+
+
+def _eight_bit_png(root):
+    import cv2
+
+    path = _kitti_pair(root, ext=".png")
+    cv2.imwrite(str(path), np.full((32, 64), 4, np.uint8))
+
+
+def _truncated_pfm(root):
+    path = _kitti_pair(root)
+    path.write_bytes(path.read_bytes()[:-100])
+
+
+def _empty_left_image(root):
+    _kitti_pair(root)
+    (root / "image_2" / "000000_10.png").write_bytes(b"")
+
+
+BAD_DATA = {
+    "sizes differ": (lambda root: _kitti_pair(root, right_hw=(32, 72)), "must agree"),
+    "8-bit PNG": (_eight_bit_png, "single-channel uint16"),
+    "below the crop": (lambda root: _kitti_pair(root, left_hw=(16, 64), right_hw=(16, 64)), "at least the crop"),
+    "0-byte image": (_empty_left_image, "could not decode"),
+    "3-channel PFM": (lambda root: _kitti_pair(root, disparity=np.full((32, 64, 3), 4.0, np.float32)), "one channel"),
+    "truncated PFM": (_truncated_pfm, "truncated PFM"),
+    # D2: no valid disparity pixel (0 < d < D = 16) anywhere.
+    "all 0": (lambda root: _kitti_pair(root, ext=".png", disparity=np.zeros((32, 64), np.float32)), "no valid disparity"),
+    "all NaN": (lambda root: _kitti_pair(root, disparity=np.full((32, 64), np.nan, np.float32)), "no valid disparity"),
+    "negative": (lambda root: _kitti_pair(root, disparity=np.full((32, 64), -3.0, np.float32)), "no valid disparity"),
+    "all >= D": (lambda root: _kitti_pair(root, disparity=np.full((32, 64), 16.0, np.float32)), "no valid disparity"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_DATA))
+def test_unusable_kitti_data_is_refused_in_one_line_before_writing(case, tmp_path, capsys):
+    make, match = BAD_DATA[case]
+    make(tmp_path / "data")
+    workdir = tmp_path / "run"
+    code = disparity.main(["--data", "disparity", "--data-root", str(tmp_path / "data"), "--crop-hw", "32,64",
+                           "--max-disparity", "16", "--features", "/not/loaded/first", "--workdir", str(workdir)])
+    err = capsys.readouterr().err
+    assert code == 2 and err.startswith("error: data (disparity): no usable pair") and match in err, err
+    assert len(err.strip().splitlines()) == 1 and not workdir.exists()
+
+
+def test_a_corrupt_pair_mid_run_is_skipped_and_counted(tiny, tmp_path):
+    """Pair 1 of two is a 0-byte image: its records are replaced by readable ones (counted in
+    metrics.jsonl), and the run finishes."""
+    root = tmp_path / "data"
+    _kitti_pair(root, "000000_10")
+    _kitti_pair(root, "000001_10")
+    (root / "image_2" / "000001_10.png").write_bytes(b"")
+    config = dataclasses.replace(tiny, data="disparity", data_root=str(root), steps=2, finetune_after=2)
+    log = []
+    result = disparity.train_and_evaluate(config, tmp_path / "run", log=log.append, compiler_options=FAST_COMPILE)
+    assert result["step"] == 2 and np.isfinite(result["metrics"]["loss"])
+    lines = [json.loads(x) for x in (tmp_path / "run" / disparity.METRICS_FILE).read_text().splitlines()]
+    assert lines[0]["skipped_corrupt"] == 0 and lines[-1]["skipped_corrupt"] >= 1  # record 1 reads pair 1
+    assert any("skipped a record" in s and "000001_10.png" in s for s in log)

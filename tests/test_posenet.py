@@ -155,12 +155,28 @@ def test_reader_reads_and_normalises(tmp_path):
     ("seq1/frame0.png 1 2 3 2 0 0 0", "norm 2, not 1"),
     ("seq1/frame0.png 1 nan 3 1 0 0 0", "non-finite"),
     ("seq1/frame0.png 1 x 3 1 0 0 0", "must be numbers"),
+    ("seq1/frame0.png 1e300 1e300 1e300 1 0 0 0", "beyond 1e\\+06 m of the origin"),  # issue 29 P3
+    ("seq1/frame0.png 1 2 3e7 1 0 0 0", "not a plausible camera centre"),
 ])
 def test_reader_errors_name_the_file_and_line(tmp_path, row, match):
     path = _write_layout(tmp_path, ["seq1/frame1.png 0 0 0 1 0 0 0", row])
     with pytest.raises(DataError, match=match) as e:
         cambridge.read_split(tmp_path, "train")
     assert str(e.value).startswith(f"{path}:5: ") and "\n" not in str(e.value)
+
+
+def test_split_files_without_header_lines_lose_no_image(tmp_path):
+    """Issue 29 P2: the header lines are recognised, not skipped by count."""
+    rows = ["seq1/frame0.png 1 2 3 1 0 0 0", "seq1/frame1.png 4 5 6 1 0 0 0"]
+    path = _write_layout(tmp_path, rows)
+    for lines in (rows, [cambridge.HEADER[0], *rows], list(cambridge.HEADER) + rows):
+        path.write_text("\n".join(lines) + "\n")
+        split = cambridge.read_split(tmp_path, "train")
+        assert split.names == ("seq1/frame0.png", "seq1/frame1.png")
+        np.testing.assert_allclose(split.positions, [[1, 2, 3], [4, 5, 6]])
+    path.write_text("\n".join(["seq1/frame0.png 1 2 3 1 0 0", *rows]) + "\n")  # a broken first row is no header
+    with pytest.raises(DataError, match=f"{path}:1: expected 8 fields"):
+        cambridge.read_split(tmp_path, "train")
 
 
 def test_rendered_scene_writes_and_reads_back(tmp_path):
@@ -179,15 +195,29 @@ def test_rendered_scene_writes_and_reads_back(tmp_path):
         cambridge.write_scene(tmp_path, splits)
 
 
+def test_pose_loss_gradient_is_finite_at_an_exact_prediction():
+    """Issue 29 P1: the norm's gradient at 0 is 0, not 0 / 0."""
+    x = jnp.array([[1.0, 2.0, 3.0], [0.0, 0.0, 0.0]])
+    q = jnp.array([[1.0, 0.0, 0.0, 0.0], [S45, 0.0, S45, 0.0]])
+    grads = jax.grad(lambda xh, qh: posenet.pose_loss(xh, qh, x, q, beta=10.0)[0], argnums=(0, 1))(x, q)
+    for g in grads:
+        assert np.isfinite(np.asarray(g)).all()
+    np.testing.assert_array_equal(np.asarray(grads[0]), 0.0)
+    # Values unchanged, and NaN still propagates (a NaN pose must stop a run, not vanish).
+    assert float(posenet.safe_norm(jnp.array([3.0, 4.0]))) == 5.0
+    assert np.isnan(float(posenet.safe_norm(jnp.array([np.nan, 0.0]))))
+
+
 # ------------------------------------------------------------------------------ training
 
 
-def synthetic_splits(n_train=6, n_test=3, nan_position=False, hw=HW):
-    """Views whose brightness pattern encodes the pose: enough for real (if tiny) learning."""
+def synthetic_splits(n_train=6, n_test=3, nan_position=False, hw=HW, fixed_centre=False):
+    """Views whose brightness pattern encodes the pose: enough for real (if tiny) learning.
+    ``fixed_centre``: every camera at one position (a rotation-only scene)."""
     rng = np.random.default_rng(0)
 
     def split(n, prefix):
-        positions = rng.uniform(-1, 1, (n, 3))
+        positions = np.full((n, 3), 0.25) if fixed_centre else rng.uniform(-1, 1, (n, 3))
         quaternions = Rotation.random(n, random_state=int(rng.integers(1 << 30))).as_quat()[:, [3, 0, 1, 2]]
         ramp = np.linspace(0, 1, hw[1])[None, :, None]
         images = np.clip(0.5 + 0.4 * positions[:, None, None, :] * ramp + 0.05 * rng.standard_normal((n, *hw, 3)), 0, 1)
@@ -243,6 +273,31 @@ def test_nan_loss_stops_without_saving(tmp_path):
     with pytest.raises(train_posenet.TrainingError, match="non-finite loss .* step 0; stopped without saving"):
         _run(TINY, tmp_path / "nan", data=synthetic_splits(nan_position=True))
     assert not list((tmp_path / "nan" / "checkpoints").glob("[0-9]*"))
+
+
+@pytest.mark.parametrize("data,batch_size", [(synthetic_splits(fixed_centre=True), 2),
+                                              (synthetic_splits(n_train=1, n_test=1), 1)])
+def test_a_rotation_only_scene_or_a_one_image_split_trains(data, batch_size, tmp_path):
+    """Issue 29 P1: every prediction starts exact there (the reference pose); the loss's
+    gradient must not be NaN."""
+    result = _run(dataclasses.replace(TINY, batch_size=batch_size), tmp_path / "run", data=data)
+    assert result["step"] == 2 and np.isfinite(result["metrics"]["loss"]) and result["evaluation"] is not None
+
+
+def test_a_split_smaller_than_the_batch_is_refused_in_one_line(tmp_path):
+    with pytest.raises(train_posenet.ConfigError, match="batch-size: the training split has 1 images"):
+        _run(TINY, tmp_path / "run", data=synthetic_splits(n_train=1, n_test=1))
+    assert not (tmp_path / "run").exists()
+
+
+def test_the_batch_size_is_not_bounded_by_the_rendered_scene_with_a_data_root():
+    """Issue 29 P5: --n-train sizes the rendered scene only."""
+    from train.posenet_config import ConfigError, parse_args
+
+    config, _ = parse_args(["--data-root", "scene", "--batch-size", "256"])
+    assert config.batch_size == 256
+    with pytest.raises(ConfigError, match="n-train"):
+        parse_args(["--batch-size", "256"])
 
 
 @pytest.mark.parametrize("flags,match", [
@@ -313,6 +368,31 @@ def test_frozen_sand_features_train_the_regressor_only(tiny_sand, frozen_sand_ru
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     # The regressor's stem reads the 4 SAND channels, not the 3 of the image.
     assert run.head["params"]["Conv_0"]["kernel"].shape[2] == 4
+
+
+def test_huge_finite_weights_stop_at_the_non_finite_state_guard(tiny_sand, tmp_path, capsys):
+    """Issue 29 P4: a finite .pth whose features overflow the regressor's batch-norm variance
+    (the loss stays finite): exit 3 in one line, nothing saved (sand_jax.checkpoint.write_step)."""
+    torch = pytest.importorskip("torch")
+    from sand_jax import checkpoint
+
+    variables, _ = checkpoint.load(tiny_sand)
+    state_dict = {}
+    for key, collection, path, kind in checkpoint.torch_key_map():
+        value = variables[collection]
+        for p in path:
+            value = value[p]
+        value = np.asarray(value, np.float32) * (1e14 if key == "final.weight" else 1.0)
+        state_dict[key] = torch.from_numpy(np.ascontiguousarray(value.transpose(3, 2, 0, 1) if kind == "conv" else value))
+    torch.save({"model": state_dict}, tmp_path / "huge.pth")
+    config = dataclasses.replace(TINY, features=str(tmp_path / "huge.pth"), image_hw=SAND_HW, steps=1)
+    from train import rundir
+
+    code = rundir.exit_status(lambda: _run(config, tmp_path / "run", data=synthetic_splits(**SAND_DATA)))
+    err = capsys.readouterr().err
+    assert code == 3 and len(err.strip().splitlines()) == 1
+    assert "non-finite values (NaN or inf) in head/batch_stats/" in err and "stopped without saving it" in err
+    assert not list((tmp_path / "run" / "checkpoints").glob("[0-9]*"))
 
 
 def test_finetuning_step_trains_the_sand_branch(tiny_sand, frozen_sand_run, tmp_path):

@@ -226,7 +226,8 @@ def recompute_head_stats(state: dict, config: PoseNetConfig, train, inputs: np.n
     gaps = []
     for old, new in zip(jax.tree.leaves(state["head"]["batch_stats"]), jax.tree.leaves(head["batch_stats"])):
         old, new = np.asarray(old, np.float64), np.asarray(new, np.float64)
-        gaps.append(float(np.linalg.norm(old - new) / max(np.linalg.norm(new), 1e-12)))
+        with np.errstate(invalid="ignore", over="ignore"):  # non-finite statistics: the checkpoint refuses them
+            gaps.append(float(np.linalg.norm(old - new) / max(np.linalg.norm(new), 1e-12)))
     return {**state, "head": head}, float(np.mean(gaps))
 
 
