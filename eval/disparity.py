@@ -1,7 +1,7 @@
 """Cost-volume heads (``python -m train.disparity`` runs) on held-out stereo pairs.
 
     python -m eval.disparity RUN [MORE ...] [--out DIR] [--scale 0.5] [--rendered-pairs 8]
-        [--max-disparity D] [--no-baselines]
+        [--max-disparity D] [--no-baselines] [--method wta,sgm] [--source KIND:DIR]
 
 Disparity runs are scored on the held-out Middlebury motorcycle pair (the protocol's pair and
 scale, :func:`eval.stereo.middlebury_ground_truth`: ``all`` valid ground truth and ``nonocc``)
@@ -16,7 +16,20 @@ pixels they predict) and filled to full density by the KITTI devkit's background
 multiple of 16 above the ground truth's largest disparity, at least the run's own), since its
 layers are all convolutional along disparity.
 
+``--method`` (default ``wta``; comma-separated ``wta``, ``sgm``, ``sgm-raw``) picks the rows read
+from the run's own features beside the hourglass: WTA, and MC-CNN's pipeline on the SAND cost
+(:func:`sand_jax.sgm.match`, semi-global matching and its refinement; ``sgm-raw``: SGM alone).
+``--source kitti:DIR`` or ``--source middlebury:DIR`` (repeatable) scores every pair of a
+rectified set with ground truth (:mod:`sand_jax.data.stereo_sets`; at ``--source-scale``, default
+1) with the same rows, pooled over all its ground-truth pixels; every file is read and checked
+before anything is computed.
+
 Segmentation runs are scored on held-out rendered pairs: mIoU and per-class IoU (%).
+
+Refused with a one-line error (exit 2) before anything is computed: a negative ``--seed``, a
+``--scale`` at which the images are too small for OpenCV's matchers, two runs with the same
+label, and a command that selects no data (``--no-middlebury --rendered-pairs 0`` without
+``--source``).
 
 Prints the tables; ``--out DIR`` writes ``disparity.json``, ``disparity.md`` and PNGs: per run
 and method the Middlebury prediction and error map, per run one rendered pair (prediction,
@@ -37,8 +50,9 @@ import cv2
 import numpy as np
 
 from eval import common
+from eval import stereo as stereo_eval
 from eval.stereo import _panel, middlebury_ground_truth
-from sand_jax import baselines, heads, protocol, stereo, visualize
+from sand_jax import baselines, heads, protocol, sgm, stereo, visualize
 from sand_jax.data.rendered_stereo import CLASSES, RenderedStereo
 
 METRICS = ("epe", "bad_1", "bad_2", "bad_3", "d1")
@@ -55,7 +69,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-disparity", type=int, default=0, help="levels D on Middlebury (0: from the ground truth)")
     p.add_argument("--baselines", action=argparse.BooleanOptionalAction, default=True,
                    help="add StereoBM and StereoSGBM (default on)")
-    p.add_argument("--seed", type=int, default=protocol.EVAL_SEED, help="seed of the rendered pairs")
+    p.add_argument("--seed", type=int, default=protocol.EVAL_SEED, help="seed of the rendered pairs (>= 0)")
+    p.add_argument("--method", default="wta", help="rows from the run's features beside the hourglass: "
+                   f"comma-separated, of {', '.join(stereo_eval.METHODS)} (default wta)")
+    p.add_argument("--source", action="append", default=None, metavar="KIND:DIR",
+                   help="also score every pair of kitti:DIR or middlebury:DIR (repeatable)")
+    p.add_argument("--source-scale", type=float, default=1.0, help="resize factor of --source pairs (default 1)")
+    stereo_eval.add_sgm_arguments(p)
     p.add_argument("--max-error", type=float, default=8.0, help="error map colour range (px)")
     p.add_argument("--out", default=None, help="write disparity.json/.md and PNGs here")
     return p
@@ -76,6 +96,7 @@ class Run:
         self.task = self.config["task"]
         self.skip = bool(self.config.get("skip", True))
         sizes = tuple(int(x) for x in self.config.get("group_sizes") or (int(self.config["n_dims"]),))
+        self.group_sizes = sizes
         self.dense = protocol.dense_function(loaded.variables, group_sizes=sizes,
                                              l2_normalize=bool(self.config.get("l2_normalize")))
 
@@ -102,36 +123,79 @@ def _label_colours() -> np.ndarray:
     return colours
 
 
+def _run_methods(run: Run, left: np.ndarray, right: np.ndarray, n_disp: int, args):
+    """``(row, disparity, valid or None, seconds)``: the hourglass, then ``--method``'s rows on
+    the run's own features (the features' time counted in each)."""
+    t0 = time.perf_counter()
+    f1, f2 = run.dense(left), run.dense(right)
+    t_feat = time.perf_counter() - t0
+    d = max(n_disp, int(run.config["max_disparity"]))
+    t0 = time.perf_counter()
+    yield (f"{run.label}: hourglass", heads.predict(run.net(d), run.head, f1, f2, skip=run.skip), None,
+           t_feat + time.perf_counter() - t0)
+    names = {"wta": "WTA", "sgm": "SGM", "sgm-raw": "SGM (no refinement)"}
+    params = args.sgm_params
+    for method in args.methods:
+        t0 = time.perf_counter()
+        if method == "wta":
+            pred = stereo.wta_disparity(f1, f2, max_disparity=n_disp).disparity
+        else:
+            p = params if method == "sgm" else stereo_eval.raw_params(params)
+            pred = sgm.match(f1, f2, left, right, max_disparity=n_disp, group_sizes=run.group_sizes, params=p).disparity
+        yield f"{run.label}: {names[method]}", pred, None, t_feat + time.perf_counter() - t0
+
+
+def open_sources(args) -> list[stereo_eval.StereoSet]:
+    """Every ``--source`` set, each file read and checked once (before any computation)."""
+    return [stereo_eval.open_set(spec, args.source_scale) for spec in args.source or ()]
+
+
+def evaluate_source(runs: list[Run], data: stereo_eval.StereoSet, spec: str, args, pngs: dict) -> dict:
+    """The disparity runs' rows and OpenCV's on every pair of one ``--source`` set, pooled."""
+    n_disp = args.max_disparity or 16 * int(math.ceil((data.d_max + 1) / 16))
+    n_cv = 16 * int(math.ceil(n_disp / 16))
+    pooled: dict[str, stereo_eval.Pooled] = {}
+    seconds: dict[str, float] = {}
+    first = True
+    for pair in data.pairs():
+        rows = []
+        for run in runs:
+            if run.task == "disparity":
+                rows += list(_run_methods(run, pair.left, pair.right, n_disp, args))
+        if args.baselines:
+            rows += list(stereo_eval.opencv_methods(pair.left, pair.right, n_cv=n_cv, bm_block=9, sgbm_block=5))
+        for method, pred, valid, t in rows:
+            pooled.setdefault(method, stereo_eval.Pooled((1.0, 2.0, 3.0))).add(pred, valid, pair.disparity, pair.nonocc)
+            seconds[method] = seconds.get(method, 0.0) + t
+            if first:
+                ok = np.ones_like(pair.nonocc) if valid is None else valid
+                name = _safe(f"{spec.split(':', 1)[0]}_{pair.name}_{method}")
+                pngs[f"source_{name}.png"] = _panel(pair.left, pair.disparity, pred, ok, float(n_disp),
+                                                    args.max_error, method)
+        first = False
+    return {"description": data.description, "pairs": data.names, "max_disparity": n_disp,
+            "methods": {m: {**acc.scores(), "seconds": seconds[m]} for m, acc in pooled.items()}}
+
+
 def evaluate_middlebury(runs: list[Run], args, pngs: dict) -> dict:
     left, right, gt, nonocc = middlebury_ground_truth(args.scale)
     d_gt = float(np.nanmax(gt))
     n_disp = args.max_disparity or 16 * int(math.ceil((d_gt + 1) / 16))
     masks = {"all": np.isfinite(gt), "nonocc": nonocc}
+    if args.baselines:
+        stereo_eval.check_size(gt.shape, 16 * int(math.ceil(n_disp / 16)), 9, f"Middlebury at --scale {args.scale:g}")
     preds: dict[str, tuple[np.ndarray, np.ndarray | None, float]] = {}
     for run in runs:
         if run.task != "disparity":
             continue
-        t0 = time.perf_counter()
-        f1, f2 = run.dense(left), run.dense(right)
-        t_feat = time.perf_counter() - t0
-        d = max(n_disp, int(run.config["max_disparity"]))
-        t0 = time.perf_counter()
-        preds[f"{run.label}: hourglass"] = (heads.predict(run.net(d), run.head, f1, f2, skip=run.skip), None,
-                                            t_feat + time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        preds[f"{run.label}: WTA"] = (stereo.wta_disparity(f1, f2, max_disparity=n_disp).disparity, None,
-                                      t_feat + time.perf_counter() - t0)
+        for method, pred, valid, seconds in _run_methods(run, left, right, n_disp, args):
+            preds[method] = (pred, valid, seconds)
     if args.baselines:
         n_cv = 16 * int(math.ceil(n_disp / 16))
-        for label, fn, block in (("StereoBM", baselines.stereo_bm, 9), ("StereoSGBM", baselines.stereo_sgbm, 5)):
-            t0 = time.perf_counter()
-            r = fn(left, right, num_disparities=n_cv, block_size=block)
-            seconds = time.perf_counter() - t0
-            preds[label] = (r.disparity, r.valid, seconds)
-            # KITTI's protocol for semi-dense methods: scored at full density after the devkit's
-            # background interpolation, so that EPE covers the same pixels as the dense heads'.
-            filled = baselines.fill_background(r.disparity, r.valid)
-            preds[f"{label}, filled"] = (filled, np.isfinite(filled), seconds)
+        # KITTI's protocol for semi-dense methods: scored as they come and at full density after the
+        # devkit's background interpolation, so that EPE covers the same pixels as the dense heads'.
+        for label, pred, valid, seconds in stereo_eval.opencv_methods(left, right, n_cv=n_cv, bm_block=9, sgbm_block=5):
+            preds[label] = (pred, valid, seconds)
     out = {"image_hw": list(gt.shape), "max_disparity": n_disp, "methods": {}}
     for method, (pred, valid, seconds) in preds.items():
         out["methods"][method] = {name: heads.disparity_scores(pred, gt, m, valid) for name, m in masks.items()}
@@ -163,15 +227,22 @@ def evaluate_rendered(run: Run, args, pngs: dict) -> dict:
         per_class, miou = heads.iou(confusion)
         return {"pairs": args.rendered_pairs, "miou": miou, "per_class_iou": dict(zip(CLASSES, per_class.tolist())),
                 "pixels_per_class": dict(zip(CLASSES, confusion.sum(1).tolist()))}
-    scores = {"hourglass": [], "WTA": []}
+    names = {"wta": "WTA", "sgm": "SGM", "sgm-raw": "SGM (no refinement)"}
+    scores: dict[str, list] = {"hourglass": [], **{names[m]: [] for m in args.methods}}
     for i in range(args.rendered_pairs):
         r = source.get(args.seed, i)
         f1, f2 = run.dense(r.left), run.dense(r.right)
         valid = np.isfinite(r.disparity) & (r.disparity < d_max)
         pred = heads.predict(net, run.head, f1, f2, skip=run.skip)
-        wta = stereo.wta_disparity(f1, f2, max_disparity=d_max).disparity
         scores["hourglass"].append(heads.disparity_scores(pred, r.disparity, valid))
-        scores["WTA"].append(heads.disparity_scores(wta, r.disparity, valid))
+        for method in args.methods:
+            if method == "wta":
+                d = stereo.wta_disparity(f1, f2, max_disparity=d_max).disparity
+            else:
+                p = args.sgm_params if method == "sgm" else stereo_eval.raw_params(args.sgm_params)
+                d = sgm.match(f1, f2, r.left, r.right, max_disparity=d_max, group_sizes=run.group_sizes,
+                              params=p).disparity
+            scores[names[method]].append(heads.disparity_scores(d, r.disparity, valid))
         if i == 0:
             gt = np.where(valid, r.disparity, np.nan)
             pngs[f"rendered_{_safe(run.label)}.png"] = _panel(r.left, gt, pred, np.ones_like(valid), float(d_max),
@@ -187,8 +258,25 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise common.EvalError(f"--scale must be in (0, 1], got {args.scale}")
     if args.rendered_pairs < 0 or args.max_disparity < 0 or (args.max_disparity and args.max_disparity % 16):
         raise common.EvalError("--rendered-pairs must be >= 0 and --max-disparity 0 or a positive multiple of 16")
+    if args.seed < 0:
+        raise common.EvalError(f"--seed must be >= 0, got {args.seed}")
+    if not 0 < args.source_scale <= 1:
+        raise common.EvalError(f"--source-scale must be in (0, 1], got {args.source_scale}")
+    hw = (round(500 * args.scale), round(741 * args.scale))  # the bundled pair at --scale
+    if not args.no_middlebury and min(hw) < stereo_eval.MIN_SIDE:
+        raise common.EvalError(f"--scale {args.scale:g} makes the Middlebury pair {hw[0]}x{hw[1]} px, below the "
+                               f"{stereo_eval.MIN_SIDE} px a side that OpenCV's matchers need")
+    if args.no_middlebury and args.rendered_pairs == 0 and not args.source:
+        raise common.EvalError("nothing to evaluate: --no-middlebury and --rendered-pairs 0 without --source")
+    args.methods = stereo_eval.parse_methods(args.method)
+    args.sgm_params = stereo_eval.sgm_params(args)
     common.check_out(args.out)
     runs = [Run(a) for a in args.runs]
+    labels = [r.label for r in runs]
+    twice = sorted({x for x in labels if labels.count(x) > 1})
+    if twice:
+        raise common.EvalError(f"two runs are labelled {twice[0]!r}; name them apart with LABEL=RUN")
+    sets = open_sources(args)
     pngs: dict[str, np.ndarray] = {}
     results: dict = {"runs": [{"label": r.label, "task": r.task, "step": r.config.get("step"),
                                "features": r.config.get("features") or "random"} for r in runs]}
@@ -198,6 +286,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         for method, s in mb["methods"].items():
             rows.append(_row("middlebury all", method, s["all"]))
             rows.append(_row("middlebury nonocc", method, s["nonocc"]))
+    for spec, data in zip(args.source or (), sets):
+        results.setdefault("sources", {})[spec] = src = evaluate_source(runs, data, spec, args, pngs)
+        for method, sc in src["methods"].items():
+            rows.append(_row(f"{spec} all", method, sc["all"]))
+            rows.append(_row(f"{spec} nonocc", method, sc["nonocc"]))
     if args.rendered_pairs:
         results["rendered"] = {}
         for run in runs:
