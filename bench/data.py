@@ -14,6 +14,8 @@ For each crop, on the training source ``--data`` names (built as ``train.main`` 
 3. **in front of the real jitted step**: the same pipelines feeding ``--steps`` training steps;
    per setting the mean time the step loop waited for its batch, the step time, and the wait
    as a share of the step (the first step, which compiles, is left out);
+1b. with ``--cache DIR``: the same pairs through the disk cache (``train.main --data-cache``),
+   CPU seconds per pair when they are rendered and written (cold) and when read back (warm);
 4. **workers to feed a step**: ``ceil(pair time * batch / step time)`` for the measured step
    and for ``--step-seconds`` (a GPU step), assuming each worker has a core of its own.
 
@@ -62,6 +64,25 @@ def pair_seconds(source, config, n: int) -> float:
     return float(np.median(times))
 
 
+def cache_cpu_seconds(config, folder: str, n: int) -> tuple[float, float, float]:
+    """CPU seconds per pair of the first ``n`` pairs: uncached, through an empty disk cache
+    (rendered and written), and read back from it."""
+    import tempfile
+
+    def cpu_per_pair(source) -> float:
+        records = PairDataSource(source, seed=config.seed, min_positives=config.min_positives)
+        t0 = time.process_time()
+        for i in range(n):
+            records[i]
+        return (time.process_time() - t0) / n
+
+    plain = cpu_per_pair(build_training_source(config))
+    root = tempfile.mkdtemp(dir=folder)  # empty: every pair is a miss once
+    cold = cpu_per_pair(build_training_source(config, cache=root))
+    warm = cpu_per_pair(build_training_source(config, cache=root))
+    return plain, cold, warm
+
+
 def data_only(kind, source, config, steps: int) -> tuple[float, float]:
     """(pairs/s after the first batch, seconds to the first batch)."""
     t0 = time.perf_counter()
@@ -104,6 +125,8 @@ def main(argv=None) -> int:
     p.add_argument("--step-seconds", type=float, default=0.03,
                    help="a step time to size the workers for (a GPU step at 256x512: tens of ms)")
     p.add_argument("--no-training", action="store_true", help="skip part 3 (the real training step)")
+    p.add_argument("--cache", default=None, metavar="DIR",
+                   help="also time the disk cache of records (a fresh folder inside DIR)")
     args = p.parse_args(argv)
     try:
         crops = [tuple(int(v) for v in c.lower().split("x")) for c in args.crops.split(",")]
@@ -121,6 +144,12 @@ def main(argv=None) -> int:
         pair_s = pair_seconds(source, config, args.pairs)
         print(f"\n== {crop[0]}x{crop[1]}: one pair takes {pair_s * 1000:.0f} ms to prepare in one process "
               f"({1 / pair_s:.2f} pairs/s)")
+        if args.cache:
+            os.makedirs(args.cache, exist_ok=True)
+            plain, cold, warm = cache_cpu_seconds(config, args.cache, args.pairs)
+            print(f"disk cache, CPU s per pair over {args.pairs} pairs: uncached {plain:.3f}, "
+                  f"cold (render + write) {cold:.3f}, warm (read) {warm:.4f}: "
+                  f"warm / uncached {warm / plain:.3f}")
         print(f"{'pipeline':>10} | {'pairs/s':>8} | {'x one pair':>10} | {'start s':>7}")
         for kind in kinds:
             rate, first = data_only(kind, source, config, args.data_steps)

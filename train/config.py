@@ -14,6 +14,7 @@ import json
 import math
 import os
 import typing
+from pathlib import Path
 from typing import Any
 
 from sand_jax import strategies as strategies_lib
@@ -362,6 +363,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--workdir", default=None,
                         help="run directory (default: runs/<preset>-<time>); an existing run "
                              "with the same config is resumed")
+    parser.add_argument("--data-cache", default=None, metavar="DIR",
+                        help="keep the training source's records in DIR and reuse them in later "
+                             "runs (the same records bit for bit; not part of the run's config)")
     hints = typing.get_type_hints(TrainConfig)
     for f in dataclasses.fields(TrainConfig):
         tp = hints[f.name]
@@ -374,13 +378,29 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def parse_args(argv: list[str] | None) -> tuple[TrainConfig, str | None]:
-    """Parses flags into a resolved, validated config and the workdir (None: default)."""
+# Flags of a command that are not part of the run's config (a run may be resumed with or
+# without them): where it lives, and where rendered records are cached.
+RUN_OPTIONS = ("workdir", "data_cache")
+
+
+def parse_command(argv: list[str] | None) -> tuple[TrainConfig, str | None, dict[str, Any]]:
+    """Parses flags into a resolved, validated config, the workdir (None: default) and the
+    options outside the config (``data_cache``: a folder, or None)."""
     parser = build_parser()
     ns = parser.parse_args(argv)
-    values = {k: v for k, v in vars(ns).items() if k != "workdir" and v is not None}
+    values = {k: v for k, v in vars(ns).items() if k not in RUN_OPTIONS and v is not None}
     config = resolve(TrainConfig(**values))
-    return config, ns.workdir
+    if ns.data_cache is not None:
+        cache = Path(ns.data_cache)
+        if cache.exists() and not cache.is_dir():
+            raise ConfigError(f"data-cache: {cache} exists and is not a folder")
+    return config, ns.workdir, {"data_cache": ns.data_cache}
+
+
+def parse_args(argv: list[str] | None) -> tuple[TrainConfig, str | None]:
+    """Parses flags into a resolved, validated config and the workdir (None: default)."""
+    config, workdir, _ = parse_command(argv)
+    return config, workdir
 
 
 def _from_jsonable(tp: Any, v: Any, name: str) -> Any:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from sand_jax.data.disk_cache import CachedSource, cache_key
 from sand_jax.data.mixture import Mixture
 from sand_jax.data.photos import expand_photo_groups, load_photo
 from sand_jax.data.record import DataError, PairSource
@@ -57,16 +58,21 @@ def _source_options(config: TrainConfig, name: str) -> dict[str, Any]:
     return options
 
 
-def build_training_source(config: TrainConfig) -> PairSource:
+def build_training_source(config: TrainConfig, *, cache: str | None = None) -> PairSource:
     """The ``PairSource`` that ``config.data`` names (a :class:`Mixture` for several names);
-    bad paths, options or sizes are a :class:`ConfigError` naming the source."""
+    bad paths, options or sizes are a :class:`ConfigError` naming the source. With ``cache``
+    (``--data-cache DIR``) each source's records are kept on disk and reused by later runs
+    (:class:`sand_jax.data.disk_cache.CachedSource`: the same records, bit for bit)."""
     sources = []
     for name in config.data_sources:
         options = _source_options(config, name)  # its own ConfigErrors name the flag
         try:
-            sources.append(build_source(name, **options))
+            source = build_source(name, **options)
         except ValueError as e:  # DataError included: the sources name the file or setting
             raise ConfigError(f"data ({name}): {e}") from None
+        if cache:
+            source = CachedSource(source, cache, cache_key(name, options))
+        sources.append(source)
     if len(sources) == 1:
         return sources[0]
     return Mixture(sources, config.data_weights)

@@ -13,16 +13,16 @@ from __future__ import annotations
 
 import sys
 
-from train.config import parse_args
+from train.config import parse_command
 from train.rundir import exit_status
 
 
 def main(argv: list[str] | None = None) -> int:
     def run() -> None:
-        config, workdir = parse_args(argv)
+        config, workdir, options = parse_command(argv)
         from train.trainer import train_and_evaluate  # heavy: after flag checks
 
-        train_and_evaluate(config, workdir)
+        train_and_evaluate(config, workdir, data_cache=options["data_cache"])
 
     return exit_status(run)
 

@@ -348,6 +348,7 @@ def train_and_evaluate(
     log: Callable[[str], None] = lambda s: print(s, file=sys.stderr),
     stop_after: int | None = None,
     source: Any = None,
+    data_cache: str | None = None,
 ) -> dict[str, Any]:
     """Trains (or resumes) a run and closes with a short held-out evaluation.
 
@@ -358,6 +359,7 @@ def train_and_evaluate(
       stop_after: stop (with a checkpoint) after this global step, as if interrupted; for
         testing exact resume.
       source: a ``PairSource`` to train on instead of the one ``config.data`` names.
+      data_cache: a folder keeping the named source's records for reuse (``--data-cache``).
 
     Returns:
       ``{'workdir', 'step', 'metrics' (last logged), 'evaluation' (or None)}``; the evaluation
@@ -374,7 +376,7 @@ def train_and_evaluate(
     check_workdir(workdir)
     require_optional_dependencies(config)
     if source is None:
-        source = build_training_source(config)  # validates data paths and options
+        source = build_training_source(config, cache=data_cache)  # validates data paths and options
     check_source(source, config)
     n_devices = choose_devices(config)
     # The learning curve's held-out and training-source pairs are drawn here, before any write.
