@@ -190,6 +190,8 @@ def features(
         of the trainer's step).
       tile: ``(th, tw)`` output tiles: the same map computed tile by tile in bounded memory
         (:func:`sand_jax.tiling.features_tiled`; float32 only, not under ``jit``/``grad``).
+        Two integers of at least ``sand_jax.tiling.MIN_TILE`` (128) px; anything else is a
+        ValueError naming ``tile`` (:func:`sand_jax.tiling.check_tile`).
         None (the default): the whole image at once.
 
     Returns:

@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import functools
 import math
+import operator
 from typing import Any
 
 import flax.linen as nn
@@ -62,7 +63,14 @@ from sand_jax.network import (
 )
 from sand_jax.resample import align_corners_taps
 
-__all__ = ["ENCODER_STAGES", "encoder_reach", "features_tiled", "stage_reach", "tile_plan"]
+__all__ = ["ENCODER_STAGES", "MIN_TILE", "check_tile", "encoder_reach", "features_tiled", "stage_reach", "tile_plan"]
+
+# The smallest tile side, px. A stage's crops overlap by its reach on either side, and layer2's
+# is 63 px at 1/2 scale (126 image px): below 128 px a crop recomputes more overlap than it owns
+# (measured: 64x64 px at 1 x 1 tiles, 90 s for the 0.3 s untiled map; at 1000 x 1500, layer2
+# does 9.6x its untiled work with 128-px tiles, 26x with 64, 82x with 32). A side at least the
+# image's is not cut, whatever its length.
+MIN_TILE = 128
 
 # The encoder runs in three stages, each stitched before the next reads it, so that each
 # stage's crops overlap by that stage's own reach only: (name, layers of STAGES, stride).
@@ -144,7 +152,7 @@ def tile_plan(hw: tuple[int, int], tile: tuple[int, int], *, padding: int = DEFA
     stop) in the stage's input / output pixels), 'decoder_tiles': (row starts, column starts),
     'tile_hw'}``.
     """
-    th, tw = _check_tile(tile)
+    th, tw = check_tile(tile)
     h, w = int(hw[0]), int(hw[1])
     p = int(padding)
     sizes = (h + 2 * p, w + 2 * p)
@@ -163,14 +171,31 @@ def tile_plan(hw: tuple[int, int], tile: tuple[int, int], *, padding: int = DEFA
     return {"stages": stages, "decoder_tiles": starts, "tile_hw": tile_hw}
 
 
-def _check_tile(tile: Any) -> tuple[int, int]:
-    try:
-        th, tw = (int(t) for t in tile)
-    except (TypeError, ValueError):
-        raise ValueError(f"tile must be two positive integers (th, tw), got {tile!r}") from None
-    if th < 1 or tw < 1:
-        raise ValueError(f"tile must be two positive integers (th, tw), got {tile!r}")
-    return th, tw
+def check_tile(tile: Any) -> tuple[int, int]:
+    """``tile`` as two ints ``(th, tw)``, each at least :data:`MIN_TILE`.
+
+    Raises:
+      ValueError: (naming ``tile``) a string, a length other than 2, a value that is not an
+        integer (no silent truncation of 2.5, no OverflowError for inf; bools refused), or a
+        side below :data:`MIN_TILE`.
+    """
+    if isinstance(tile, (str, bytes)) or not hasattr(tile, "__len__") or len(tile) != 2:
+        raise ValueError(f"tile must be two integers (th, tw) of at least {MIN_TILE} px, got {tile!r}")
+    sides = []
+    for v in tile:
+        if isinstance(v, (bool, np.bool_)):
+            raise ValueError(f"tile must be two integers (th, tw) of at least {MIN_TILE} px, got {tile!r}")
+        try:
+            sides.append(operator.index(v))
+        except TypeError:
+            raise ValueError(f"tile must be two integers (th, tw) of at least {MIN_TILE} px, got {tile!r} "
+                             f"({v!r} is not an integer)") from None
+    if min(sides) < MIN_TILE:
+        raise ValueError(
+            f"tile must be two integers (th, tw) of at least {MIN_TILE} px, got {tile!r}: smaller tiles "
+            "recompute the encoder's overlap (its layer2 reaches 126 px) many times over")
+    return sides[0], sides[1]
+
 
 
 # ---------------------------------------------------------------------------- the encoder
@@ -362,8 +387,8 @@ def features_tiled(
     Args:
       variables, images, padding, conv_impl: as :func:`sand_jax.features` (``conv_impl`` only
         matters for gradients, which this function does not offer: it is checked and unused).
-      tile: ``(th, tw)``, the output tile in pixels; larger tiles use more memory and repeat
-        less of the encoder's overlap (a stage's crops overlap by its reach: at 1000 x 1500
+      tile: ``(th, tw)``, the output tile in pixels, each at least :data:`MIN_TILE`; larger
+        tiles use more memory and repeat less of the encoder's overlap (a stage's crops overlap by its reach: at 1000 x 1500
         the encoder does 1.22x the untiled multiply-adds with 1024-px tiles, 2.16x with 512,
         3.29x with 256). A tile at least the image's size computes the whole image at once.
 
@@ -372,9 +397,10 @@ def features_tiled(
       rounding.
 
     Raises:
-      ValueError: as :func:`sand_jax.features`, or for a tile that is not two positive ints.
+      ValueError: as :func:`sand_jax.features`, or for a tile that is not two integers of at
+        least :data:`MIN_TILE` (:func:`check_tile`).
     """
-    th, tw = _check_tile(tile)
+    th, tw = check_tile(tile)
     batch, batched = prepare_images(images)
     check_impl(conv_impl)
     check_values(variables, batch)

@@ -1,9 +1,10 @@
 """Tiled dense features (``sand_jax.tiling``) against the untiled network.
 
-The reference is :func:`sand_jax.features` on the whole image. The image is long and narrow
-(600 x 117) so that every encoder stage cuts it into three crops or more along one axis (the
-first and last clamped to the border, the middle ones not) and the decoder into three tiles
-along both axes, at a fraction of the cost of a large square image; ``bench/export.py`` compares the two
+The reference is :func:`sand_jax.features` on the whole image. The image (400 x 260) and the
+tiles (136 x 128, tiles under ``tiling.MIN_TILE`` = 128 px are refused) are sized so that every
+encoder stage cuts it into three crops or more along one axis (the first and last clamped to
+the border, the middle ones not) and the decoder into three tiles along both axes, at a
+fraction of the cost of a large square image; ``bench/export.py`` compares the two
 at 1000 x 1500 and measures their peak memory.
 """
 
@@ -45,7 +46,7 @@ def _rel(got, ref):
     return float(np.max(np.abs(np.asarray(got) - np.asarray(ref))) / np.max(np.abs(np.asarray(ref))))
 
 
-@pytest.mark.parametrize("hw, tile", [((600, 117), (240, 40)), ((117, 610), (40, 240)), ((345, 1001), (100, 333))])
+@pytest.mark.parametrize("hw, tile", [((600, 300), (240, 128)), ((300, 610), (128, 240)), ((345, 1001), (128, 333))])
 def test_the_plan_covers_every_cell_once_from_crops_that_reach_far_enough(hw, tile):
     plan = tiling.tile_plan(hw, tile)
     sizes = (hw[0] + 100, hw[1] + 100)
@@ -99,7 +100,7 @@ def test_each_stage_reach_is_its_measured_receptive_field(stage, channels):
 def test_tiled_equals_untiled():
     """Unbatched uint8 input, n_dims 32 (the final 1x1 conv after the last upsample); the
     describe tests cover a batch and n_dims 8 (the conv before it) against features too."""
-    hw, tile = (600, 117), (240, 40)
+    hw, tile = (400, 260), (136, 128)
     variables = _randomised(32, seed=32)
     image = (np.random.default_rng(32).random((*hw, 3)) * 255).astype(np.uint8)
     plan = tiling.tile_plan(hw, tile)
@@ -115,25 +116,34 @@ def test_tiled_equals_untiled():
 
 
 def test_a_tile_as_large_as_the_image_is_one_crop_and_one_tile():
-    plan = tiling.tile_plan((40, 50), (64, 64))
+    plan = tiling.tile_plan((40, 50), (128, 128))
     assert [s["crops"] for s in plan["stages"]] == [
         ([(0, 0, 70)], [(0, 0, 75)]), ([(0, 0, 35)], [(0, 0, 38)]), ([(0, 0, 35)], [(0, 0, 38)])]
     assert plan["decoder_tiles"] == ([0], [0]) and plan["tile_hw"] == (40, 50)
 
 
-@pytest.mark.parametrize("tile", [(0, 8), (8,), "ab", None])
+@pytest.mark.parametrize("tile", [(0, 8), (8,), "ab", None, "88", "128128", (2.5, 128), (128.0, 128),
+                                  (float("inf"), 128), (float("nan"), 128), (True, 128), (1, 1), (127, 128)])
 def test_bad_tiles_are_refused(tile):
-    with pytest.raises(ValueError, match="tile must be two positive integers"):
-        variables = {"params": {"final": {"kernel": jnp.zeros((1, 1, 32, 4))}}}
+    """Never truncated ("88" was (8, 8), 2.5 was 2), never an OverflowError (inf), never
+    below MIN_TILE (1 x 1 tiles took 90 s for a 64 x 64 image)."""
+    variables = {"params": {"final": {"kernel": jnp.zeros((1, 1, 32, 4))}}}
+    with pytest.raises(ValueError, match=f"tile must be two integers \\(th, tw\\) of at least {tiling.MIN_TILE} px"):
         tiling.features_tiled(variables, np.zeros((8, 8, 3), np.float32), tile)
+    if tile is not None:  # features' tile=None is the untiled map
+        with pytest.raises(ValueError, match="tile must be two integers"):
+            sand_jax.features(variables, np.zeros((8, 8, 3), np.float32), tile=tile)
+    with pytest.raises(ValueError, match="tile must be two integers"):
+        tiling.tile_plan((8, 8), tile)
+    assert tiling.check_tile((np.int64(128), 300)) == (128, 300)
 
 
 def test_bad_images_get_the_features_messages():
     variables = {"params": {"final": {"kernel": jnp.zeros((1, 1, 32, 4))}}}
     with pytest.raises(ValueError, match="float values must lie in"):
-        tiling.features_tiled(variables, np.full((8, 8, 3), 255.0, np.float32), (4, 4))
+        tiling.features_tiled(variables, np.full((8, 8, 3), 255.0, np.float32), (128, 128))
     with pytest.raises(ValueError, match="channels"):
-        tiling.features_tiled(variables, np.zeros((8, 8, 2), np.float32), (4, 4))
+        tiling.features_tiled(variables, np.zeros((8, 8, 2), np.float32), (128, 128))
 
 
 @pytest.mark.skipif(not os.environ.get("SAND_JAX_LARGE_TESTS"),

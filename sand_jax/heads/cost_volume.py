@@ -24,12 +24,25 @@ convolution runs over ``(D', H', W')``.
 
 from __future__ import annotations
 
+import operator
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 __all__ = ["POOLINGS", "cost_volume", "downsample_features"]
 
 POOLINGS = ("average", "strided")
+
+
+def _integer(name: str, value) -> int:
+    """``value`` as an int, or a ValueError naming ``name``: 4.7 is not silently 4 (nor a bool 1)."""
+    if isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"cost_volume: {name} must be an integer, got {value!r}")
+    try:
+        return operator.index(value)
+    except TypeError:
+        raise ValueError(f"cost_volume: {name} must be an integer, got {value!r}") from None
 
 
 def downsample_features(features: jax.Array, factor: int, *, pooling: str = "average") -> jax.Array:
@@ -48,7 +61,12 @@ def downsample_features(features: jax.Array, factor: int, *, pooling: str = "ave
         raise ValueError(f"downsample_features: features must be (B, H, W, C); got shape {features.shape}")
     if pooling not in POOLINGS:
         raise ValueError(f"downsample_features: pooling {pooling!r} is not one of {POOLINGS}")
-    factor = int(factor)
+    if isinstance(factor, (bool, np.bool_)):
+        raise ValueError(f"downsample_features: factor must be an integer, got {factor!r}")
+    try:
+        factor = operator.index(factor)
+    except TypeError:
+        raise ValueError(f"downsample_features: factor must be an integer, got {factor!r}") from None
     b, h, w, c = features.shape
     if factor < 1 or h % factor or w % factor:
         raise ValueError(f"downsample_features: H, W = {h}, {w} must be multiples of factor {factor} >= 1")
@@ -74,8 +92,8 @@ def cost_volume(
     Args:
       f1: ``(B, H, W, C)`` or ``(H, W, C)`` left (reference) features at full resolution.
       f2: the right features, the same shape.
-      max_disparity: ``D``, full-resolution disparities ``0 .. D - 1``; a multiple of
-        ``downsample``.
+      max_disparity: ``D``, full-resolution disparities ``0 .. D - 1``; an integer multiple of
+        ``downsample`` (a float such as 4.7 is a ValueError, not truncated).
       downsample: the volume's resolution is ``1 / downsample`` (PSMNet: 4; 1 builds it at full
         resolution, e.g. on small crops).
       pooling: how the maps are reduced (:func:`downsample_features`).
@@ -91,7 +109,8 @@ def cost_volume(
     batched = f1.ndim == 4
     if not batched:
         f1, f2 = f1[None], f2[None]
-    max_disparity, downsample = int(max_disparity), int(downsample)
+    max_disparity = _integer("max_disparity", max_disparity)
+    downsample = _integer("downsample", downsample)
     if downsample < 1 or max_disparity < downsample or max_disparity % downsample:
         raise ValueError(
             f"cost_volume: max_disparity {max_disparity} must be a positive multiple of downsample {downsample}"
