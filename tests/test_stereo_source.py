@@ -159,21 +159,32 @@ def test_eval_stereo_scores_a_kitti_folder_and_a_middlebury_scene(tmp_path, caps
 
 
 def test_eval_stereo_source_errors_are_one_line_and_write_nothing(tmp_path, capsys):
-    root = _kitti(tmp_path / "kitti")
-    (root / "disp_noc_0" / "000001_10.png").write_bytes(b"\x89PNG broken")
-    cases = [
-        [f"kitti:{root}"],  # an unreadable PNG
-        [f"kitti:{tmp_path / 'nowhere'}"],
-        ["kitti"],
-        [f"middlebury:{root}"],
-    ]
-    formats.write_kitti_disparity(root / "disp_noc_0" / "000001_10.png", np.full((H, W), 4.0))
-    (root / "image_2" / "000000_10.png").unlink()  # a missing image, found when listing
-    for source in cases:
-        out = tmp_path / "out"
-        assert eval_stereo.main(["random:8", "--source", *source, "--no-random-init", "--out", str(out)]) == 2
+    def broken_png(root):
+        (root / "disp_noc_0" / "000001_10.png").write_bytes(b"\x89PNG broken")
+
+    def other_size(root):
+        formats.write_image(root / "image_3" / "000001_10.png", np.zeros((H, W - 8, 3)))
+
+    def missing(root):
+        (root / "image_2" / "000000_10.png").unlink()
+
+    def broken_pfm(root):
+        scene = _middlebury_scene(root / "scene")
+        (scene / "disp0.pfm").write_bytes(b"Pf\n80 40\n-1.0\n" + b"\x00" * 16)  # truncated
+
+    cases = [(broken_png, "kitti", "could not decode"), (other_size, "kitti", "differ in size"),
+             (missing, "kitti", "missing image"), (broken_pfm, "middlebury", "truncated PFM"),
+             (None, "kitti", "is not a folder"), (None, "eth3d", "kitti:DIR or middlebury:DIR")]
+    for i, (damage, kind, message) in enumerate(cases):
+        root = _kitti(tmp_path / f"set{i}", n=2)
+        if damage is not None:
+            damage(root)
+        path = root / "scene" if kind == "middlebury" else (root if damage else tmp_path / "nowhere")
+        out = tmp_path / f"out{i}"
+        assert eval_stereo.main(["random:8", "--source", f"{kind}:{path}", "--no-random-init", "--out", str(out)]) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("python -m eval.stereo: error:") and "\n" not in err, err
+        assert message in err, (message, err)
         assert not out.exists()
     assert eval_stereo.main(["random:8", "--method", "wta,bogus"]) == 2
     assert "--method" in capsys.readouterr().err
