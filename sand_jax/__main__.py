@@ -11,7 +11,11 @@ checkpoint folder, a published ``.pt``/``.pth`` file, ``random:N[:SEED]`` or ``i
 
 Exit status: 0 on success; 2 with one ``python -m sand_jax <command>: error: ...`` line on
 stderr for bad arguments or a MODEL that cannot be loaded (nothing is written then); 1 when
-``describe`` had to skip unreadable images (each is named on stderr; all others are written).
+``describe`` had to skip images it could not describe (unreadable, a float image with NaN
+pixels or values outside [0, 1], non-finite features: each is named on stderr, all others are
+written). A failure during ``describe`` that is not one image's (the network's features are
+non-finite for the whole first batch, an output that cannot be written) is exit status 2
+with one line.
 """
 
 from __future__ import annotations
@@ -56,6 +60,7 @@ def _positive(text: str) -> int:
 
 def _parser() -> argparse.ArgumentParser:
     from sand_jax.models import MODEL_HELP
+    from sand_jax.tiling import MIN_TILE
 
     ap = _Parser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -97,7 +102,9 @@ def _parser() -> argparse.ArgumentParser:
     de.add_argument("--detector", choices=("orb", "gftt"), default="orb",
                     help="keypoint detector of sand_jax.matching (default orb)")
     de.add_argument("--tile", type=_pair, default=None, metavar="TH,TW",
-                    help="compute each map tile by tile (bounded memory; same result)")
+                    help="compute each map tile by tile (bounded memory; same result); each side "
+                    f"at least {MIN_TILE} px (smaller tiles recompute the encoder's overlap many "
+                    "times over)")
     de.add_argument("--batch-size", type=_positive, default=4, metavar="N",
                     help="images of one size per network call (default 4)")
     de.add_argument("--padding", type=int, default=None,
@@ -145,10 +152,9 @@ def _export(args: argparse.Namespace) -> int:
     try:
         batch = _export_batch(args.dims, args.batch)
         hw = export.check_hw(args.hw)
-        if len(set(targets)) < len(targets):
-            raise export.ExportError(f"--onnx and --stablehlo name the same file {targets[0]}")
-        for target in targets:  # refuse before the (slow) conversions, not between them
-            export.check_output_path(target, args.force)
+        # Every destination is checked before the (slow) conversions, not between them; one
+        # file under two spellings (out/s.bin, out/./s.bin, a symlink) is refused even with --force.
+        export.check_output_paths(targets, args.force)
         variables, info = models.load_model_spec(args.model)
         written = []
         if args.onnx:
@@ -159,6 +165,8 @@ def _export(args: argparse.Namespace) -> int:
                                                    padding=padding, overwrite=args.force))
     except (export.ExportError, models.ModelSpecError, CheckpointError) as e:
         return _fail("export", str(e))
+    except OSError as e:  # e.g. the disk filled up while writing (never a half-written file)
+        return _fail("export", f"{e.filename or 'output'}: cannot be written ({e.strerror or e})")
     batch = "B" if batch is None else str(batch)
     shape = f"images ({batch}, {hw[0]}, {hw[1]}, 3) -> features ({batch}, {hw[0]}, {hw[1]}, {info.n_dims})"
     for path in written:
@@ -192,11 +200,16 @@ def _describe(args: argparse.Namespace) -> int:
             progress.clear()
         print(f"{PROG} describe: skipped {path}: {' '.join(reason.split())}", file=sys.stderr)
 
-    summary = describe.describe_files(
-        variables, items, outputs, options,
-        group_sizes=info.group_sizes, l2_normalize=bool(info.config.get("l2_normalize")),
-        on_done=None if progress is None else progress.advance, on_error=on_error,
-    )
+    try:
+        summary = describe.describe_files(
+            variables, items, outputs, options,
+            group_sizes=info.group_sizes, l2_normalize=bool(info.config.get("l2_normalize")),
+            on_done=None if progress is None else progress.advance, on_error=on_error,
+        )
+    except describe.DescribeError as e:
+        if progress is not None:
+            progress.clear()
+        return _fail("describe", str(e))
     if progress is not None:
         progress.close()
     print(summary.line(args.out))

@@ -17,8 +17,17 @@ length when its run trained with ``l2_normalize``).
 
 The relative path of a file named on its own is its name; of a file found in a folder, its
 path under the folder; of a glob match, its path under the glob's first folder without
-wildcards. Images of one size are batched (``batch_size`` per network call). An image that
-cannot be read is reported through ``on_error``, skipped, and counted in the summary.
+wildcards. Images of one size are batched (``batch_size`` per network call).
+
+Failures (docs/reliability.md): bad options, inputs and destinations (an output folder blocked
+by a file, an existing ``.npz`` without ``overwrite``, a tile below
+:data:`sand_jax.tiling.MIN_TILE`) are a :class:`DescribeError` before anything is computed or
+written. An image that cannot be described is reported through ``on_error``, skipped, and
+counted in the summary: one that cannot be read, a float image (TIFF, PFM-like EXR) with NaN
+or inf pixels or values outside [0, 1] (e.g. 0-255: refused, never clipped), or one whose
+features come out non-finite. A network whose features are non-finite for every image of the
+first batch (huge weights) is a :class:`DescribeError` before anything is written. Every
+``.npz`` is written under a fresh temporary name and renamed: never half-written.
 """
 
 from __future__ import annotations
@@ -28,6 +37,7 @@ import glob
 import math
 import os
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -49,6 +59,7 @@ __all__ = [
     "describe_arrays",
     "describe_files",
     "plan_outputs",
+    "read_checked_image",
 ]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm", ".pnm")
@@ -102,8 +113,13 @@ class Options:
             raise DescribeError(f"--detector must be orb or gftt, got {self.detector!r}")
         if self.batch_size < 1:
             raise DescribeError(f"--batch-size must be >= 1, got {self.batch_size}")
-        if self.tile is not None and min(self.tile) < 1:
-            raise DescribeError(f"--tile must be two positive integers, got {self.tile}")
+        if self.tile is not None:
+            from sand_jax.tiling import check_tile
+
+            try:
+                check_tile(self.tile)
+            except ValueError as e:
+                raise DescribeError(f"--{e}") from None
         if self.padding < 0:
             raise DescribeError(f"--padding must be >= 0, got {self.padding}")
 
@@ -168,20 +184,39 @@ def collect_inputs(inputs: Sequence[str]) -> list[Item]:
 
 
 def plan_outputs(items: Sequence[Item], out_dir: str | os.PathLike, *, overwrite: bool = False) -> list[Path]:
-    """The ``.npz`` path of every item under ``out_dir``.
+    """The ``.npz`` path of every item under ``out_dir``, every one checked before anything is
+    computed (:class:`DescribeError`, one line naming the path):
 
-    Existing files are never overwritten silently: without ``overwrite`` the first one is
-    named in a :class:`DescribeError` (with how many there are) before anything is computed.
+    - ``out_dir`` and every output's folder must be folders or creatable (not a file, nor under
+      one) and writable;
+    - an output path must not be a folder, and no two outputs may be one file (resolved paths);
+    - existing files are never overwritten silently: without ``overwrite`` the first one is
+      named (with how many there are).
     """
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise DescribeError(f"--out {out_dir}: exists and is not a folder")
-    ancestor = out.absolute()
-    while not ancestor.exists():
-        ancestor = ancestor.parent
-    if not ancestor.is_dir() or not os.access(ancestor, os.W_OK | os.X_OK):
-        raise DescribeError(f"--out {out_dir}: cannot be created or written under {ancestor}")
     paths = [out / item.relative.with_suffix(".npz") for item in items]
+    checked: dict[Path, None] = {}
+    for folder in dict.fromkeys(p.parent for p in paths):
+        ancestor = folder.absolute()
+        while not ancestor.exists():
+            ancestor = ancestor.parent
+        if ancestor in checked:
+            continue
+        if not ancestor.is_dir():
+            raise DescribeError(f"{folder}: cannot be created: {ancestor} is a file, not a folder")
+        if not os.access(ancestor, os.W_OK | os.X_OK):
+            raise DescribeError(f"{folder}: cannot be created or written: {ancestor} is not writable")
+        checked[ancestor] = None
+    resolved: dict[Path, Path] = {}
+    for p in paths:
+        if p.is_dir():
+            raise DescribeError(f"{p}: is a folder, where an output file is to be written")
+        real = p.resolve()
+        if real in resolved:
+            raise DescribeError(f"{resolved[real]} and {p} are one file; describe those images separately")
+        resolved[real] = p
     existing = [p for p in paths if p.exists()]
     if existing and not overwrite:
         more = f" (and {len(existing) - 1} more)" if len(existing) > 1 else ""
@@ -194,6 +229,41 @@ def plan_outputs(items: Sequence[Item], out_dir: str | os.PathLike, *, overwrite
 
 class ImageError(ValueError):
     """One image that cannot be described (it is skipped and named, like an unreadable one)."""
+
+
+# Float images may overshoot [0, 1] by rounding; beyond this they are in another range.
+FLOAT_RANGE_TOLERANCE = 1e-3
+
+
+def read_checked_image(path: str | os.PathLike) -> np.ndarray:
+    """An image file as float32 RGB ``(H, W, 3)`` in [0, 1], as
+    :func:`sand_jax.data.formats.read_image` reads it, except that a float image (e.g. a 32-bit
+    TIFF) must already be finite and in [0, 1] (within :data:`FLOAT_RANGE_TOLERANCE`): NaN or
+    inf pixels, or values in another range (0-255, -1..1), are an :class:`ImageError` naming
+    them instead of being clipped without a word.
+
+    Raises:
+      ImageError: the float image's problem.
+      sand_jax.data.record.DataError: a file that cannot be read or decoded.
+    """
+    from sand_jax.data import formats
+    from sand_jax.data.record import as_rgb_float
+
+    raw = formats._imread_raw(path)  # the reader's own decoding (and truncated-JPEG check)
+    if raw.ndim == 3 and raw.shape[2] >= 3:
+        raw = raw[:, :, 2::-1]  # BGR(A) -> RGB, as read_image
+    if np.issubdtype(raw.dtype, np.floating):
+        finite = np.isfinite(raw)
+        if not finite.all():
+            bad = int(raw.size - np.count_nonzero(finite))
+            raise ImageError(f"{bad} of its {raw.size} float values are NaN or inf")
+        lo, hi = float(raw.min()), float(raw.max())
+        if lo < -FLOAT_RANGE_TOLERANCE or hi > 1.0 + FLOAT_RANGE_TOLERANCE:
+            share = float(np.mean((raw < 0.0) | (raw > 1.0)))
+            hint = " (a 0-255 image stored as float? divide it by 255)" if hi <= 255.0 + FLOAT_RANGE_TOLERANCE and lo >= 0 else ""
+            raise ImageError(f"a float image must lie in [0, 1], this one spans {lo:.4g}..{hi:.4g} "
+                             f"({100 * share:.0f} % of its values outside){hint}; not clipped")
+    return as_rgb_float(np.ascontiguousarray(raw), os.fspath(path))
 
 
 F16_MAX = float(np.finfo(np.float16).max)
@@ -262,10 +332,21 @@ class Summary:
 
 
 def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """Writes under a fresh temporary name beside ``path`` and renames it: never a half-written
+    ``.npz`` under the final name, and no fixed temporary name that could be a user's file."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".partial.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)  # never a half-written .npz under the final name
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # the mode a plain open() gives
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
 
 
 def describe_files(
@@ -283,28 +364,56 @@ def describe_files(
 
     Images are read one by one and held back until ``options.batch_size`` of one size are
     waiting (then they go through the network together); whatever waits at the end goes in
-    smaller batches. An image that cannot be read (or, with ``half``, whose descriptors
-    overflow float16) is passed to ``on_error(path, reason)`` and skipped. ``on_done(k)`` is called after ``k`` more items are finished (written or skipped).
+    smaller batches. An image that cannot be described (module docstring: unreadable, a float
+    image not finite or not in [0, 1], non-finite features, or with ``half`` descriptors beyond
+    float16) is passed to ``on_error(path, reason)`` and skipped. ``on_done(k)`` is called
+    after ``k`` more items are finished (written or skipped).
+
+    Raises:
+      DescribeError: bad options; features that are non-finite for every image of the first
+        batch (the network overflows: nothing is written); an output that cannot be written
+        (naming it, with how many were written before it).
     """
     from sand_jax._api import n_dims_of
-    from sand_jax.data.formats import read_image
 
     options.check()
     sizes = tuple(group_sizes) if group_sizes else (n_dims_of(variables),)
     summary = Summary()
     waiting: dict[tuple[int, int], list[tuple[np.ndarray, Path, Path]]] = {}
     t0 = time.perf_counter()
+    first_batch = True
 
     def flush(hw: tuple[int, int]) -> None:
+        nonlocal first_batch
         batch = waiting.pop(hw)
-        dense = _dense_batch(variables, np.stack([im for im, _, _ in batch]), options, sizes, l2_normalize)
-        for (image, out, path), d in zip(batch, dense):
+        try:
+            dense = _dense_batch(variables, np.stack([im for im, _, _ in batch]), options, sizes, l2_normalize)
+        except ValueError as e:  # the inputs are checked on reading; anything left is the batch's
+            for _, _, path in batch:
+                fail(path, str(e))
+            if on_done is not None:
+                on_done(len(batch))
+            return
+        finite = [bool(np.all(np.isfinite(d))) for d in dense]
+        if first_batch and not any(finite) and summary.described == 0:
+            raise DescribeError(
+                f"the network's features are not finite for any image of the first batch "
+                f"({', '.join(str(p) for _, _, p in batch)}): its weights overflow; nothing written")
+        first_batch = False
+        for (image, out, path), d, ok in zip(batch, dense, finite):
+            if not ok:
+                fail(path, "its features are not finite (the network overflows on it); not stored")
+                continue
             try:
                 arrays = describe_arrays(d, image, options)
             except ImageError as e:
                 fail(path, str(e))
                 continue
-            _write_npz(out, arrays)
+            try:
+                _write_npz(out, arrays)
+            except OSError as e:
+                raise DescribeError(f"{out}: cannot be written ({e.strerror or e}); "
+                                    f"{summary.described} earlier outputs were written") from None
             summary.described += 1
             summary.pixels += hw[0] * hw[1]
         if on_done is not None:
@@ -317,8 +426,8 @@ def describe_files(
 
     for item, out in zip(items, outputs):
         try:
-            image = read_image(item.path)
-        except (ValueError, OSError) as e:  # DataError is a ValueError
+            image = read_checked_image(item.path)
+        except (ValueError, OSError) as e:  # DataError and ImageError are ValueErrors
             fail(item.path, str(e))
             if on_done is not None:
                 on_done(1)

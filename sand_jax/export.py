@@ -26,6 +26,8 @@ import contextlib
 import io
 import logging
 import os
+import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +43,7 @@ __all__ = [
     "OUTPUT_NAME",
     "check_hw",
     "check_output_path",
+    "check_output_paths",
     "export_onnx",
     "export_stablehlo",
     "load_stablehlo",
@@ -96,15 +99,35 @@ def network_function(variables: dict[str, Any], *, padding: int = DEFAULT_PADDIN
 
 def check_output_path(path: str | os.PathLike, overwrite: bool = False) -> Path:
     """``path`` as a file that may be written: refused (:class:`ExportError`) where it
-    exists and ``overwrite`` is false, is a folder, or its folder does not exist."""
+    exists and ``overwrite`` is false, is a folder, its folder does not exist (or is a file),
+    or its folder is not writable."""
     path = Path(path)
+    if path.is_dir():
+        raise ExportError(f"{path}: is a folder, not a file")
     if path.exists() and not overwrite:
         raise ExportError(f"{path}: exists; not overwritten (pass overwrite=True / --force)")
-    if path.exists() and path.is_dir():
-        raise ExportError(f"{path}: is a folder, not a file")
-    if not path.parent.is_dir():
-        raise ExportError(f"{path}: its folder {path.parent} does not exist")
+    parent = path.parent
+    if not parent.is_dir():
+        what = "is a file" if parent.exists() else "does not exist"
+        raise ExportError(f"{path}: its folder {parent} {what}")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ExportError(f"{path}: its folder {parent} is not writable")
     return path
+
+
+def check_output_paths(paths: Sequence[str | os.PathLike], overwrite: bool = False) -> list[Path]:
+    """:func:`check_output_path` for each of several outputs, and no two of them one file:
+    paths are compared resolved (``out/s.bin`` and ``out/./s.bin``, a symlink, a hard link),
+    so that one artefact can never silently replace the other."""
+    checked = [check_output_path(p, overwrite) for p in paths]
+    seen: dict[Path, Path] = {}
+    for p in checked:
+        real = p.resolve()
+        for q_real, q in seen.items():
+            if real == q_real or (p.exists() and q.exists() and os.path.samefile(p, q)):
+                raise ExportError(f"{q} and {p} are one file; give each output its own path")
+        seen[real] = p
+    return checked
 
 
 @contextlib.contextmanager
@@ -125,11 +148,21 @@ def _quiet_jax2onnx():
 
 
 def _write_atomically(path: Path, data: bytes) -> None:
-    """Writes ``data`` under a temporary name and renames it: never a half-written model under
-    the final name."""
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    """Writes ``data`` under a fresh temporary name beside ``path`` and renames it: never a
+    half-written model under the final name, and no fixed temporary name that could be a
+    user's file. The file gets the mode a plain ``open(path, 'wb')`` would give it."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
 
 
 def export_onnx(

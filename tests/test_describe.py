@@ -118,7 +118,7 @@ def test_keypoints_and_their_descriptors(folder, variables, tmp_path):
 def test_tiles_give_the_same_features(folder, variables, tmp_path):
     out = tmp_path / "out"
     files = [str(folder / "sub" / f"b{i}.png") for i in range(2)]
-    assert main(["describe", f"random:{N_DIMS}", *files, "--out", str(out), "--tile", "16,20", "--quiet"]) == 0
+    assert main(["describe", f"random:{N_DIMS}", *files, "--out", str(out), "--tile", "128,128", "--quiet"]) == 0
     ref = _reference(variables, files)
     for i, r in enumerate(ref):
         with np.load(out / f"b{i}.npz") as f:
@@ -142,6 +142,8 @@ def test_existing_outputs_are_kept_unless_forced(folder, tmp_path, capsys):
     (["--stride", "0"], "positive integer"),
     (["--keypoints", "5", "--stride", "2"], "--stride applies to dense maps"),
     (["--tile", "8"], "two integers"),
+    (["--tile", "1,1"], "--tile must be two integers (th, tw) of at least 128 px"),  # was 90 s for 64x64
+    (["--tile", "127,500"], "of at least 128 px"),
     (["--detector", "sift"], "invalid choice"),
 ])
 def test_bad_options_exit_2(folder, tmp_path, capsys, extra, message):
@@ -204,3 +206,70 @@ def test_python_m_sand_jax_exits_2_on_bad_arguments(tmp_path):
         f"python -m sand_jax describe: error: {tmp_path / 'missing.png'}: no such image, folder or matching pattern"
     )
     assert not (tmp_path / "out").exists()
+
+
+def _float_tiff(path, image):
+    import cv2
+
+    assert cv2.imwrite(str(path), np.ascontiguousarray(image[..., ::-1], np.float32))
+
+
+def test_float_images_with_nan_or_another_range_are_skipped_and_named(folder, variables, tmp_path, capsys):
+    """A NaN pixel in the middle of a batch was a traceback after earlier files were written; a
+    0-255 float TIFF was clipped to 1 (90 % of its pixels) without a word. Both are now named
+    and skipped, like an unreadable image; the others of their batch are described."""
+    inputs = tmp_path / "in"
+    inputs.mkdir()
+    good = read_image(folder / "a0.png")
+    nan = good.copy()
+    nan[5, 7, 1] = np.nan
+    write_image(inputs / "a0.png", good)
+    _float_tiff(inputs / "a1.tif", nan)
+    _float_tiff(inputs / "a2.tif", good * 255.0)
+    write_image(inputs / "a3.png", good[::-1])
+    out = tmp_path / "out"
+    assert main(["describe", f"random:{N_DIMS}", str(inputs), "--out", str(out), "--batch-size", "4", "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    assert f"skipped {inputs / 'a1.tif'}: 1 of its" in err and "NaN or inf" in err
+    assert f"skipped {inputs / 'a2.tif'}: a float image must lie in [0, 1], this one spans" in err
+    assert "divide it by 255" in err and "not clipped" in err
+    assert sorted(p.name for p in out.iterdir()) == ["a0.npz", "a3.npz"]
+    ref = _reference(variables, [inputs / "a0.png", inputs / "a3.png"])
+    for name, r in zip(("a0", "a3"), ref):
+        with np.load(out / f"{name}.npz") as f:
+            np.testing.assert_allclose(f["features"], r, rtol=0, atol=1e-5 * np.abs(r).max())
+
+
+def test_an_output_folder_blocked_by_a_file_is_refused_before_anything(folder, tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "sub").write_text("the user's file, where describe wants the folder sub/")
+    assert main(["describe", f"random:{N_DIMS}", str(folder), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (f"python -m sand_jax describe: error: {out / 'sub'}: cannot be created: "
+                   f"{out / 'sub'} is a file, not a folder")
+    assert sorted(p.name for p in out.iterdir()) == ["sub"]
+    assert (out / "sub").read_text().startswith("the user's file")
+
+
+def test_a_network_with_non_finite_features_is_refused_before_anything(folder, variables, tmp_path, capsys):
+    """Finite but huge weights (a .pth scaled by 1e36): every feature is inf. It was stored
+    with exit 0; now nothing is written and the one line says why."""
+    run = tmp_path / "run"
+    huge = {**variables, "params": {**variables["params"],
+                                    "final": {"kernel": variables["params"]["final"]["kernel"] * 1e36}}}
+    checkpoint.save(run, huge, {}, step=1)
+    out = tmp_path / "out"
+    files = [str(folder / "sub" / f"b{i}.png") for i in range(2)]
+    assert main(["describe", str(run), *files, "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("python -m sand_jax describe: error: the network's features are not finite") and "\n" not in err
+    assert "nothing written" in err
+    assert not list(out.rglob("*.npz")) if out.exists() else True
+
+
+def test_the_tile_bound_is_stated_in_the_help(capsys):
+    with pytest.raises(SystemExit):
+        main(["describe", "--help"])
+    assert "at least 128 px" in " ".join(capsys.readouterr().out.split())

@@ -31,3 +31,31 @@ def test_cost_volume_refuses_non_integer_sizes(kwargs, name):
 def test_downsample_features_refuses_a_non_integer_factor():
     with pytest.raises(ValueError, match="factor must be an integer, got 2.5"):
         downsample_features(np.zeros((1, 8, 8, 2), np.float32), 2.5)
+
+
+# ------------------------------------------------------------------ python -m sand_jax export
+# (here, not in tests/test_export.py, which needs torch, jax2onnx and onnxruntime: these
+# refusals come before any conversion and must hold without them)
+
+
+def test_export_refuses_one_file_under_two_names_even_with_force(tmp_path, capsys):
+    """``--onnx out/s.bin --stablehlo out/./s.bin`` wrote the ONNX then stopped on "exists";
+    with --force the ONNX was silently replaced. Resolved paths are compared first."""
+    import os
+
+    from sand_jax.__main__ import main
+
+    out = tmp_path / "out"
+    out.mkdir()
+    mine = out / "s.bin"
+    mine.write_bytes(b"the user's file")
+    os.symlink(mine, out / "link.bin")
+    for second, force in ((str(out) + "/./s.bin", ["--force"]), (str(out / "link.bin"), ["--force"]),
+                          (str(out / "sub" / ".." / "s.bin"), ["--force"])):
+        argv = ["export", "random:4", "--onnx", str(mine), "--stablehlo", second, "--hw", "8,8", *force]
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("python -m sand_jax export: error:") and "\n" not in err
+        assert ("are one file" in err) or ("does not exist" in err), err
+    assert mine.read_bytes() == b"the user's file"
+    assert sorted(p.name for p in out.iterdir()) == ["link.bin", "s.bin"]  # no temporary left
