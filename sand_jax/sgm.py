@@ -611,24 +611,21 @@ def interpolate_outliers(disparity: np.ndarray, outliers: np.ndarray) -> np.ndar
     rnd = lambda v: np.where(v >= 0, np.floor(v + 0.5), np.ceil(v - 0.5)).astype(np.int64)  # noqa: E731
     vals = np.full((len(mism), 16), np.nan, np.float64)
     for j, (ddx, ddy) in enumerate(_MISMATCH_DIRECTIONS):
+        idx = np.arange(len(mism))  # the walks still going
         xx = mism[:, 1].astype(np.float64)
         yy = mism[:, 0].astype(np.float64)
-        active = np.ones(len(mism), bool)
-        found = np.zeros(len(mism), bool)
-        while active.any():
+        while idx.size:
             xi, yi = rnd(xx), rnd(yy)
             inside = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
-            stop_out = active & ~inside
-            hit = active & inside & ~is_mism[np.clip(yi, 0, h - 1), np.clip(xi, 0, w - 1)]
-            vals[hit, j] = filled[yi[hit], xi[hit]]
-            found |= hit
-            active &= ~(stop_out | hit)
-            xx = np.where(active, xx + ddx, xx)
-            yy = np.where(active, yy + ddy, yy)
-    for i, (y, x) in enumerate(mism):
-        v = np.sort(vals[i][np.isfinite(vals[i])])
-        if v.size:
-            out[y, x] = v[v.size // 2]
+            hit = inside & ~is_mism[np.clip(yi, 0, h - 1), np.clip(xi, 0, w - 1)]
+            vals[idx[hit], j] = filled[yi[hit], xi[hit]]
+            go = inside & ~hit
+            idx, xx, yy = idx[go], xx[go] + ddx, yy[go] + ddy
+    srt = np.sort(vals, axis=1)  # NaN (nothing found) sorts last
+    count = np.isfinite(vals).sum(axis=1)
+    med = np.take_along_axis(srt, (count // 2)[:, None], axis=1)[:, 0]
+    found_any = count > 0
+    out[mism[found_any, 0], mism[found_any, 1]] = med[found_any]
     return out
 
 
@@ -690,12 +687,13 @@ def bilateral_filter(disparity: np.ndarray, *, sigma: float, threshold: float) -
     padded = np.pad(d, r, constant_values=np.nan)
     total = np.zeros((h, w))
     weight = np.zeros((h, w))
+    ok = np.empty((h, w), bool)
     for dy in range(-r, r + 1):
         for dx in range(-r, r + 1):
             k = math.exp(-(dx * dx + dy * dy) / (2 * sigma * sigma))
             q = padded[r + dy: r + dy + h, r + dx: r + dx + w]
             with np.errstate(invalid="ignore"):
-                ok = np.abs(q - d) < threshold  # False for NaN (outside)
+                np.less(np.abs(q - d), threshold, out=ok)  # False for NaN (outside)
             total += np.where(ok, q, 0.0) * k
             weight += ok * k
     return (total / weight).astype(np.float32)  # the centre always counts

@@ -374,6 +374,49 @@ def test_interpolation_of_mismatches_is_the_median_of_16_directions():
     assert sgm.interpolate_outliers(d, o)[2, 2] == 7.0
 
 
+def _interpolation_reference(d0, outlier):
+    """Transcriptions of adcensus.cu's ``interpolate_occlusion`` then ``interpolate_mismatch``."""
+    h, w = d0.shape
+    occ = d0.astype(np.float64).copy()
+    for y in range(h):
+        for x in range(w):
+            if outlier[y, x] != 1:
+                continue
+            dx = 0
+            while x + dx >= 0 and outlier[y, x + dx] != 0:
+                dx -= 1
+            if x + dx < 0:
+                dx = 0
+                while x + dx < w and outlier[y, x + dx] != 0:
+                    dx += 1
+            occ[y, x] = d0[y, x + dx] if x + dx < w else d0[y, x]
+    out = occ.copy()
+    cuda_round = lambda v: int(math.floor(v + 0.5)) if v >= 0 else int(math.ceil(v - 0.5))  # noqa: E731
+    for y in range(h):
+        for x in range(w):
+            if outlier[y, x] != 2:
+                continue
+            vals = []
+            for dx, dy in sgm._MISMATCH_DIRECTIONS:
+                xx, yy = float(x), float(y)
+                xi, yi = cuda_round(xx), cuda_round(yy)
+                while 0 <= yi < h and 0 <= xi < w and outlier[yi, xi] == 2:
+                    xx, yy = xx + dx, yy + dy
+                    xi, yi = cuda_round(xx), cuda_round(yy)
+                if 0 <= yi < h and 0 <= xi < w:
+                    vals.append(occ[yi, xi])
+            if vals:
+                out[y, x] = sorted(vals)[len(vals) // 2]
+    return out
+
+
+def test_interpolation_against_the_kernels():
+    rng = np.random.default_rng(13)
+    d = rng.integers(0, 9, size=(9, 11)).astype(np.float32)
+    o = rng.choice([0, 1, 2], p=[0.5, 0.2, 0.3], size=d.shape).astype(np.uint8)
+    np.testing.assert_array_equal(sgm.interpolate_outliers(d, o), _interpolation_reference(d, o))
+
+
 # --------------------------------------------------------------- subpixel and filters
 
 
@@ -390,7 +433,7 @@ def test_subpixel_parabola():
     np.testing.assert_array_equal(sgm.subpixel(np.array([[4]]), cost), [[4.0]])
     np.testing.assert_array_equal(sgm.subpixel(np.array([[2]]), cost), [[2.0]])  # 1, 2, 0.5: concave
     # an interpolated (non-minimal) level is clipped to one pixel: costs 0, 1, 2.5 around d = 3
-    # give 3 - (2.5 - 0) / (2 (2.5 + 0 - 2)) = 0.5, clipped: 3 - 1
+    # give a step of (2.5 - 0) / (2 (2.5 + 0 - 2)) = 2.5, clipped to 1: 3 - 1
     cost = np.array([[[0.0, 0.0, 0.0, 1.0, 2.5]]], np.float32)
     assert sgm.subpixel(np.array([[3]]), cost)[0, 0] == pytest.approx(2.0)
 
