@@ -302,3 +302,33 @@ def test_command_line_writes_the_route_and_refuses_bad_input(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:  # an existing sequence is not overwritten
         synthetic.main(["--out", str(out), "--frames", "2", "--size", "12x40"])
     assert e.value.code == 2 and "exists and is not empty" in capsys.readouterr().err
+
+
+def test_command_line_never_overwrites_and_refuses_blocked_folders(tmp_path, capsys):
+    """An existing poses/00.txt was silently replaced (Y1); DIR/sequences/00 as a file was a
+    traceback (Y2). Both are one line, exit 2, with nothing written."""
+    args = ["--frames", "2", "--size", "12x40", "--supersample", "1", "--cameras", "2", "--no-lidar"]
+    out = tmp_path / "kitti"
+    (out / "poses").mkdir(parents=True)
+    (out / "poses" / "00.txt").write_text("the user's poses\n")
+    blocked = tmp_path / "blocked"
+    (blocked / "sequences").mkdir(parents=True)
+    (blocked / "sequences" / "00").write_text("a file")
+    under_file = tmp_path / "file"
+    under_file.write_text("x")
+    for root, message in [(out, "poses/00.txt exists: choose another --out or --sequence"),
+                          (blocked, "sequences/00 exists and is not a folder"),
+                          (under_file / "k", "is a file, not a folder")]:
+        with pytest.raises(SystemExit) as e:
+            synthetic.main(["--out", str(root), *args])
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and message in err and err.count("\n") == 1, err
+    assert (out / "poses" / "00.txt").read_text() == "the user's poses\n"
+    assert not (out / "sequences").exists() and sorted(os.listdir(blocked / "sequences")) == ["00"]
+    # Another sequence beside it is fine, and the library refuses the same way.
+    assert synthetic.main(["--out", str(out), "--sequence", "01", *args]) == 0
+    with pytest.raises(ValueError, match="01 exists and is not empty"):
+        write_synthetic_kitti_route(out, sequence="01", n_frames=2, image_hw=(12, 40), supersample=1)
+    with pytest.raises(ValueError, match="00.txt exists"):
+        write_synthetic_kitti(out, n_frames=2, image_hw=(12, 40), supersample=1)
+    assert (out / "poses" / "00.txt").read_text() == "the user's poses\n"

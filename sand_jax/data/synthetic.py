@@ -40,6 +40,7 @@ __all__ = [
     "SyntheticKitti",
     "SyntheticScene",
     "ROUTE_DRAW_RANGE",
+    "check_destination",
     "check_route",
     "plan_route",
     "route_length",
@@ -199,6 +200,41 @@ def _lidar(scene, rng, centre_w, velo_to_world_rot) -> tuple[np.ndarray, np.ndar
     return points_v, reflectance
 
 
+def check_destination(root: str | os.PathLike, sequence: str, *, overwrite: bool = False) -> None:
+    """Refuses (ValueError, one line naming the path) a KITTI destination that cannot be
+    written or would overwrite: ``root``, ``root/sequences``, ``root/sequences/<sequence>`` and
+    ``root/poses`` must be folders where they exist (not files, nor under one) and creatable
+    and writable where they do not; without ``overwrite``, ``root/poses/<sequence>.txt`` must
+    not exist and the sequence folder must be empty. The writers call it before their first
+    file, so nothing a user saved is replaced."""
+    root = os.fspath(root)
+    seq_dir = os.path.join(root, "sequences", sequence)
+    poses = os.path.join(root, "poses", f"{sequence}.txt")
+    for folder in (root, os.path.join(root, "sequences"), seq_dir, os.path.join(root, "poses")):
+        if os.path.exists(folder) and not os.path.isdir(folder):
+            raise ValueError(f"{folder} exists and is not a folder")
+    ancestor = os.path.abspath(root)
+    while not os.path.exists(ancestor):
+        ancestor = os.path.dirname(ancestor)
+    if not os.path.isdir(ancestor):
+        raise ValueError(f"{root} cannot be created: {ancestor} is a file, not a folder")
+    for folder in (root, os.path.join(root, "sequences"), seq_dir, os.path.join(root, "poses")):
+        existing = folder
+        while not os.path.exists(existing):
+            existing = os.path.dirname(os.path.abspath(existing))
+        if not os.access(existing, os.W_OK | os.X_OK):
+            raise ValueError(f"{folder} cannot be written: {existing} is not writable")
+    if os.path.isdir(poses):
+        raise ValueError(f"{poses} is a folder, where the poses file is to be written")
+    if overwrite:
+        return
+    if os.path.isdir(seq_dir) and os.listdir(seq_dir):
+        raise ValueError(f"{seq_dir} exists and is not empty: choose another --out or --sequence "
+                         "(nothing is overwritten)")
+    if os.path.exists(poses):
+        raise ValueError(f"{poses} exists: choose another --out or --sequence (nothing is overwritten)")
+
+
 def write_synthetic_kitti(
     root: str | os.PathLike,
     *,
@@ -209,13 +245,15 @@ def write_synthetic_kitti(
     with_occluders: bool = True,
     supersample: int = 2,
     speed: float = 0.8,
+    overwrite: bool = False,
 ) -> SyntheticKitti:
     """Renders and writes a synthetic KITTI odometry sequence under ``root``.
 
     Writes ``root/sequences/<sequence>/{image_0..3/*.png, velodyne/*.bin, calib.txt,
     times.txt}`` and ``root/poses/<sequence>.txt``. The rig moves ``speed`` metres forward per
     frame. Deterministic in ``seed``. ``supersample`` x ``supersample`` rays per pixel
-    anti-alias the images.
+    anti-alias the images. An existing sequence (a non-empty folder or its poses file) is
+    refused before anything is written (:func:`check_destination`) unless ``overwrite``.
 
     Returns the :class:`SyntheticKitti` ground truth (scene, poses, projections, ``Tr``).
     """
@@ -224,6 +262,7 @@ def write_synthetic_kitti(
     h, w = int(image_hw[0]), int(image_hw[1])
     if h < 8 or w < 8:
         raise ValueError(f"image_hw too small: {image_hw}")
+    check_destination(root, sequence, overwrite=overwrite)
     rng = np.random.default_rng([seed, 20190616])
     scene = _build_scene(rng, with_occluders)
 
@@ -646,6 +685,7 @@ def write_synthetic_kitti_route(
     lidar: bool = True,
     with_occluders: bool = True,
     supersample: int = 2,
+    overwrite: bool = False,
 ) -> SyntheticKitti:
     """Renders and writes a long synthetic KITTI odometry sequence: a drive through streets.
 
@@ -659,7 +699,9 @@ def write_synthetic_kitti_route(
     :data:`ROUTE_DRAW_RANGE` metres are not drawn. Same cameras, calibration, lidar and layout
     as :func:`write_synthetic_kitti`; ``cameras`` limits the image folders written (e.g.
     ``(2, 3)``, the colour pair) and ``lidar=False`` skips the velodyne scans, both to save
-    time. Deterministic in ``seed``.
+    time. Deterministic in ``seed``. An existing sequence (a non-empty folder or its poses
+    file) is refused before anything is written (:func:`check_destination`) unless
+    ``overwrite``.
 
     Returns the :class:`SyntheticKitti` ground truth, its ``route`` filled in.
     """
@@ -675,6 +717,9 @@ def write_synthetic_kitti_route(
     cams = _parse_cameras(cameras)
     route = plan_route((n_frames - 1) * speed, seed) if route is None else check_route(route)
     poses = route_poses(route, n_frames, speed)  # also checks that the route is long enough
+    if not re.fullmatch(r"[A-Za-z0-9_-][A-Za-z0-9_.-]*", str(sequence)):
+        raise ValueError(f"sequence must be a plain name like 00, got {sequence!r}")
+    check_destination(root, sequence, overwrite=overwrite)
     rng = np.random.default_rng([seed, 20190619])
     scene = _build_route_scene(rng, route, with_occluders)
 
@@ -731,7 +776,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Writes a long synthetic KITTI odometry sequence (a drive through textured "
                     "streets with turns, exact poses) for eval.odometry and the KITTI readers.",
     )
-    p.add_argument("--out", required=True, help="KITTI odometry root to write (sequences/, poses/)")
+    p.add_argument("--out", required=True, help="KITTI odometry root to write (sequences/, poses/); an "
+                   "existing sequence or poses file is never overwritten (refused)")
     p.add_argument("--frames", type=int, default=300, help="frames (default 300)")
     p.add_argument("--speed", type=float, default=1.0, help="metres per frame (default 1.0, KITTI's ~10 Hz)")
     p.add_argument("--size", type=_size, default=(128, 416), help="image HxW (default 128x416)")
@@ -759,13 +805,10 @@ def main(argv: list[str] | None = None) -> int:
             cameras = tuple(int(c) for c in args.cameras.split(","))
         except ValueError:
             raise ValueError(f"--cameras must be numbers 0-3 like 2,3, got {args.cameras!r}") from None
-        if os.path.exists(args.out) and not os.path.isdir(args.out):
-            raise ValueError(f"--out {args.out} exists and is not a folder")
         seq_dir = os.path.join(args.out, "sequences", args.sequence)
-        if os.path.isdir(seq_dir) and os.listdir(seq_dir):
-            raise ValueError(f"{seq_dir} exists and is not empty: choose another --out or --sequence")
-        # Everything the writer refuses (frames, speed, size, cameras, supersample) is refused
-        # before its first file is written.
+        # Everything the writer refuses (frames, speed, size, cameras, supersample, and a
+        # destination that is a file, under one, or already holds the sequence or its poses:
+        # never overwritten) is refused before its first file is written.
         gt = write_synthetic_kitti_route(
             args.out, sequence=args.sequence, n_frames=args.frames, image_hw=args.size, speed=args.speed,
             seed=args.seed, cameras=cameras, lidar=args.lidar, with_occluders=args.occluders,
@@ -773,6 +816,8 @@ def main(argv: list[str] | None = None) -> int:
         )
     except ValueError as e:
         parser.error(str(e))
+    except OSError as e:  # e.g. the disk filled up mid-way
+        parser.error(f"cannot write {e.filename or args.out}: {e.strerror or e}")
     length = float(np.linalg.norm(np.diff(gt.poses[:, [0, 2], 3], axis=0), axis=1).sum())
     turns = sum(1 for k, s in enumerate(gt.route) if s[0] == "turn" and route_length(gt.route[:k]) < length)
     print(f"wrote {seq_dir}: {args.frames} frames, {length:.1f} m with {turns} turns, cameras "
