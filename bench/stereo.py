@@ -93,7 +93,7 @@ def speed(args) -> None:
     print(f"SGM / StereoSGBM time ratio: {med['SGM (ours)'] / med['StereoSGBM']:.1f}")
     print(f"SGM peak memory growth: {peak:.0f} MiB ({peak / (cost.nbytes / 2**20):.1f} volumes)")
     print(f"whole pipeline (cost, both views' SGM, LR check, subpixel, median, bilateral), once, "
-          f"after compiling: {pipeline_s:.2f} s")
+          f"including the first (compiling) call of the right view's SGM: {pipeline_s:.2f} s")
 
 
 def choose(args) -> None:
