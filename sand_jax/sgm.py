@@ -40,6 +40,14 @@ published penalties apply without rescaling. It is computed from the WTA distanc
 without a candidate (``x - d < 0``) cost ``+inf`` and never win; SGM is exact with them as long as
 every pixel has one finite cost (``d = 0`` always has).
 
+**The cost divided by its contrast** (:func:`cost_contrast`, ``SGMParams.normalize_cost``; ours):
+normalised features fix the cost's *range*, not its *contrast*. A random network's normalised
+features of nearby pixels have cosines above 0.99, so the typical gap between a pixel's best
+and median cost is about 0.003 (measured on held-out rendered pairs), and MC-CNN's penalties
+(2.3, 24.3), a thousand times that, flatten everything. :func:`match`
+divides the volume by the median gap, so that the penalties are in units of the cost's own
+contrast, whatever the network.
+
 **MC-CNN's refinement** (Zbontar and LeCun, JMLR 2016, section 3.3; as in their ``main.lua`` and
 ``adcensus.cu``), every step an option of :class:`SGMParams`:
 
@@ -60,9 +68,11 @@ every pixel has one finite cost (``d = 0`` always has).
 ``main.lua``, ``mb`` / ``fast``): ``pi1 = 2.3``, ``pi2 = 24.3`` (``adcensus.cu``'s ``sgm2`` uses
 ``pi2`` itself as ``P2``), ``tau = 0.08``, ``q1 = 4``, ``q2 = 2``, ``V = 1.5``, no cross-based
 aggregation, subpixel enhancement, a 5 x 5 median and the bilateral filter with ``sigma = 6``,
-threshold 2. MC-CNN runs the left-right check on KITTI only; here it is on by default (it was
-better on held-out rendered pairs: docs/stereo.md). None of them was tuned on the Middlebury
-evaluation pair.
+threshold 2, applied to the contrast-normalised cost. MC-CNN runs the left-right check on KITTI
+only; here it is on by default (it was better on held-out rendered pairs). A grid on held-out
+rendered pairs (``python -m bench.stereo --choose MODEL``, docs/stereo.md) found nothing better
+by more than what its pairs resolve; none of the values was tuned on the Middlebury evaluation
+pair.
 """
 
 from __future__ import annotations
