@@ -143,7 +143,13 @@ def _initial_model(spec: str) -> tuple[dict[str, Any], ModelInfo]:
         init_key, _ = protocol.run_keys(seed)
     except ValueError as e:
         raise ModelSpecError(f"{spec}: the run's config cannot be rebuilt ({e})") from None
-    variables = protocol.initial_variables(init_key, n_dims, descriptor_init_scale=scale)
+    start = stored.get("init_from") or ""
+    if start:  # a run fine-tuned from another network starts from that network
+        if start.startswith("init:") or Path(start).absolute() == run.absolute():
+            raise ModelSpecError(f"{spec}: the run starts from {start!r}, which cannot be rebuilt here")
+        variables, _ = load_model_spec(start)
+    else:
+        variables = protocol.initial_variables(init_key, n_dims, descriptor_init_scale=scale)
     sizes, names = protocol.channel_groups(stored, n_dims)
     config_row = {**stored, "step": 0}  # the network before its first update
     label = f"init of {run.absolute().name}"

@@ -81,3 +81,21 @@ def test_model_spec_pretrained(tmp_path, monkeypatch):
         models.load_model_spec("pretrained:nope")
     with pytest.raises(models.ModelSpecError, match="empty MODEL"):
         models.load_model_spec("pretrained:")
+
+
+def test_init_from_starts_a_run_from_a_model(tmp_path, monkeypatch):
+    from train import config as config_lib
+    from train import step as step_lib
+
+    pretrained.pack(fake_variables(), CONFIG, "tiny", tmp_path)
+    monkeypatch.setattr(pretrained, "WEIGHTS_DIR", tmp_path)
+    config = config_lib.parse_args(["--init-from", "pretrained:tiny", "--n-dims", "5"])[0]
+    variables = step_lib.initial_variables(config)
+    np.testing.assert_array_equal(
+        variables["params"]["final"]["kernel"],
+        fake_variables()["params"]["final"]["kernel"].astype(np.float16).astype(np.float32),
+    )
+    with pytest.raises(config_lib.ConfigError, match="init-from: pretrained:tiny has 5 descriptor channels, the run 32"):
+        step_lib.start_from_model("pretrained:tiny", 32)
+    with pytest.raises(config_lib.ConfigError, match="init-from"):
+        step_lib.start_from_model(str(tmp_path / "missing-run"), 5)

@@ -88,6 +88,9 @@ class TrainConfig:
     # descriptor distances far above the margins; a smaller scale starts the loss with both of
     # its terms active (scaling all descriptors leaves AUC unchanged). README, Results: levers.
     descriptor_init_scale: float = _field("model", 0.03)
+    # Start from a trained network instead of a random one: any MODEL string (a run, a .pth,
+    # pretrained:NAME; sand_jax.models) with this config's n_dims. "": random (the paper's).
+    init_from: str = _field("model", "")
 
     # Data.
     # scenes | photos | kitti | disparity | flow | depth, or several comma-separated names

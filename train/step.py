@@ -11,11 +11,11 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 import sand_jax
-from sand_jax import losses, mining, protocol
+from sand_jax import losses, mining, models, protocol
 from sand_jax.hard_negatives import hardest_negatives
 from sand_jax.network import DEFAULT_PADDING
 from sand_jax.precision import CPU_GRAD_COMPILER_OPTIONS, EIGEN_CONV_MAX_PIXELS, compiler_options
-from train.config import TrainConfig
+from train.config import ConfigError, TrainConfig
 
 State = dict[str, Any]  # {'step': int32 scalar, 'variables': {...}, 'opt_state': ...}
 Batch = dict[str, jax.Array]  # image1/image2 (B, H, W, 3), matches (B, N, 4), valid (B, N)
@@ -69,10 +69,25 @@ def seed_keys(config: TrainConfig) -> tuple[jax.Array, jax.Array]:
 
 
 def initial_variables(config: TrainConfig, key: jax.Array | None = None) -> dict[str, Any]:
-    """The network a run starts from (``key``: the run's init key by default)."""
+    """The network a run starts from (``key``: the run's init key by default): random, or the
+    variables of the MODEL ``config.init_from`` names (:func:`sand_jax.protocol.initial_variables`)."""
+    if config.init_from:
+        return start_from_model(config.init_from, config.n_dims)
     if key is None:
         key, _ = seed_keys(config)
     return protocol.initial_variables(key, config.n_dims, descriptor_init_scale=config.descriptor_init_scale)
+
+
+def start_from_model(spec: str, n_dims: int) -> dict[str, Any]:
+    """The variables of the MODEL ``spec`` (``--init-from``) as a run's step-0 network; its
+    descriptor size must be the run's ``n_dims`` (a :class:`ConfigError` otherwise)."""
+    try:
+        variables, info = models.load_model_spec(spec)
+    except ValueError as e:  # ModelSpecError, CheckpointError, PretrainedError: one line each
+        raise ConfigError(f"init-from: {e}") from None
+    if info.n_dims != n_dims:
+        raise ConfigError(f"init-from: {spec} has {info.n_dims} descriptor channels, the run {n_dims}")
+    return jax.tree.map(lambda x: jnp.array(x, jnp.float32), variables)
 
 
 def initial_state(config: TrainConfig, key: jax.Array) -> State:

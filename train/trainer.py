@@ -381,6 +381,8 @@ def train_and_evaluate(
     n_devices = choose_devices(config)
     # The learning curve's held-out and training-source pairs are drawn here, before any write.
     curve = LearningCurve(config, source) if primary and config.eval_every and config.eval_points else None
+    if config.init_from:  # a network that cannot be read is refused before any write
+        step_lib.start_from_model(config.init_from, config.n_dims)
     resumed = _on_process_0(lambda: prepare_workdir(config, workdir), "workdir")
     mesh = step_lib.make_mesh(n_devices)
     train_step = step_lib.jitted_train_step(config, mesh)
