@@ -34,8 +34,8 @@ Without images the penalties are the constants ``(pi1, pi2)``.
 **The cost from SAND features** (:func:`sand_cost`): the descriptor groups are scaled to unit
 length (:func:`sand_jax.normalize_groups`) and ``C(p, d) = -(1/G) sum_g <F1_g(p), F2_g(p - d)>``,
 the negative mean cosine over the ``G`` groups, in ``[-1, 1]`` whatever the network. For one
-group it is exactly MC-CNN-fst's cost (the negative dot product of normalised features), so its
-published penalties apply without rescaling. It is computed from the WTA distance volume
+group it is exactly MC-CNN-fst's cost (the negative dot product of normalised features), the
+cost MC-CNN's published penalties were chosen for. It is computed from the WTA distance volume
 (:func:`sand_jax.stereo.cost_volume`): ``-cos = ||F1 - F2||^2 / 2 - 1`` per group. Disparities
 without a candidate (``x - d < 0``) cost ``+inf`` and never win; SGM is exact with them as long as
 every pixel has one finite cost (``d = 0`` always has).

@@ -224,6 +224,15 @@ def test_sand_cost_is_the_negative_mean_group_cosine():
                 assert got[y, x, d] == pytest.approx(-np.mean(cos), abs=1e-5)
 
 
+def test_cost_contrast_is_the_median_gap_between_best_and_median_cost():
+    # Pixel costs (d = 0, 1, 2): [0, 1, 3] (median - min 1), [2, 2, 8] (0), [5, inf, 1] (its two
+    # finite costs: median 3, min 1: 2), [inf, inf, 4] (one finite cost: skipped). Median of 1, 0, 2: 1.
+    cost = np.array([[[0, 1, 3], [2, 2, 8]], [[5, np.inf, 1], [np.inf, np.inf, 4]]], np.float32)
+    assert sgm.cost_contrast(cost, stride=1) == pytest.approx(1.0)
+    assert sgm.cost_contrast(cost * 0.01, stride=1) == pytest.approx(0.01)
+    assert sgm.cost_contrast(np.ones((2, 2, 3)), stride=1) == 1.0  # constant: no rescaling
+
+
 def test_right_view_cost_is_the_sheared_left_volume():
     rng = np.random.default_rng(7)
     f1 = rng.normal(size=(2, 7, 3)).astype(np.float32)

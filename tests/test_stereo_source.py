@@ -191,11 +191,14 @@ def test_eval_stereo_source_errors_are_one_line_and_write_nothing(tmp_path, caps
 
 
 def _fake_runs(monkeypatch, task="segmentation"):
-    """Runs without a checkpoint: heads.load_run and the dense function stubbed (the checks
-    under test happen before any network runs)."""
-    loaded = types.SimpleNamespace(config={"task": task, "n_dims": 4}, head=None, variables=None)
+    """Runs without a checkpoint: heads.load_run stubbed, the "features" ``(I, 1 - I)`` (six
+    channels whose direction varies with the intensity, as a cosine cost needs), the hourglass a
+    constant 0 (the plumbing under test is the same for a real head)."""
+    loaded = types.SimpleNamespace(config={"task": task, "n_dims": 6, "max_disparity": 16}, head=None, variables=None)
     monkeypatch.setattr(eval_disparity.heads, "load_run", lambda spec: loaded)
-    monkeypatch.setattr(eval_disparity.protocol, "dense_function", lambda *a, **k: None)
+    monkeypatch.setattr(eval_disparity.heads, "head_from_config", lambda *a, **k: None)
+    monkeypatch.setattr(eval_disparity.heads, "predict", lambda net, head, f1, f2, skip: np.zeros(f1.shape[:2], np.float32))
+    monkeypatch.setattr(eval_disparity.protocol, "dense_function", lambda *a, **k: (lambda image: np.concatenate([image, 1 - image], -1).astype(np.float32)))
 
 
 @pytest.mark.parametrize("argv,message", [
@@ -239,3 +242,20 @@ def test_eval_disparity_scores_a_source(tmp_path, capsys, monkeypatch):
     err = capsys.readouterr().err.strip()
     assert "000000_10.png" in err and "\n" not in err
     assert not (tmp_path / "out2").exists()
+
+
+def test_eval_disparity_sgm_rows_beside_the_hourglass(tmp_path, monkeypatch):
+    _fake_runs(monkeypatch, task="disparity")
+    root = _kitti(tmp_path / "kitti", n=1)
+    (tmp_path / "run").mkdir()
+    out = tmp_path / "out"
+    assert eval_disparity.main([f"R={tmp_path / 'run'}", "--scale", "0.1", "--rendered-pairs", "0", "--method", "wta,sgm",
+                                "--source", f"kitti:{root}", "--no-baselines", "--out", str(out)]) == 0
+    results = json.loads((out / "disparity.json").read_text())
+    rows = {"R: hourglass", "R: WTA", "R: SGM"}
+    assert set(results["middlebury"]["methods"]) == rows
+    src = results["sources"][f"kitti:{root}"]["methods"]
+    assert set(src) == rows
+    # intensity "features" on a 4 px shift of a block texture: SGM finds it better than WTA
+    assert src["R: SGM"]["nonocc"]["bad_2"] < src["R: WTA"]["nonocc"]["bad_2"]
+    assert src["R: hourglass"]["all"]["epe"] == pytest.approx(SHIFT)  # the stub's constant 0
