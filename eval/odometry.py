@@ -56,6 +56,7 @@ import numpy as np
 from eval import common
 from sand_jax import baselines, odometry
 from sand_jax.data import formats
+from sand_jax.data.record import DataError
 
 HEADERS = ["method", "seq", "frames", "tracked", "APE m", "RPE m", "RPE deg", "KITTI t %",
            "KITTI r deg/100m", "frames/s", "descriptor share"]
@@ -424,6 +425,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         for s in sequences:
             try:
                 traj = odometry.run(s.frames(), s.rig, d, config)
+            except DataError:
+                raise  # a frame that cannot be read is the data's problem, not this method's: one line
             except (common.EvalError, ValueError, FloatingPointError, np.linalg.LinAlgError, cv2.error) as e:
                 # This method failed on this sequence; the others' results are still written.
                 reason = " ".join(f"{type(e).__name__}: {e}".split())

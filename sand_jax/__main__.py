@@ -59,6 +59,7 @@ def _positive(text: str) -> int:
 
 
 def _parser() -> argparse.ArgumentParser:
+    from sand_jax.describe import MAX_BATCH_PIXELS, MAX_BATCH_SIZE, MAX_KEYPOINTS
     from sand_jax.models import MODEL_HELP
     from sand_jax.tiling import MIN_TILE
 
@@ -98,7 +99,8 @@ def _parser() -> argparse.ArgumentParser:
     de.add_argument("--stride", type=_positive, default=1, metavar="K",
                     help="keep every K-th row and column of the dense map (default 1)")
     de.add_argument("--keypoints", type=_positive, default=None, metavar="N",
-                    help="store N keypoints and their descriptors instead of the dense map")
+                    help="store N keypoints and their descriptors instead of the dense map "
+                    f"(N at most {MAX_KEYPOINTS})")
     de.add_argument("--detector", choices=("orb", "gftt"), default="orb",
                     help="keypoint detector of sand_jax.matching (default orb)")
     de.add_argument("--tile", type=_pair, default=None, metavar="TH,TW",
@@ -106,7 +108,8 @@ def _parser() -> argparse.ArgumentParser:
                     f"at least {MIN_TILE} px (smaller tiles recompute the encoder's overlap many "
                     "times over)")
     de.add_argument("--batch-size", type=_positive, default=4, metavar="N",
-                    help="images of one size per network call (default 4)")
+                    help=f"images of one size per network call (default 4, at most {MAX_BATCH_SIZE}; "
+                    f"fewer where N images would exceed {MAX_BATCH_PIXELS / 2**20:g} Mpx together)")
     de.add_argument("--padding", type=int, default=None,
                     help="the network's zero border (default 50, the published network's)")
     de.add_argument("--force", action="store_true", help="overwrite existing .npz files")

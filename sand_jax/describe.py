@@ -52,6 +52,9 @@ __all__ = [
     "IMAGE_SUFFIXES",
     "ImageError",
     "Item",
+    "MAX_BATCH_PIXELS",
+    "MAX_BATCH_SIZE",
+    "MAX_KEYPOINTS",
     "Options",
     "ProgressBar",
     "Summary",
@@ -61,6 +64,12 @@ __all__ = [
     "plan_outputs",
     "read_checked_image",
 ]
+
+# Bounds of the resource-sized options (stated in --help): a batch holds its images on the
+# host and runs the network on all of them at once, so it is also cut at MAX_BATCH_PIXELS.
+MAX_BATCH_SIZE = 256
+MAX_BATCH_PIXELS = 1 << 22  # 4 Mpx per network call (a single larger image goes alone)
+MAX_KEYPOINTS = 1_000_000  # sand_jax.matching.MAX_DETECT
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm", ".pnm")
 
@@ -84,11 +93,13 @@ class Options:
     Attributes:
       half: float16 instead of float32 (features and descriptors).
       stride: keep every ``stride``-th row and column of the dense map (dense mode only).
-      keypoints: store at most this many keypoints and their descriptors instead of the map.
+      keypoints: store at most this many keypoints and their descriptors instead of the map
+        (1 .. :data:`MAX_KEYPOINTS`).
       detector: ``'orb'`` or ``'gftt'`` (keypoint mode).
       tile: compute each map tile by tile (:func:`sand_jax.tiling.features_tiled`); ``None``:
         at once.
-      batch_size: images of one size per network call.
+      batch_size: images of one size per network call, 1 .. :data:`MAX_BATCH_SIZE`; fewer
+        where they would exceed :data:`MAX_BATCH_PIXELS` together.
       padding: the network's zero border.
     """
 
@@ -104,15 +115,15 @@ class Options:
         """Raises :class:`DescribeError` for inconsistent options."""
         if self.stride < 1:
             raise DescribeError(f"--stride must be >= 1, got {self.stride}")
-        if self.keypoints is not None and self.keypoints < 1:
-            raise DescribeError(f"--keypoints must be >= 1, got {self.keypoints}")
+        if self.keypoints is not None and not 1 <= self.keypoints <= MAX_KEYPOINTS:
+            raise DescribeError(f"--keypoints must be 1..{MAX_KEYPOINTS}, got {self.keypoints}")
         if self.keypoints is not None and self.stride != 1:
             raise DescribeError("--stride applies to dense maps; with --keypoints the descriptors "
                                 "are sampled from the full-resolution map")
         if self.detector not in ("orb", "gftt"):
             raise DescribeError(f"--detector must be orb or gftt, got {self.detector!r}")
-        if self.batch_size < 1:
-            raise DescribeError(f"--batch-size must be >= 1, got {self.batch_size}")
+        if not 1 <= self.batch_size <= MAX_BATCH_SIZE:
+            raise DescribeError(f"--batch-size must be 1..{MAX_BATCH_SIZE}, got {self.batch_size}")
         if self.tile is not None:
             from sand_jax.tiling import check_tile
 
@@ -363,8 +374,8 @@ def describe_files(
     """Reads, describes and writes every item (``outputs`` from :func:`plan_outputs`).
 
     Images are read one by one and held back until ``options.batch_size`` of one size are
-    waiting (then they go through the network together); whatever waits at the end goes in
-    smaller batches. An image that cannot be described (module docstring: unreadable, a float
+    waiting, or as many as make :data:`MAX_BATCH_PIXELS` (then they go through the network
+    together); whatever waits at the end goes in smaller batches. An image that cannot be described (module docstring: unreadable, a float
     image not finite or not in [0, 1], non-finite features, or with ``half`` descriptors beyond
     float16) is passed to ``on_error(path, reason)`` and skipped. ``on_done(k)`` is called
     after ``k`` more items are finished (written or skipped).
@@ -434,7 +445,7 @@ def describe_files(
             continue
         hw = image.shape[:2]
         waiting.setdefault(hw, []).append((image, out, item.path))
-        if len(waiting[hw]) >= options.batch_size:
+        if len(waiting[hw]) >= min(options.batch_size, max(1, MAX_BATCH_PIXELS // (hw[0] * hw[1]))):
             flush(hw)
     for hw in list(waiting):
         flush(hw)

@@ -63,6 +63,7 @@ from sand_jax._api import sample
 
 __all__ = [
     "DEFAULT_MAX_ELEMENTS",
+    "MAX_DETECT",
     "Window",
     "bucket",
     "describe",
@@ -77,6 +78,9 @@ __all__ = [
 ]
 
 DEFAULT_MAX_ELEMENTS = 1 << 22  # floats per distance chunk (16 MiB in float32)
+# The detectors' bound on max_keypoints: OpenCV's ORB sizes its buffers by it (10**9 is a
+# std::bad_alloc), and no image has more corners worth keeping than pixels of a 1-Mpx frame.
+MAX_DETECT = 1_000_000
 
 Mode = Literal["nn", "mnn", "snn", "smnn"]
 ArrayLike = jax.Array | np.ndarray
@@ -189,15 +193,17 @@ def detect_orb(
 
     Args:
       image: ``(H, W)``, ``(H, W, 1|3)``, uint8 or float in [0, 1].
-      max_keypoints: ORB's ``nfeatures``.
+      max_keypoints: ORB's ``nfeatures``, 1 .. :data:`MAX_DETECT`.
       scale_factor, n_levels, fast_threshold, edge_threshold: ORB's parameters
         (``edge_threshold``: no keypoint closer than this to the border).
 
     Returns:
       ``cv2.KeyPoint`` list, strongest first; ``pt`` in full-resolution pixels.
     """
-    if max_keypoints < 1:
-        raise ValueError(f"detect_orb: max_keypoints must be >= 1, got {max_keypoints}")
+    if isinstance(max_keypoints, bool) or not isinstance(max_keypoints, (int, np.integer)) or not (
+        1 <= max_keypoints <= MAX_DETECT
+    ):
+        raise ValueError(f"detect_orb: max_keypoints must be an integer 1..{MAX_DETECT}, got {max_keypoints!r}")
     orb = cv2.ORB_create(
         nfeatures=int(max_keypoints), scaleFactor=float(scale_factor), nlevels=int(n_levels),
         edgeThreshold=int(edge_threshold), fastThreshold=int(fast_threshold),
@@ -220,7 +226,7 @@ def detect_gftt(
 
     Args:
       image: ``(H, W)``, ``(H, W, 1|3)``, uint8 or float in [0, 1].
-      max_keypoints: at most this many corners.
+      max_keypoints: at most this many corners, 1 .. :data:`MAX_DETECT`.
       quality: minimum corner quality relative to the best.
       min_distance: minimum distance between corners, pixels.
       block_size: window of the structure tensor.
@@ -229,8 +235,10 @@ def detect_gftt(
     Returns:
       ``cv2.KeyPoint`` list, strongest first.
     """
-    if max_keypoints < 1:
-        raise ValueError(f"detect_gftt: max_keypoints must be >= 1, got {max_keypoints}")
+    if isinstance(max_keypoints, bool) or not isinstance(max_keypoints, (int, np.integer)) or not (
+        1 <= max_keypoints <= MAX_DETECT
+    ):
+        raise ValueError(f"detect_gftt: max_keypoints must be an integer 1..{MAX_DETECT}, got {max_keypoints!r}")
     gftt = cv2.GFTTDetector_create(
         maxCorners=int(max_keypoints), qualityLevel=float(quality), minDistance=float(min_distance),
         blockSize=int(block_size), useHarrisDetector=bool(harris),

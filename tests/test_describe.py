@@ -144,6 +144,8 @@ def test_existing_outputs_are_kept_unless_forced(folder, tmp_path, capsys):
     (["--tile", "8"], "two integers"),
     (["--tile", "1,1"], "--tile must be two integers (th, tw) of at least 128 px"),  # was 90 s for 64x64
     (["--tile", "127,500"], "of at least 128 px"),
+    (["--keypoints", "1000000000"], "--keypoints must be 1..1000000"),  # was std::bad_alloc in ORB
+    (["--batch-size", "100000"], "--batch-size must be 1..256"),
     (["--detector", "sift"], "invalid choice"),
 ])
 def test_bad_options_exit_2(folder, tmp_path, capsys, extra, message):
@@ -269,7 +271,8 @@ def test_a_network_with_non_finite_features_is_refused_before_anything(folder, v
     assert not list(out.rglob("*.npz")) if out.exists() else True
 
 
-def test_the_tile_bound_is_stated_in_the_help(capsys):
+def test_the_bounds_are_stated_in_the_help(capsys):
     with pytest.raises(SystemExit):
         main(["describe", "--help"])
-    assert "at least 128 px" in " ".join(capsys.readouterr().out.split())
+    text = " ".join(capsys.readouterr().out.split())
+    assert "at least 128 px" in text and "at most 1000000" in text and "at most 256" in text

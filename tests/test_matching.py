@@ -191,6 +191,11 @@ def test_bad_inputs_name_the_problem():
         matching.match_nn(a, a, window=matching.Window(0, 1, 0, 1))
     with pytest.raises(ValueError, match="mode"):
         matching.match_masked(a, a, mode="knn")
+    image = np.zeros((16, 16), np.uint8)
+    for detect in (matching.detect_orb, matching.detect_gftt):  # 10**9 was a std::bad_alloc
+        for n in (10**9, 0, 2.5):
+            with pytest.raises(ValueError, match=f"max_keypoints must be an integer 1..{matching.MAX_DETECT}"):
+                detect(image, max_keypoints=n)
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
