@@ -64,6 +64,8 @@ def test_interrupted_run_resumes_exactly(tiny, tmp_path):
 
     _run(tiny, tmp_path, "cut", stop_after=1)
     assert sorted(p.name for p in (tmp_path / "cut" / "checkpoints").glob("[0-9]*")) == ["1"]
+    with (tmp_path / "cut" / disparity.METRICS_FILE).open("a") as f:  # killed after logging step 2 (D3)
+        f.write(json.dumps({"step": 2, "loss": 1.0}) + '\n{"step": 2, "lo')
     resumed = _run(tiny, tmp_path, "cut")
     assert resumed["step"] == 2 and np.isfinite(resumed["metrics"]["loss"])
     b = heads.load_run(tmp_path / "cut")
@@ -109,6 +111,25 @@ def test_bad_settings_exit_2_before_writing(tmp_path, capsys, flags, match):
     assert not workdir.exists()
 
 
+def test_the_workdir_of_a_posenet_run_is_never_adopted(tiny, tmp_path, capsys):
+    """Issue 29 X1: a PoseNet run stopped before its first checkpoint (only config.json), in
+    today's format (with its kind) or an older one (without): refused, left as it was."""
+    from train import posenet
+    from train.posenet_config import PoseNetConfig
+
+    flags = ["--features", tiny.features, "--crop-hw", "32,64", "--max-disparity", "16", "--width", "2"]
+    posenet.prepare_workdir(PoseNetConfig(), tmp_path / "new")
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "config.json").write_text(json.dumps(PoseNetConfig().to_json()))
+    for name, match in [("new", "holds a train.posenet run, not a train.disparity run"),
+                        ("old", "is not a train.disparity config")]:
+        before = sorted((tmp_path / name).iterdir())
+        assert disparity.main([*flags, "--workdir", str(tmp_path / name)]) == 2
+        err = capsys.readouterr().err
+        assert match in err and len(err.strip().splitlines()) == 1
+        assert sorted((tmp_path / name).iterdir()) == before
+
+
 def test_a_different_config_in_the_workdir_is_refused(tmp_path, capsys):
     workdir = tmp_path / "run"
     disparity.prepare_workdir(TINY, workdir)
@@ -130,6 +151,7 @@ def test_every_field_is_a_flag_and_round_trips():
     # The compiled steps depend on the model and optim sections and the crop only.
     assert disparity.step_key(dataclasses.replace(TINY, seed=5, log_every=3)) == disparity.step_key(TINY)
     assert disparity.step_key(dataclasses.replace(TINY, steps=7, finetune_after=3)) == disparity.step_key(TINY)
+    assert disparity.step_key(dataclasses.replace(TINY, features="other/run")) == disparity.step_key(TINY)
     assert disparity.step_key(dataclasses.replace(TINY, width=3)) != disparity.step_key(TINY)
 
 

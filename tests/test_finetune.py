@@ -9,7 +9,6 @@ import dataclasses
 import json
 import shutil
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -206,6 +205,15 @@ def test_a_trainer_never_adopts_another_trainers_run(tmp_path):
     with pytest.raises(ConfigError, match="is not a toy config .*keys"):
         _train(ToyConfig(), legacy)
     assert (other / rundir.CONFIG_FILE).read_text() == before and _saved_none(other, legacy)
+    # train.main's runs are of kind 'sand' (its trainer passes none), refused here too.
+    from train.config import TrainConfig, resolve
+
+    sand = tmp_path / "sand-run"
+    assert rundir.prepare_workdir(resolve(TrainConfig()), sand) is False
+    assert json.loads((sand / rundir.CONFIG_FILE).read_text())["kind"] == "sand"
+    assert rundir.prepare_workdir(resolve(TrainConfig()), sand) is True
+    with pytest.raises(ConfigError, match="holds a train.main run, not a train.posenet run"):
+        _train(ToyConfig(), sand)
     # A config.json of this trainer's own fields, written before kinds, is still resumed.
     own = tmp_path / "own"
     own.mkdir()

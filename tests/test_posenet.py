@@ -260,6 +260,8 @@ def test_interrupted_run_resumes_exactly(raw_run, tmp_path):
     full_path, _ = raw_run
     _run(TINY, tmp_path / "cut", stop_after=1)
     assert _head_leaves(tmp_path / "cut")[0] == 1
+    with (tmp_path / "cut" / train_posenet.METRICS_FILE).open("a") as f:  # killed after logging step 2 (D3)
+        f.write(json.dumps({"step": 2, "loss": 1.0}) + '\n{"step": 2, "lo')
     assert _run(TINY, tmp_path / "cut")["step"] == 2
     (s1, a), (s2, b) = _head_leaves(full_path), _head_leaves(tmp_path / "cut")
     assert s1 == s2 == 2 and len(a) == len(b)

@@ -40,7 +40,6 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -187,8 +186,10 @@ def head_config(config: DisparityConfig) -> dict[str, Any]:
 def step_key(config: DisparityConfig) -> DisparityConfig:
     """``config`` with every field the steps do not depend on (all but the model and optim
     sections and the crop size) at its default: equal keys, equal compiled steps."""
-    # The loop's length and switch point are read by the loop, not traced into the steps.
-    keep = ({"crop_hw"} | set(config.section("model")) | set(config.section("optim"))) - {"steps", "finetune_after"}
+    # The loop's length and switch point are read by the loop, not traced into the steps; the
+    # branch enters them through its group sizes and the arrays' shapes, not its name.
+    keep = ({"crop_hw"} | set(config.section("model")) | set(config.section("optim"))) - {
+        "steps", "finetune_after", "features", "n_dims"}
     return dataclasses.replace(config, **{f.name: f.default for f in dataclasses.fields(config) if f.name not in keep})
 
 

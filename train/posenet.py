@@ -142,7 +142,9 @@ def step_key(config: PoseNetConfig) -> PoseNetConfig:
     """``config`` with every field the steps do not depend on at its default (all but the model
     and optim sections and the image size): equal keys, equal compiled steps."""
     keep = {"image_hw"} | set(config.section("model")) | set(config.section("optim"))
-    drop = {"steps", "finetune_after", "recompute_bn"}  # bookkeeping of the loop, not of one step
+    # Bookkeeping of the loop, not of one step; the branch enters the steps through its group
+    # sizes and the arrays' shapes, not its name.
+    drop = {"steps", "finetune_after", "recompute_bn", "features"}
     return dataclasses.replace(config, **{f.name: f.default for f in dataclasses.fields(config)
                                           if f.name not in keep or f.name in drop})
 
