@@ -222,13 +222,13 @@ def test_float_images_with_nan_or_another_range_are_skipped_and_named(folder, va
     and skipped, like an unreadable image; the others of their batch are described."""
     inputs = tmp_path / "in"
     inputs.mkdir()
-    good = read_image(folder / "a0.png")
+    good = read_image(folder / "sub" / "b0.png")
     nan = good.copy()
     nan[5, 7, 1] = np.nan
-    write_image(inputs / "a0.png", good)
+    write_image(inputs / "a0.png", good)  # two good images of HW_B: the batch of 2 compiled above
     _float_tiff(inputs / "a1.tif", nan)
     _float_tiff(inputs / "a2.tif", good * 255.0)
-    write_image(inputs / "a3.png", good[::-1])
+    write_image(inputs / "a3.png", read_image(folder / "sub" / "b1.png"))
     out = tmp_path / "out"
     assert main(["describe", f"random:{N_DIMS}", str(inputs), "--out", str(out), "--batch-size", "4", "--quiet"]) == 1
     err = capsys.readouterr().err
