@@ -18,6 +18,7 @@ import hashlib
 import io
 import json
 import os
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -123,6 +124,21 @@ def load(name: str, *, root: str | os.PathLike | None = None) -> tuple[dict[str,
     return variables, config
 
 
+def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    """A compressed ``.npz`` (readable by ``np.load``) whose bytes depend on the arrays only:
+    fixed entry order and timestamps, so packing the same weights twice gives the same digest
+    (``np.savez`` stamps every entry with the current time)."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for name in sorted(arrays):
+            entry = io.BytesIO()
+            np.lib.format.write_array(entry, np.ascontiguousarray(arrays[name]), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            zf.writestr(info, entry.getvalue())
+    return buf.getvalue()
+
+
 def pack(
     variables: dict[str, Any],
     config: dict[str, Any],
@@ -160,9 +176,7 @@ def pack(
             arrays[path] = rounded
         else:
             arrays[path] = value
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    blob = buf.getvalue()
+    blob = _npz_bytes(arrays)
     stored = {k: v for k, v in config.items() if k not in ("step", "pretrained")}
     data = {
         "name": name,

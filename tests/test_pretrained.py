@@ -99,3 +99,10 @@ def test_init_from_starts_a_run_from_a_model(tmp_path, monkeypatch):
         step_lib.start_from_model("pretrained:tiny", 32)
     with pytest.raises(config_lib.ConfigError, match="init-from"):
         step_lib.start_from_model(str(tmp_path / "missing-run"), 5)
+
+
+def test_packing_is_deterministic(tmp_path):
+    a = pretrained.pack(fake_variables(), CONFIG, "tiny", tmp_path / "a")
+    b = pretrained.pack(fake_variables(), CONFIG, "tiny", tmp_path / "b")
+    assert a["sha256"] == b["sha256"]
+    assert (tmp_path / "a" / "tiny.npz").read_bytes() == (tmp_path / "b" / "tiny.npz").read_bytes()
