@@ -60,3 +60,14 @@ def test_every_run_names_its_kind_and_the_reader_checks_it(tmp_path):
     with pytest.raises(checkpoint.CheckpointError, match="unknown run kind"):
         checkpoint.run_kind({"kind": "other"})
     assert rundir.KIND_PROGRAMS == checkpoint.KIND_PROGRAMS and tuple(rundir.KIND_PROGRAMS) == checkpoint.RUN_KINDS
+
+
+def test_every_trainer_exits_3_on_refused_non_finite_state(capsys):
+    """train.main's trainer lets write_step's error through: its command ends in one line, exit 3."""
+
+    def run():
+        raise checkpoint.NonFiniteStateError("non-finite values (NaN or inf) in variables/params/x at step 5;\nrefusing")
+
+    assert rundir.exit_status(run) == 3
+    err = capsys.readouterr().err
+    assert err == "error: non-finite values (NaN or inf) in variables/params/x at step 5; refusing\n"

@@ -29,6 +29,7 @@ Data and keys depend only on ``(seed, step)``: a resumed run continues exactly.
 
 from __future__ import annotations
 
+import abc
 import concurrent.futures
 import dataclasses
 import functools
@@ -249,9 +250,9 @@ def make_steps(head: Head, group_sizes: tuple[int, ...], l2_normalize: bool,
 # -------------------------------------------------------------------------------- the task
 
 
-class Task:
+class Task(abc.ABC):
     """One run of a head: what :func:`train` needs beyond the compiled steps. Trainers subclass
-    it (or fill it) and override the hooks they need.
+    it, give :meth:`batch` and override the hooks they need.
 
     Attributes:
       kind: the run kind stamped into ``config.json`` and every checkpoint
@@ -291,10 +292,11 @@ class Task:
         """What is trained, for the opening log line."""
         return f"a {self.kind} head on {self.branch.description}"
 
+    @abc.abstractmethod
     def batch(self, step: int, phase: str) -> tuple[dict[str, Any], dict[str, Any]]:
-        """``(arrays, stats)`` of ``step``: the step's batch, and counts of skipped records
-        (``{'skipped_...': n}``, totalled into ``metrics.jsonl``) and ``'errors'`` messages."""
-        raise NotImplementedError
+        """``(arrays, stats)`` of ``step`` (a pure function of the run's seed and ``step``): the
+        step's batch, and counts of skipped records (``{'skipped_...': n}``, totalled into
+        ``metrics.jsonl``) and ``'errors'`` messages."""
 
     def prepare(self, start: int) -> None:
         """Called once before the first step (``start``: the restored step)."""
