@@ -106,3 +106,15 @@ def test_packing_is_deterministic(tmp_path):
     b = pretrained.pack(fake_variables(), CONFIG, "tiny", tmp_path / "b")
     assert a["sha256"] == b["sha256"]
     assert (tmp_path / "a" / "tiny.npz").read_bytes() == (tmp_path / "b" / "tiny.npz").read_bytes()
+
+
+def test_the_shipped_model_loads_and_names_its_groups():
+    assert "32D-GL" in pretrained.available()
+    variables, config = pretrained.load("32D-GL")  # its digest is checked
+    card = pretrained.card("32D-GL")
+    assert card["dtype"] == {"params": "float16", "batch_stats": "float32"}
+    assert card["command"].startswith("python -m train.main") and config["seed"] == 0
+    _, info = models.load_model_spec("pretrained:32D-GL")
+    assert info.n_dims == 32 and info.group_names == ("G", "L") and info.group_sizes == (16, 16)
+    size = sum((pretrained.WEIGHTS_DIR / f).stat().st_size for f in ("32D-GL.npz", "32D-GL.json"))
+    assert size <= 16 * 2**20  # the bound on the shipped files
