@@ -1,9 +1,9 @@
-"""``python -m train.disparity [--task disparity|segmentation] [--features RUN_OR_PT] [--workdir DIR] ...``
+"""``python -m train.disparity [--task disparity|segmentation] [--features MODEL] [--workdir DIR] ...``
 
 Trains a cost-volume head (paper section 4) on the features of a SAND branch: the concatenation
 volume at 1/4 scale, PSMNet's 3-D stacked hourglass, soft-argmin disparity with smooth-L1 (or a
 class layer with cross-entropy), the three intermediate outputs weighted 0.5 / 0.7 / 1.0. The
-SAND branch (a ``train.main`` run, a published PyTorch checkpoint, or random weights) is frozen
+SAND branch (a MODEL: a ``train.main`` run, a published or shipped checkpoint, random weights) is frozen
 for the first ``--finetune-after`` steps, then fine-tuned at ``--feature-lr-scale`` times the
 head's learning rate, as the paper schedules it (frozen 200 epochs, fine-tuned 250). Its batch
 norm keeps its running statistics while fine-tuning (batches of one or two pairs would make
