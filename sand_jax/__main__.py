@@ -26,6 +26,7 @@ import sys
 from collections.abc import Sequence
 
 PROG = "python -m sand_jax"
+MAX_PADDING = 512  # px of zero border: the published network's is 50; each side pads the whole image
 
 
 class _Parser(argparse.ArgumentParser):
@@ -84,7 +85,7 @@ def _parser() -> argparse.ArgumentParser:
                     "or 'none' (batch fixed at --batch, default 1); H and W cannot be (refused "
                     "with the reason)")
     ex.add_argument("--padding", type=int, default=None,
-                    help="the network's zero border (default 50, the published network's)")
+                    help=f"the network's zero border, 0..{MAX_PADDING} px (default 50, the published network's)")
     ex.add_argument("--force", action="store_true", help="overwrite existing output files")
 
     de = sub.add_parser("describe", help="dense features or keypoint descriptors of images, one .npz each",
@@ -111,7 +112,7 @@ def _parser() -> argparse.ArgumentParser:
                     help=f"images of one size per network call (default 4, at most {MAX_BATCH_SIZE}; "
                     f"fewer where N images would exceed {MAX_BATCH_PIXELS / 2**20:g} Mpx together)")
     de.add_argument("--padding", type=int, default=None,
-                    help="the network's zero border (default 50, the published network's)")
+                    help=f"the network's zero border, 0..{MAX_PADDING} px (default 50, the published network's)")
     de.add_argument("--force", action="store_true", help="overwrite existing .npz files")
     de.add_argument("--quiet", action="store_true", help="no progress bar")
     return ap
@@ -149,8 +150,8 @@ def _export(args: argparse.Namespace) -> int:
     if not args.onnx and not args.stablehlo:
         return _fail("export", "nothing to write: pass --onnx OUT.onnx and/or --stablehlo OUT")
     padding = DEFAULT_PADDING if args.padding is None else args.padding
-    if padding < 0:
-        return _fail("export", f"--padding must be >= 0, got {padding}")
+    if not 0 <= padding <= MAX_PADDING:
+        return _fail("export", f"--padding must be 0..{MAX_PADDING}, got {padding}")
     targets = [p for p in (args.onnx, args.stablehlo) if p]
     try:
         batch = _export_batch(args.dims, args.batch)
@@ -184,8 +185,8 @@ def _describe(args: argparse.Namespace) -> int:
 
     padding = DEFAULT_PADDING if args.padding is None else args.padding
     try:
-        if padding < 0:
-            raise describe.DescribeError(f"--padding must be >= 0, got {padding}")
+        if not 0 <= padding <= MAX_PADDING:
+            raise describe.DescribeError(f"--padding must be 0..{MAX_PADDING}, got {padding}")
         options = describe.Options(
             half=args.half, stride=args.stride, keypoints=args.keypoints, detector=args.detector,
             tile=args.tile, batch_size=args.batch_size, padding=padding,

@@ -186,8 +186,9 @@ class StereoRig:
         k = p_left[:, :3]
         if not np.allclose(p_right[:, :3], k, rtol=1e-6, atol=1e-6):
             raise ValueError("StereoRig: the two projections have different intrinsics (not a rectified pair)")
-        if not (k[0, 0] > 0 and k[1, 1] > 0 and np.allclose(k[2], [0.0, 0.0, 1.0])):
-            raise ValueError(f"StereoRig: the projections' K must have fx, fy > 0 and last row (0, 0, 1), "
+        if not (k[0, 0] > 0 and k[1, 1] > 0 and k[1, 0] == 0 and np.allclose(k[2], [0.0, 0.0, 1.0])):
+            raise ValueError(f"StereoRig: the projections' K must be upper triangular with fx, fy > 0 and "
+                             "last row (0, 0, 1), "
                              f"got {k.tolist()}")
         t_left = np.linalg.solve(k, p_left[:, 3])
         t_right = np.linalg.solve(k, p_right[:, 3])

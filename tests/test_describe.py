@@ -146,6 +146,7 @@ def test_existing_outputs_are_kept_unless_forced(folder, tmp_path, capsys):
     (["--tile", "127,500"], "of at least 128 px"),
     (["--keypoints", "1000000000"], "--keypoints must be 1..1000000"),  # was std::bad_alloc in ORB
     (["--batch-size", "100000"], "--batch-size must be 1..256"),
+    (["--padding", "100000"], "--padding must be 0..512"),
     (["--detector", "sift"], "invalid choice"),
 ])
 def test_bad_options_exit_2(folder, tmp_path, capsys, extra, message):

@@ -67,6 +67,9 @@ def test_rig_refuses_non_finite_and_implausible_values(kitti):
         odometry.StereoRig.from_projections(gt.projections[2], p_right)
     with pytest.raises(ValueError, match="finite"):
         odometry.StereoRig.from_projections(gt.projections[2], np.full((3, 4), np.nan))
+    singular = np.array([[1.0, 1.0, 0.0, 0.0], [1.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
+    with pytest.raises(ValueError, match="upper triangular"):  # was numpy's LinAlgError
+        odometry.StereoRig.from_projections(singular, singular)
 
 
 def test_rig_from_kitti_projections(kitti):

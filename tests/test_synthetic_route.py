@@ -261,6 +261,8 @@ def test_default_corridor_is_unchanged(tmp_path):
     (dict(cameras=(4,)), "cameras must be"),
     (dict(cameras=()), "cameras must be"),
     (dict(supersample=0), "supersample must be"),
+    (dict(supersample=100), "supersample must be an integer >= 1 and at most 8"),  # 10^4 rays a pixel
+    (dict(image_hw=(100000, 40)), "image_hw too large"),
     (dict(route=(("straight", 2.0),)), "route is 2.0 m long, shorter than 5 frames"),
     (dict(route=(("zigzag", 2.0),)), "route segment 0 must be"),
     (dict(route=(("straight", 20.0), ("turn", 90.0, 5.0))), "route segment 1: a turn needs"),

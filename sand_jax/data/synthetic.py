@@ -61,6 +61,10 @@ CAMERA_T = (
 )
 # Velodyne -> cam0: axes (cam x, y, z) = (-velo y, -velo z, velo x), a small extra tilt, and
 # the lidar 0.08 m above and 0.27 m behind cam0.
+# Bounds of the writers' resource-sized settings: a frame is ray cast at supersample^2 rays per
+# pixel, all held at once (about 200 bytes each).
+MAX_IMAGE_SIDE = 4096
+MAX_SUPERSAMPLE = 8
 _VELO_AXES = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
 
 
@@ -262,6 +266,10 @@ def write_synthetic_kitti(
     h, w = int(image_hw[0]), int(image_hw[1])
     if h < 8 or w < 8:
         raise ValueError(f"image_hw too small: {image_hw}")
+    if max(h, w) > MAX_IMAGE_SIDE:
+        raise ValueError(f"image_hw too large: {image_hw} (at most {MAX_IMAGE_SIDE} px a side)")
+    if not 1 <= supersample <= MAX_SUPERSAMPLE:
+        raise ValueError(f"supersample must be an integer 1..{MAX_SUPERSAMPLE}; got {supersample!r}")
     check_destination(root, sequence, overwrite=overwrite)
     rng = np.random.default_rng([seed, 20190616])
     scene = _build_scene(rng, with_occluders)
@@ -710,10 +718,13 @@ def write_synthetic_kitti_route(
     h, w = int(image_hw[0]), int(image_hw[1])
     if h < 8 or w < 8:
         raise ValueError(f"image_hw too small: {image_hw}")
+    if max(h, w) > MAX_IMAGE_SIDE:
+        raise ValueError(f"image_hw too large: {image_hw} (at most {MAX_IMAGE_SIDE} px a side)")
     if not (isinstance(speed, (int, float)) and math.isfinite(speed) and speed > 0):
         raise ValueError(f"speed must be > 0 m per frame; got {speed!r}")
-    if isinstance(supersample, bool) or not isinstance(supersample, (int, np.integer)) or supersample < 1:
-        raise ValueError(f"supersample must be an integer >= 1; got {supersample!r}")
+    if (isinstance(supersample, bool) or not isinstance(supersample, (int, np.integer))
+            or not 1 <= supersample <= MAX_SUPERSAMPLE):
+        raise ValueError(f"supersample must be an integer >= 1 and at most {MAX_SUPERSAMPLE}; got {supersample!r}")
     cams = _parse_cameras(cameras)
     route = plan_route((n_frames - 1) * speed, seed) if route is None else check_route(route)
     poses = route_poses(route, n_frames, speed)  # also checks that the route is long enough
@@ -780,7 +791,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "existing sequence or poses file is never overwritten (refused)")
     p.add_argument("--frames", type=int, default=300, help="frames (default 300)")
     p.add_argument("--speed", type=float, default=1.0, help="metres per frame (default 1.0, KITTI's ~10 Hz)")
-    p.add_argument("--size", type=_size, default=(128, 416), help="image HxW (default 128x416)")
+    p.add_argument("--size", type=_size, default=(128, 416),
+                   help=f"image HxW, 8..{MAX_IMAGE_SIDE} px a side (default 128x416)")
     p.add_argument("--seed", type=int, default=0, help="route and scene seed (default 0)")
     p.add_argument("--sequence", default="00", help="sequence name (default 00)")
     p.add_argument("--cameras", default="0,1,2,3",
@@ -789,7 +801,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write velodyne scans (default on)")
     p.add_argument("--occluders", action=argparse.BooleanOptionalAction, default=True,
                    help="poles, panels and vans in front of the facades (default on)")
-    p.add_argument("--supersample", type=int, default=2, help="rays per pixel side (default 2)")
+    p.add_argument("--supersample", type=int, default=2,
+                   help=f"rays per pixel side, 1..{MAX_SUPERSAMPLE} (default 2)")
     return p
 
 
