@@ -22,6 +22,7 @@ import hypothesis.strategies as st
 import jax
 import jax.numpy as jnp
 import numpy as np
+import orbax.checkpoint as ocp
 import pytest
 from hypothesis import given, settings
 
@@ -158,8 +159,22 @@ def test_non_finite_saved_weights_are_refused(bad, tmp_path):
     with pytest.raises(CheckpointError, match="refusing to save step 1: variables/params/conv/kernel holds non-finite"):
         checkpoint.save(tmp_path / "refused", variables, {}, step=1)
     assert not (tmp_path / "refused").exists()
-    # Written by other means (the digest matches: saved so), loading refuses them.
-    write_state(tmp_path / "run", 1, {"variables": variables})
+    # write_step refuses them too (every trainer's guard) ...
+    with pytest.raises(checkpoint.NonFiniteStateError, match="variables/params/conv/kernel"):
+        write_state(tmp_path / "refused2", 1, {"variables": variables})
+    # ... so written by other means (Orbax directly; the digest matches: saved so), loading
+    # refuses them.
+    state = {"variables": variables}
+    mngr = checkpoint.manager(tmp_path / "run", keep=None)
+    try:
+        mngr.save(1, args=ocp.args.Composite(
+            state=ocp.args.StandardSave(state),
+            config=ocp.args.JsonSave(checkpoint.checkpoint_config({}, variables)),
+            checksums=ocp.args.JsonSave(checkpoint.tree_checksums(state)),
+        ))
+        mngr.wait_until_finished()
+    finally:
+        mngr.close()
     with pytest.raises(CheckpointError, match="variables/params/conv/kernel holds non-finite"):
         checkpoint.load(tmp_path / "run")
 
@@ -538,7 +553,7 @@ def test_eval_refuses_to_tabulate_non_finite_descriptors(monkeypatch):
 
 
 def test_a_failed_distributed_initialisation_is_refused_before_writing(tmp_path, capsys, monkeypatch):
-    def no_coordinator():
+    def no_coordinator(**kwargs):
         raise ValueError("coordinator_address should be defined.")
 
     monkeypatch.setattr(jax.distributed, "initialize", no_coordinator)

@@ -74,7 +74,7 @@ def test_config_builds_a_mixture_of_photos_and_scenes():
         (["--data", "photos,photos"], "data: must be one or more distinct names"),
         (["--data", "photos,scenes", "--data-weights", "1"], "data-weights: needs one weight per"),
         (["--data", "photos,scenes", "--data-weights", "0,0"], "data-weights: must be finite"),
-        (["--hard-negatives", "5"], r"hard-negatives: must be 0 \(off\) or at least --negatives"),
+        (["--hard-negatives", "5"], r"hard-negatives: must be 0 \(off\) or in --negatives..1024"),
         (["--eval-every", "-1"], "eval-every: must be non-negative"),
     ],
 )
