@@ -130,7 +130,7 @@ def load_model(arg: str) -> Model:
         label, spec = "", arg
     if not spec.strip() or spec.strip() in ("init:", "random:"):
         # An empty path would silently mean the current directory.
-        raise EvalError(f"{arg!r}: empty MODEL (expected [LABEL=]RUN, a checkpoint, a .pth file, random:N or init:RUN)")
+        raise EvalError(f"{arg!r}: empty MODEL (expected [LABEL=]RUN, a checkpoint, a .pth file, random:N, init:RUN or pretrained:NAME)")
     try:
         variables, info = models_lib.load_model_spec(spec)
     except models_lib.ModelSpecError as e:
@@ -188,7 +188,7 @@ def random_init_models(models: Sequence[Model]) -> list[Model]:
 def add_model_arguments(parser: argparse.ArgumentParser, *, rows: bool = True) -> None:
     """The positional MODEL arguments, and (``rows``) the random-init and baseline switches."""
     parser.add_argument("models", nargs="+", metavar="MODEL",
-                        help="[LABEL=]run directory, checkpoint step folder, .pth file, random:N or init:RUN")
+                        help="[LABEL=]" + models_lib.MODEL_HELP)
     if rows:
         parser.add_argument("--random-init", action=argparse.BooleanOptionalAction, default=True,
                             help="add the network with random weights (default on)")

@@ -55,6 +55,7 @@ import numpy as np
 
 from eval import common
 from sand_jax import baselines, odometry
+from sand_jax.models import MODEL_HELP
 from sand_jax.data import formats
 from sand_jax.data.record import DataError
 
@@ -68,7 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Stereo visual odometry on KITTI sequences: SAND models vs ORB and SIFT.",
     )
     p.add_argument("models", nargs="*", metavar="MODEL",
-                   help="[LABEL=]run directory, checkpoint step folder, .pth file, random:N or init:RUN "
+                   help="[LABEL=]" + MODEL_HELP + " "
                         "(labels must differ from each other and from the baselines ORB and SIFT)")
     p.add_argument("--kitti-root", required=True,
                    help="KITTI odometry root (sequences/, poses/); python -m sand_jax.data.synthetic "

@@ -80,7 +80,7 @@ def compute_dtype(dtype: Any) -> str:
 # big crops lift the step's peak memory above PyTorch's: crops whose padded size exceeds
 # EIGEN_CONV_MAX_PIXELS keep YNNPACK's convolutions (slower, lighter). Forward-only programs
 # (features) keep XLA's default, whose forward convolutions are as fast. The measurements
-# behind each choice are in the README's Performance section (bench.train_step).
+# behind each choice are in docs/performance.md (bench.train_step).
 CPU_GRAD_COMPILER_OPTIONS = {
     "xla_cpu_experimental_ynn_fusion_type": (
         "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT,LIBRARY_FUSION_TYPE_REDUCE"

@@ -19,7 +19,7 @@ from typing import Any
 
 from sand_jax import strategies as strategies_lib
 
-DEFAULT_PRESET = "32D-GL"  # the best of G, L and GL on rendered scenes (README, Results)
+DEFAULT_PRESET = "32D-GL"  # the best of G, L and GL on rendered scenes (docs/evaluation.md, Results)
 
 
 DATA_SOURCES = ("photos", "scenes", "kitti", "disparity", "flow", "depth")
@@ -86,7 +86,7 @@ class TrainConfig:
     l2_normalize: bool = _field("model", False)
     # Multiplies the randomly initialised final 1x1 kernel: the He-initialised network emits
     # descriptor distances far above the margins; a smaller scale starts the loss with both of
-    # its terms active (scaling all descriptors leaves AUC unchanged). README, Results: levers.
+    # its terms active (scaling all descriptors leaves AUC unchanged). docs/evaluation.md, Results: levers.
     descriptor_init_scale: float = _field("model", 0.03)
     # Start from a trained network instead of a random one: any MODEL string (a run, a .pth,
     # pretrained:NAME; sand_jax.models) with this config's n_dims. "": random (the paper's).
@@ -95,7 +95,7 @@ class TrainConfig:
     # Data.
     # scenes | photos | kitti | disparity | flow | depth, or several comma-separated names
     # (a mixture, e.g. photos,scenes, weighted by data_weights). Rendered scenes by default:
-    # parallax, occlusion and viewpoint change that photos under 2D warps lack (README, Results).
+    # parallax, occlusion and viewpoint change that photos under 2D warps lack (docs/evaluation.md, Results).
     data: str = _field("data", "scenes")
     data_weights: tuple[float, ...] = _field("data", ())  # one per --data name; () is equal weights
     data_root: str = _field("data", "")  # root folder for the disparity / flow / depth sources

@@ -35,7 +35,7 @@ class DisparityConfig(SectionedConfig):
     pooling: str = _field("model", "average")  # average | strided: features -> 1/4 for the volume
     skip: bool = _field("model", True)  # the early-feature skip (sand_jax.heads.hourglass)
     # Disparity only: add the full-resolution WTA distance of the features (learned sharpness)
-    # to the hourglass's scores (sand_jax.heads.distance_prior; not in the paper): README.
+    # to the hourglass's scores (sand_jax.heads.distance_prior; not in the paper): docs/disparity-segmentation.md.
     distance_prior: bool = _field("model", False)
     # Disparity only: where the 1/4-scale volume's levels land on the full-resolution disparity
     # axis (sand_jax.heads.upsample_volume): align_corners (PSMNet's F.upsample) or exact.

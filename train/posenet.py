@@ -220,7 +220,7 @@ def recompute_head_stats(state: dict, config: PoseNetConfig, train, inputs: np.n
     Why: a fine-tuned SAND branch moves its features every step (8 steps at 1e-4 moved the
     default run's by 23 %), while the running averages (momentum 0.9) are a mean over the features
     of the last ~10 steps: evaluated with them, the regressor's inputs are normalised off-centre
-    (README, PoseNet: 0.49 m with the running averages, 0.37 m with recomputed statistics)."""
+    (docs/posenet.md: 0.49 m with the running averages, 0.37 m with recomputed statistics)."""
     if inputs is None:
         inputs = inputs_of(state.get("variables"), train.images, group_sizes, l2, compiler_options)
     head = posenet.recompute_batch_stats(state["head"], inputs, blocks=config.blocks, width=config.width,

@@ -38,12 +38,12 @@ class PoseNetConfig(SectionedConfig):
     # With --finetune, the SAND branch is frozen for the first finetune_after steps, then
     # trained at learning_rate * feature_lr_scale (its batch norm keeps its running statistics).
     # 0.01, not 0.1: Adam's first steps move every weight by about its learning rate, and one
-    # step at 1e-4 already tripled the eval-mode loss of the default run's regressor (README).
+    # step at 1e-4 already tripled the eval-mode loss of the default run's regressor (docs/posenet.md).
     finetune_after: int = _field("optim", 0)
     feature_lr_scale: float = _field("optim", 0.01)
     # After the last step, replace the regressor's batch-norm running averages by the statistics
     # of the whole training split under the final input features (precise BN). With --finetune
-    # the features move every step and the running averages lag them (README, PoseNet).
+    # the features move every step and the running averages lag them (docs/posenet.md).
     recompute_bn: bool = _field("optim", True)
 
     # A Cambridge Landmarks scene folder (dataset_train.txt, dataset_test.txt), or "" for the

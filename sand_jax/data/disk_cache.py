@@ -4,7 +4,7 @@ A record of every source is a pure function of ``(seed, index)`` and the source'
 (:class:`~sand_jax.data.record.PairSource`), so it can be computed once and read back by every
 later run that asks for the same one: sweeps over the optimiser, resumed runs, the regenerating
 command of a shipped model. Rendering a scene pair costs 0.35-0.44 s of the two cores the
-training step also wants (README, Results); reading one back costs milliseconds.
+training step also wants (docs/evaluation.md, Results); reading one back costs milliseconds.
 
 Layout: ``DIR/<key>/<seed>/<index>.npz``, where ``key`` is a digest of the source's name and
 options **and of the data package's source code**, so a changed renderer never serves stale
