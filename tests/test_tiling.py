@@ -76,7 +76,7 @@ def test_the_plan_covers_every_cell_once_from_crops_that_reach_far_enough(hw, ti
 @pytest.mark.parametrize("stage, channels", [(0, 3), (1, 32), (2, 64)])
 def test_each_stage_reach_is_its_measured_receptive_field(stage, channels):
     """An input pixel changes exactly the output cells within stage_reach() of it (every
-    phase of the stride tried); the whole encoder's is the 215 px the README quotes."""
+    phase of the stride tried); the whole encoder's reach is 215 px, the 431-px window (2 x 215 + 1) docs/export.md quotes."""
     assert tiling.encoder_reach() == 215
     reach, stride = tiling.stage_reach(stage), tiling.ENCODER_STAGES[stage][2]
     variables = _randomised(32, seed=1)
