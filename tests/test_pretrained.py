@@ -101,6 +101,17 @@ def test_init_from_starts_a_run_from_a_model(tmp_path, monkeypatch):
         step_lib.start_from_model(str(tmp_path / "missing-run"), 5)
 
 
+def test_large_models_are_sharded_and_read_back_whole(tmp_path, monkeypatch):
+    monkeypatch.setattr(pretrained, "SHARD_BYTES", 200)  # conv1's kernel (216 B) gets a shard of its own
+    card = pretrained.pack(fake_variables(), CONFIG, "tiny", tmp_path)
+    assert sorted(card["sha256"]) == ["tiny.1.npz", "tiny.2.npz", "tiny.npz"]
+    loaded, _ = pretrained.load("tiny", root=tmp_path)
+    np.testing.assert_array_equal(loaded["batch_stats"]["bn1"]["var"], fake_variables()["batch_stats"]["bn1"]["var"])
+    (tmp_path / "tiny.2.npz").unlink()
+    with pytest.raises(pretrained.PretrainedError, match="tiny.2.npz: missing shard"):
+        pretrained.load("tiny", root=tmp_path)
+
+
 def test_packing_is_deterministic(tmp_path):
     a = pretrained.pack(fake_variables(), CONFIG, "tiny", tmp_path / "a")
     b = pretrained.pack(fake_variables(), CONFIG, "tiny", tmp_path / "b")
@@ -116,5 +127,6 @@ def test_the_shipped_model_loads_and_names_its_groups():
     assert card["command"].startswith("python -m train.main") and config["seed"] == 0
     _, info = models.load_model_spec("pretrained:32D-GL")
     assert info.n_dims == 32 and info.group_names == ("G", "L") and info.group_sizes == (16, 16)
-    size = sum((pretrained.WEIGHTS_DIR / f).stat().st_size for f in ("32D-GL.npz", "32D-GL.json"))
-    assert size <= 16 * 2**20  # the issue's bound on the shipped files
+    files = [pretrained.WEIGHTS_DIR / f for f in (*card["sha256"], "32D-GL.json")]
+    assert sum(f.stat().st_size for f in files) <= 16 * 2**20  # the issue's bound on the shipped files
+    assert max(f.stat().st_size for f in files) < 5 * 2**20  # no large file in the tree

@@ -129,7 +129,8 @@ def main(argv: list[str] | None = None) -> int:
     }
     card = pretrained.pack(variables, {**config, "step": step}, args.name, args.out,
                            card_fields=fields, overwrite=args.overwrite)
-    print(f"packed {run}@{step} as {args.name} in {args.out} (sha256 {card['sha256'][:16]}..., "
+    shards = ", ".join(f"{file} {digest[:16]}..." for file, digest in sorted(card["sha256"].items()))
+    print(f"packed {run}@{step} as {args.name} in {args.out} ({shards}; "
           f"float16 feature error {fields['float16_feature_error']:.2e})")
     for s in sorted(curve):
         mark = " <- shipped" if s == step else ""

@@ -5,10 +5,11 @@
 ``pretrained:32D-GL`` names the same network to every command that takes a model (the eval
 scripts, ``describe``, ``export``, the trainers' ``--features``; :mod:`sand_jax.models`).
 
-Each model is two files in ``sand_jax/weights/``: ``NAME.npz`` (the parameters in float16,
-the batch-norm statistics in float32: running variances can exceed float16's range) and
-``NAME.json``, its card: the SHA-256 of the ``.npz`` (checked on every load), the run's
-config and step, the command that regenerates it, the training time and the held-out scores
+Each model lives in this package's folder ``sand_jax/pretrained/``: its arrays in one or more
+``.npz`` shards of at most :data:`SHARD_BYTES` (``NAME.npz``, then ``NAME.1.npz``, ...: the
+parameters in float16, the batch-norm statistics in float32, since running variances can exceed
+float16's range) and ``NAME.json``, its card: the SHA-256 of every shard (checked on every
+load), the run's config and step, the command that regenerates it, the training time and the held-out scores
 (``docs/pretrained.md`` tells its story). :func:`pack` writes both from a training run.
 """
 
@@ -26,8 +27,10 @@ import numpy as np
 
 __all__ = ["PretrainedError", "WEIGHTS_DIR", "available", "card", "load", "pack"]
 
-WEIGHTS_DIR = Path(__file__).with_name("weights")
+WEIGHTS_DIR = Path(__file__).parent
 _PARAMS_DTYPE = np.float16
+# Each shard's raw size bound: a compressed shard stays below 5 MB (no large files in the tree).
+SHARD_BYTES = 4_000_000
 
 
 class PretrainedError(ValueError):
@@ -40,6 +43,25 @@ def available() -> tuple[str, ...]:
     if not WEIGHTS_DIR.is_dir():
         return ()
     return tuple(sorted(p.stem for p in WEIGHTS_DIR.glob("*.json") if (WEIGHTS_DIR / f"{p.stem}.npz").is_file()))
+
+
+def _shard_name(name: str, index: int) -> str:
+    return f"{name}.npz" if index == 0 else f"{name}.{index}.npz"
+
+
+def _shards(arrays: dict[str, np.ndarray]) -> list[dict[str, np.ndarray]]:
+    """The arrays split, in sorted order, into shards of at most SHARD_BYTES raw bytes each (a
+    larger single array gets a shard of its own)."""
+    shards: list[dict[str, np.ndarray]] = [{}]
+    size = 0
+    for key in sorted(arrays):
+        nbytes = arrays[key].nbytes
+        if shards[-1] and size + nbytes > SHARD_BYTES:
+            shards.append({})
+            size = 0
+        shards[-1][key] = arrays[key]
+        size += nbytes
+    return shards
 
 
 def _paths(name: str, root: Path) -> tuple[Path, Path]:
@@ -101,19 +123,26 @@ def load(name: str, *, root: str | os.PathLike | None = None) -> tuple[dict[str,
     """
     root = Path(root) if root is not None else WEIGHTS_DIR
     meta = card(name, root=root)
-    npz, _ = _paths(name, root)
-    blob = npz.read_bytes()
-    digest = hashlib.sha256(blob).hexdigest()
-    if digest != meta["sha256"]:
-        raise PretrainedError(
-            f"{npz}: SHA-256 {digest[:16]}... differs from its card's {str(meta['sha256'])[:16]}... "
-            "(a damaged or replaced file; reinstall the package)"
-        )
-    try:
-        with np.load(io.BytesIO(blob), allow_pickle=False) as z:
-            flat = {k: z[k].astype(np.float32) for k in z.files}
-    except (ValueError, OSError, KeyError) as e:
-        raise PretrainedError(f"{npz}: unreadable weights ({type(e).__name__}: {e})") from None
+    digests = meta["sha256"]
+    if not isinstance(digests, dict) or not digests:
+        raise PretrainedError(f"{root / (name + '.json')}: 'sha256' must map each shard to its digest")
+    flat: dict[str, np.ndarray] = {}
+    for file, want in sorted(digests.items()):
+        npz = root / file
+        if not npz.is_file():
+            raise PretrainedError(f"{npz}: missing shard of {name!r} (reinstall the package)")
+        blob = npz.read_bytes()
+        digest = hashlib.sha256(blob).hexdigest()
+        if digest != want:
+            raise PretrainedError(
+                f"{npz}: SHA-256 {digest[:16]}... differs from its card's {str(want)[:16]}... "
+                "(a damaged or replaced file; reinstall the package)"
+            )
+        try:
+            with np.load(io.BytesIO(blob), allow_pickle=False) as z:
+                flat.update({k: z[k].astype(np.float32) for k in z.files})
+        except (ValueError, OSError, KeyError) as e:
+            raise PretrainedError(f"{npz}: unreadable weights ({type(e).__name__}: {e})") from None
     bad = next((k for k, v in flat.items() if not np.all(np.isfinite(v))), None)
     if bad is not None:
         raise PretrainedError(f"{npz}: {bad} holds non-finite values")
@@ -149,8 +178,9 @@ def pack(
     overwrite: bool = False,
 ) -> dict[str, Any]:
     """Writes ``variables`` (a trained network) as the shipped model ``name`` in ``out_dir``:
-    ``NAME.npz`` (params rounded to float16, batch-norm statistics float32) and ``NAME.json``
-    (the card: ``config`` without its step, ``step``, the SHA-256 and ``card_fields``, e.g.
+    ``NAME.npz`` (and ``NAME.1.npz``, ... beyond :data:`SHARD_BYTES`; params rounded to
+    float16, batch-norm statistics float32) and ``NAME.json`` (the card: ``config`` without its
+    step, ``step``, each shard's SHA-256 and ``card_fields``, e.g.
     the command, training time and held-out scores). Returns the card.
 
     Raises:
@@ -176,12 +206,11 @@ def pack(
             arrays[path] = rounded
         else:
             arrays[path] = value
-    blob = _npz_bytes(arrays)
+    blobs = {_shard_name(name, i): _npz_bytes(shard) for i, shard in enumerate(_shards(arrays))}
     stored = {k: v for k, v in config.items() if k not in ("step", "pretrained")}
     data = {
         "name": name,
-        "file": npz.name,
-        "sha256": hashlib.sha256(blob).hexdigest(),
+        "sha256": {file: hashlib.sha256(blob).hexdigest() for file, blob in blobs.items()},
         "dtype": {"params": np.dtype(_PARAMS_DTYPE).name, "batch_stats": "float32"},
         "step": int(config.get("step", 0)),
         "config": stored,
@@ -189,7 +218,13 @@ def pack(
     }
     out.mkdir(parents=True, exist_ok=True)
     # Each file is written under a temporary name and renamed: a reader never sees half of one.
-    for path, payload in ((npz, blob), (meta, (json.dumps(data, indent=2, sort_keys=True) + "\n").encode())):
+    payloads = [(out / file, blob) for file, blob in blobs.items()]
+    payloads.append((meta, (json.dumps(data, indent=2, sort_keys=True) + "\n").encode()))
+    # Stale shards of an earlier, larger packing of the same name would never be read: remove them.
+    for stale in out.glob(f"{name}.*.npz"):
+        if stale.name not in blobs and overwrite:
+            stale.unlink()
+    for path, payload in payloads:
         tmp = path.with_name(path.name + ".tmp")
         tmp.write_bytes(payload)
         os.replace(tmp, path)
