@@ -24,6 +24,7 @@ import numpy as np
 
 import sand_jax
 from sand_jax import checkpoint, pretrained
+from train.config import TrainConfig, resolve
 
 VALIDATION = "train"  # the learning curves' entry for the training source's evaluation-seed pairs
 
@@ -81,8 +82,6 @@ def _round(tree):
 
 def regenerating_command(config: dict[str, Any]) -> str:
     """``python -m train.main`` with every flag where the run's config differs from the default."""
-    from train.config import TrainConfig, resolve
-
     default = resolve(TrainConfig()).to_json()
     flags = []
     for key, value in sorted(config.items()):
