@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sand_jax.conv import check_impl
+from sand_jax.conv import DEFAULT_CONV_IMPL, check_impl
 from sand_jax.network import BN_MOMENTUM, DEFAULT_PADDING, SandBranch
 from sand_jax.precision import compute_dtype
 
@@ -23,7 +23,7 @@ def _module(
     variables: Variables,
     padding: int = DEFAULT_PADDING,
     bn_momentum: float = BN_MOMENTUM,
-    conv_impl: str = "custom",
+    conv_impl: str = DEFAULT_CONV_IMPL,
     dtype: str = "float32",
 ) -> SandBranch:
     """The module that matches ``variables`` (n_dims is read off the final kernel)."""
@@ -161,7 +161,7 @@ def features(
     images: Any,
     *,
     padding: int = DEFAULT_PADDING,
-    conv_impl: str = "custom",
+    conv_impl: str = DEFAULT_CONV_IMPL,
     dtype: Any = jnp.float32,
     tile: tuple[int, int] | None = None,
 ) -> jax.Array:
@@ -178,16 +178,18 @@ def features(
         H, W >= 1: where a pooling window is longer than the 1/4-scale map (inputs under about
         153 px on a side), that pyramid branch averages the whole axis.
       padding: the zero border (50 for the published weights).
-      conv_impl: the convolutions' weight gradient, which matters only where a gradient of
-        the features is taken: ``'custom'`` (:mod:`sand_jax.conv`, fast on XLA:CPU) or
-        ``'xla'`` (XLA's own). Same outputs either way.
+      conv_impl: the convolutions' implementation (:data:`sand_jax.conv.CONV_IMPLS`):
+        ``'onednn'`` (the default: float32 convolutions and both gradients in oneDNN on CPUs,
+        fast under XLA's default options; XLA's elsewhere), ``'custom'`` (XLA's convolutions
+        with a reformulated weight gradient) or ``'xla'`` (XLA's own). The same outputs to
+        float rounding.
       dtype: the compute dtype: ``jnp.float32`` (the default, the published arithmetic) or
         ``jnp.bfloat16`` (mixed precision: convolutions and activations in bfloat16,
         batch-norm arithmetic, weight gradients and the output in float32; see
-        :mod:`sand_jax.precision`). The variables stay float32 either way. To differentiate
-        the features in your own ``jax.jit``, compile it with
-        ``compiler_options=sand_jax.precision.compiler_options(image_hw)`` (the options
-        of the trainer's step).
+        :mod:`sand_jax.precision`). The variables stay float32 either way. A plain
+        ``jax.jit(jax.grad(...))`` of the features needs no compiler options with the
+        default ``conv_impl``; with ``'custom'`` pass
+        ``compiler_options=sand_jax.precision.compiler_options(image_hw)``.
       tile: ``(th, tw)`` output tiles: the same map computed tile by tile in bounded memory
         (:func:`sand_jax.tiling.features_tiled`; float32 only, not under ``jit``/``grad``).
         Two integers of at least ``sand_jax.tiling.MIN_TILE`` (128) px; anything else is a
@@ -222,7 +224,7 @@ def apply_train(
     *,
     padding: int = DEFAULT_PADDING,
     bn_momentum: float = BN_MOMENTUM,
-    conv_impl: str = "custom",
+    conv_impl: str = DEFAULT_CONV_IMPL,
     dtype: Any = jnp.float32,
 ) -> tuple[jax.Array, Variables]:
     """Training-mode forward pass: BN uses batch statistics and updates the running ones.
@@ -233,9 +235,10 @@ def apply_train(
         the training step stays a single static program).
       padding: the zero border (50 for the published weights).
       bn_momentum: running-statistics momentum (Flax convention; 0.9 = PyTorch's 0.1).
-      conv_impl: the convolutions' weight gradient, ``'custom'`` (:mod:`sand_jax.conv`, fast
-        on XLA:CPU) or ``'xla'`` (XLA's own autodiff). It is read while tracing, so a caller
-        that jits a step around this function fixes it in that compiled step.
+      conv_impl: the convolutions' implementation, as in :func:`features` (default
+        ``'onednn'``; ``train.main`` passes its config's, ``'custom'`` unless asked). It is
+        read while tracing, so a caller that jits a step around this function fixes it in
+        that compiled step.
       dtype: the compute dtype, ``jnp.float32`` (default) or ``jnp.bfloat16`` (mixed
         precision, as in :func:`features`): the batch statistics, their running updates, the
         weight gradients and ``dense`` stay float32, and so does the gradient with respect to

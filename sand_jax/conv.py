@@ -43,8 +43,13 @@ from jax import lax
 from sand_jax import onednn
 
 _DN = ("NHWC", "HWIO", "NHWC")
-# ``custom``: the reformulated weight gradient (the default); ``xla``: XLA's own autodiff.
-CONV_IMPLS = ("custom", "xla")
+# ``custom``: the reformulated weight gradient (the default); ``xla``: XLA's own autodiff;
+# ``onednn``: float32 convolutions and both gradients as oneDNN custom calls on CPUs (below).
+CONV_IMPLS = ("custom", "xla", "onednn")
+# The library's default (sand_jax.features, apply_train, SandBranch): fast gradients under
+# XLA's default options on CPUs, XLA's own float32 convolutions elsewhere. The trainers pin
+# their own (train.config's conv_impl) so that recorded recipes keep their arithmetic.
+DEFAULT_CONV_IMPL = "onednn"
 
 
 def check_impl(impl: str) -> str:
@@ -193,6 +198,22 @@ def _bf16_on_cpu(x, w, stride, dilation, padding, xla_fn):
     )
 
 
+def _float32_on_cpu(x, w, stride, dilation, padding):
+    """A float32 convolution through oneDNN (``sand_jax.onednn``) where the program is compiled
+    for a CPU and the custom calls build here, else ``custom`` (GPUs, no oneDNN or compiler).
+
+    Why: XLA:CPU's own float32 convolution gradients are slow under its default options
+    (its YNNPACK backward convolutions; 2.5x PyTorch's time for a user's gradient of
+    ``features``, docs/performance.md), and fast ones need ``precision.compiler_options``.
+    oneDNN is what PyTorch runs, so no option is needed. Float32 needs no special
+    instructions, only the build (``onednn.build_problem``)."""
+    custom = lambda x_, w_: _conv_custom(x_, w_, stride, dilation, padding)  # noqa: E731
+    if onednn.build_problem() is not None:
+        return custom(x, w)
+    return lax.platform_dependent(
+        x, w, cpu=lambda x_, w_: onednn.conv2d(x_, w_, stride, dilation, padding), default=custom)
+
+
 def conv2d(x, w, stride: int = 1, dilation: int = 1, padding=None, impl: str = "custom"):
     """NHWC ``x`` * HWIO ``w``, square ``stride`` / ``dilation``, explicit ``padding``
     ``((top, bottom), (left, right))`` (default: PyTorch's ``dilation * (k - 1) // 2``);
@@ -201,7 +222,10 @@ def conv2d(x, w, stride: int = 1, dilation: int = 1, padding=None, impl: str = "
     A bfloat16 ``x`` with ``impl='custom'`` runs, on a CPU, all three convolutions of its
     gradient in oneDNN (:mod:`sand_jax.onednn`: XLA:CPU would widen them to float32), with
     the same semantics (operands rounded to bfloat16, float32 accumulation, float32 weight
-    gradient); where oneDNN is not available it warns once and keeps XLA's path."""
+    gradient); where oneDNN is not available it warns once and keeps XLA's path.
+    ``impl='onednn'`` does the same for float32 (forward, input and weight gradient in oneDNN
+    on CPUs, ``custom`` elsewhere or where the custom calls do not build); with bfloat16 it is
+    ``custom``'s oneDNN path."""
     k = w.shape[0]
     if padding is None:
         p = dilation * (k - 1) // 2
@@ -210,6 +234,8 @@ def conv2d(x, w, stride: int = 1, dilation: int = 1, padding=None, impl: str = "
     stride, dilation = int(stride), int(dilation)
     if check_impl(impl) == "xla":
         return _fwd_conv(x, w.astype(x.dtype), stride, dilation, padding)
+    if impl == "onednn" and jnp.dtype(x.dtype) == jnp.float32 and jnp.dtype(w.dtype) == jnp.float32:
+        return _float32_on_cpu(x, w, stride, dilation, padding)
     if jnp.dtype(x.dtype) == jnp.bfloat16:
         return _bf16_on_cpu(x, w, stride, dilation, padding,
                             lambda x_, w_: _conv_custom(x_, w_, stride, dilation, padding))

@@ -47,7 +47,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sand_jax.conv import check_impl, conv2d
+from sand_jax.conv import DEFAULT_CONV_IMPL, check_impl, conv2d
 from sand_jax.resample import resize_align_corners, resize_axis_align_corners, upsample_conv3x3
 
 # PyTorch's BatchNorm2d defaults, as the published network was trained with.
@@ -111,8 +111,9 @@ class Conv(nn.Module):
 
     Same variables as ``nn.Conv(use_bias=False)``: ``params/kernel`` of shape HWIO. The
     convolution is :func:`sand_jax.conv.conv2d` (``lax.conv_general_dilated`` forward) with
-    the weight gradient ``conv_impl``: ``'custom'`` (reformulated for XLA:CPU) or ``'xla'``
-    (XLA's own). The choice changes no variable and no forward value.
+    the implementation ``conv_impl`` (:data:`sand_jax.conv.CONV_IMPLS`): ``'onednn'`` (the
+    default: float32 through oneDNN on CPUs), ``'custom'`` (reformulated for XLA:CPU) or ``'xla'``
+    (XLA's own). The choice changes no variable; forward values agree to float rounding.
 
     ``dtype``: the compute dtype (``None``: that of the input and the float32 kernel, i.e.
     float32). With ``bfloat16`` the input and the kernel are cast to it; the kernel variable
@@ -126,7 +127,7 @@ class Conv(nn.Module):
     # (H, W): first resize the input to (H, W) (align corners), fused exactly into a 3x3,
     # stride-1 convolution by sand_jax.resample.upsample_conv3x3.
     upsample_to: tuple[int, int] | None = None
-    conv_impl: str = "custom"
+    conv_impl: str = DEFAULT_CONV_IMPL
     dtype: str | None = None
 
     @nn.compact
@@ -156,7 +157,7 @@ def _conv(
     stride: int = 1,
     dilation: int = 1,
     upsample_to: tuple[int, int] | None = None,
-    conv_impl: str = "custom",
+    conv_impl: str = DEFAULT_CONV_IMPL,
     name: str | None = None,
     dtype: str | None = None,
 ):
@@ -176,7 +177,7 @@ class ConvBN(nn.Module):
     relu: bool = True
     bn_momentum: float = BN_MOMENTUM
     upsample_to: tuple[int, int] | None = None  # resize the input first (see Conv)
-    conv_impl: str = "custom"  # the convolution's weight gradient (see Conv)
+    conv_impl: str = DEFAULT_CONV_IMPL  # the convolution's weight gradient (see Conv)
     dtype: str | None = None  # the compute dtype (see Conv)
 
     @nn.compact
@@ -197,7 +198,7 @@ class ResidualBlock(nn.Module):
     dilation: int = 1
     project: bool = False
     bn_momentum: float = BN_MOMENTUM
-    conv_impl: str = "custom"
+    conv_impl: str = DEFAULT_CONV_IMPL
     dtype: str | None = None
 
     @nn.compact
@@ -234,8 +235,9 @@ class SandBranch(nn.Module):
         weights, whose receptive field was trained with it).
       bn_momentum: running-statistics momentum of every BatchNorm in training mode (Flax
         convention; 0.9 is PyTorch's default 0.1).
-      conv_impl: the weight gradient of every convolution, ``'custom'`` or ``'xla'``
-        (:mod:`sand_jax.conv`); no variable and no forward value depends on it.
+      conv_impl: the implementation of every convolution and its gradients, one of
+        :data:`sand_jax.conv.CONV_IMPLS` (:mod:`sand_jax.conv`); no variable depends on it,
+        and the outputs agree to float rounding.
       dtype: the compute dtype, ``'float32'`` (the default, the published arithmetic) or
         ``'bfloat16'`` (mixed precision: what stays float32 is listed in
         :mod:`sand_jax.precision`). The variables are float32 either way, and so is the output.
@@ -244,7 +246,7 @@ class SandBranch(nn.Module):
     n_dims: int = 32
     padding: int = DEFAULT_PADDING
     bn_momentum: float = BN_MOMENTUM
-    conv_impl: str = "custom"
+    conv_impl: str = DEFAULT_CONV_IMPL
     dtype: str = "float32"
 
     @nn.compact

@@ -171,10 +171,27 @@ def info() -> dict[str, str]:
     return {"version": f"{v // 10000}.{v // 100 % 100}.{v % 100}", "isa": _ISA_NAMES.get(isa, hex(isa))}
 
 
-def _attrs(stride: int, dilation: int, padding) -> dict[str, np.int64]:
+# How oneDNN sees the activations of each of the three convolutions (forward, input
+# gradient, weight gradient): ``n``, XLA's NHWC buffers in place, or ``b``, oneDNN's own
+# channel-blocked layout (nChw8c on AVX2, nChw16c on AVX-512) reached by a reorder in and
+# out of the call, as PyTorch feeds it. Measured on AVX2 (oneDNN 3.2, the float32 SAND step
+# at 256x512, docs/performance.md): the weight gradient on nhwc takes 2.3x as long as on the
+# blocked layout, far more than its two reorders; the forward and the input gradient run
+# as fast in place, so reorders would only add to them.
+LAYOUTS = {"nhwc": "nnn", "blocked": "bbb", "blocked-weights": "nnb"}
+
+
+def default_layout(dtype) -> str:
+    """The activation layouts (a :data:`LAYOUTS` name) of :func:`conv2d` for a compute dtype:
+    ``blocked-weights`` for float32, ``nhwc`` for bfloat16 (measured fast in place on
+    AVX-512 / AMX, where its gradients were built and timed)."""
+    return "blocked-weights" if jnp.dtype(dtype) == jnp.float32 else "nhwc"
+
+
+def _attrs(stride: int, dilation: int, padding, layout: str) -> dict[str, np.int64]:
     (pt, pb), (pl, pr) = padding
     vals = dict(stride_h=stride, stride_w=stride, dilation_h=dilation, dilation_w=dilation,
-                pad_top=pt, pad_bottom=pb, pad_left=pl, pad_right=pr)
+                pad_top=pt, pad_bottom=pb, pad_left=pl, pad_right=pr, blocked=int(layout == "b"))
     return {k: np.int64(v) for k, v in vals.items()}
 
 
@@ -184,31 +201,33 @@ def _out_hw(h: int, w: int, k: int, stride: int, dilation: int, padding) -> tupl
     return (h + pt + pb - span) // stride + 1, (w + pl + pr - span) // stride + 1
 
 
-def _call(kind: str, out: jax.ShapeDtypeStruct, a, b, stride, dilation, padding):
+def _call(kind: str, out: jax.ShapeDtypeStruct, a, b, stride, dilation, padding, layouts):
     _library()
-    return jax.ffi.ffi_call(_TARGETS[kind], out, vmap_method="sequential")(a, b, **_attrs(stride, dilation, padding))
+    layout = layouts[list(_TARGETS).index(kind)]
+    return jax.ffi.ffi_call(_TARGETS[kind], out, vmap_method="sequential")(
+        a, b, **_attrs(stride, dilation, padding, layout))
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4, 5))
-def _conv(x, w, stride, dilation, padding, out_dtype):
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4, 5, 6))
+def _conv(x, w, stride, dilation, padding, out_dtype, layout):
     n, h, wd, _ = x.shape
     ho, wo = _out_hw(h, wd, w.shape[0], stride, dilation, padding)
     out = jax.ShapeDtypeStruct((n, ho, wo, w.shape[3]), out_dtype)
     # The float32 kernel goes in as it is: oneDNN's reorder into its blocked layout rounds it
     # to x's dtype (one pass instead of an XLA convert per call).
-    return _call("fwd", out, x, w, stride, dilation, padding)
+    return _call("fwd", out, x, w, stride, dilation, padding, layout)
 
 
-def _conv_fwd(x, w, stride, dilation, padding, out_dtype):
-    return _conv(x, w, stride, dilation, padding, out_dtype), (x, w)
+def _conv_fwd(x, w, stride, dilation, padding, out_dtype, layout):
+    return _conv(x, w, stride, dilation, padding, out_dtype, layout), (x, w)
 
 
-def _conv_bwd(stride, dilation, padding, out_dtype, res, g):
+def _conv_bwd(stride, dilation, padding, out_dtype, layout, res, g):
     x, w = res
     g = g.astype(x.dtype)
-    dx = _call("bwd_data", jax.ShapeDtypeStruct(x.shape, x.dtype), g, w, stride, dilation, padding)
+    dx = _call("bwd_data", jax.ShapeDtypeStruct(x.shape, x.dtype), g, w, stride, dilation, padding, layout)
     # The weight gradient in float32 (oneDNN accumulates in float32), then w's own dtype.
-    dw = _call("bwd_weights", jax.ShapeDtypeStruct(w.shape, jnp.float32), x, g, stride, dilation, padding)
+    dw = _call("bwd_weights", jax.ShapeDtypeStruct(w.shape, jnp.float32), x, g, stride, dilation, padding, layout)
     return dx, dw.astype(w.dtype)
 
 
@@ -216,7 +235,7 @@ _conv.defvjp(_conv_fwd, _conv_bwd)
 
 
 def conv2d(x: jax.Array, w: jax.Array, stride: int = 1, dilation: int = 1, padding=None,
-           out_dtype=None) -> jax.Array:
+           out_dtype=None, layout: str | None = None) -> jax.Array:
     """NHWC ``x`` (B, H, W, Ci) * HWIO ``w`` (k, k, Ci, Co) through oneDNN.
 
     ``w`` may be float32 with a bfloat16 ``x`` (it is rounded to ``x``'s dtype inside; its
@@ -237,4 +256,7 @@ def conv2d(x: jax.Array, w: jax.Array, stride: int = 1, dilation: int = 1, paddi
     out_dtype = jnp.dtype(out_dtype or x.dtype)
     if out_dtype not in (jnp.dtype(jnp.float32), jnp.dtype(jnp.bfloat16)):
         raise ValueError(f"onednn.conv2d: out_dtype must be float32 or bfloat16, got {out_dtype.name}")
-    return _conv(x, w, int(stride), int(dilation), padding, out_dtype.name)
+    layout = layout or default_layout(x.dtype)
+    if layout not in LAYOUTS:
+        raise ValueError(f"onednn.conv2d: layout must be one of {LAYOUTS}, got {layout!r}")
+    return _conv(x, w, int(stride), int(dilation), padding, out_dtype.name, LAYOUTS[layout])

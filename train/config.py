@@ -26,6 +26,7 @@ DATA_SOURCES = ("photos", "scenes", "kitti", "disparity", "flow", "depth")
 
 
 PRECISIONS = ("fp32", "bf16")  # compute dtype of the update step (--precision)
+STEP_CONV_IMPLS = ("custom", "onednn", "xla")  # sand_jax.conv.CONV_IMPLS (--conv-impl)
 
 
 WHOLE_IMAGE_TEMPERATURE = 0.1  # the default temperature of every group's whole-image softmax
@@ -54,6 +55,7 @@ FIELD_HELP = {
     "data_workers": "at most the CPU count",
     "distributed_timeout": f"seconds, 1..{MAX_DISTRIBUTED_TIMEOUT}",
     "coordinator_address": "HOST:PORT, port 1..65535",
+    "conv_impl": "custom (XLA's, every recorded recipe's arithmetic), onednn (faster on CPUs) or xla",
 }
 
 
@@ -140,6 +142,10 @@ class TrainConfig:
     # Compute dtype of the update step: fp32, or bf16 (bfloat16 compute, float32 master weights,
     # optimiser state, loss and batch-norm statistics).
     precision: str = _field("optim", "fp32")
+    # The step's convolutions (sand_jax.conv.CONV_IMPLS): custom (XLA's, the arithmetic of
+    # every recorded recipe and shipped run) or onednn (float32 through oneDNN on CPUs: about
+    # 10 % faster a step at 160x160 on an AVX2 CPU, docs/performance.md; other rounding).
+    conv_impl: str = _field("optim", "custom")
 
     # Bookkeeping.
     seed: int = _field("run", 0)
@@ -311,6 +317,7 @@ def validate(c: TrainConfig) -> None:
     need(c.weight_decay >= 0, "weight_decay", "must be non-negative")
     need(0 <= c.bn_momentum < 1, "bn_momentum", "must be in [0, 1)")
     need(c.precision in PRECISIONS, "precision", f"must be one of {', '.join(PRECISIONS)}")
+    need(c.conv_impl in STEP_CONV_IMPLS, "conv_impl", f"must be one of {', '.join(STEP_CONV_IMPLS)}")
     need(0 <= c.data_workers <= max_data_workers(), "data_workers",
          f"must be 0 (prepare pairs in this process) up to this machine's {max_data_workers()} CPUs")
     need(1 <= c.distributed_timeout <= MAX_DISTRIBUTED_TIMEOUT, "distributed_timeout",

@@ -160,6 +160,7 @@ def _step_fn(config: TrainConfig) -> Callable[[State, Batch, jax.Array], tuple[S
                 {"params": params, "batch_stats": batch_stats},
                 jnp.concatenate([image1, image2], axis=0),
                 bn_momentum=config.bn_momentum,
+                conv_impl=config.conv_impl,
                 dtype=compute_dtype(config),
             )
             loss, metrics = pair_loss(config, dense, batch, negatives)

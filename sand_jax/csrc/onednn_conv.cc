@@ -103,7 +103,39 @@ class Scratch {
   size_t size_ = 0;
 };
 
-thread_local Scratch kernel_scratch, pad_scratch;
+thread_local Scratch kernel_scratch, pad_scratch, src_scratch, dst_scratch;
+
+// Activation descriptors for a primitive: XLA's nhwc buffers themselves, or (``blocked``)
+// "any", i.e. the implementation's preferred (channel-blocked) layout, reached by a reorder
+// per call. On AVX2, oneDNN 3.2's float32 gradients on nhwc are 1.8x (input) and 2.3x
+// (kernel) slower than on its nChw8c layout (what PyTorch feeds it), far more than the
+// reorders cost.
+memory::desc Activation(const memory::desc& user, bool blocked) {
+  return blocked ? memory::desc(user.get_dims(), user.get_data_type(), tag::any) : user;
+}
+
+// ``user`` as the implementation reads it: the buffer itself, or its reorder into ``buf``.
+memory ReadAs(const memory::desc& impl, const memory::desc& user, void* data, Scratch& buf,
+              dnnl::stream& s) {
+  memory mu(user, Engine(), data);
+  if (impl == user) return mu;
+  memory mi(impl, Engine(), buf.get(impl.get_size()));
+  dnnl::reorder(mu, mi).execute(s, mu, mi);
+  return mi;
+}
+
+// Where the implementation writes a result meant for ``user``: the buffer, or ``buf``
+// (copied back by WriteBack after the primitive).
+memory WriteTo(const memory::desc& impl, const memory::desc& user, void* data, Scratch& buf) {
+  if (impl == user) return memory(user, Engine(), data);
+  return memory(impl, Engine(), buf.get(impl.get_size()));
+}
+
+void WriteBack(memory written, const memory::desc& user, void* data, dnnl::stream& s) {
+  if (written.get_desc() == user) return;
+  memory mu(user, Engine(), data);
+  dnnl::reorder(written, mu).execute(s, written, mu);
+}
 
 dnnl::stream& Stream() {
   thread_local dnnl::stream stream(Engine());
@@ -117,8 +149,9 @@ dnnl::primitive_attr UserScratchpad() {
 }
 
 std::string Key(const char* kind, ffi::Span<const int64_t> a, ffi::Span<const int64_t> b,
-                ffi::Span<const int64_t> c, int types, const Geometry& g) {
+                ffi::Span<const int64_t> c, int types, const Geometry& g, bool blocked) {
   std::string k(kind);
+  k += blocked ? ":blocked" : ":nhwc";
   for (auto s : {a, b, c}) {
     for (int64_t v : s) k += "," + std::to_string(v);
     k += ";";
@@ -138,6 +171,9 @@ struct Cached {
   memory::desc wei;      // the implementation's kernel layout (and type)
   bool reorder;          // whether it differs from the HWIO buffer's
   memory::desc scratch;  // the implementation's scratchpad
+  // The implementation's layouts of the two activations (src or diff_src, dst or diff_dst):
+  // XLA's nhwc itself unless the primitive was made with blocked activations.
+  memory::desc src, dst;
 };
 
 std::mutex cache_mutex;
@@ -193,12 +229,6 @@ void Enqueue(const Cached& c, dnnl::stream& s, std::unordered_map<int, memory> a
   c.prim.execute(s, args);
 }
 
-// Enqueue, then wait for the result.
-void Execute(const Cached& c, dnnl::stream& s, std::unordered_map<int, memory> args) {
-  Enqueue(c, s, std::move(args));
-  s.wait();
-}
-
 // The kernel as the implementation reads it: the HWIO buffer itself, or its reorder (and
 // conversion) into the per-thread kernel scratch.
 memory Kernel(const Cached& c, const Descs& d, void* data, dnnl::stream& s) {
@@ -211,7 +241,7 @@ memory Kernel(const Cached& c, const Descs& d, void* data, dnnl::stream& s) {
 
 ffi::Error ConvForward(ffi::AnyBuffer x, ffi::AnyBuffer w, ffi::Result<ffi::AnyBuffer> y,
                        int64_t sh, int64_t sw, int64_t dh, int64_t dw, int64_t pt, int64_t pb,
-                       int64_t pl, int64_t pr) {
+                       int64_t pl, int64_t pr, int64_t blocked) {
   return Guard([&]() -> ffi::Error {
     for (auto [b, n] : {std::pair{&x, "x"}, std::pair{&w, "w"}}) {
       if (auto e = Rank4(*b, n); e.failure()) return e;
@@ -220,20 +250,23 @@ ffi::Error ConvForward(ffi::AnyBuffer x, ffi::AnyBuffer w, ffi::Result<ffi::AnyB
     if (auto e = Types(x, w, *y, &xt, &wt, &yt); e.failure()) return e;
     Geometry g{sh, sw, dh, dw, pt, pb, pl, pr};
     Descs d = MakeDescs(x.dimensions(), xt, w.dimensions(), wt, y->dimensions(), yt, xt);
-    auto key = Key("fwd", x.dimensions(), w.dimensions(), y->dimensions(), TypeCode(xt, wt, yt), g);
+    auto key = Key("fwd", x.dimensions(), w.dimensions(), y->dimensions(), TypeCode(xt, wt, yt), g, blocked);
     auto c = Lookup(key, [&] {
       dnnl::convolution_forward::primitive_desc pd(
           Engine(), dnnl::prop_kind::forward_inference, dnnl::algorithm::convolution_direct,
-          d.src, d.wei_any, d.dst, g.strides(), g.dilates(), g.pad_l(), g.pad_r(), UserScratchpad());
+          Activation(d.src, blocked), d.wei_any, Activation(d.dst, blocked), g.strides(), g.dilates(),
+          g.pad_l(), g.pad_r(), UserScratchpad());
       return Cached{dnnl::convolution_forward(pd), pd.weights_desc(), pd.weights_desc() != d.wei_user,
-                    pd.scratchpad_desc()};
+                    pd.scratchpad_desc(), pd.src_desc(), pd.dst_desc()};
     });
     std::lock_guard<std::mutex> serial(execute_mutex);
     dnnl::stream& s = Stream();
-    memory src(d.src, Engine(), x.untyped_data());
-    memory dst(d.dst, Engine(), y->untyped_data());
+    memory src = ReadAs(c->src, d.src, x.untyped_data(), src_scratch, s);
+    memory dst = WriteTo(c->dst, d.dst, y->untyped_data(), dst_scratch);
     memory wk = Kernel(*c, d, w.untyped_data(), s);
-    Execute(*c, s, {{DNNL_ARG_SRC, src}, {DNNL_ARG_WEIGHTS, wk}, {DNNL_ARG_DST, dst}});
+    Enqueue(*c, s, {{DNNL_ARG_SRC, src}, {DNNL_ARG_WEIGHTS, wk}, {DNNL_ARG_DST, dst}});
+    WriteBack(dst, d.dst, y->untyped_data(), s);
+    s.wait();
     return ffi::Error::Success();
   });
 }
@@ -241,29 +274,33 @@ ffi::Error ConvForward(ffi::AnyBuffer x, ffi::AnyBuffer w, ffi::Result<ffi::AnyB
 // dx (N, H, W, Ci) of the forward above, from dy (N, Ho, Wo, Co) and w.
 ffi::Error ConvBackwardData(ffi::AnyBuffer dy, ffi::AnyBuffer w, ffi::Result<ffi::AnyBuffer> dx,
                             int64_t sh, int64_t sw, int64_t dh, int64_t dw, int64_t pt,
-                            int64_t pb, int64_t pl, int64_t pr) {
+                            int64_t pb, int64_t pl, int64_t pr, int64_t blocked) {
   return Guard([&]() -> ffi::Error {
     memory::data_type gt, wt, xt;
     if (auto e = Types(dy, w, *dx, &gt, &wt, &xt); e.failure()) return e;
     Geometry g{sh, sw, dh, dw, pt, pb, pl, pr};
     Descs d = MakeDescs(dx->dimensions(), xt, w.dimensions(), wt, dy.dimensions(), gt, gt);
-    auto key = Key("bwd_data", dx->dimensions(), w.dimensions(), dy.dimensions(), TypeCode(xt, wt, gt), g);
+    auto key = Key("bwd_data", dx->dimensions(), w.dimensions(), dy.dimensions(), TypeCode(xt, wt, gt), g,
+                   blocked);
     auto c = Lookup(key, [&] {
+      memory::desc src = Activation(d.src, blocked), dst = Activation(d.dst, blocked);
       dnnl::convolution_forward::primitive_desc hint(
           Engine(), dnnl::prop_kind::forward_training, dnnl::algorithm::convolution_direct,
-          d.src, d.wei_any, d.dst, g.strides(), g.dilates(), g.pad_l(), g.pad_r());
+          src, d.wei_any, dst, g.strides(), g.dilates(), g.pad_l(), g.pad_r());
       dnnl::convolution_backward_data::primitive_desc pd(
-          Engine(), dnnl::algorithm::convolution_direct, d.src, d.wei_any, d.dst, g.strides(),
+          Engine(), dnnl::algorithm::convolution_direct, src, d.wei_any, dst, g.strides(),
           g.dilates(), g.pad_l(), g.pad_r(), hint, UserScratchpad());
       return Cached{dnnl::convolution_backward_data(pd), pd.weights_desc(), pd.weights_desc() != d.wei_user,
-                    pd.scratchpad_desc()};
+                    pd.scratchpad_desc(), pd.diff_src_desc(), pd.diff_dst_desc()};
     });
     std::lock_guard<std::mutex> serial(execute_mutex);
     dnnl::stream& s = Stream();
-    memory diff_src(d.src, Engine(), dx->untyped_data());
-    memory diff_dst(d.dst, Engine(), dy.untyped_data());
+    memory diff_dst = ReadAs(c->dst, d.dst, dy.untyped_data(), dst_scratch, s);
+    memory diff_src = WriteTo(c->src, d.src, dx->untyped_data(), src_scratch);
     memory wk = Kernel(*c, d, w.untyped_data(), s);
-    Execute(*c, s, {{DNNL_ARG_DIFF_DST, diff_dst}, {DNNL_ARG_WEIGHTS, wk}, {DNNL_ARG_DIFF_SRC, diff_src}});
+    Enqueue(*c, s, {{DNNL_ARG_DIFF_DST, diff_dst}, {DNNL_ARG_WEIGHTS, wk}, {DNNL_ARG_DIFF_SRC, diff_src}});
+    WriteBack(diff_src, d.src, dx->untyped_data(), s);
+    s.wait();
     return ffi::Error::Success();
   });
 }
@@ -272,29 +309,32 @@ ffi::Error ConvBackwardData(ffi::AnyBuffer dy, ffi::AnyBuffer w, ffi::Result<ffi
 // summed over the batch and every pixel in float32 inside oneDNN.
 ffi::Error ConvBackwardWeights(ffi::AnyBuffer x, ffi::AnyBuffer dy, ffi::Result<ffi::AnyBuffer> dw_out,
                                int64_t sh, int64_t sw, int64_t dh, int64_t dw, int64_t pt,
-                               int64_t pb, int64_t pl, int64_t pr) {
+                               int64_t pb, int64_t pl, int64_t pr, int64_t blocked) {
   return Guard([&]() -> ffi::Error {
     memory::data_type xt, gt, wt;
     if (auto e = Types(x, dy, *dw_out, &xt, &gt, &wt); e.failure()) return e;
     Geometry g{sh, sw, dh, dw, pt, pb, pl, pr};
     Descs d = MakeDescs(x.dimensions(), xt, dw_out->dimensions(), wt, dy.dimensions(), gt, wt);
-    auto key = Key("bwd_weights", x.dimensions(), dw_out->dimensions(), dy.dimensions(), TypeCode(xt, wt, gt), g);
+    auto key = Key("bwd_weights", x.dimensions(), dw_out->dimensions(), dy.dimensions(), TypeCode(xt, wt, gt), g,
+                   blocked);
     auto c = Lookup(key, [&] {
+      memory::desc src = Activation(d.src, blocked), dst = Activation(d.dst, blocked);
       // The forward hint is in the operands' type (its kernel type is the activations').
       memory::desc wei_hint(d.wei_any.get_dims(), xt, tag::any);
       dnnl::convolution_forward::primitive_desc hint(
           Engine(), dnnl::prop_kind::forward_training, dnnl::algorithm::convolution_direct,
-          d.src, wei_hint, d.dst, g.strides(), g.dilates(), g.pad_l(), g.pad_r());
+          src, wei_hint, dst, g.strides(), g.dilates(), g.pad_l(), g.pad_r());
       dnnl::convolution_backward_weights::primitive_desc pd(
-          Engine(), dnnl::algorithm::convolution_direct, d.src, d.wei_any, d.dst, g.strides(),
+          Engine(), dnnl::algorithm::convolution_direct, src, d.wei_any, dst, g.strides(),
           g.dilates(), g.pad_l(), g.pad_r(), hint, UserScratchpad());
       return Cached{dnnl::convolution_backward_weights(pd), pd.diff_weights_desc(),
-                    pd.diff_weights_desc() != d.wei_user, pd.scratchpad_desc()};
+                    pd.diff_weights_desc() != d.wei_user, pd.scratchpad_desc(), pd.src_desc(),
+                    pd.diff_dst_desc()};
     });
     std::lock_guard<std::mutex> serial(execute_mutex);
     dnnl::stream& s = Stream();
-    memory src(d.src, Engine(), x.untyped_data());
-    memory diff_dst(d.dst, Engine(), dy.untyped_data());
+    memory src = ReadAs(c->src, d.src, x.untyped_data(), src_scratch, s);
+    memory diff_dst = ReadAs(c->dst, d.dst, dy.untyped_data(), dst_scratch, s);
     memory wu(d.wei_user, Engine(), dw_out->untyped_data());
     memory wk = c->reorder ? memory(c->wei, Engine(), kernel_scratch.get(c->wei.get_size())) : wu;
     Enqueue(*c, s, {{DNNL_ARG_SRC, src}, {DNNL_ARG_DIFF_DST, diff_dst}, {DNNL_ARG_DIFF_WEIGHTS, wk}});
@@ -309,7 +349,7 @@ ffi::Error ConvBackwardWeights(ffi::AnyBuffer x, ffi::AnyBuffer dy, ffi::Result<
 #define SAND_CONV_ATTRS                                                                       \
   .Attr<int64_t>("stride_h").Attr<int64_t>("stride_w").Attr<int64_t>("dilation_h")            \
       .Attr<int64_t>("dilation_w").Attr<int64_t>("pad_top").Attr<int64_t>("pad_bottom")       \
-      .Attr<int64_t>("pad_left").Attr<int64_t>("pad_right")
+      .Attr<int64_t>("pad_left").Attr<int64_t>("pad_right").Attr<int64_t>("blocked")
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SandConvForward, ConvForward,
                               ffi::Ffi::Bind().Arg<ffi::AnyBuffer>().Arg<ffi::AnyBuffer>()
