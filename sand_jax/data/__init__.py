@@ -18,6 +18,9 @@ from sand_jax.data.photos import HELDOUT_PHOTOS, TRAIN_PHOTOS, load_photo
 from sand_jax.data.record import DataError, PairRecord, PairSource, pad_matches
 from sand_jax.data.scenes import RenderedScenes
 from sand_jax.data.sources import build_source, parse_source_spec
+# Safe to import eagerly: `python -m sand_jax.data.synthetic` runs the package's __main__, which
+# nothing imports first (so runpy finds no copy of it in sys.modules).
+from sand_jax.data.synthetic.writers import write_synthetic_depth_pose, write_synthetic_kitti
 
 __all__ = [
     "DataError",
@@ -43,12 +46,3 @@ __all__ = [
     "write_synthetic_kitti",
 ]
 
-
-def __getattr__(name: str):
-    # The synthetic-data writers load lazily, so that ``python -m sand_jax.data.synthetic``
-    # does not find its own module imported by the package first (runpy's RuntimeWarning).
-    if name in ("write_synthetic_depth_pose", "write_synthetic_kitti"):
-        from sand_jax.data import synthetic
-
-        return getattr(synthetic, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
