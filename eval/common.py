@@ -28,7 +28,6 @@ import math
 import os
 import re
 import sys
-import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -38,6 +37,7 @@ import numpy as np
 
 from sand_jax import checkpoint, evaluation, protocol
 from sand_jax import models as models_lib
+from sand_jax.atomic import atomic_path, write_text_atomic
 from sand_jax.data.record import DataError, PairRecord
 
 # Orbax logs a warning for every read-only checkpoint manager; the scripts only read.
@@ -348,24 +348,13 @@ def write_atomically(path: str | os.PathLike, write: Callable[[str], Any]) -> No
     never a half-written file under the final name (a reader sees the old file or the new), and
     no fixed temporary name that could be a user's file. The file gets the mode a plain
     ``open(path, 'w')`` would give it."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         write(tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
 
 
 def write_text_atomically(path: str | os.PathLike, text: str) -> None:
     """Writes ``text`` into ``path`` atomically (:func:`write_atomically`)."""
-    write_atomically(path, lambda tmp: Path(tmp).write_text(text))
+    write_text_atomic(path, text)
 
 
 def write_outputs(out_dir: str | None, stem: str, results: dict[str, Any], markdown: str) -> list[str]:

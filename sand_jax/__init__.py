@@ -29,6 +29,7 @@ _SUBMODULES = (
     "stereo",
     "strategies",
     "tiling",
+    "torch_weights",
     "visualize",
 )
 

@@ -37,7 +37,6 @@ import glob
 import math
 import os
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -45,6 +44,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from sand_jax.atomic import atomic_path
 from sand_jax.network import DEFAULT_PADDING
 
 __all__ = [
@@ -346,18 +346,8 @@ def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
     """Writes under a fresh temporary name beside ``path`` and renames it: never a half-written
     ``.npz`` under the final name, and no fixed temporary name that could be a user's file."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # the mode a plain open() gives
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.savez(f, **arrays)  # into a file object: np.savez would add .npz to a bare name
 
 
 def describe_files(

@@ -26,7 +26,6 @@ import contextlib
 import io
 import logging
 import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -35,6 +34,7 @@ import jax
 import jax.numpy as jnp
 
 from sand_jax._api import _module, check_values
+from sand_jax.atomic import write_bytes_atomic
 from sand_jax.network import DEFAULT_PADDING
 
 __all__ = [
@@ -147,24 +147,6 @@ def _quiet_jax2onnx():
             logger.setLevel(level)
 
 
-def _write_atomically(path: Path, data: bytes) -> None:
-    """Writes ``data`` under a fresh temporary name beside ``path`` and renames it: never a
-    half-written model under the final name, and no fixed temporary name that could be a
-    user's file. The file gets the mode a plain ``open(path, 'wb')`` would give it."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-
-
 def export_onnx(
     variables: dict[str, Any],
     path: str | os.PathLike,
@@ -207,7 +189,7 @@ def export_onnx(
             input_names=[INPUT_NAME],
             output_names=[OUTPUT_NAME],
         )
-    _write_atomically(path, model.SerializeToString())
+    write_bytes_atomic(path, model.SerializeToString())
     return path
 
 
@@ -236,7 +218,7 @@ def export_stablehlo(
     else:
         b = batch
     exported = jax.export.export(forward)(jax.ShapeDtypeStruct((b, h, w, 3), jnp.float32))
-    _write_atomically(path, exported.serialize())
+    write_bytes_atomic(path, exported.serialize())
     return path
 
 

@@ -48,6 +48,7 @@ import optax
 import sand_jax
 from sand_jax import checkpoint as ckpt
 from sand_jax import models
+from sand_jax.atomic import write_text_atomic
 from train import rundir
 from train.config import ConfigError
 from train.rundir import METRICS_FILE, TrainingError
@@ -325,9 +326,7 @@ def _progress_line(task: Task, done: int, start: int, host: dict[str, Any], elap
 
 
 def _write_json(path: Path, value: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(value, indent=2))
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(value, indent=2))
 
 
 def train(

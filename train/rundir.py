@@ -8,12 +8,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from sand_jax.atomic import write_text_atomic
 from train.config import ConfigError, dataclass_from_json, dataclass_to_json
 
 CONFIG_FILE = "config.json"
@@ -70,19 +70,22 @@ def prepare_workdir(config: Any, workdir: Path, *, what: str = "a sand-jax train
                 f"{', '.join(differ)}); refusing to overwrite it — use another --workdir"
             )
         return True
-    tmp = config_path.with_suffix(".json.tmp")
     try:
         workdir.mkdir(parents=True, exist_ok=True)
-        tmp.write_text(json.dumps({"kind": kind, **dataclass_to_json(config)}, indent=2, sort_keys=True))
-        os.replace(tmp, config_path)  # atomic: a reader never sees half a config
+        text = json.dumps({"kind": kind, **dataclass_to_json(config)}, indent=2, sort_keys=True)
+        write_text_atomic(config_path, text)  # atomic: a reader never sees half a config
     except OSError as e:
         raise ConfigError(f"workdir: cannot create {workdir} ({e.strerror or e})") from None
     return False
 
 
 def fmt_time(seconds: float) -> str:
-    """``M:SS`` (``--:--`` for an unknown, non-finite time)."""
-    return "--:--" if not math.isfinite(seconds) else f"{int(seconds) // 60:d}:{int(seconds) % 60:02d}"
+    """``M:SS`` under an hour, ``HhMM`` from an hour on (``--:--`` for an unknown, non-finite
+    time): the ETA of every trainer's progress line."""
+    if not math.isfinite(seconds):
+        return "--:--"
+    seconds = int(seconds)
+    return f"{seconds // 60:d}:{seconds % 60:02d}" if seconds < 3600 else f"{seconds // 3600}h{seconds // 60 % 60:02d}"
 
 
 def exit_status(run: Callable[[], Any]) -> int:

@@ -30,13 +30,14 @@ import numpy as np
 
 from sand_jax import checkpoint as ckpt
 from sand_jax import protocol
+from sand_jax.atomic import write_text_atomic
 from sand_jax.data.loader import usable_record
 from sand_jax.data.pipeline import Pipeline
 from sand_jax.data.record import DataError
 from train import step as step_lib
 from train.config import ConfigError, TrainConfig
 from train.data import build_training_source
-from train.rundir import METRICS_FILE, TrainingError, prepare_workdir  # noqa: F401 (re-exported)
+from train.rundir import METRICS_FILE, TrainingError, fmt_time, prepare_workdir  # noqa: F401 (re-exported)
 
 
 def default_workdir(config: TrainConfig) -> Path:
@@ -148,9 +149,7 @@ def trim_metrics(path: Path, step: int) -> None:
             continue
         if step > 0 and isinstance(logged, int) and logged <= step:
             kept.append(line)
-    tmp = path.with_suffix(".jsonl.tmp")
-    tmp.write_text("".join(k + "\n" for k in kept))
-    os.replace(tmp, path)
+    write_text_atomic(path, "".join(k + "\n" for k in kept))
 
 
 def choose_devices(config: TrainConfig) -> int:
@@ -325,20 +324,13 @@ class Progress:
         text = (
             f"[{'#' * filled}{'.' * (width - filled)}] {step}/{self.total} "
             f"loss {m['loss']:.4f} pos {m['positive_distance']:.3f} neg {neg} "
-            f"{rate:.2f} steps/s ETA {_fmt_time(eta)}"
+            f"{rate:.2f} steps/s ETA {fmt_time(eta)}"
         )
         if self.tty:
             self.stream.write("\r" + text + ("\n" if force_line and step == self.total else ""))
         elif force_line:
             self.stream.write(text + "\n")
         self.stream.flush()
-
-
-def _fmt_time(seconds: float) -> str:
-    if not math.isfinite(seconds):
-        return "--:--"
-    seconds = int(seconds)
-    return f"{seconds // 60:d}:{seconds % 60:02d}" if seconds < 3600 else f"{seconds // 3600}h{seconds // 60 % 60:02d}"
 
 
 def train_and_evaluate(
