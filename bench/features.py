@@ -1,7 +1,7 @@
 """Inference benchmark: ``sand_jax.features`` against the PyTorch twin, same weights, same process.
 
     python -m bench.features [--sizes 256x512,376x1248] [--runs 3] [--n-dims 32]
-                             [--dtypes float32,bfloat16] [--grad]
+                             [--dtypes float32,bfloat16] [--conv-impls onednn,custom] [--grad]
 
 Prints the float32 matmul rate of the machine through JAX (the best of 2048^2 and 4096^2
 products, best of 5 runs each; PyTorch's for reference), then per
@@ -13,12 +13,14 @@ compilation, PyTorch allocator warm-up) is excluded, and the two take turns run 
 that load from other processes falls on both alike. The twin gets random weights that are
 loaded into JAX through ``load_torch``, and the two outputs are checked to agree.
 
-Rows: JAX in each ``--dtypes`` compute dtype (``features(..., dtype=...)``), PyTorch in float32
+Rows: JAX in each ``--dtypes`` compute dtype (``features(..., dtype=...)``; float32 once per
+``--conv-impls`` implementation, ``onednn`` the library's default), PyTorch in float32
 and, when bfloat16 is asked for, under ``torch.autocast("cpu", dtype=torch.bfloat16)``, all
 interleaved run by run; every row's time is divided by both torch rows', and its output is
-compared with JAX's float32 one (relative L2 difference). ``--grad`` adds the gradient rows
-(issue 18): a user's ``jax.jit(jax.grad(...))`` over ``features`` for two images, compiled with
-XLA's defaults and with ``sand_jax.precision.compiler_options``, against torch's backward.
+compared with XLA's float32 one (relative L2 difference). ``--grad`` adds the gradient rows
+(issues 18, 30): a user's ``jax.jit(jax.grad(...))`` over ``features`` for two images, per
+implementation, compiled with XLA's defaults and with ``sand_jax.precision.compiler_options``,
+against torch's backward.
 """
 
 from __future__ import annotations
@@ -61,12 +63,26 @@ def main(argv=None) -> None:
              "autocast(bfloat16) gets a row too (default %(default)s)",
     )
     ap.add_argument(
+        "--conv-impls", default="onednn,custom",
+        help="sand_jax.conv implementations of the float32 rows (the first is the library's "
+             "default, 'onednn'; default %(default)s)",
+    )
+    ap.add_argument(
         "--grad", action="store_true",
         help="also time a user's jax.jit(jax.grad(mean(features**2))) over two images, with "
              "XLA's defaults and with sand_jax.precision.compiler_options, against torch",
     )
     args = ap.parse_args(argv)
     sizes = parse_sizes(args.sizes)
+    from sand_jax.conv import check_impl
+
+    try:
+        impls = [check_impl(i.strip()) for i in args.conv_impls.split(",") if i.strip()]
+    except ValueError as e:
+        ap.error(f"--conv-impls: {e}")
+    if not impls:
+        ap.error("--conv-impls: name at least one implementation")
+    args.impls = impls
 
     import jax
 
@@ -115,9 +131,13 @@ def main(argv=None) -> None:
         x = np.random.default_rng(0).random((1, h, w, 3), dtype=np.float32)
         xj = jax.numpy.asarray(x)
         gflop = tt.conv_flops(h, w, args.n_dims) / 1e9
-        fns = {}
+        fns, runs = {}, {}
         for dt in dtypes:
-            fns[f"jax {dt}"] = (lambda dt=dt: sand_jax.features(variables, xj, dtype=dt).block_until_ready())
+            # float32 once per implementation; bfloat16 with the default (its oneDNN path).
+            for impl in (impls if dt == "float32" else impls[:1]):
+                name = f"jax {dt}" + (f" {impl}" if dt == "float32" else "")
+                runs[name] = (lambda dt=dt, impl=impl: sand_jax.features(variables, xj, dtype=dt, conv_impl=impl))
+                fns[name] = (lambda r=runs[name]: r().block_until_ready())
         if use_torch:
             xt = tt.to_nchw(x)
 
@@ -137,8 +157,8 @@ def main(argv=None) -> None:
         times = time_interleaved(fns, warmup=1, runs=args.runs)
         med = {k: statistics.median(v) for k, v in times.items()}
         mins.append(f"{h}x{w}: " + ", ".join(f"{k} {min(v):.3f} s" for k, v in times.items()))
-        ref = np.asarray(sand_jax.features(variables, xj))  # JAX float32
-        outs = {f"jax {dt}": np.asarray(sand_jax.features(variables, xj, dtype=dt)) for dt in dtypes}
+        ref = np.asarray(sand_jax.features(variables, xj, conv_impl="xla"))  # XLA's float32
+        outs = {name: np.asarray(run()) for name, run in runs.items()}
         if use_torch:
             outs["torch float32"] = tt.to_nhwc(run_torch())
             if "bfloat16" in dtypes:
@@ -152,7 +172,7 @@ def main(argv=None) -> None:
             rows.append(row)
 
     header = ["size", "impl", "s", "/ torch fp32", "/ torch autocast", "GFLOP", "GFLOP/s",
-              "% fp32 mm", "rel. L2 diff vs JAX fp32"]
+              "% fp32 mm", "rel. L2 diff vs XLA fp32"]
     print_table(header, rows)
     print("fastest runs: " + "; ".join(mins))
     if args.grad:
@@ -177,14 +197,16 @@ def _grad_rows(args, variables, model, sizes, tt) -> None:
         x = np.random.default_rng(0).random((2, h, w, 3), dtype=np.float32)
         xj = jnp.asarray(x)
 
-        def loss(params, dtype="float32"):
-            return jnp.mean(sand_jax.features({**variables, "params": params}, xj, dtype=dtype) ** 2)
+        def loss(params, dtype="float32", impl="onednn"):
+            dense = sand_jax.features({**variables, "params": params}, xj, dtype=dtype, conv_impl=impl)
+            return jnp.mean(dense ** 2)
 
         fns = {}
         for dt in args.dtypes.split(","):
-            for label, opts in (("XLA defaults", None), ("compiler_options", compiler_options((h, w)))):
-                g = jax.jit(jax.grad(lambda p, dt=dt: loss(p, dt)), compiler_options=opts or None)
-                fns[f"jax {dt}, {label}"] = (lambda g=g: jax.block_until_ready(g(variables["params"])))
+            for impl in (args.impls if dt == "float32" else args.impls[:1]):
+                for label, opts in (("XLA defaults", None), ("compiler_options", compiler_options((h, w)))):
+                    g = jax.jit(jax.grad(lambda p, dt=dt, impl=impl: loss(p, dt, impl)), compiler_options=opts or None)
+                    fns[f"jax {dt} {impl}, {label}"] = (lambda g=g: jax.block_until_ready(g(variables["params"])))
         if model is not None:
             import torch
 

@@ -2,7 +2,7 @@
 
     python -m bench.train_step [--sizes 160x160,256x512] [--steps 3] [--warmup 1]
                                [--impls jax,torch] [--jax-variants train,default]
-                               [--precisions fp32,bf16]
+                               [--precisions fp32,bf16] [--conv-impls custom,onednn]
 
 One step is what ``train.main`` runs for one image pair of the 32D-GL preset: the
 ``train.config.TrainConfig`` of ``--preset 32D-GL --crop-hw H,W --positives 1024 --negatives 10``
@@ -42,9 +42,10 @@ convolution buffers cost more memory); the others compile the same step function
 (``train.step._step_fn``, with the trainer's shardings and donation) with other
 ``compiler_options``: ``default`` (XLA's defaults: dots and convolutions), ``dot``
 (``train.step.CPU_TRAIN_COMPILER_OPTIONS``: dots and reductions only; convolutions and their
-gradients go to Eigen) or ``none`` (nothing). The convolutions' weight gradient is the
-trainer's (``sand_jax.conv``'s ``custom``): the step function has no way to select
-``conv_impl='xla'``.
+gradients go to Eigen) or ``none`` (nothing). ``--conv-impls`` gives each variant one row per
+``train.main --conv-impl`` (``custom``, the trainer's default: XLA's convolutions with the
+reformulated weight gradient; ``onednn``: the float32 convolutions and both gradients in
+oneDNN; ``xla``).
 
 The JAX child also times the step's miner + loss (+ the loss gradient w.r.t. the dense maps)
 alone, as one jitted function on the same batch with the same compiler options, and reports it
@@ -83,12 +84,12 @@ VARIANTS = ("train", "default", "dot", "none")
 PRECISIONS = ("fp32", "bf16")  # --precisions: train.main's --precision / torch autocast
 
 
-def train_config(h: int, w: int, precision: str = "fp32"):
+def train_config(h: int, w: int, precision: str = "fp32", conv_impl: str = "custom"):
     """The trainer's resolved config of one benchmarked step (imports JAX: not in the torch child)."""
     from train.config import TrainConfig, resolve
 
     return resolve(TrainConfig(preset=PRESET, crop_hw=(h, w), positives=N_POS, negatives=N_NEG,
-                               precision=precision))
+                               precision=precision, conv_impl=conv_impl))
 
 
 def _data(h: int, w: int, seed: int = 0):
@@ -163,14 +164,14 @@ def _miner_loss(config, options: dict):
 
 
 def _child_jax(weights: str, h: int, w: int, steps: int, warmup: int, variant: str,
-               precision: str = "fp32") -> dict:
+               precision: str = "fp32", conv_impl: str = "custom") -> dict:
     import jax
     import jax.numpy as jnp
     from flax import traverse_util
 
     from train import step as step_lib
 
-    config = train_config(h, w, precision)
+    config = train_config(h, w, precision, conv_impl)
     mesh = step_lib.make_mesh(1)
     init_key, step_key = step_lib.seed_keys(config)
     state = step_lib.initial_state(config, init_key)
@@ -385,7 +386,13 @@ def main(argv=None) -> None:
         help="rows per implementation: fp32, and bf16 (JAX: train.main's --precision bf16; "
              "torch: autocast(bfloat16) around the network) (default %(default)s)",
     )
+    ap.add_argument(
+        "--conv-impls", default="custom",
+        help="JAX rows per train.main --conv-impl: custom (the trainer's default), onednn, xla "
+             "(default %(default)s)",
+    )
     ap.add_argument("--child", choices=["jax", "torch"], help=argparse.SUPPRESS)
+    ap.add_argument("--conv-impl", default="custom", help=argparse.SUPPRESS)
     ap.add_argument("--precision", default="fp32", help=argparse.SUPPRESS)
     ap.add_argument("--variant", default="train", help=argparse.SUPPRESS)
     ap.add_argument("--weights", help=argparse.SUPPRESS)
@@ -397,7 +404,7 @@ def main(argv=None) -> None:
     if args.child:
         (h, w), = sizes
         if args.child == "jax":
-            r = _child_jax(args.weights, h, w, args.steps, warmup, args.variant, args.precision)
+            r = _child_jax(args.weights, h, w, args.steps, warmup, args.variant, args.precision, args.conv_impl)
         else:
             r = _child_torch(args.weights, h, w, args.steps, warmup, json.loads(args.recipe))
         print("RESULT " + json.dumps(r))
@@ -406,6 +413,12 @@ def main(argv=None) -> None:
     for p in precisions:
         if p not in PRECISIONS:
             ap.error(f"--precisions: {p!r} is not one of {', '.join(PRECISIONS)}")
+    from train.config import STEP_CONV_IMPLS
+
+    conv_impls = args.conv_impls.split(",")
+    for c in conv_impls:
+        if c not in STEP_CONV_IMPLS:
+            ap.error(f"--conv-impls: {c!r} is not one of {', '.join(STEP_CONV_IMPLS)}")
     variants = args.jax_variants.split(",")
     for v in variants:
         if v not in VARIANTS:
@@ -442,17 +455,20 @@ def main(argv=None) -> None:
             fwd = 2 * tt.conv_flops(h, w, config.n_dims) / 1e9  # both images of the pair
             # Per implementation, one row per precision: fp32 and bf16 rows alternate, so that
             # each bf16 row is measured next to its float32 one.
-            runs = [(impl, v, p) for impl in args.impls.split(",")
-                    for v in (variants if impl == "jax" else [None]) for p in precisions]
+            runs = [(impl, v, c, p) for impl in args.impls.split(",")
+                    for v in (variants if impl == "jax" else [None])
+                    for c in (conv_impls if impl == "jax" else [None]) for p in precisions]
             t_ref = {}
-            for impl, v, prec in runs:
+            for impl, v, conv_impl, prec in runs:
                 cmd = [sys.executable, "-m", "bench.train_step", "--child", impl, "--sizes", f"{h}x{w}",
                        "--steps", str(args.steps), "--warmup", str(args.warmup)]
                 if impl == "jax":
-                    cmd += ["--weights", npz, "--variant", v, "--precision", prec]
+                    cmd += ["--weights", npz, "--variant", v, "--precision", prec, "--conv-impl", conv_impl]
                 else:
                     cmd += ["--weights", pt, "--recipe", json.dumps(dict(recipe, autocast=prec == "bf16"))]
                 label = f"jax {v}" if v else impl
+                if conv_impl and conv_impl != "custom":
+                    label += f" {conv_impl}"
                 if prec == "bf16":
                     label = f"{label} bf16" if impl == "jax" else "torch autocast bf16"
                 proc = subprocess.run(cmd, capture_output=True, text=True, cwd=_repo_root())

@@ -41,11 +41,16 @@ XLA's widened path. The decoder's fused upsample-convolution is a bfloat16 x bfl
 float32 matmul, which XLA:CPU runs natively (:func:`sand_jax.resample.upsample_conv3x3` with
 ``operand_dtype``).
 
-:func:`compiler_options` returns the XLA options of the trainer's step for a crop size, for
-users who differentiate :func:`sand_jax.features` in their own ``jax.jit``::
+Float32 needs no options either: with the library's default ``conv_impl='onednn'`` every
+float32 convolution and both of its gradients are oneDNN custom calls on CPUs too (what
+PyTorch runs), so a plain ``jax.jit(jax.grad(loss))`` over :func:`sand_jax.features` is as
+fast under XLA's defaults as with any option (docs/performance.md). :func:`compiler_options`
+returns the XLA options of the trainer's step for a crop size, which matter for
+``conv_impl='custom'`` (XLA's own float32 convolutions: ``train.main``'s default, kept for
+the arithmetic of recorded runs), 2x faster with them than under XLA's defaults::
 
     opts = sand_jax.precision.compiler_options((256, 512))
-    grad = jax.jit(jax.grad(loss), compiler_options=opts)
+    grad = jax.jit(jax.grad(loss), compiler_options=opts)   # for conv_impl="custom"
 """
 
 from __future__ import annotations
@@ -99,7 +104,8 @@ def compiler_options(
     """XLA compiler options for a program that runs the network on ``image_hw`` images.
 
     Pass them to ``jax.jit(..., compiler_options=...)`` around a function that takes the
-    gradient of :func:`sand_jax.features` or :func:`sand_jax.apply_train` (``gradient=True``):
+    gradient of :func:`sand_jax.features` or :func:`sand_jax.apply_train` (``gradient=True``)
+    with ``conv_impl='custom'`` (with the default ``'onednn'`` they change nothing measurable):
     on XLA:CPU they are what ``train.step`` compiles its update step with (convolutions and
     their gradients on Eigen, YNNPACK for the matmuls and reductions, up to
     :data:`EIGEN_CONV_MAX_PIXELS` padded pixels). Forward-only programs (``gradient=False``)

@@ -137,16 +137,17 @@ def test_bad_shapes_and_dtypes_are_refused():
         onednn.conv2d(jnp.zeros((1, 4, 4, 3), jnp.float16), jnp.zeros((3, 3, 3, 2)))
 
 
-def _hlo(variables, dtype):
+def _hlo(variables, dtype, conv_impl=conv.DEFAULT_CONV_IMPL):
     x = jnp.zeros((1, 32, 48, 3))
-    return jax.jit(lambda v, x_: sand_jax.apply_train(v, x_, dtype=dtype)[0]).lower(variables, x).as_text()
+    fn = jax.jit(lambda v, x_: sand_jax.apply_train(v, x_, dtype=dtype, conv_impl=conv_impl)[0])
+    return fn.lower(variables, x).as_text()
 
 
 @needs_bf16_isa
 def test_bf16_network_runs_its_convolutions_in_onednn():
     variables = sand_jax.init(jax.random.key(0))
     assert "sand_onednn_conv_forward" in _hlo(variables, jnp.bfloat16)
-    assert "sand_onednn_conv" not in _hlo(variables, jnp.float32)  # float32 keeps XLA's (parity)
+    assert "sand_onednn_conv" not in _hlo(variables, jnp.float32, "custom")  # float32 'custom': XLA's
 
 
 def test_missing_onednn_warns_and_keeps_xla(monkeypatch):
@@ -194,3 +195,83 @@ def test_float32_result_is_the_unrounded_accumulator():
     assert g[0].dtype == jnp.bfloat16 and g[1].dtype == jnp.float32
     with pytest.raises(ValueError, match="out_dtype"):
         onednn.conv2d(x, w, out_dtype=jnp.float16)
+
+
+# --- float32 (conv_impl='onednn', the library's default on CPUs) -------------------------------
+
+
+def _np_grads(x, w, g, stride, dilation, pad):
+    """dL/dx and dL/dw of L = sum(g * conv(x, w)) in float64: the transposes of the loop above."""
+    x, w, g = (np.asarray(a, np.float64) for a in (x, w, g))
+    k = w.shape[0]
+    xp = np.pad(x, ((0, 0), pad[0], pad[1], (0, 0)))
+    dxp, dw = np.zeros_like(xp), np.zeros_like(w)
+    ho, wo = g.shape[1:3]
+    for i in range(k):
+        for j in range(k):
+            rows = slice(i * dilation, i * dilation + stride * (ho - 1) + 1, stride)
+            cols = slice(j * dilation, j * dilation + stride * (wo - 1) + 1, stride)
+            dw[i, j] = np.einsum("bhwc,bhwo->co", xp[:, rows, cols], g)
+            dxp[:, rows, cols] += g @ w[i, j].T
+    (pt, _), (pl, _) = pad
+    return dxp[:, pt:pt + x.shape[1], pl:pl + x.shape[2]], dw
+
+
+@pytest.mark.parametrize("layout", sorted(onednn.LAYOUTS))
+@pytest.mark.parametrize("k,stride,dilation,padding", CASES)
+def test_float32_forward_and_gradients_match_numpy(k, stride, dilation, padding, layout):
+    """Every activation layout policy (in place, blocked, blocked for the weight gradient only)
+    gives the float32 convolution and both gradients of float64 NumPy; channel counts that are
+    not multiples of oneDNN's blocks (3, 12) exercise the reorders' padding."""
+    k1, k2, k3 = jax.random.split(jax.random.key(k * 100 + stride * 10 + dilation), 3)
+    x = jax.random.normal(k1, (2, 11, 14, 3))
+    w = jax.random.normal(k2, (k, k, 3, 12)) * 0.3
+    pad = padding or ((dilation * (k - 1) // 2,) * 2,) * 2
+    fn = lambda x_, w_: onednn.conv2d(x_, w_, stride, dilation, padding, layout=layout)  # noqa: E731
+    y, vjp = jax.vjp(fn, x, w)
+    np.testing.assert_allclose(np.asarray(y, np.float64), np_conv(x, w, stride, dilation, pad), rtol=1e-5, atol=1e-5)
+    g = jax.random.normal(k3, y.shape)
+    dx, dw = vjp(g)
+    ref_dx, ref_dw = _np_grads(x, w, g, stride, dilation, pad)
+    assert dx.dtype == dw.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(dx, np.float64), ref_dx, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(dw, np.float64), ref_dw, rtol=1e-5, atol=1e-4)
+
+
+def test_float32_layout_policy_and_bad_layout():
+    # float32 reorders only around the weight gradient; bfloat16 stays in place (as measured).
+    assert onednn.LAYOUTS[onednn.default_layout(jnp.float32)] == "nnb"
+    assert onednn.LAYOUTS[onednn.default_layout(jnp.bfloat16)] == "nnn"
+    with pytest.raises(ValueError, match="layout"):
+        onednn.conv2d(jnp.zeros((1, 4, 4, 3)), jnp.zeros((3, 3, 3, 2)), layout="nchw")
+
+
+def test_float32_conv_impl_onednn_lowers_to_custom_calls_and_equals_custom():
+    x = jax.random.normal(jax.random.key(9), (1, 9, 12, 8))
+    w = jax.random.normal(jax.random.key(10), (3, 3, 8, 8)) * 0.2
+    loss = lambda impl: lambda x_, w_: jnp.sum(jnp.sin(conv.conv2d(x_, w_, 2, 1, impl=impl)))  # noqa: E731
+    text = jax.jit(jax.grad(loss("onednn"), (0, 1))).lower(x, w).as_text()
+    for target in onednn._TARGETS.values():
+        assert target in text
+    got = jax.grad(loss("onednn"), (0, 1))(x, w)
+    want = jax.grad(loss("custom"), (0, 1))(x, w)
+    for a, b in zip(got, want):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
+
+
+def test_float32_onednn_without_the_build_keeps_xla_silently(monkeypatch):
+    """Where the custom calls cannot be built, 'onednn' float32 is 'custom' (XLA's) with no
+    warning: nothing is lost but speed, and float32 users did not ask for oneDNN."""
+    monkeypatch.setattr(onednn, "build_problem", lambda: "oneDNN is not installed (test)")
+    x, w = jnp.ones((1, 6, 6, 2)), jnp.ones((3, 3, 2, 2))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        text = jax.jit(lambda a, b: conv.conv2d(a, b, impl="onednn")).lower(x, w).as_text()
+    assert "sand_onednn" not in text and "convolution" in text
+
+
+def test_float32_gpu_lowering_keeps_xla_convolutions():
+    """The gradient of an 'onednn' convolution lowered for CUDA holds XLA's convolutions only."""
+    fn = jax.jit(jax.grad(lambda x_, w_: jnp.sum(conv.conv2d(x_, w_, impl="onednn") ** 2), (0, 1)))
+    text = jax.export.export(fn, platforms=["cuda"])(jnp.zeros((1, 8, 8, 4)), jnp.zeros((3, 3, 4, 4))).mlir_module()
+    assert "sand_onednn" not in text and "stablehlo.convolution" in text
