@@ -181,9 +181,11 @@ class ConvBN(nn.Module):
     dtype: str | None = None  # the compute dtype (see Conv)
 
     @nn.compact
-    def __call__(self, x: jax.Array, train: bool) -> jax.Array:
+    def __call__(self, x: jax.Array, train: bool, upsample_to: tuple[int, int] | None = None) -> jax.Array:
+        """``upsample_to``: as the attribute, for a size known only at call time (it wins)."""
+        upsample_to = self.upsample_to if upsample_to is None else upsample_to
         x = _conv(
-            self.features, self.kernel, self.stride, self.dilation, self.upsample_to,
+            self.features, self.kernel, self.stride, self.dilation, upsample_to,
             self.conv_impl, name="conv", dtype=self.dtype,
         )(x)
         x = BatchNorm(momentum=self.bn_momentum, name="bn")(x, train)
@@ -226,6 +228,37 @@ def avg_pool_floor(x: jax.Array, window: int) -> jax.Array:
     return x.reshape(b, oh, kh, ow, kw, c).mean(axis=(2, 4))
 
 
+class WholeMap:
+    """The decoder's resizes on the whole map (:meth:`SandBranch.decode`), as the network runs them.
+
+    :meth:`SandBranch.decode` reads every resize from such an object, so that the decoder's
+    wiring is written once: :mod:`sand_jax.tiling` passes one that computes the same
+    align-corners samples for one output tile only. The three methods:
+
+    - ``pooled(y, branch, deep)``: pyramid branch ``branch``'s (index into
+      :data:`POOL_BRANCHES`) pooled map ``y`` resized to ``deep``'s 1/4-scale grid;
+    - ``upsample_conv(conv, x, skip, train)``: ``conv`` (``lastconv_0``, a 3x3
+      :class:`ConvBN`) of ``x`` resized to ``skip``'s 1/2-scale grid; here fused
+      (``upsample_to``: the 320-channel upsampled map is never formed);
+    - ``output(x)``: the 1/2-scale map resized to the padded full size, keeping only the
+      un-padded window.
+    """
+
+    def __init__(self, hw: tuple[int, int], padding: int):
+        self.hw, self.padding = (int(hw[0]), int(hw[1])), int(padding)
+
+    def pooled(self, y: jax.Array, branch: int, deep: jax.Array) -> jax.Array:
+        return resize_align_corners(y, deep.shape[1:3])
+
+    def upsample_conv(self, conv: ConvBN, x: jax.Array, skip: jax.Array, train: bool) -> jax.Array:
+        return conv(x, train, upsample_to=skip.shape[1:3])
+
+    def output(self, x: jax.Array) -> jax.Array:
+        (h, w), p = self.hw, self.padding
+        x = resize_axis_align_corners(x, 1, h + 2 * p, p, p + h)
+        return resize_axis_align_corners(x, 2, w + 2 * p, p, p + w)
+
+
 class SandBranch(nn.Module):
     """One branch of the siamese SAND network: NHWC image in [0, 1] -> dense descriptors.
 
@@ -241,6 +274,10 @@ class SandBranch(nn.Module):
       dtype: the compute dtype, ``'float32'`` (the default, the published arithmetic) or
         ``'bfloat16'`` (mixed precision: what stays float32 is listed in
         :mod:`sand_jax.precision`). The variables are float32 either way, and so is the output.
+
+    ``__call__`` is the network. Its stages are methods too, for callers that run them apart
+    (:mod:`sand_jax.tiling`, through ``module.apply(variables, ..., method=...)``):
+    :meth:`stem`, :meth:`residual_stage`, :meth:`pyramid` and :meth:`decode`.
     """
 
     n_dims: int = 32
@@ -249,67 +286,102 @@ class SandBranch(nn.Module):
     conv_impl: str = DEFAULT_CONV_IMPL
     dtype: str = "float32"
 
-    @nn.compact
-    def __call__(self, images: jax.Array, train: bool = False) -> jax.Array:
-        """``images (B, H, W, 3)`` -> ``(B, H, W, n_dims)`` float32."""
-        p = self.padding
-        _, h, w, _ = images.shape
+    def setup(self):
+        # Submodules are named by their attributes: the published checkpoint's keys.
         mixed = jnp.dtype(self.dtype) != jnp.float32
-        x = jnp.pad(images, ((0, 0), (p, p), (p, p), (0, 0)))
-        if mixed:
-            x = x.astype(self.dtype)
-        padded_hw = (h + 2 * p, w + 2 * p)
-
         cdt = self.dtype if mixed else None
         kw = dict(bn_momentum=self.bn_momentum, conv_impl=self.conv_impl, dtype=cdt)
-        x = ConvBN(32, 3, stride=2, name="firstconv_0", **kw)(x, train)
-        x = ConvBN(32, 3, name="firstconv_1", **kw)(x, train)
-        skip = ConvBN(32, 3, name="firstconv_2", **kw)(x, train)
-
-        x = skip
+        self.firstconv_0 = ConvBN(32, 3, stride=2, **kw)
+        self.firstconv_1 = ConvBN(32, 3, **kw)
+        self.firstconv_2 = ConvBN(32, 3, **kw)
         in_channels = 32
         for stage, blocks, channels, stride, dilation in STAGES:
             for b in range(blocks):
                 first = b == 0
-                project = first and (stride != 1 or in_channels != channels)
-                x = ResidualBlock(
+                setattr(self, f"{stage}_{b}", ResidualBlock(
                     channels,
                     stride=stride if first else 1,
                     dilation=dilation,
-                    project=project,
-                    name=f"{stage}_{b}",
+                    project=first and (stride != 1 or in_channels != channels),
                     **kw,
-                )(x, train)
+                ))
                 in_channels = channels
+        for name, _ in POOL_BRANCHES:
+            setattr(self, name, ConvBN(32, 1, **kw))
+        # Its input is resized to the skip connection's size, known at call time (WholeMap).
+        self.lastconv_0 = ConvBN(128, 3, **kw)
+        self.lastconv_1 = _conv(32, 1, conv_impl=self.conv_impl, dtype=cdt)
+        self.final = _conv(self.n_dims, 1, conv_impl=self.conv_impl, dtype=cdt)
+
+    def __call__(self, images: jax.Array, train: bool = False) -> jax.Array:
+        """``images (B, H, W, 3)`` -> ``(B, H, W, n_dims)`` float32."""
+        p = self.padding
+        _, h, w, _ = images.shape
+        x = jnp.pad(images, ((0, 0), (p, p), (p, p), (0, 0)))
+        if jnp.dtype(self.dtype) != jnp.float32:
+            x = x.astype(self.dtype)
+        skip = self.stem(x, train)
+        x = skip
+        for layer, (stage, *_) in enumerate(STAGES):
+            x = self.residual_stage(x, layer, train)
             if stage == "layer2":
                 raw = x
-        deep = x
+        pooled = self.pyramid(x, train)
+        x = self.decode(raw, x, pooled, skip, WholeMap((h, w), p), train)
+        return x.astype(jnp.float32)
 
-        deep_hw = deep.shape[1:3]
-        pooled = {}
-        for name, window in POOL_BRANCHES:
-            y = avg_pool_floor(deep, window)
-            y = ConvBN(32, 1, name=name, **kw)(y, train)
-            pooled[name] = resize_align_corners(y, deep_hw)
+    def stem(self, x: jax.Array, train: bool = False) -> jax.Array:
+        """``firstconv_0..2``: the padded image ``(B, Hp, Wp, 3)`` -> the 1/2-scale skip
+        connection ``(B, ceil(Hp / 2), ceil(Wp / 2), 32)``."""
+        x = self.firstconv_0(x, train)
+        x = self.firstconv_1(x, train)
+        return self.firstconv_2(x, train)
+
+    def residual_stage(self, x: jax.Array, layer: int, train: bool = False) -> jax.Array:
+        """The blocks of residual stage ``STAGES[layer]`` (``layer1`` .. ``layer4``)."""
+        stage, blocks, *_ = STAGES[layer]
+        for b in range(blocks):
+            x = getattr(self, f"{stage}_{b}")(x, train)
+        return x
+
+    def pyramid(self, deep: jax.Array, train: bool = False) -> tuple[jax.Array, ...]:
+        """``layer4``'s map ``(B, h4, w4, 128)`` -> the pooled, 1x1 conv-BN-ReLU maps of
+        :data:`POOL_BRANCHES`, in that order (each ``(B, h4 // window, w4 // window, 32)``,
+        whole axes where the window is longer), not yet resized."""
+        return tuple(getattr(self, name)(avg_pool_floor(deep, window), train)
+                     for name, window in POOL_BRANCHES)
+
+    def decode(
+        self,
+        raw: jax.Array,
+        deep: jax.Array,
+        pooled: tuple[jax.Array, ...],
+        skip: jax.Array,
+        resize: WholeMap,
+        train: bool = False,
+    ) -> jax.Array:
+        """The decoder: ``layer2``'s and ``layer4``'s maps ``raw``, ``deep`` (1/4 scale),
+        :meth:`pyramid`'s ``pooled`` and the skip connection (1/2 scale) -> ``(B, H, W,
+        n_dims)`` descriptors, in the compute dtype. Every resize is ``resize``'s
+        (:class:`WholeMap` or one of the same three methods for a window of the map)."""
+        resized = {name: resize.pooled(y, k, deep) for k, ((name, _), y) in enumerate(zip(POOL_BRANCHES, pooled))}
         x = jnp.concatenate(
-            [raw, deep, pooled["branch4"], pooled["branch3"], pooled["branch2"], pooled["branch1"]],
+            [raw, deep, resized["branch4"], resized["branch3"], resized["branch2"], resized["branch1"]],
             axis=-1,
         )
-        # The upsample to 1/2 scale and the 3x3 conv run fused (sand_jax.resample): the
-        # 320-channel upsampled map, the largest activation of the network, is never formed.
-        x = ConvBN(128, 3, upsample_to=skip.shape[1:3], name="lastconv_0", **kw)(x, train)
-        x = _conv(32, 1, conv_impl=self.conv_impl, name="lastconv_1", dtype=cdt)(x)
+        # WholeMap runs the upsample to 1/2 scale and the 3x3 conv fused (sand_jax.resample):
+        # the 320-channel upsampled map, the largest activation of the network, is never formed.
+        x = resize.upsample_conv(self.lastconv_0, x, skip, train)
+        x = self.lastconv_1(x)
         x = x + skip
 
         # The final 1x1 conv is per-pixel and linear, and so is the bilinear upsample: they
         # commute exactly, so apply the conv first when it shrinks the channels. The upsample
         # then produces only the un-padded window, not the border that is cropped anyway.
-        final = _conv(self.n_dims, 1, conv_impl=self.conv_impl, name="final", dtype=cdt)
         conv_first = self.n_dims < x.shape[-1]
         if conv_first:
-            x = final(x)
-        x = resize_axis_align_corners(x, 1, padded_hw[0], p, p + h)
-        x = resize_axis_align_corners(x, 2, padded_hw[1], p, p + w)
+            x = self.final(x)
+        x = resize.output(x)
         if not conv_first:
-            x = final(x)
-        return x.astype(jnp.float32)
+            x = self.final(x)
+        return x

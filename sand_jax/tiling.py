@@ -19,23 +19,32 @@ the whole map's size. :func:`features_tiled` therefore runs the network in three
    1/2 scale), ``layer2`` (64) and ``layer4`` (128) at 1/4 scale.
 2. **The pyramid, globally**: pooling and the 1x1 conv-BN-ReLU of the whole ``layer4`` map
    (a few cells).
-3. **The decoder, per output tile**, with the exact global ``align_corners`` taps
-   (:func:`sand_jax.resample.align_corners_taps`, as the network uses) restricted to the
-   rows and columns the tile needs: the pyramid maps resized to the tile's 1/4-scale window,
-   the fused upsample + ``lastconv_0`` of :func:`sand_jax.resample.upsample_conv3x3` on that
-   window, ``lastconv_1`` plus the skip, the final 1x1 conv and the final resize to the tile's
-   pixels. Nothing here depends on a receptive field: each tile's output is computed from
-   exactly the inputs and weights the whole-image network uses for those pixels.
+3. **The decoder, per output tile**: :meth:`SandBranch.decode` on the tile's windows of the
+   stitched maps, its resizes (:class:`sand_jax.network.WholeMap`'s three) given the exact
+   global ``align_corners`` taps (:func:`sand_jax.resample.align_corners_taps`, as the network
+   uses) restricted to the rows and columns the tile needs: the pyramid maps resized to the
+   tile's 1/4-scale window, that window upsampled to the tile's 1/2-scale window (plus a 1-px
+   border) for ``lastconv_0``, and the final resize to the tile's pixels. Nothing here depends
+   on a receptive field: each tile's output is computed from exactly the inputs and weights
+   the whole-image network uses for those pixels.
 
-Where the result differs from the untiled map, it does so by float rounding only: the same
-taps and weights are applied in the same order, but XLA may block a convolution or matmul of
-another shape differently (measured: about 1e-6 of the map's largest value).
+Every stage is the network's own code: :class:`sand_jax.network.SandBranch`'s methods
+(:meth:`~SandBranch.stem`, :meth:`~SandBranch.residual_stage`, :meth:`~SandBranch.pyramid`,
+:meth:`~SandBranch.decode`) applied with ``module.apply(variables, ..., method=...)``; this
+module only plans crops and tiles, slices and stitches.
+
+Where the result differs from the untiled map, it does so by float rounding only: the
+network fuses the upsample to 1/2 scale into ``lastconv_0`` (:func:`sand_jax.resample.upsample_conv3x3`,
+whose taps are static, one compiled program per tile), a tile upsamples and then convolves,
+and XLA may block a convolution of another shape differently (measured: about 1e-6 of the
+map's largest value).
 
 Memory: besides the input and the ``(B, H, W, n_dims)`` output, the stitched maps above (at
 most about 20 floats per padded pixel: 8 + 8 for the skip and ``layer1``, 4 + 8 for
 ``layer2`` and ``layer4``, with ``layer1`` freed before ``layer4`` exists) and one
-crop's or one tile's activations; the untiled network's largest activation, the ``(Hp/4 * Wp/4, 1152)`` product of
-the fused decoder conv, is never formed for more than one tile.
+crop's or one tile's activations; the decoder's largest activation, its 320-channel input at
+1/2 scale (which the untiled network never forms, and whose ``(Hp/4 * Wp/4, 1152)`` fused
+product it forms whole), exists for one tile at a time.
 """
 
 from __future__ import annotations
@@ -45,23 +54,16 @@ import math
 import operator
 from typing import Any
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sand_jax._api import check_values, n_dims_of, prepare_images
-from sand_jax.conv import check_impl, conv2d
-from sand_jax.network import (
-    BN_EPSILON,
-    DEFAULT_PADDING,
-    POOL_BRANCHES,
-    STAGES,
-    ConvBN,
-    ResidualBlock,
-    avg_pool_floor,
-)
-from sand_jax.resample import align_corners_taps
+from sand_jax.conv import DEFAULT_CONV_IMPL, check_impl
+from sand_jax.inputs import check_values, n_dims_of, prepare_images
+from sand_jax.network import DEFAULT_PADDING, STAGES, SandBranch
+# The gather-sum every resize of the network runs (resample.Banded); called here with traced
+# taps, so that one compiled decoder serves every tile of a size.
+from sand_jax.resample import _gather_sum, align_corners_taps
 
 __all__ = ["ENCODER_STAGES", "MIN_TILE", "check_tile", "encoder_reach", "features_tiled", "stage_reach", "tile_plan"]
 
@@ -201,38 +203,28 @@ def check_tile(tile: Any) -> tuple[int, int]:
 # ---------------------------------------------------------------------------- the encoder
 
 
-class _Stage(nn.Module):
-    """Encoder stage ``index`` (:data:`ENCODER_STAGES`) of
-    :class:`sand_jax.network.SandBranch`, with the network's submodule names (so that its
-    variables apply unchanged). Stage 0 returns ``(skip, layer1)``, the others their output."""
+def _branch(variables) -> SandBranch:
+    """The network whose methods every stage below runs. Forward only, so XLA's own
+    convolutions (the gradient is what the other implementations change; no variable depends
+    on the choice). ``padding`` is unused: the image is padded on the host and the final
+    resize's window is a tile's (:class:`_TileResize`)."""
+    return SandBranch(n_dims=n_dims_of(variables), conv_impl="xla")
 
-    index: int
 
-    @nn.compact
-    def __call__(self, x: jax.Array):
-        kw = dict(conv_impl="xla")  # forward only: the same convolutions as 'custom'
-        skip = None
-        if self.index == 0:
-            x = ConvBN(32, 3, stride=2, name="firstconv_0", **kw)(x, False)
-            x = ConvBN(32, 3, name="firstconv_1", **kw)(x, False)
-            x = skip = ConvBN(32, 3, name="firstconv_2", **kw)(x, False)
-        in_channels = x.shape[-1]
-        for layer in ENCODER_STAGES[self.index][1]:
-            stage, blocks, channels, stride, dilation = STAGES[layer]
-            for b in range(blocks):
-                first = b == 0
-                x = ResidualBlock(
-                    channels, stride=stride if first else 1, dilation=dilation,
-                    project=first and (stride != 1 or in_channels != channels),
-                    name=f"{stage}_{b}", **kw,
-                )(x, False)
-                in_channels = channels
-        return (skip, x) if self.index == 0 else x
+def _stage(module: SandBranch, x: jax.Array, index: int):
+    """Encoder stage ``index`` (:data:`ENCODER_STAGES`) of ``module``: stage 0 returns
+    ``(skip, layer1)``, the others their output."""
+    skip = None
+    if index == 0:
+        x = skip = module.stem(x)
+    for layer in ENCODER_STAGES[index][1]:
+        x = module.residual_stage(x, layer)
+    return (skip, x) if index == 0 else x
 
 
 @functools.partial(jax.jit, static_argnames=("index",))
 def _run_stage(variables, x, index):
-    return _Stage(index).apply(variables, x)
+    return _branch(variables).apply(variables, x, index, method=_stage)
 
 
 def _stage_tiled(variables, x: np.ndarray, index: int, stage_plan: dict[str, Any]) -> tuple[np.ndarray, ...]:
@@ -259,79 +251,57 @@ def _stage_tiled(variables, x: np.ndarray, index: int, stage_plan: dict[str, Any
 # ---------------------------------------------------------------------------- the decoder
 
 
-def _bn(x, node_params, node_stats):
-    """Inference BatchNorm exactly as :class:`sand_jax.network.BatchNorm`."""
-    inv = node_params["scale"] * jax.lax.rsqrt(node_stats["var"] + BN_EPSILON)
-    return x * inv + (node_params["bias"] - node_stats["mean"] * inv)
-
-
-def _take2(x, axis, index, weights):
-    """``sum_t weights[:, t] * x[index[:, t]]`` along ``axis`` (two taps, traced indices), the
-    arithmetic of :func:`sand_jax.resample._gather_sum`."""
-    shape = (index.shape[0],) + (1,) * (x.ndim - axis - 1)
-    out = None
-    for t in range(index.shape[1]):
-        g = jnp.take(x, index[:, t], axis=axis, mode="clip") * weights[:, t].reshape(shape)
-        out = g if out is None else out + g
-    return out
-
-
 @jax.jit
 def _pyramid(variables, deep):
-    """The pooled, 1x1 conv-BN-ReLU maps of the whole ``layer4`` map (small)."""
-    params, stats = variables["params"], variables["batch_stats"]
-    maps = []
-    for name, window in POOL_BRANCHES:
-        y = avg_pool_floor(deep, window)
-        y = conv2d(y, params[name]["conv"]["kernel"], impl="xla")
-        maps.append(nn.relu(_bn(y, params[name]["bn"], stats[name]["bn"])))
-    return tuple(maps)
+    """:meth:`SandBranch.pyramid` of the whole ``layer4`` map (a few cells)."""
+    return _branch(variables).apply(variables, deep, method=SandBranch.pyramid)
 
 
-@functools.partial(jax.jit, static_argnames=("window4", "window2", "conv_first"))
-def _decode_tile(variables, raw, deep, skip, pyramid, starts, taps, window4, window2, conv_first):
-    """One output tile (module docstring, stage 3).
+class _TileResize:
+    """:class:`sand_jax.network.WholeMap`'s three resizes for one output tile: the whole
+    map's align-corners taps (:func:`_axis_taps`), restricted to the rows and columns the
+    tile needs and indexed relative to its windows (traced arrays: one compiled decoder per
+    window size). ``taps``: ``pyr_h, pyr_w`` (per pyramid branch: its resize to the 1/4
+    window), ``up_h, up_w`` (1/4 -> 1/2 scale, into the 1/2 window and a 1-px border) and
+    ``out_h, out_w`` (the final resize, into the tile's pixels)."""
 
-    ``starts = (a4h, a4w, a2h, a2w)``: the 1/4- and 1/2-scale windows' origins; ``taps``:
-    ``pyr_h, pyr_w`` (per pyramid map: (index, weights) of its resize to the 1/4 window),
-    ``up_h, up_w`` (per tap offset -1, 0, 1: the 1/4 -> 1/2 resize into the 1/2 window,
-    indices relative to the 1/4 window) and ``out_h, out_w`` (the final resize, indices
-    relative to the 1/2 window).
-    """
-    params, stats = variables["params"], variables["batch_stats"]
+    def __init__(self, taps: dict[str, Any]):
+        self.taps = taps
+
+    def pooled(self, y: jax.Array, branch: int, deep: jax.Array) -> jax.Array:
+        return _resize2(y, self.taps["pyr_h"][branch], self.taps["pyr_w"][branch])
+
+    def upsample_conv(self, conv, x: jax.Array, skip: jax.Array, train: bool) -> jax.Array:
+        # Not fused as WholeMap's: upsample_conv3x3's taps are static, one program per tile.
+        # The 1-px border is the conv's own zero padding inside the map (taps there are 0
+        # outside it) and is cropped after.
+        return conv(_resize2(x, self.taps["up_h"], self.taps["up_w"]), train)[:, 1:-1, 1:-1]
+
+    def output(self, x: jax.Array) -> jax.Array:
+        return _resize2(x, self.taps["out_h"], self.taps["out_w"])
+
+
+def _resize2(x: jax.Array, rows, cols) -> jax.Array:
+    """Rows, then columns (the network's order): ``rows``/``cols`` are ``(index, weights)``."""
+    return _gather_sum(_gather_sum(x, 1, *rows), 2, *cols)
+
+
+@functools.partial(jax.jit, static_argnames=("window4", "window2"))
+def _decode_tile(variables, raw, deep, skip, pyramid, starts, taps, window4, window2):
+    """One output tile (module docstring, stage 3): :meth:`SandBranch.decode` on the tile's
+    windows of the stitched maps. ``starts = (a4h, a4w, a2h, a2w)``: the 1/4- and 1/2-scale
+    windows' origins; ``taps``: as :class:`_TileResize`."""
     a4h, a4w, a2h, a2w = starts
     b = raw.shape[0]
-    crop4 = lambda m: jax.lax.dynamic_slice(m, (0, a4h, a4w, 0), (b, *window4, m.shape[-1]))  # noqa: E731
-    parts = [crop4(raw), crop4(deep)]
-    resized = []
-    for m, (ih, wh), (iw, ww) in zip(pyramid, taps["pyr_h"], taps["pyr_w"]):
-        resized.append(_take2(_take2(m, 1, ih, wh), 2, iw, ww))
-    # [layer2, layer4, branch4, branch3, branch2, branch1], as the network concatenates
-    x = jnp.concatenate(parts + resized[::-1], axis=-1)
 
-    w = params["lastconv_0"]["conv"]["kernel"]
-    ci, co = w.shape[2], w.shape[3]
-    per_tap = jnp.transpose(w, (2, 0, 1, 3)).reshape(ci, 9 * co)
-    y = jnp.dot(x.reshape(-1, ci), per_tap, precision=jax.lax.Precision.HIGHEST)
-    y = y.reshape(b, *window4, 3, 3, co)
-    out = None
-    for ky in range(3):
-        z = None
-        for kx in range(3):
-            t = _take2(y[:, :, :, ky, kx], 2, *taps["up_w"][kx])
-            z = t if z is None else z + t
-        t = _take2(z, 1, *taps["up_h"][ky])
-        out = t if out is None else out + t
-    x = nn.relu(_bn(out, params["lastconv_0"]["bn"], stats["lastconv_0"]["bn"]))
-    x = conv2d(x, params["lastconv_1"]["kernel"], impl="xla")
-    x = x + jax.lax.dynamic_slice(skip, (0, a2h, a2w, 0), (b, *window2, skip.shape[-1]))
-    final = params["final"]["kernel"]
-    if conv_first:
-        x = conv2d(x, final, impl="xla")
-    x = _take2(_take2(x, 1, *taps["out_h"]), 2, *taps["out_w"])
-    if not conv_first:
-        x = conv2d(x, final, impl="xla")
-    return x
+    def crop(m, origin, hw):
+        return jax.lax.dynamic_slice(m, (0, *origin, 0), (b, *hw, m.shape[-1]))
+
+    raw, deep = crop(raw, (a4h, a4w), window4), crop(deep, (a4h, a4w), window4)
+    skip = crop(skip, (a2h, a2w), window2)
+    return _branch(variables).apply(
+        variables, raw, deep, pyramid, skip, _TileResize(taps), method=SandBranch.decode
+    )
 
 
 @functools.partial(jax.jit, donate_argnums=0)
@@ -349,23 +319,23 @@ def _windowed(index: np.ndarray, n_total: int, n_window: int) -> int:
 
 
 def _axis_taps(n_out: int, p: int, n2: int, n4: int, starts: list[int], tile: int, pyramid_sizes):
-    """Per output tile along one axis: the window origins and the taps of :func:`_decode_tile`
-    (indices relative to the windows), with the windows' (common) lengths."""
+    """Per output tile along one axis: the window origins and the taps of
+    :class:`_TileResize` (indices relative to the windows), with the windows' (common)
+    lengths."""
     n_padded = n_out + 2 * p
     finals = [align_corners_taps(n2, n_padded, p + s, p + s + tile) for s in starts]
     window2 = min(n2, max(int(i.max()) - int(i.min()) + 1 for i, _ in finals))
     a2s = [_windowed(i, n2, window2) for i, _ in finals]
-    ups = [[align_corners_taps(n4, n2, a2, a2 + window2, shift) for shift in (-1, 0, 1)] for a2 in a2s]
-    window4 = min(n4, max(
-        max(int(i.max()) for i, _ in u) - min(int(i.min()) for i, _ in u) + 1 for u in ups
-    ))
-    a4s = [_windowed(np.concatenate([i for i, _ in u]), n4, window4) for u in ups]
+    # the 1/2 window and a 1-px border for lastconv_0's 3x3 (zero weights outside the map)
+    ups = [align_corners_taps(n4, n2, a2 - 1, a2 + window2 + 1) for a2 in a2s]
+    window4 = min(n4, max(int(i.max()) - int(i.min()) + 1 for i, _ in ups))
+    a4s = [_windowed(i, n4, window4) for i, _ in ups]
     per_tile = []
-    for (fi, fw), a2, u, a4 in zip(finals, a2s, ups, a4s):
+    for (fi, fw), a2, (ui, uw), a4 in zip(finals, a2s, ups, a4s):
         per_tile.append({
             "a4": a4, "a2": a2,
             "out": (fi - a2, fw),
-            "up": [(i - a4, w) for i, w in u],
+            "up": (ui - a4, uw),
             "pyr": [align_corners_taps(n_pool, n4, a4, a4 + window4) for n_pool in pyramid_sizes],
         })
     return per_tile, window4, window2
@@ -380,13 +350,14 @@ def features_tiled(
     tile: tuple[int, int],
     *,
     padding: int = DEFAULT_PADDING,
-    conv_impl: str = "custom",
+    conv_impl: str = DEFAULT_CONV_IMPL,
 ) -> jax.Array:
     """:func:`sand_jax.features`, computed tile by tile in bounded memory (module docstring).
 
     Args:
       variables, images, padding, conv_impl: as :func:`sand_jax.features` (``conv_impl`` only
-        matters for gradients, which this function does not offer: it is checked and unused).
+        matters for gradients, which this function does not offer: it is checked and unused;
+        the forward convolutions are XLA's).
       tile: ``(th, tw)``, the output tile in pixels, each at least :data:`MIN_TILE`; larger
         tiles use more memory and repeat less of the encoder's overlap (a stage's crops overlap by its reach: at 1000 x 1500
         the encoder does 1.22x the untiled multiply-adds with 1024-px tiles, 2.16x with 512,
@@ -443,13 +414,13 @@ def features_tiled(
         for c0, ct in zip(plan["decoder_tiles"][1], cols):
             taps = {
                 "pyr_h": [as_taps(t) for t in rt["pyr"]], "pyr_w": [as_taps(t) for t in ct["pyr"]],
-                "up_h": [as_taps(t) for t in rt["up"]], "up_w": [as_taps(t) for t in ct["up"]],
+                "up_h": as_taps(rt["up"]), "up_w": as_taps(ct["up"]),
                 "out_h": as_taps(rt["out"]), "out_w": as_taps(ct["out"]),
             }
             starts = tuple(jnp.int32(v) for v in (rt["a4"], ct["a4"], rt["a2"], ct["a2"]))
             tile_out = _decode_tile(
                 variables, raw_g, deep_g, skip_g, pyramid, starts, taps,
-                window4=(wh4, ww4), window2=(wh2, ww2), conv_first=n_dims < 32,
+                window4=(wh4, ww4), window2=(wh2, ww2),
             )
             out = _put(out, tile_out if batched else tile_out[0], jnp.int32(r0), jnp.int32(c0))
     return out
