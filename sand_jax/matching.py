@@ -479,8 +479,9 @@ def match_masked(
         window = jnp.asarray(tuple(window), jnp.float32)
     else:
         points1 = points2 = None
-    valid1 = jnp.ones((n1,), bool) if mask1 is None else jnp.asarray(mask1, bool)
-    valid2 = jnp.ones((n2,), bool) if mask2 is None else jnp.asarray(mask2, bool)
+    # NumPy for the all-valid masks: an eager jnp.ones compiles one program per row count.
+    valid1 = np.ones((n1,), bool) if mask1 is None else jnp.asarray(mask1, bool)
+    valid2 = np.ones((n2,), bool) if mask2 is None else jnp.asarray(mask2, bool)
     if valid1.shape != (n1,) or valid2.shape != (n2,):
         raise ValueError(
             f"match_masked: mask1 must be ({n1},) and mask2 ({n2},), got {valid1.shape} and {valid2.shape}"
@@ -490,33 +491,33 @@ def match_masked(
     if n1 == 0 or n2 == 0:
         return jnp.zeros((n1, 1), jnp.float32), jnp.zeros((n1, 2), jnp.int32), jnp.zeros((n1,), bool)
     # Sizes are padded up to a few buckets per octave (masked rows), so that keypoint sets whose
-    # counts change every frame share a handful of compiled matchers.
+    # counts change every frame share a handful of compiled matchers. The padding happens
+    # before the compiled call (on the host for concrete arrays): the program sees only the
+    # bucket sizes, never N1 or N2.
     m1, m2 = _bucket(n1), _bucket(n2)
     if chunk_rows is None:
         chunk_rows = max(1, min(m1, int(max_elements) // m2))
     elif chunk_rows < 1:
         raise ValueError(f"match_masked: chunk_rows must be >= 1, got {chunk_rows}")
+    padded = [_pad_rows(a, m) for a, m in ((desc1, m1), (desc2, m2), (valid1, m1), (valid2, m2))]
+    if points1 is not None:
+        points1, points2 = _pad_rows(points1, m1), _pad_rows(points2, m2)
     scores, indices, valid = _match_all(
-        desc1, desc2, valid1, valid2, points1, points2, window, jnp.float32(th),
-        binary=bool(binary), chunk_rows=int(chunk_rows), m1=m1, m2=m2,
+        *padded, points1, points2, window, jnp.float32(th), binary=bool(binary), chunk_rows=int(chunk_rows),
     )
     k = _MODES.index(mode)
-    return scores[k], indices, valid[k]
+    return scores[k, :n1], indices[:n1], valid[k, :n1]
 
 
-@functools.partial(jax.jit, static_argnames=("binary", "chunk_rows", "m1", "m2"))
-def _match_all(desc1, desc2, valid1, valid2, points1, points2, window, th, *, binary, chunk_rows, m1, m2):
-    """Pads to ``(m1, m2)`` rows, finds the candidates and scores every mode in one compiled call
-    (so that the host does no per-op dispatch): ``scores (4, N1, 1)``, ``indices (N1, 2)``,
-    ``valid (4, N1)`` in the order of ``_MODES``."""
+@functools.partial(jax.jit, static_argnames=("binary", "chunk_rows"))
+def _match_all(desc1, desc2, valid1, valid2, points1, points2, window, th, *, binary, chunk_rows):
+    """Finds the candidates of bucket-padded rows and scores every mode in one compiled call
+    (so that the host does no per-op dispatch): ``scores (4, M1, 1)``, ``indices (M1, 2)``,
+    ``valid (4, M1)`` in the order of ``_MODES``."""
     n1 = desc1.shape[0]
     if not binary:  # a non-finite row never matches; zeroed, it cannot turn others' distances NaN
         desc1, valid1 = _mask_non_finite(desc1, valid1)
         desc2, valid2 = _mask_non_finite(desc2, valid2)
-    desc1, valid1 = _pad_rows(desc1, m1), _pad_rows(valid1, m1)
-    desc2, valid2 = _pad_rows(desc2, m2), _pad_rows(valid2, m2)
-    if points1 is not None:
-        points1, points2 = _pad_rows(points1, m1), _pad_rows(points2, m2)
     c = _candidates(
         desc1, desc2, valid1, valid2, points1, points2, window, binary=binary, chunk_rows=chunk_rows
     )
@@ -540,8 +541,13 @@ def _bucket(n: int) -> int:
     return -(-n // step) * step
 
 
-def _pad_rows(x: jax.Array, n: int) -> jax.Array:
-    return jnp.pad(x, ((0, n - x.shape[0]),) + ((0, 0),) * (x.ndim - 1))
+def _pad_rows(x: jax.Array | np.ndarray, n: int) -> jax.Array | np.ndarray:
+    """``x`` zero-padded to ``n`` rows: with NumPy for concrete arrays (an eager ``jnp.pad``
+    would compile one small program per row count), traced under a caller's transformation."""
+    pad = ((0, n - x.shape[0]),) + ((0, 0),) * (x.ndim - 1)
+    if isinstance(x, jax.core.Tracer):
+        return jnp.pad(x, pad)
+    return np.pad(np.asarray(x), pad)
 
 
 def _compact(scores, indices, valid, *, by_second: bool = False) -> tuple[np.ndarray, np.ndarray]:

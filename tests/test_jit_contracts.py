@@ -433,6 +433,18 @@ def test_one_compiled_matcher_serves_every_mode_threshold_and_value():
     np.testing.assert_array_equal(chunked, nn)  # chunking changes the program, not the result
 
 
+def test_row_counts_in_one_bucket_share_one_compiled_matcher():
+    """Keypoint counts that change every frame but fall in one bucket (17..20 rows pad to 20)
+    reuse one program: the padding happens before the compiled call, which never sees N1."""
+    d1 = np.random.default_rng(3).normal(size=(20, 7)).astype(np.float32)
+    matching.match_nn(d1[:17], DESC2)
+    before = matching._match_all._cache_size()
+    for n in (18, 19, 20):
+        _, got = matching.match_nn(d1[:n], DESC2)
+        np.testing.assert_array_equal(got[:, 1], _np_matches(d1[:n], DESC2, TH)["nn"][1])
+    assert matching._match_all._cache_size() == before
+
+
 # ---------------------------------------------------------------------------------------------
 # Tiling
 
