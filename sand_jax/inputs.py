@@ -75,12 +75,20 @@ def prepare_images(images: Any) -> tuple[jax.Array, bool]:
 VALUE_TOLERANCE = 1e-3
 
 
+# Two programs, not one: the weights' check compiles once per architecture, the image's
+# (small) once per image shape; together they recompiled the weights' reduction for every
+# new image shape (about 1.3 s of CPU each at 32 dims).
 @jax.jit
-def _value_summary(variables: Variables, batch: jax.Array) -> tuple[jax.Array, ...]:
+def _weights_finite(variables: Variables) -> jax.Array:
     finite = jnp.array(True)
     for leaf in jax.tree.leaves(variables):
         finite &= jnp.all(jnp.isfinite(leaf))
-    return finite, jnp.all(jnp.isfinite(batch)), jnp.min(batch), jnp.max(batch)
+    return finite
+
+
+@jax.jit
+def _image_summary(batch: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    return jnp.all(jnp.isfinite(batch)), jnp.min(batch), jnp.max(batch)
 
 
 def check_values(variables: Variables, batch: jax.Array) -> None:
@@ -91,7 +99,8 @@ def check_values(variables: Variables, batch: jax.Array) -> None:
     if any(isinstance(x, jax.core.Tracer) or not isinstance(x, (jax.Array, np.ndarray, np.generic))
            for x in leaves):
         return  # traced, or abstract (jax.ShapeDtypeStruct): no values to check
-    weights_ok, finite, lo, hi = (np.asarray(v) for v in _value_summary(variables, batch))
+    weights_ok = np.asarray(_weights_finite(variables))
+    finite, lo, hi = (np.asarray(v) for v in _image_summary(batch))
     if not weights_ok:
         raise ValueError("variables: the network weights hold non-finite values (NaN or inf)")
     if not finite:

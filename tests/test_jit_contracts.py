@@ -33,7 +33,7 @@ import numpy as np
 import pytest
 
 import sand_jax
-from sand_jax import _api, conv, heads, matching, tiling
+from sand_jax import _api, conv, heads, inputs, matching, tiling
 from sand_jax.heads import conv3d, hourglass, inference, posenet
 from sand_jax.keypoint_matching import mutual_nearest_neighbours
 
@@ -556,3 +556,17 @@ def test_apply_train_bf16_convolves_in_bfloat16_and_returns_float32():
     dense, stats = bf16.out_avals[0], bf16.out_avals[1:]
     assert dense.dtype == jnp.float32 and dense.shape == (1, 16, 16, N_DIMS)
     assert stats and all(a.dtype == jnp.float32 for a in stats)
+
+
+def test_value_check_compiles_the_weights_once_across_image_shapes():
+    """features' boundary check: the weights' finiteness is one program per architecture, so
+    a new image shape compiles only the small image summary."""
+    variables = {"params": {"a": jnp.ones((3, 4)), "b": jnp.zeros((5,))}, "batch_stats": {"m": jnp.ones((2,))}}
+    inputs.check_values(variables, jnp.zeros((1, 5, 6, 3)))
+    before = inputs._weights_finite._cache_size()
+    for hw in ((7, 3), (2, 9)):
+        inputs.check_values(variables, jnp.full((1, *hw, 3), 0.5))
+    assert inputs._weights_finite._cache_size() == before
+    bad = {**variables, "params": {"a": jnp.full((3, 4), jnp.nan), "b": jnp.zeros((5,))}}
+    with pytest.raises(ValueError, match="non-finite"):
+        inputs.check_values(bad, jnp.zeros((1, 5, 6, 3)))
