@@ -1,4 +1,5 @@
-"""oneDNN convolutions on XLA:CPU: bfloat16 convolutions that run in bfloat16.
+"""oneDNN convolutions on XLA:CPU: bfloat16 convolutions that run in bfloat16, and float32
+convolutions whose gradients are fast under XLA's default options.
 
 XLA:CPU (jaxlib 0.10) widens every bfloat16 convolution to float32, so without this module a
 bfloat16 SAND branch is no faster on a CPU than a float32 one. Here the three convolutions of
@@ -174,10 +175,10 @@ def info() -> dict[str, str]:
 # How oneDNN sees the activations of each of the three convolutions (forward, input
 # gradient, weight gradient): ``n``, XLA's NHWC buffers in place, or ``b``, oneDNN's own
 # channel-blocked layout (nChw8c on AVX2, nChw16c on AVX-512) reached by a reorder in and
-# out of the call, as PyTorch feeds it. Measured on AVX2 (oneDNN 3.2, the float32 SAND step
-# at 256x512, docs/performance.md): the weight gradient on nhwc takes 2.3x as long as on the
-# blocked layout, far more than its two reorders; the forward and the input gradient run
-# as fast in place, so reorders would only add to them.
+# out of the call, as PyTorch feeds it. Measured on AVX2 (oneDNN 3.2, a float32 gradient of
+# the SAND branch at 256x512, docs/performance.md): the weight gradient on nhwc takes 2.2x as
+# long as on the blocked layout, far more than its two reorders; the forward and the input
+# gradient run as fast in place, so reorders would only add to them.
 LAYOUTS = {"nhwc": "nnn", "blocked": "bbb", "blocked-weights": "nnb"}
 
 

@@ -107,9 +107,9 @@ thread_local Scratch kernel_scratch, pad_scratch, src_scratch, dst_scratch;
 
 // Activation descriptors for a primitive: XLA's nhwc buffers themselves, or (``blocked``)
 // "any", i.e. the implementation's preferred (channel-blocked) layout, reached by a reorder
-// per call. On AVX2, oneDNN 3.2's float32 gradients on nhwc are 1.8x (input) and 2.3x
-// (kernel) slower than on its nChw8c layout (what PyTorch feeds it), far more than the
-// reorders cost.
+// per call. On AVX2, oneDNN 3.2's float32 weight gradient on nhwc takes 2.2x as long as on
+// its nChw8c layout (what PyTorch feeds it), far more than the reorders cost; which of the
+// three convolutions get blocked activations is the caller's choice (onednn.LAYOUTS).
 memory::desc Activation(const memory::desc& user, bool blocked) {
   return blocked ? memory::desc(user.get_dims(), user.get_data_type(), tag::any) : user;
 }
