@@ -8,8 +8,8 @@ oneDNN, the library PyTorch's CPU convolutions use, which runs bfloat16 on AMX a
 AVX512-BF16. Activations stay in XLA's NHWC buffers (oneDNN reads them in place); kernels
 (HWIO) are reordered to oneDNN's blocked layout per call.
 
-Where it comes from: oneDNN is the ``onednn-cpu-gomp`` wheel (the ``cpu-bf16`` extra:
-``pip install -e '.[cpu-bf16]'``; x86-64 Linux), its headers ``onednn-devel-cpu-gomp``. The
+Where it comes from: oneDNN is the ``onednn-cpu-gomp`` wheel (a default dependency on x86-64
+Linux; the ``cpu-bf16`` extra names the same pins), its headers ``onednn-devel-cpu-gomp``. The
 custom calls (``sand_jax/csrc/onednn_conv.cc``) are compiled with the system's C++ compiler
 (``$CXX``, else ``g++``) on first use, against the installed jaxlib's FFI headers, into
 ``$SAND_JAX_CACHE`` (default ``~/.cache/sand_jax``), named by a digest of the source, the
@@ -121,7 +121,7 @@ def _library() -> ctypes.CDLL:
     prefix = _onednn_prefix()
     if prefix is None:
         raise OneDNNUnavailable(
-            "oneDNN is not installed (pip install -e '.[cpu-bf16]': onednn-cpu-gomp and onednn-devel-cpu-gomp)"
+            "oneDNN is not installed (pip install onednn-cpu-gomp==2023.2.0 onednn-devel-cpu-gomp==2023.2.0)"
         )
     lib = ctypes.CDLL(str(_build(prefix)))
     for key, target in _TARGETS.items():

@@ -34,7 +34,7 @@ Speed: on GPUs bfloat16 is the normal way to train (XLA runs bfloat16 convolutio
 natively there). On XLA:CPU (jaxlib 0.10.2) it would not be faster: XLA widens every
 bfloat16 convolution to float32 between two converts. So on a CPU every bfloat16
 convolution and both of its gradients are custom calls into oneDNN (:mod:`sand_jax.onednn`,
-the ``cpu-bf16`` extra), which runs them on AMX / AVX512-BF16 with float32 accumulation;
+a default dependency on x86-64 Linux), which runs them on AMX / AVX512-BF16 with float32 accumulation;
 :func:`sand_jax.conv.conv2d` picks it per platform (``lax.platform_dependent``), so one
 traced program still lowers for a GPU. Where oneDNN cannot be built it warns once and keeps
 XLA's widened path. The decoder's fused upsample-convolution is a bfloat16 x bfloat16 ->
