@@ -166,6 +166,12 @@ def test_kitti_text_files(tmp_path):
     F.write_kitti_times(tmp_path / "times.txt", [0.0, 0.1036])
     np.testing.assert_allclose(F.read_kitti_times(tmp_path / "times.txt"), [0.0, 0.1036])
 
+    # A binary file where a text file belongs: one DataError naming it and the first bad byte.
+    (tmp_path / "binary.txt").write_bytes(b"P0: 1\n\x89PNG\r\n")
+    for reader in (F.read_kitti_calib, F.read_kitti_poses, F.read_kitti_times):
+        with pytest.raises(DataError, match=r"binary.txt: not a text file \(byte b'\\x89' at offset 6"):
+            reader(tmp_path / "binary.txt")
+
 
 def test_read_depth(tmp_path):
     cv2.imwrite(str(tmp_path / "d.png"), np.array([[0, 5000], [2500, 65535]], np.uint16))

@@ -336,6 +336,19 @@ def write_velodyne(path: PathLike, points: np.ndarray) -> None:
     points.astype("<f4").tofile(path)
 
 
+def _text_lines(path: str) -> list[str]:
+    """The lines of a UTF-8 text file; a file that is not text (a binary put where a
+    calibration, pose or times file belongs) is a DataError naming it and the first bad
+    byte, not a raw UnicodeDecodeError."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            return f.readlines()
+    except UnicodeDecodeError as e:
+        raise DataError(
+            f"{path}: not a text file (byte {e.object[e.start:e.start + 1]!r} at offset {e.start} is not UTF-8)"
+        ) from None
+
+
 def _numbers(path: str, lineno: int, text: str, count: int | None) -> np.ndarray:
     try:
         values = np.array([float(v) for v in text.split()], np.float64)
@@ -356,16 +369,15 @@ def read_kitti_calib(path: PathLike) -> dict[str, np.ndarray]:
     """
     path = _require(path)
     out: dict[str, np.ndarray] = {}
-    with open(path) as f:
-        for lineno, line in enumerate(f, 1):
-            if ":" not in line:
-                if line.strip():
-                    raise DataError(f"{path}:{lineno}: expected 'KEY: values', got {line.strip()!r}")
-                continue
-            key, values = line.split(":", 1)
-            key = key.strip()
-            if key in ("P0", "P1", "P2", "P3", "Tr"):
-                out[key] = _numbers(path, lineno, values, 12).reshape(3, 4)
+    for lineno, line in enumerate(_text_lines(path), 1):
+        if ":" not in line:
+            if line.strip():
+                raise DataError(f"{path}:{lineno}: expected 'KEY: values', got {line.strip()!r}")
+            continue
+        key, values = line.split(":", 1)
+        key = key.strip()
+        if key in ("P0", "P1", "P2", "P3", "Tr"):
+            out[key] = _numbers(path, lineno, values, 12).reshape(3, 4)
     missing = [k for k in ("P0", "P1", "P2", "P3", "Tr") if k not in out]
     if missing:
         raise DataError(f"{path}: calibration lacks {', '.join(missing)}")
@@ -406,14 +418,13 @@ def read_kitti_poses(path: PathLike) -> np.ndarray:
     must be a rigid transform (:func:`is_rigid`)."""
     path = _require(path)
     poses = []
-    with open(path) as f:
-        for lineno, line in enumerate(f, 1):
-            if line.strip():
-                m = np.eye(4)
-                m[:3] = _numbers(path, lineno, line, 12).reshape(3, 4)
-                if not is_rigid(m):
-                    raise DataError(f"{path}:{lineno}: not a rigid transform (rotation not orthonormal with det +1)")
-                poses.append(m)
+    for lineno, line in enumerate(_text_lines(path), 1):
+        if line.strip():
+            m = np.eye(4)
+            m[:3] = _numbers(path, lineno, line, 12).reshape(3, 4)
+            if not is_rigid(m):
+                raise DataError(f"{path}:{lineno}: not a rigid transform (rotation not orthonormal with det +1)")
+            poses.append(m)
     if not poses:
         raise DataError(f"{path}: no poses")
     return np.stack(poses)
@@ -434,8 +445,7 @@ def write_kitti_poses(path: PathLike, poses: np.ndarray) -> None:
 def read_kitti_times(path: PathLike) -> np.ndarray:
     """Reads ``times.txt``: ``(N,)`` float64 seconds."""
     path = _require(path)
-    with open(path) as f:
-        rows = [(i, line) for i, line in enumerate(f, 1) if line.strip()]
+    rows = [(i, line) for i, line in enumerate(_text_lines(path), 1) if line.strip()]
     return np.array([_numbers(path, i, line, 1)[0] for i, line in rows], np.float64)
 
 
