@@ -145,7 +145,7 @@ def _export_batch(dims: str | None, batch: int | None) -> int | None:
 def _export(args: argparse.Namespace) -> int:
     from sand_jax import export, models
     from sand_jax.checkpoint import CheckpointError
-    from sand_jax.network import DEFAULT_PADDING
+    from sand_jax.nn.network import DEFAULT_PADDING
 
     if not args.onnx and not args.stablehlo:
         return _fail("export", "nothing to write: pass --onnx OUT.onnx and/or --stablehlo OUT")
@@ -181,7 +181,7 @@ def _export(args: argparse.Namespace) -> int:
 def _describe(args: argparse.Namespace) -> int:
     from sand_jax import describe, models
     from sand_jax.checkpoint import CheckpointError
-    from sand_jax.network import DEFAULT_PADDING
+    from sand_jax.nn.network import DEFAULT_PADDING
 
     padding = DEFAULT_PADDING if args.padding is None else args.padding
     try:

@@ -9,10 +9,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sand_jax.conv import DEFAULT_CONV_IMPL, check_impl
-from sand_jax.inputs import VALUE_TOLERANCE, check_values, n_dims_of, prepare_images  # noqa: F401 (re-exported)
-from sand_jax.network import BN_MOMENTUM, DEFAULT_PADDING, SandBranch
-from sand_jax.precision import compute_dtype
+from sand_jax.nn.conv import DEFAULT_CONV_IMPL, check_impl
+from sand_jax.nn.inputs import VALUE_TOLERANCE, check_values, n_dims_of, prepare_images  # noqa: F401 (re-exported)
+from sand_jax.nn.network import BN_MOMENTUM, DEFAULT_PADDING, SandBranch
+from sand_jax.nn.precision import compute_dtype
 from sand_jax.tiling import features_tiled
 
 Variables = dict[str, Any]
@@ -94,7 +94,7 @@ def features(
         H, W >= 1: where a pooling window is longer than the 1/4-scale map (inputs under about
         153 px on a side), that pyramid branch averages the whole axis.
       padding: the zero border (50 for the published weights).
-      conv_impl: the convolutions' implementation (:data:`sand_jax.conv.CONV_IMPLS`):
+      conv_impl: the convolutions' implementation (:data:`sand_jax.nn.conv.CONV_IMPLS`):
         ``'onednn'`` (the default: float32 convolutions and both gradients in oneDNN on CPUs,
         fast under XLA's default options; XLA's elsewhere), ``'custom'`` (XLA's convolutions
         with a reformulated weight gradient) or ``'xla'`` (XLA's own). The same outputs to
@@ -102,10 +102,10 @@ def features(
       dtype: the compute dtype: ``jnp.float32`` (the default, the published arithmetic) or
         ``jnp.bfloat16`` (mixed precision: convolutions and activations in bfloat16,
         batch-norm arithmetic, weight gradients and the output in float32; see
-        :mod:`sand_jax.precision`). The variables stay float32 either way. A plain
+        :mod:`sand_jax.nn.precision`). The variables stay float32 either way. A plain
         ``jax.jit(jax.grad(...))`` of the features needs no compiler options with the
         default ``conv_impl``; with ``'custom'`` pass
-        ``compiler_options=sand_jax.precision.compiler_options(image_hw)``.
+        ``compiler_options=sand_jax.nn.precision.compiler_options(image_hw)``.
       tile: ``(th, tw)`` output tiles: the same map computed tile by tile in bounded memory
         (:func:`sand_jax.tiling.features_tiled`; float32 only, not under ``jit``/``grad``).
         Two integers of at least ``sand_jax.tiling.MIN_TILE`` (128) px; anything else is a

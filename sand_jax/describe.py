@@ -12,7 +12,7 @@ Each image ``INPUT/<relative path>.<ext>`` becomes ``OUT/<relative path>.npz`` h
   the detector's responses (:func:`sand_jax.matching.detect_orb` or ``detect_gftt``);
 
 and in both modes ``image_hw`` ``(2,)`` int64 and ``stride`` (int64). The descriptors are those
-the model's own evaluation uses (:func:`sand_jax.protocol.dense_function`: per-group unit
+the model's own evaluation uses (:func:`sand_jax.evaluation.protocol.dense_function`: per-group unit
 length when its run trained with ``l2_normalize``).
 
 The relative path of a file named on its own is its name; of a file found in a folder, its
@@ -45,7 +45,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from sand_jax.atomic import atomic_path
-from sand_jax.network import DEFAULT_PADDING
+from sand_jax.nn.network import DEFAULT_PADDING
 
 __all__ = [
     "DescribeError",

@@ -4,7 +4,7 @@
 Both artefacts hold the weights and compute exactly :func:`sand_jax.features` in inference
 mode: input ``images`` float32 ``(B, H, W, 3)`` in [0, 1], output ``features`` float32
 ``(B, H, W, n_dims)``. Neither validates or converts its input (uint8, grey, values outside
-[0, 1] are the caller's job, as for :class:`sand_jax.network.SandBranch`).
+[0, 1] are the caller's job, as for :class:`sand_jax.nn.network.SandBranch`).
 
 Shapes: the batch may be symbolic (``batch=None``, the default): one artefact then serves any
 B. H and W must be fixed at export time. The network's align-corners resizes are gathers
@@ -15,7 +15,7 @@ symbolic H or W, ``jax.export`` stops at the first of these (``InconclusiveDimen
 machinery. :func:`check_hw` refuses a missing size with that reason.
 
 The ONNX conversion traces the network with ``conv_impl='xla'`` (the custom VJP of
-:mod:`sand_jax.conv` only changes gradients; the forward convolutions are the same
+:mod:`sand_jax.nn.conv` only changes gradients; the forward convolutions are the same
 ``lax.conv_general_dilated``). ``jax2onnx`` is an optional dependency: ``pip install
 'sand-jax[export]'``.
 """
@@ -35,7 +35,7 @@ import jax.numpy as jnp
 
 from sand_jax._api import _module, check_values
 from sand_jax.atomic import write_bytes_atomic
-from sand_jax.network import DEFAULT_PADDING
+from sand_jax.nn.network import DEFAULT_PADDING
 
 __all__ = [
     "ExportError",

@@ -174,7 +174,7 @@ def describe(dense: jax.Array | np.ndarray, keypoints: Sequence[cv2.KeyPoint] | 
 
 
 def _gray(image: np.ndarray) -> np.ndarray:
-    from sand_jax.baselines import to_gray_uint8  # OpenCV-side helpers live with the baselines
+    from sand_jax.evaluation.baselines import to_gray_uint8  # OpenCV-side helpers live with the baselines
 
     return to_gray_uint8(np.asarray(image))
 

@@ -9,7 +9,7 @@ take the same MODEL strings:
 * ``random:N``: the network with random weights and N descriptor channels (``random:N:SEED``
   for another seed), the "random-init" baseline;
 * ``init:RUN``: the step-0 network of the training run ``RUN``, rebuilt from its config and
-  seed exactly as ``train.main`` initialised it (:mod:`sand_jax.protocol`);
+  seed exactly as ``train.main`` initialised it (:mod:`sand_jax.evaluation.protocol`);
 * ``pretrained:NAME``: a model shipped inside the package (:mod:`sand_jax.pretrained`, e.g.
   ``pretrained:32D-GL``), its SHA-256 checked on load.
 
@@ -28,7 +28,8 @@ from typing import Any
 
 import jax
 
-from sand_jax import checkpoint, pretrained, protocol
+from sand_jax import checkpoint, pretrained
+from sand_jax.evaluation import protocol
 from sand_jax._api import init, n_dims_of
 
 __all__ = ["ModelInfo", "ModelSpecError", "load_model_spec", "random_variables", "MODEL_HELP"]

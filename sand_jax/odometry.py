@@ -9,7 +9,7 @@ Per frame ``t`` (rectified left / right images):
 
 1. keypoints in both images (:func:`sand_jax.matching.detect_orb`, ORB's oriented FAST, or
    :func:`~sand_jax.matching.detect_gftt`), spread over a grid (:func:`~sand_jax.matching.bucket`);
-2. the method's descriptors there (:class:`Describer`: ORB, SIFT from :mod:`sand_jax.baselines`,
+2. the method's descriptors there (:class:`Describer`: ORB, SIFT from :mod:`sand_jax.evaluation.baselines`,
    or a dense model through :class:`DenseDescriber`);
 3. stereo matches left -> right inside the epipolar band (``|dy| <= stereo_band``, disparity in
    ``[min_disparity, max_disparity]``) with the matcher of ``config.stereo_mode``, triangulated in
@@ -72,8 +72,8 @@ RIGID_TOLERANCE = 1e-4
 
 
 class Describer(Protocol):
-    """What the pipeline needs of a descriptor: :class:`sand_jax.baselines.ORB` and
-    :class:`~sand_jax.baselines.SIFT` are describers, and so is :class:`DenseDescriber`."""
+    """What the pipeline needs of a descriptor: :class:`sand_jax.evaluation.baselines.ORB` and
+    :class:`~sand_jax.evaluation.baselines.SIFT` are describers, and so is :class:`DenseDescriber`."""
 
     name: str
     binary: bool
@@ -390,7 +390,7 @@ def _refine_subpixel(image: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def _gray(image: np.ndarray) -> np.ndarray:
-    from sand_jax.baselines import to_gray_uint8
+    from sand_jax.evaluation.baselines import to_gray_uint8
 
     return to_gray_uint8(np.asarray(image))
 

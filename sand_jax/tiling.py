@@ -20,21 +20,21 @@ the whole map's size. :func:`features_tiled` therefore runs the network in three
 2. **The pyramid, globally**: pooling and the 1x1 conv-BN-ReLU of the whole ``layer4`` map
    (a few cells).
 3. **The decoder, per output tile**: :meth:`SandBranch.decode` on the tile's windows of the
-   stitched maps, its resizes (:class:`sand_jax.network.WholeMap`'s three) given the exact
-   global ``align_corners`` taps (:func:`sand_jax.resample.align_corners_taps`, as the network
+   stitched maps, its resizes (:class:`sand_jax.nn.network.WholeMap`'s three) given the exact
+   global ``align_corners`` taps (:func:`sand_jax.nn.resample.align_corners_taps`, as the network
    uses) restricted to the rows and columns the tile needs: the pyramid maps resized to the
    tile's 1/4-scale window, that window upsampled to the tile's 1/2-scale window (plus a 1-px
    border) for ``lastconv_0``, and the final resize to the tile's pixels. Nothing here depends
    on a receptive field: each tile's output is computed from exactly the inputs and weights
    the whole-image network uses for those pixels.
 
-Every stage is the network's own code: :class:`sand_jax.network.SandBranch`'s methods
+Every stage is the network's own code: :class:`sand_jax.nn.network.SandBranch`'s methods
 (:meth:`~SandBranch.stem`, :meth:`~SandBranch.residual_stage`, :meth:`~SandBranch.pyramid`,
 :meth:`~SandBranch.decode`) applied with ``module.apply(variables, ..., method=...)``; this
 module only plans crops and tiles, slices and stitches.
 
 Where the result differs from the untiled map, it does so by float rounding only: the
-network fuses the upsample to 1/2 scale into ``lastconv_0`` (:func:`sand_jax.resample.upsample_conv3x3`,
+network fuses the upsample to 1/2 scale into ``lastconv_0`` (:func:`sand_jax.nn.resample.upsample_conv3x3`,
 whose taps are static, one compiled program per tile), a tile upsamples and then convolves,
 and XLA may block a convolution of another shape differently (measured: about 1e-6 of the
 map's largest value).
@@ -58,12 +58,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sand_jax.conv import DEFAULT_CONV_IMPL, check_impl
-from sand_jax.inputs import check_values, n_dims_of, prepare_images
-from sand_jax.network import DEFAULT_PADDING, STAGES, SandBranch
+from sand_jax.nn.conv import DEFAULT_CONV_IMPL, check_impl
+from sand_jax.nn.inputs import check_values, n_dims_of, prepare_images
+from sand_jax.nn.network import DEFAULT_PADDING, STAGES, SandBranch
 # The gather-sum every resize of the network runs (resample.Banded); called here with traced
 # taps, so that one compiled decoder serves every tile of a size.
-from sand_jax.resample import _gather_sum, align_corners_taps
+from sand_jax.nn.resample import _gather_sum, align_corners_taps
 
 __all__ = ["ENCODER_STAGES", "MIN_TILE", "check_tile", "encoder_reach", "features_tiled", "stage_reach", "tile_plan"]
 
@@ -88,7 +88,7 @@ def stage_reach(stage: int) -> int:
     ``u`` of encoder stage ``stage`` (:data:`ENCODER_STAGES`) depends on its input.
 
     Walks the stage's 3x3 convolutions (``firstconv_0..2`` in stage 0, then two per residual
-    block of :data:`sand_jax.network.STAGES`; a shortcut never reaches further than its
+    block of :data:`sand_jax.nn.network.STAGES`; a shortcut never reaches further than its
     block's convolutions): a 3x3 convolution with dilation ``d`` on a map of stride ``s``
     (relative to the stage's input) adds ``d * s`` on each side.
     """
@@ -258,7 +258,7 @@ def _pyramid(variables, deep):
 
 
 class _TileResize:
-    """:class:`sand_jax.network.WholeMap`'s three resizes for one output tile: the whole
+    """:class:`sand_jax.nn.network.WholeMap`'s three resizes for one output tile: the whole
     map's align-corners taps (:func:`_axis_taps`), restricted to the rows and columns the
     tile needs and indexed relative to its windows (traced arrays: one compiled decoder per
     window size). ``taps``: ``pyr_h, pyr_w`` (per pyramid branch: its resize to the 1/4

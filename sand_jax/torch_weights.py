@@ -1,5 +1,5 @@
 """The published PyTorch SAND weights as Flax variables: the key map from the reference
-implementation's state dict to :class:`sand_jax.network.SandBranch`'s variables, and the
+implementation's state dict to :class:`sand_jax.nn.network.SandBranch`'s variables, and the
 reader of its ``.pth`` files (:func:`load_torch`; torch is imported only there, so the rest
 of the library never needs it). The names are re-exported by :mod:`sand_jax.checkpoint`.
 """
@@ -16,7 +16,7 @@ import numpy as np
 from sand_jax._api import Variables, init
 from sand_jax._errors import CheckpointError
 from sand_jax._errors import one_line as _one_line
-from sand_jax.network import POOL_BRANCHES, STAGES
+from sand_jax.nn.network import POOL_BRANCHES, STAGES
 
 __all__ = ["load_torch", "torch_key_map", "variables_from_state_dict"]
 

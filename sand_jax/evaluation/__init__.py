@@ -1,18 +1,27 @@
 """Held-out evaluation of dense descriptors: distance distributions (paper table 1), dense
 nearest-neighbour matching (PCK) and keypoint matching (MMA, homography accuracy).
 
-This module is the public home of the evaluation protocol; each job lives in its own module and
+This package is the public home of the evaluation; each job lives in its own module of it and
 is re-exported here unchanged:
 
-- :mod:`sand_jax.eval_points`: the method protocol (:class:`Method`, :class:`DenseModel`) and the
+- :mod:`.eval_points`: the method protocol (:class:`Method`, :class:`DenseModel`) and the
   shared points every method is scored on (:class:`EvalPoints`, :func:`draw_points`);
-- :mod:`sand_jax.distances`: table-1 distance distributions (:func:`distance_table`,
+- :mod:`.distances`: table-1 distance distributions (:func:`distance_table`,
   :func:`evaluate_distances`, ...);
-- :mod:`sand_jax.neighbours`: exact nearest-neighbour search in bounded memory;
-- :mod:`sand_jax.dense_matching`: PCK of dense nearest-neighbour matching;
-- :mod:`sand_jax.keypoint_matching`: keypoint MMA and homography accuracy.
+- :mod:`.neighbours`: exact nearest-neighbour search in bounded memory;
+- :mod:`.dense_matching`: PCK of dense nearest-neighbour matching;
+- :mod:`.keypoint_matching`: keypoint MMA and homography accuracy;
+- :mod:`.metrics`, :mod:`.baselines`: the metrics; the ORB / SIFT / patch baselines;
+- :mod:`.protocol`: the held-out protocol (seed, sets, a run's dense function); its names are
+  not re-exported here (as before the package existed): ``sand_jax.evaluation.protocol``.
 
-A *method* is anything with the descriptor protocol of :mod:`sand_jax.baselines`:
+The functions :func:`dense_matching` and :func:`keypoint_matching` share their modules' names:
+``sand_jax.evaluation.dense_matching`` is the function, as before the package existed, and
+``from sand_jax.evaluation.dense_matching import ...`` reaches the module (library code imports
+that way). The flat paths ``sand_jax.protocol``, ``sand_jax.metrics``, ... are aliases of these
+modules (``sand_jax._MOVED``).
+
+A *method* is anything with the descriptor protocol of :mod:`sand_jax.evaluation.baselines`:
 ``describe(image, points) -> (values (M, D), valid (M,))``, ``dense(image) -> (values (H, W, D),
 valid (H, W))``, a ``binary`` flag (packed bits, Hamming distance; else floats, Euclidean) and a
 ``name``. :class:`DenseModel` wraps a network (any ``image -> dense`` function) in it.
@@ -29,23 +38,23 @@ Memory: every descriptor-distance computation is chunked (``max_elements`` float
 
 from __future__ import annotations
 
-from sand_jax.dense_matching import dense_matching
-from sand_jax.distances import (
+from sand_jax.evaluation.dense_matching import dense_matching
+from sand_jax.evaluation.distances import (
     Distances,
     collect_distances,
     distance_table,
     evaluate_distances,
     summarize_distances,
 )
-from sand_jax.eval_points import DEFAULT_STRATEGIES, DenseModel, EvalPoints, Method, draw_points
-from sand_jax.keypoint_matching import (
+from sand_jax.evaluation.eval_points import DEFAULT_STRATEGIES, DenseModel, EvalPoints, Method, draw_points
+from sand_jax.evaluation.keypoint_matching import (
     detect_keypoints,
     fit_homography,
     keypoint_matching,
     mutual_nearest_neighbours,
 )
 # DEFAULT_MAX_ELEMENTS stays importable from here, outside __all__ as before.
-from sand_jax.neighbours import (
+from sand_jax.evaluation.neighbours import (
     DEFAULT_MAX_ELEMENTS,  # noqa: F401
     nearest_in_window,
     nearest_neighbours,

@@ -7,7 +7,7 @@ Every descriptor baseline is an object with
   (x right, y down, pixel centres at integers);
 * ``dense(image) -> (values (H, W, D), valid (H, W))``: the same descriptor at every pixel;
 * ``binary``: True when ``values`` are packed bits compared by Hamming distance
-  (:func:`sand_jax.metrics.hamming`), False for float vectors compared by Euclidean distance.
+  (:func:`sand_jax.evaluation.metrics.hamming`), False for float vectors compared by Euclidean distance.
 
 Sub-pixel points. OpenCV's ORB and SIFT descriptors are centred on ``cvRound(pt)``, so both are
 computed at the *rounded* points; raw patches are sampled bilinearly at the exact points.

@@ -16,10 +16,10 @@ from typing import Any
 
 import numpy as np
 
-from sand_jax import metrics
+from sand_jax.evaluation import metrics
 from sand_jax.data.record import PairRecord
-from sand_jax.eval_points import Method, check_records
-from sand_jax.neighbours import DEFAULT_MAX_ELEMENTS, nearest_in_window, nearest_neighbours
+from sand_jax.evaluation.eval_points import Method, check_records
+from sand_jax.evaluation.neighbours import DEFAULT_MAX_ELEMENTS, nearest_in_window, nearest_neighbours
 
 __all__ = ["dense_matching"]
 
@@ -55,7 +55,7 @@ def dense_matching(
     scores ``inf`` (never correct).
 
     Args:
-      method: a :class:`~sand_jax.eval_points.Method`.
+      method: a :class:`~sand_jax.evaluation.eval_points.Method`.
       records: held-out records.
       radius: local search radius in pixels.
       thresholds: ``(T,)`` PCK thresholds in pixels.

@@ -3,8 +3,8 @@ Features", CVPR 2019: the mean positive distance mu+, the mean negative distance
 (the probability that a negative is farther than its own positive) per negative strategy.
 
 :func:`collect_distances` scores one method at the shared points of
-:func:`sand_jax.eval_points.draw_points`; :func:`summarize_distances` turns the pooled distances
-into a table row (:func:`sand_jax.metrics.distance_stats`); :func:`distance_table` does both for
+:func:`sand_jax.evaluation.eval_points.draw_points`; :func:`summarize_distances` turns the pooled distances
+into a table row (:func:`sand_jax.evaluation.metrics.distance_stats`); :func:`distance_table` does both for
 several methods on the very same points, and :func:`evaluate_distances` for one network.
 """
 
@@ -16,9 +16,9 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-from sand_jax import metrics
+from sand_jax.evaluation import metrics
 from sand_jax.data.record import PairRecord
-from sand_jax.eval_points import DEFAULT_STRATEGIES, DenseModel, EvalPoints, Method, draw_points
+from sand_jax.evaluation.eval_points import DEFAULT_STRATEGIES, DenseModel, EvalPoints, Method, draw_points
 
 __all__ = [
     "Distances",
@@ -57,10 +57,10 @@ def collect_distances(
     """Distances of ``method`` at the shared ``points``.
 
     Args:
-      method: a :class:`~sand_jax.eval_points.Method`.
+      method: a :class:`~sand_jax.evaluation.eval_points.Method`.
       records: the records the points were drawn for.
-      points: one :class:`~sand_jax.eval_points.EvalPoints` per record (from
-        :func:`~sand_jax.eval_points.draw_points`).
+      points: one :class:`~sand_jax.evaluation.eval_points.EvalPoints` per record (from
+        :func:`~sand_jax.evaluation.eval_points.draw_points`).
 
     Returns:
       :class:`Distances` pooled over the records: ``(N,)`` positives and ``(N, n)`` negatives per

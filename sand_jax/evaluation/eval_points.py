@@ -1,6 +1,6 @@
 """What every evaluation shares: the method protocol and the points all methods are scored on.
 
-A *method* is anything with the descriptor protocol of :mod:`sand_jax.baselines` (see
+A *method* is anything with the descriptor protocol of :mod:`sand_jax.evaluation.baselines` (see
 :class:`Method`); :class:`DenseModel` wraps a network (any ``image -> dense`` function) in it, so
 the SAND network and the ORB/SIFT/patch baselines are evaluated by the same code.
 
@@ -22,7 +22,7 @@ import jax
 import numpy as np
 
 from sand_jax import mining
-from sand_jax.baselines import bilinear
+from sand_jax.evaluation.baselines import bilinear
 from sand_jax.data.record import PairRecord
 
 __all__ = [

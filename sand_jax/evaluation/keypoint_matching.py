@@ -6,7 +6,7 @@ to every method, matched by mutual nearest neighbours of the method's descriptor
 (:func:`mutual_nearest_neighbours`), and a match is correct at ``t`` px when the ground-truth
 homography (:func:`fit_homography`) maps its first keypoint within ``t`` px of the second (MMA).
 The homography estimated from the matches by RANSAC is scored by its mean corner error, as in
-DeTone et al., "SuperPoint", CVPR Workshops 2018 (:func:`sand_jax.metrics.homography_corner_error`).
+DeTone et al., "SuperPoint", CVPR Workshops 2018 (:func:`sand_jax.evaluation.metrics.homography_corner_error`).
 """
 
 from __future__ import annotations
@@ -17,12 +17,12 @@ from typing import Any
 import cv2
 import numpy as np
 
-from sand_jax import metrics
-from sand_jax.baselines import to_gray_uint8
+from sand_jax.evaluation import metrics
+from sand_jax.evaluation.baselines import to_gray_uint8
 from sand_jax.data.record import PairRecord
-from sand_jax.eval_points import Method, check_records
+from sand_jax.evaluation.eval_points import Method, check_records
 from sand_jax.geometry import apply_homography
-from sand_jax.neighbours import nearest_neighbours
+from sand_jax.evaluation.neighbours import nearest_neighbours
 
 __all__ = ["detect_keypoints", "fit_homography", "keypoint_matching", "mutual_nearest_neighbours"]
 
@@ -135,7 +135,7 @@ def keypoint_matching(
     on the matches gives the estimate scored by its mean corner error.
 
     Args:
-      method: a :class:`~sand_jax.eval_points.Method`.
+      method: a :class:`~sand_jax.evaluation.eval_points.Method`.
       records: homography-related records.
       keypoints: optional ``(k1 (K1, 2), k2 (K2, 2))`` per record, instead of detecting them.
       max_keypoints: corners detected per image when ``keypoints`` is None.

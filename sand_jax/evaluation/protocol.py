@@ -28,7 +28,7 @@ from sand_jax.data.homography import HomographyPairs
 from sand_jax.data.middlebury import middlebury_pairs
 from sand_jax.data.photos import HELDOUT_PHOTOS
 from sand_jax.data.record import PairRecord, PairSource
-from sand_jax.distances import evaluate_distances
+from sand_jax.evaluation.distances import evaluate_distances
 
 __all__ = [
     "EVAL_SEED",
@@ -134,7 +134,7 @@ def score(
     n_negatives: int,
     seed: int = EVAL_SEED,
 ) -> dict[str, dict[str, Any]]:
-    """Table-1 distance statistics (:func:`sand_jax.distances.evaluate_distances`) of one
+    """Table-1 distance statistics (:func:`sand_jax.evaluation.distances.evaluate_distances`) of one
     network on every named set, with the negatives drawn from ``seed``."""
     return {
         name: evaluate_distances(dense_fn, records, key=jax.random.key(seed), n_negatives=n_negatives)

@@ -30,7 +30,7 @@ Where the paper is silent:
   ``sum_d d * softmax_d(s)`` of the network's score ``s`` (PSMNet's ``softmax(c)``, which the
   network learns as a similarity; :func:`soft_argmin` is the same of ``-cost``).
 - Initialisation as PSMNet: conv kernels normal with std ``sqrt(2 / (27 * out_channels))``,
-  BN scale 1 and bias 0. Batch norm is :class:`sand_jax.network.BatchNorm` (PyTorch's).
+  BN scale 1 and bias 0. Batch norm is :class:`sand_jax.nn.network.BatchNorm` (PyTorch's).
 """
 
 from __future__ import annotations
@@ -44,8 +44,8 @@ import numpy as np
 
 from sand_jax.heads.conv3d import conv3x3x3, conv_transpose3x3x3
 from sand_jax.heads.cost_volume import POOLINGS, cost_volume
-from sand_jax.network import BatchNorm
-from sand_jax.resample import resize_axis_align_corners
+from sand_jax.nn.network import BatchNorm
+from sand_jax.nn.resample import resize_axis_align_corners
 
 __all__ = [
     "DisparityNet", "Hourglass", "StackedHourglass", "check_sizes", "disparity_regression",

@@ -20,7 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sand_jax import checkpoint, metrics
+from sand_jax import checkpoint
+from sand_jax.evaluation import metrics
 from sand_jax.heads.cost_volume import downsample_features
 from sand_jax.heads.hourglass import DisparityNet
 from sand_jax.heads.segmentation import SegmentationNet

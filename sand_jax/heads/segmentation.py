@@ -25,7 +25,7 @@ import numpy as np
 from sand_jax.heads.cost_volume import POOLINGS, cost_volume
 from sand_jax.heads.hourglass import StackedHourglass, check_sizes
 from sand_jax.heads.losses import IGNORE_LABEL
-from sand_jax.resample import resize_align_corners
+from sand_jax.nn.resample import resize_align_corners
 
 __all__ = ["SegmentationNet", "confusion_matrix", "iou"]
 

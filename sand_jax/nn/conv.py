@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from sand_jax import onednn
+from sand_jax.nn import onednn
 
 _DN = ("NHWC", "HWIO", "NHWC")
 # ``custom``: the reformulated weight gradient (the default); ``xla``: XLA's own autodiff;
@@ -181,7 +181,7 @@ def _warn_no_onednn(reason: str) -> None:
 
 
 def _bf16_on_cpu(x, w, stride, dilation, padding, xla_fn):
-    """A bfloat16 convolution with a float32 result: oneDNN's (sand_jax.onednn) when compiled
+    """A bfloat16 convolution with a float32 result: oneDNN's (sand_jax.nn.onednn) when compiled
     for a CPU and the custom calls are available (its float32 accumulator, unrounded: batch
     norm reads float32 anyway, and a rounded result would cost a separate convert pass
     before each batch norm's reductions), ``xla_fn`` rounded to bfloat16 and widened on other
@@ -199,7 +199,7 @@ def _bf16_on_cpu(x, w, stride, dilation, padding, xla_fn):
 
 
 def _float32_on_cpu(x, w, stride, dilation, padding):
-    """A float32 convolution through oneDNN (``sand_jax.onednn``) where the program is compiled
+    """A float32 convolution through oneDNN (``sand_jax.nn.onednn``) where the program is compiled
     for a CPU and the custom calls build here, else ``custom`` (GPUs, no oneDNN or compiler).
 
     Why: XLA:CPU's own float32 convolution gradients are slow under its default options
@@ -220,7 +220,7 @@ def conv2d(x, w, stride: int = 1, dilation: int = 1, padding=None, impl: str = "
     ``impl`` in :data:`CONV_IMPLS` picks the weight gradient (the forward is the same).
 
     A bfloat16 ``x`` with ``impl='custom'`` runs, on a CPU, all three convolutions of its
-    gradient in oneDNN (:mod:`sand_jax.onednn`: XLA:CPU would widen them to float32), with
+    gradient in oneDNN (:mod:`sand_jax.nn.onednn`: XLA:CPU would widen them to float32), with
     the same semantics (operands rounded to bfloat16, float32 accumulation, float32 weight
     gradient); where oneDNN is not available it warns once and keeps XLA's path.
     ``impl='onednn'`` does the same for float32 (forward, input and weight gradient in oneDNN

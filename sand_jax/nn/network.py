@@ -32,7 +32,7 @@ published PyTorch weights are kept exactly:
 - average pooling has window = stride and floors the output size.
 
 Two rewrites are exact up to float rounding (both operations are linear): the upsample to 1/2
-scale is fused into ``lastconv_0`` (``sand_jax.resample.upsample_conv3x3``), and the final 1x1
+scale is fused into ``lastconv_0`` (``sand_jax.nn.resample.upsample_conv3x3``), and the final 1x1
 conv runs before the last upsample when it shrinks the channels. Where a pooling window is
 longer than the 1/4-scale map, the port pools the whole axis (the published network fails).
 
@@ -47,8 +47,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sand_jax.conv import DEFAULT_CONV_IMPL, check_impl, conv2d
-from sand_jax.resample import resize_align_corners, resize_axis_align_corners, upsample_conv3x3
+from sand_jax.nn.conv import DEFAULT_CONV_IMPL, check_impl, conv2d
+from sand_jax.nn.resample import resize_align_corners, resize_axis_align_corners, upsample_conv3x3
 
 # PyTorch's BatchNorm2d defaults, as the published network was trained with.
 BN_EPSILON = 1e-5
@@ -89,7 +89,7 @@ class BatchNorm(nn.Module):
         ra_var = self.variable("batch_stats", "var", lambda: jnp.ones((features,), jnp.float32))
         # Statistics and normalisation in float32 whatever the compute dtype (a no-op cast in
         # float32); the output is float32 too: with bfloat16 compute only the operands of the
-        # next convolution are rounded (sand_jax.precision).
+        # next convolution are rounded (sand_jax.nn.precision).
         x32 = x.astype(jnp.float32)
         if train:
             axes = tuple(range(x.ndim - 1))
@@ -110,8 +110,8 @@ class Conv(nn.Module):
     """A bias-free square convolution with PyTorch's padding (``dilation * (k - 1) // 2``).
 
     Same variables as ``nn.Conv(use_bias=False)``: ``params/kernel`` of shape HWIO. The
-    convolution is :func:`sand_jax.conv.conv2d` (``lax.conv_general_dilated`` forward) with
-    the implementation ``conv_impl`` (:data:`sand_jax.conv.CONV_IMPLS`): ``'onednn'`` (the
+    convolution is :func:`sand_jax.nn.conv.conv2d` (``lax.conv_general_dilated`` forward) with
+    the implementation ``conv_impl`` (:data:`sand_jax.nn.conv.CONV_IMPLS`): ``'onednn'`` (the
     default: float32 through oneDNN on CPUs), ``'custom'`` (reformulated for XLA:CPU) or ``'xla'``
     (XLA's own). The choice changes no variable; forward values agree to float rounding.
 
@@ -125,7 +125,7 @@ class Conv(nn.Module):
     stride: int = 1
     dilation: int = 1
     # (H, W): first resize the input to (H, W) (align corners), fused exactly into a 3x3,
-    # stride-1 convolution by sand_jax.resample.upsample_conv3x3.
+    # stride-1 convolution by sand_jax.nn.resample.upsample_conv3x3.
     upsample_to: tuple[int, int] | None = None
     conv_impl: str = DEFAULT_CONV_IMPL
     dtype: str | None = None
@@ -269,11 +269,11 @@ class SandBranch(nn.Module):
       bn_momentum: running-statistics momentum of every BatchNorm in training mode (Flax
         convention; 0.9 is PyTorch's default 0.1).
       conv_impl: the implementation of every convolution and its gradients, one of
-        :data:`sand_jax.conv.CONV_IMPLS` (:mod:`sand_jax.conv`); no variable depends on it,
+        :data:`sand_jax.nn.conv.CONV_IMPLS` (:mod:`sand_jax.nn.conv`); no variable depends on it,
         and the outputs agree to float rounding.
       dtype: the compute dtype, ``'float32'`` (the default, the published arithmetic) or
         ``'bfloat16'`` (mixed precision: what stays float32 is listed in
-        :mod:`sand_jax.precision`). The variables are float32 either way, and so is the output.
+        :mod:`sand_jax.nn.precision`). The variables are float32 either way, and so is the output.
 
     ``__call__`` is the network. Its stages are methods too, for callers that run them apart
     (:mod:`sand_jax.tiling`, through ``module.apply(variables, ..., method=...)``):
@@ -369,7 +369,7 @@ class SandBranch(nn.Module):
             [raw, deep, resized["branch4"], resized["branch3"], resized["branch2"], resized["branch1"]],
             axis=-1,
         )
-        # WholeMap runs the upsample to 1/2 scale and the 3x3 conv fused (sand_jax.resample):
+        # WholeMap runs the upsample to 1/2 scale and the 3x3 conv fused (sand_jax.nn.resample):
         # the 320-channel upsampled map, the largest activation of the network, is never formed.
         x = resize.upsample_conv(self.lastconv_0, x, skip, train)
         x = self.lastconv_1(x)

@@ -10,12 +10,12 @@ AVX512-BF16. Activations stay in XLA's NHWC buffers (oneDNN reads them in place)
 
 Where it comes from: oneDNN is the ``onednn-cpu-gomp`` wheel (a default dependency on x86-64
 Linux; the ``cpu-bf16`` extra names the same pins), its headers ``onednn-devel-cpu-gomp``. The
-custom calls (``sand_jax/csrc/onednn_conv.cc``) are compiled with the system's C++ compiler
+custom calls (``sand_jax/nn/csrc/onednn_conv.cc``) are compiled with the system's C++ compiler
 (``$CXX``, else ``g++``) on first use, against the installed jaxlib's FFI headers, into
 ``$SAND_JAX_CACHE`` (default ``~/.cache/sand_jax``), named by a digest of the source, the
 compiler command and the jaxlib version, so a changed source or jaxlib gets its own build.
 :func:`unavailable` says why the path cannot be used (no oneDNN, no compiler, a failed
-build); the network then keeps XLA's convolutions (``sand_jax.conv``).
+build); the network then keeps XLA's convolutions (``sand_jax.nn.conv``).
 
 Semantics equal ``lax.conv_general_dilated`` on the same operands with float32
 accumulation: the forward and input gradient are rounded once to the operands' type, the

@@ -33,12 +33,12 @@ float32's).
 Speed: on GPUs bfloat16 is the normal way to train (XLA runs bfloat16 convolutions
 natively there). On XLA:CPU (jaxlib 0.10.2) it would not be faster: XLA widens every
 bfloat16 convolution to float32 between two converts. So on a CPU every bfloat16
-convolution and both of its gradients are custom calls into oneDNN (:mod:`sand_jax.onednn`,
+convolution and both of its gradients are custom calls into oneDNN (:mod:`sand_jax.nn.onednn`,
 a default dependency on x86-64 Linux), which runs them on AMX / AVX512-BF16 with float32 accumulation;
-:func:`sand_jax.conv.conv2d` picks it per platform (``lax.platform_dependent``), so one
+:func:`sand_jax.nn.conv.conv2d` picks it per platform (``lax.platform_dependent``), so one
 traced program still lowers for a GPU. Where oneDNN cannot be built it warns once and keeps
 XLA's widened path. The decoder's fused upsample-convolution is a bfloat16 x bfloat16 ->
-float32 matmul, which XLA:CPU runs natively (:func:`sand_jax.resample.upsample_conv3x3` with
+float32 matmul, which XLA:CPU runs natively (:func:`sand_jax.nn.resample.upsample_conv3x3` with
 ``operand_dtype``).
 
 Float32 needs no options either: with the library's default ``conv_impl='onednn'`` every
@@ -49,7 +49,7 @@ returns the XLA options of the trainer's step for a crop size, which matter for
 ``conv_impl='custom'`` (XLA's own float32 convolutions: ``train.main``'s default, kept for
 the arithmetic of recorded runs), 2x faster with them than under XLA's defaults::
 
-    opts = sand_jax.precision.compiler_options((256, 512))
+    opts = sand_jax.nn.precision.compiler_options((256, 512))
     grad = jax.jit(jax.grad(loss), compiler_options=opts)   # for conv_impl="custom"
 """
 
@@ -60,7 +60,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from sand_jax.network import DEFAULT_PADDING
+from sand_jax.nn.network import DEFAULT_PADDING
 
 # The compute dtypes the network accepts (float16 is not offered: its exponent range needs
 # loss scaling and XLA:CPU has no fast float16 path).

@@ -151,7 +151,7 @@ def upsample_conv3x3(x: jax.Array, w: jax.Array, out_hw, operand_dtype=None) -> 
         precision. A low-precision dtype (bfloat16): both operands are cast to it and the
         product has a float32 result (``preferred_element_type``: XLA:CPU runs that natively,
         where it widens a bfloat16 product with a bfloat16 result to float32); the resizes and
-        tap sums then run in float32 (``sand_jax.precision``).
+        tap sums then run in float32 (``sand_jax.nn.precision``).
 
     Returns:
       ``(B, H, W, Co)``.
