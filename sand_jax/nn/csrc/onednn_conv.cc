@@ -239,6 +239,24 @@ memory Kernel(const Cached& c, const Descs& d, void* data, dnnl::stream& s) {
   return wk;
 }
 
+// Runs ``f(stream)`` under the process-wide execution lock, then waits for the stream.
+template <typename F>
+ffi::Error Serially(F f) {
+  std::lock_guard<std::mutex> serial(execute_mutex);
+  dnnl::stream& s = Stream();
+  f(s);
+  s.wait();
+  return ffi::Error::Success();
+}
+
+// The forward-training primitive descriptor a backward one is made from (oneDNN's hint).
+dnnl::convolution_forward::primitive_desc ForwardHint(const memory::desc& src, const memory::desc& wei,
+                                                      const memory::desc& dst, const Geometry& g) {
+  return dnnl::convolution_forward::primitive_desc(
+      Engine(), dnnl::prop_kind::forward_training, dnnl::algorithm::convolution_direct, src, wei, dst,
+      g.strides(), g.dilates(), g.pad_l(), g.pad_r());
+}
+
 ffi::Error ConvForward(ffi::AnyBuffer x, ffi::AnyBuffer w, ffi::Result<ffi::AnyBuffer> y,
                        int64_t sh, int64_t sw, int64_t dh, int64_t dw, int64_t pt, int64_t pb,
                        int64_t pl, int64_t pr, int64_t blocked) {
@@ -259,15 +277,13 @@ ffi::Error ConvForward(ffi::AnyBuffer x, ffi::AnyBuffer w, ffi::Result<ffi::AnyB
       return Cached{dnnl::convolution_forward(pd), pd.weights_desc(), pd.weights_desc() != d.wei_user,
                     pd.scratchpad_desc(), pd.src_desc(), pd.dst_desc()};
     });
-    std::lock_guard<std::mutex> serial(execute_mutex);
-    dnnl::stream& s = Stream();
-    memory src = ReadAs(c->src, d.src, x.untyped_data(), src_scratch, s);
-    memory dst = WriteTo(c->dst, d.dst, y->untyped_data(), dst_scratch);
-    memory wk = Kernel(*c, d, w.untyped_data(), s);
-    Enqueue(*c, s, {{DNNL_ARG_SRC, src}, {DNNL_ARG_WEIGHTS, wk}, {DNNL_ARG_DST, dst}});
-    WriteBack(dst, d.dst, y->untyped_data(), s);
-    s.wait();
-    return ffi::Error::Success();
+    return Serially([&](dnnl::stream& s) {
+      memory src = ReadAs(c->src, d.src, x.untyped_data(), src_scratch, s);
+      memory dst = WriteTo(c->dst, d.dst, y->untyped_data(), dst_scratch);
+      memory wk = Kernel(*c, d, w.untyped_data(), s);
+      Enqueue(*c, s, {{DNNL_ARG_SRC, src}, {DNNL_ARG_WEIGHTS, wk}, {DNNL_ARG_DST, dst}});
+      WriteBack(dst, d.dst, y->untyped_data(), s);
+    });
   });
 }
 
@@ -284,24 +300,19 @@ ffi::Error ConvBackwardData(ffi::AnyBuffer dy, ffi::AnyBuffer w, ffi::Result<ffi
                    blocked);
     auto c = Lookup(key, [&] {
       memory::desc src = Activation(d.src, blocked), dst = Activation(d.dst, blocked);
-      dnnl::convolution_forward::primitive_desc hint(
-          Engine(), dnnl::prop_kind::forward_training, dnnl::algorithm::convolution_direct,
-          src, d.wei_any, dst, g.strides(), g.dilates(), g.pad_l(), g.pad_r());
       dnnl::convolution_backward_data::primitive_desc pd(
           Engine(), dnnl::algorithm::convolution_direct, src, d.wei_any, dst, g.strides(),
-          g.dilates(), g.pad_l(), g.pad_r(), hint, UserScratchpad());
+          g.dilates(), g.pad_l(), g.pad_r(), ForwardHint(src, d.wei_any, dst, g), UserScratchpad());
       return Cached{dnnl::convolution_backward_data(pd), pd.weights_desc(), pd.weights_desc() != d.wei_user,
                     pd.scratchpad_desc(), pd.diff_src_desc(), pd.diff_dst_desc()};
     });
-    std::lock_guard<std::mutex> serial(execute_mutex);
-    dnnl::stream& s = Stream();
-    memory diff_dst = ReadAs(c->dst, d.dst, dy.untyped_data(), dst_scratch, s);
-    memory diff_src = WriteTo(c->src, d.src, dx->untyped_data(), src_scratch);
-    memory wk = Kernel(*c, d, w.untyped_data(), s);
-    Enqueue(*c, s, {{DNNL_ARG_DIFF_DST, diff_dst}, {DNNL_ARG_WEIGHTS, wk}, {DNNL_ARG_DIFF_SRC, diff_src}});
-    WriteBack(diff_src, d.src, dx->untyped_data(), s);
-    s.wait();
-    return ffi::Error::Success();
+    return Serially([&](dnnl::stream& s) {
+      memory diff_dst = ReadAs(c->dst, d.dst, dy.untyped_data(), dst_scratch, s);
+      memory diff_src = WriteTo(c->src, d.src, dx->untyped_data(), src_scratch);
+      memory wk = Kernel(*c, d, w.untyped_data(), s);
+      Enqueue(*c, s, {{DNNL_ARG_DIFF_DST, diff_dst}, {DNNL_ARG_WEIGHTS, wk}, {DNNL_ARG_DIFF_SRC, diff_src}});
+      WriteBack(diff_src, d.src, dx->untyped_data(), s);
+    });
   });
 }
 
@@ -321,26 +332,21 @@ ffi::Error ConvBackwardWeights(ffi::AnyBuffer x, ffi::AnyBuffer dy, ffi::Result<
       memory::desc src = Activation(d.src, blocked), dst = Activation(d.dst, blocked);
       // The forward hint is in the operands' type (its kernel type is the activations').
       memory::desc wei_hint(d.wei_any.get_dims(), xt, tag::any);
-      dnnl::convolution_forward::primitive_desc hint(
-          Engine(), dnnl::prop_kind::forward_training, dnnl::algorithm::convolution_direct,
-          src, wei_hint, dst, g.strides(), g.dilates(), g.pad_l(), g.pad_r());
       dnnl::convolution_backward_weights::primitive_desc pd(
           Engine(), dnnl::algorithm::convolution_direct, src, d.wei_any, dst, g.strides(),
-          g.dilates(), g.pad_l(), g.pad_r(), hint, UserScratchpad());
+          g.dilates(), g.pad_l(), g.pad_r(), ForwardHint(src, wei_hint, dst, g), UserScratchpad());
       return Cached{dnnl::convolution_backward_weights(pd), pd.diff_weights_desc(),
                     pd.diff_weights_desc() != d.wei_user, pd.scratchpad_desc(), pd.src_desc(),
                     pd.diff_dst_desc()};
     });
-    std::lock_guard<std::mutex> serial(execute_mutex);
-    dnnl::stream& s = Stream();
-    memory src = ReadAs(c->src, d.src, x.untyped_data(), src_scratch, s);
-    memory diff_dst = ReadAs(c->dst, d.dst, dy.untyped_data(), dst_scratch, s);
-    memory wu(d.wei_user, Engine(), dw_out->untyped_data());
-    memory wk = c->reorder ? memory(c->wei, Engine(), kernel_scratch.get(c->wei.get_size())) : wu;
-    Enqueue(*c, s, {{DNNL_ARG_SRC, src}, {DNNL_ARG_DIFF_DST, diff_dst}, {DNNL_ARG_DIFF_WEIGHTS, wk}});
-    if (c->reorder) dnnl::reorder(wk, wu).execute(s, wk, wu);
-    s.wait();
-    return ffi::Error::Success();
+    return Serially([&](dnnl::stream& s) {
+      memory src = ReadAs(c->src, d.src, x.untyped_data(), src_scratch, s);
+      memory diff_dst = ReadAs(c->dst, d.dst, dy.untyped_data(), dst_scratch, s);
+      memory wu(d.wei_user, Engine(), dw_out->untyped_data());
+      memory wk = c->reorder ? memory(c->wei, Engine(), kernel_scratch.get(c->wei.get_size())) : wu;
+      Enqueue(*c, s, {{DNNL_ARG_SRC, src}, {DNNL_ARG_DIFF_DST, diff_dst}, {DNNL_ARG_DIFF_WEIGHTS, wk}});
+      if (c->reorder) dnnl::reorder(wk, wu).execute(s, wk, wu);
+    });
   });
 }
 
