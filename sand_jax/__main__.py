@@ -25,6 +25,13 @@ import logging
 import sys
 from collections.abc import Sequence
 
+from sand_jax import describe, export, models
+from sand_jax.checkpoint import CheckpointError
+from sand_jax.describe import MAX_BATCH_PIXELS, MAX_BATCH_SIZE, MAX_KEYPOINTS
+from sand_jax.models import MODEL_HELP
+from sand_jax.nn.network import DEFAULT_PADDING
+from sand_jax.tiling import MIN_TILE
+
 PROG = "python -m sand_jax"
 MAX_PADDING = 512  # px of zero border: the published network's is 50; each side pads the whole image
 
@@ -60,10 +67,6 @@ def _positive(text: str) -> int:
 
 
 def _parser() -> argparse.ArgumentParser:
-    from sand_jax.describe import MAX_BATCH_PIXELS, MAX_BATCH_SIZE, MAX_KEYPOINTS
-    from sand_jax.models import MODEL_HELP
-    from sand_jax.tiling import MIN_TILE
-
     ap = _Parser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
@@ -125,8 +128,6 @@ def _fail(command: str, message: str) -> int:
 
 def _export_batch(dims: str | None, batch: int | None) -> int | None:
     """The export's batch (``None``: symbolic) from ``--dims`` and ``--batch``."""
-    from sand_jax import export
-
     if dims is None:
         return batch
     names = {d.strip().upper() for d in dims.split(",") if d.strip()}
@@ -143,10 +144,6 @@ def _export_batch(dims: str | None, batch: int | None) -> int | None:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from sand_jax import export, models
-    from sand_jax.checkpoint import CheckpointError
-    from sand_jax.nn.network import DEFAULT_PADDING
-
     if not args.onnx and not args.stablehlo:
         return _fail("export", "nothing to write: pass --onnx OUT.onnx and/or --stablehlo OUT")
     padding = DEFAULT_PADDING if args.padding is None else args.padding
@@ -179,10 +176,6 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _describe(args: argparse.Namespace) -> int:
-    from sand_jax import describe, models
-    from sand_jax.checkpoint import CheckpointError
-    from sand_jax.nn.network import DEFAULT_PADDING
-
     padding = DEFAULT_PADDING if args.padding is None else args.padding
     try:
         if not 0 <= padding <= MAX_PADDING:

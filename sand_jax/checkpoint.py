@@ -36,10 +36,12 @@ from typing import Any
 
 import jax
 import numpy as np
+import grain
 import orbax.checkpoint as ocp
 
 from sand_jax._errors import CheckpointError
 from sand_jax._errors import one_line as _one_line
+from sand_jax.data.pipeline import IteratorState
 # The PyTorch importer lives in its own module; its names stay importable from here.
 from sand_jax.torch_weights import load_torch, torch_key_map, variables_from_state_dict  # noqa: F401
 
@@ -262,10 +264,6 @@ def write_step(
         checksums=ocp.args.JsonSave(tree_checksums(state)),
     )
     if data_state is not None:
-        import grain
-
-        from sand_jax.data.pipeline import IteratorState
-
         items["data"] = grain.checkpoint.CheckpointSave(IteratorState(data_state))
     mngr.save(step, args=ocp.args.Composite(**items))
     mngr.wait_until_finished()
@@ -278,10 +276,6 @@ def read_data_state(mngr: ocp.CheckpointManager, step: int) -> dict[str, Any] | 
     where = f"{mngr.directory}/{step}"
     if not (Path(mngr.directory) / str(step) / "data").is_dir():
         return None
-    import grain
-
-    from sand_jax.data.pipeline import IteratorState
-
     try:
         restored = mngr.restore(
             step, args=ocp.args.Composite(data=grain.checkpoint.CheckpointRestore(IteratorState()))

@@ -44,8 +44,13 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from sand_jax import matching
+from sand_jax._api import features, n_dims_of, normalize_groups
 from sand_jax.atomic import atomic_path
+from sand_jax.data import formats
+from sand_jax.data.record import as_rgb_float
 from sand_jax.nn.network import DEFAULT_PADDING
+from sand_jax.tiling import check_tile, features_tiled
 
 __all__ = [
     "DescribeError",
@@ -125,8 +130,6 @@ class Options:
         if not 1 <= self.batch_size <= MAX_BATCH_SIZE:
             raise DescribeError(f"--batch-size must be 1..{MAX_BATCH_SIZE}, got {self.batch_size}")
         if self.tile is not None:
-            from sand_jax.tiling import check_tile
-
             try:
                 check_tile(self.tile)
             except ValueError as e:
@@ -257,9 +260,6 @@ def read_checked_image(path: str | os.PathLike) -> np.ndarray:
       ImageError: the float image's problem.
       sand_jax.data.record.DataError: a file that cannot be read or decoded.
     """
-    from sand_jax.data import formats
-    from sand_jax.data.record import as_rgb_float
-
     raw = formats._imread_raw(path)  # the reader's own decoding (and truncated-JPEG check)
     if raw.ndim == 3 and raw.shape[2] >= 3:
         raw = raw[:, :, 2::-1]  # BGR(A) -> RGB, as read_image
@@ -299,8 +299,6 @@ def describe_arrays(dense: np.ndarray, image: np.ndarray, options: Options) -> d
     if options.keypoints is None:
         k = options.stride
         return {"features": np.ascontiguousarray(dense[::k, ::k]).astype(dtype), **meta}
-    from sand_jax import matching
-
     detect = matching.detect_orb if options.detector == "orb" else matching.detect_gftt
     found = detect(image, max_keypoints=options.keypoints)[: options.keypoints]
     points = matching.keypoint_array(found)
@@ -312,9 +310,6 @@ def describe_arrays(dense: np.ndarray, image: np.ndarray, options: Options) -> d
 def _dense_batch(variables: Any, images: np.ndarray, options: Options, group_sizes, l2_normalize: bool) -> np.ndarray:
     """``(B, H, W, 3)`` -> ``(B, H, W, D)`` float32, tiled or not, normalised as the model's
     evaluation does."""
-    from sand_jax._api import features, normalize_groups
-    from sand_jax.tiling import features_tiled
-
     if options.tile is None:
         dense = features(variables, images, padding=options.padding)
     else:
@@ -375,8 +370,6 @@ def describe_files(
         batch (the network overflows: nothing is written); an output that cannot be written
         (naming it, with how many were written before it).
     """
-    from sand_jax._api import n_dims_of
-
     options.check()
     sizes = tuple(group_sizes) if group_sizes else (n_dims_of(variables),)
     summary = Summary()

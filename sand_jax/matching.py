@@ -60,6 +60,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sand_jax._api import sample
+from sand_jax.evaluation.baselines import to_gray_uint8  # OpenCV-side helpers live with the baselines
 
 __all__ = [
     "DEFAULT_MAX_ELEMENTS",
@@ -174,8 +175,6 @@ def describe(dense: jax.Array | np.ndarray, keypoints: Sequence[cv2.KeyPoint] | 
 
 
 def _gray(image: np.ndarray) -> np.ndarray:
-    from sand_jax.evaluation.baselines import to_gray_uint8  # OpenCV-side helpers live with the baselines
-
     return to_gray_uint8(np.asarray(image))
 
 

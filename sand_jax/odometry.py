@@ -41,6 +41,7 @@ import numpy as np
 
 from sand_jax import matching
 from sand_jax._api import sample
+from sand_jax.evaluation.baselines import to_gray_uint8
 
 __all__ = [
     "BASELINE_RANGE_M",
@@ -390,8 +391,6 @@ def _refine_subpixel(image: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def _gray(image: np.ndarray) -> np.ndarray:
-    from sand_jax.evaluation.baselines import to_gray_uint8
-
     return to_gray_uint8(np.asarray(image))
 
 

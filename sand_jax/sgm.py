@@ -88,6 +88,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sand_jax import stereo
+from sand_jax._api import normalize_groups
 
 __all__ = [
     "DEFAULT_PARAMS",
@@ -219,8 +220,6 @@ def sand_cost(
     Returns:
       ``(H, W, D)`` float32 in ``[-1, 1]``, ``+inf`` where ``x - d < 0``.
     """
-    from sand_jax._api import normalize_groups
-
     f1 = np.asarray(f1, np.float32)
     f2 = np.asarray(f2, np.float32)
     if f1.ndim != 3 or f1.shape != f2.shape:

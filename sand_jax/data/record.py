@@ -8,7 +8,12 @@ from __future__ import annotations
 
 from typing import NamedTuple, Protocol
 
+# OpenCV at module level: importing this module runs sand_jax/data/__init__.py, whose readers
+# load it anyway, so deferring it here saved nothing.
+import cv2
 import numpy as np
+
+from sand_jax.geometry import in_image_mask, scale_points
 
 
 class PairRecord(NamedTuple):
@@ -166,10 +171,6 @@ def rescale_pair(
     rule ``x' = (x + 0.5) * W' / W - 0.5`` (:func:`sand_jax.geometry.scale_points`), and
     matches that leave either resized image are dropped. Shrinking uses ``cv2.INTER_AREA``.
     """
-    import cv2  # Local: the record module itself stays numpy-only.
-
-    from sand_jax.geometry import in_image_mask, scale_points
-
     if not scale > 0:
         raise ValueError(f"scale must be > 0; got {scale}")
     h, w = image1.shape[:2]

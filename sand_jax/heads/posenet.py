@@ -275,8 +275,6 @@ def load_run(path: str | os.PathLike, step: int | None = None) -> PoseRun:
     ``checkpoints/<step>`` folders through :func:`sand_jax.checkpoint.load_state` (kind
     ``posenet``, every array checked against its digest). Raises
     :class:`sand_jax.checkpoint.CheckpointError` (one line) for anything else."""
-    from sand_jax import checkpoint as ckpt
-
     state, config = ckpt.load_state(path, step, kind="posenet", keys=("variables", "head", "reference"))
     if "head" not in state or "reference" not in state:
         raise ckpt.CheckpointError(f"{config['run_dir']}: step {config['step']} holds no regressor and reference pose")
