@@ -15,13 +15,12 @@ import sys
 
 from train.config import parse_command
 from train.rundir import exit_status
+from train.trainer import train_and_evaluate
 
 
 def main(argv: list[str] | None = None) -> int:
     def run() -> None:
         config, workdir, options = parse_command(argv)
-        from train.trainer import train_and_evaluate  # heavy: after flag checks
-
         train_and_evaluate(config, workdir, data_cache=options["data_cache"])
 
     return exit_status(run)

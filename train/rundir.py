@@ -14,13 +14,12 @@ from pathlib import Path
 from typing import Any
 
 from sand_jax.atomic import write_text_atomic
+from sand_jax.checkpoint import KIND_PROGRAMS, CheckpointError, NonFiniteStateError
+from sand_jax.data.record import DataError
 from train.config import ConfigError, dataclass_from_json, dataclass_to_json
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
-# As sand_jax.checkpoint.RUN_KINDS / KIND_PROGRAMS (not imported: train.main's flag parsing
-# stays free of Orbax; tests/test_checkpoint.py checks that the two agree).
-KIND_PROGRAMS = {"sand": "train.main", "disparity": "train.disparity", "posenet": "train.posenet"}
 
 
 class TrainingError(RuntimeError):
@@ -92,9 +91,6 @@ def exit_status(run: Callable[[], Any]) -> int:
     """Runs a command's body and maps its known errors to one line on stderr and an exit code:
     3 for a run stopped on a non-finite loss or state (:class:`TrainingError`,
     :class:`sand_jax.checkpoint.NonFiniteStateError`), 2 for bad settings, data or checkpoints."""
-    from sand_jax.checkpoint import CheckpointError, NonFiniteStateError  # deferred: Orbax
-    from sand_jax.data.record import DataError
-
     try:
         run()
     except (TrainingError, NonFiniteStateError) as e:

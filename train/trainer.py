@@ -34,6 +34,7 @@ from sand_jax.atomic import write_text_atomic
 from sand_jax.data.loader import usable_record
 from sand_jax.data.pipeline import Pipeline
 from sand_jax.data.record import DataError
+from train import heldout
 from train import step as step_lib
 from train.config import ConfigError, TrainConfig
 from train.data import build_training_source
@@ -510,14 +511,12 @@ def train_and_evaluate(
 
     evaluation = None
     if final_step >= config.steps and config.eval_points > 0 and primary:
-        from train.heldout import evaluate_heldout
-
         variables = jax.tree.map(_local, state["variables"])
-        evaluation = evaluate_heldout(variables, config, log=log)
+        evaluation = heldout.evaluate_heldout(variables, config, log=log)
         # The same scores for this run's own random initialisation (step 0), the baseline a
         # recipe has to beat: the random SAND network already separates matches well.
         log("the initial (random) network of this run:")
-        evaluation["initial"] = evaluate_heldout(
+        evaluation["initial"] = heldout.evaluate_heldout(
             jax.device_get(step_lib.initial_variables(config, init_key)), config, log=log
         )
         (workdir / "evaluation.json").write_text(json.dumps(evaluation, indent=2))
