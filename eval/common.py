@@ -38,7 +38,10 @@ import numpy as np
 from sand_jax import checkpoint, evaluation, protocol
 from sand_jax import models as models_lib
 from sand_jax.atomic import atomic_path, write_text_atomic
+from sand_jax.data.formats import read_image
+from sand_jax.data.photos import HELDOUT_PHOTOS, TRAIN_PHOTOS
 from sand_jax.data.record import DataError, PairRecord
+from sand_jax.data.sources import build_source, parse_source_spec
 
 # Orbax logs a warning for every read-only checkpoint manager; the scripts only read.
 logging.getLogger("absl").setLevel(logging.ERROR)
@@ -221,23 +224,18 @@ def add_data_arguments(parser: argparse.ArgumentParser, *, homography_only: bool
 
 
 def sand_jax_heldout() -> tuple[str, ...]:
-    from sand_jax.data.photos import HELDOUT_PHOTOS
-
     return HELDOUT_PHOTOS
 
 
 def _photo(arg: str):
     """A held-out photo name, or an image file read as float RGB."""
-    from sand_jax.data import photos
-    from sand_jax.data.formats import read_image
-
-    if arg in photos.TRAIN_PHOTOS:
+    if arg in TRAIN_PHOTOS:
         raise EvalError(f"{arg!r} is a training photo; evaluate on held-out photos only "
-                        f"({', '.join(photos.HELDOUT_PHOTOS)}) or on your own image files")
-    if arg in photos.HELDOUT_PHOTOS:
+                        f"({', '.join(HELDOUT_PHOTOS)}) or on your own image files")
+    if arg in HELDOUT_PHOTOS:
         return arg
     if not os.path.exists(arg):
-        raise EvalError(f"{arg}: neither a held-out photo ({', '.join(photos.HELDOUT_PHOTOS)}) nor an image file")
+        raise EvalError(f"{arg}: neither a held-out photo ({', '.join(HELDOUT_PHOTOS)}) nor an image file")
     return read_image(arg)
 
 
@@ -265,8 +263,6 @@ def heldout_records(args: argparse.Namespace) -> dict[str, list[PairRecord]]:
             pairs_per_photo=args.pairs_per_photo, seed=args.seed,
         )
     for spec in getattr(args, "source", None) or ():
-        from sand_jax.data.sources import build_source, parse_source_spec
-
         try:
             name, options = parse_source_spec(spec)
             options.setdefault("n_positives", str(args.points))

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+import sand_jax
 from eval import common
 from sand_jax.data import cambridge
 from sand_jax.heads import posenet
@@ -64,8 +65,6 @@ def _inputs(run: posenet.PoseRun, images: np.ndarray) -> np.ndarray:
     x = images.astype(np.float32) / 255.0
     if run.variables is None:
         return x
-    import sand_jax
-
     sizes = tuple(int(s) for s in run.config.get("group_sizes") or ())
     out = []
     for i in range(0, len(x), 8):

@@ -56,6 +56,8 @@ import numpy as np
 from eval import common
 from sand_jax import baselines, sgm, stereo, visualize
 from sand_jax.data import stereo_sets
+from sand_jax.data.middlebury import MIDDLEBURY_DOFFS, middlebury_pairs
+from sand_jax.geometry import disparity_correspondences
 
 THRESHOLDS = (1.0, 2.0, 3.0, 4.0)
 HEADERS = ["method", "all >1px", "all >2px", "all >3px", "all >4px", "all EPE", "density",
@@ -139,9 +141,6 @@ def middlebury_ground_truth(scale: float):
     """``(left, right, disparity, nonocc)`` at ``scale``: float32 images (as the Middlebury
     records), disparity ``(H, W)`` with NaN where invalid, and the non-occluded mask."""
     import skimage.data
-
-    from sand_jax.data.middlebury import MIDDLEBURY_DOFFS, middlebury_pairs
-    from sand_jax.geometry import disparity_correspondences
 
     record = middlebury_pairs(scale=scale, n_positives=1)[0]  # the exact evaluated images
     left, right = record.image1, record.image2

@@ -37,6 +37,9 @@ import numpy as np
 from eval import common
 from eval.distances import baseline_methods
 from sand_jax import evaluation, metrics, visualize
+from sand_jax.data.formats import read_image
+from sand_jax.data.middlebury import middlebury_pairs
+from sand_jax.data.photos import load_photo
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -72,13 +75,8 @@ def _shrink(image: np.ndarray, max_side: int) -> np.ndarray:
 
 
 def source_images(args: argparse.Namespace) -> list[tuple[str, np.ndarray]]:
-    from sand_jax.data.formats import read_image
-
     if args.image:
         return [(os.path.basename(p), _shrink(read_image(p), args.max_side)) for p in args.image]
-    from sand_jax.data.middlebury import middlebury_pairs
-    from sand_jax.data.photos import load_photo
-
     out = []
     if not args.no_middlebury:
         left = middlebury_pairs(scale=1.0, n_positives=1)[0].image1
