@@ -31,19 +31,20 @@ import subprocess
 import sys
 import time
 
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import sand_jax
+from bench._common import machine_line, print_table
+from sand_jax import baselines, heads
+from train import disparity
+from train.disparity_config import DisparityConfig
+
 MODES = ("features", "predict", "frozen", "finetune", "sgbm")
 
 
 def _run_mode(mode: str, hw: tuple[int, int], max_disparity: int, width: int, runs: int) -> dict:
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
-    import sand_jax
-    from sand_jax import baselines, heads
-    from train import disparity
-    from train.disparity_config import DisparityConfig
-
     h, w = hw
     rng = np.random.default_rng(0)
     left = rng.uniform(size=(h, w, 3)).astype(np.float32)
@@ -118,10 +119,6 @@ def main(argv=None) -> int:
     unknown = sorted(set(modes) - set(MODES))
     if unknown:
         ap.error(f"unknown --modes {unknown}; choose from {MODES}")
-    import jax
-
-    from bench._common import machine_line, print_table
-
     print(machine_line())
     print(f"one pair at {h}x{w}, D = {args.max_disparity}, hourglass width {args.width}, "
           f"median of {args.runs} runs; load average before: {os.getloadavg()[0]:.2f}")

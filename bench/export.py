@@ -25,6 +25,8 @@ and the ratios are meant to absorb.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
 import os
 import resource
@@ -35,18 +37,16 @@ import tempfile
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 
+import sand_jax
 from bench._common import machine_line, parse_sizes, print_table, time_interleaved
+from sand_jax import export, tiling
 
 
 def _peak_child(args: argparse.Namespace) -> None:
     """Subprocess body: one features call (tiled or not), peak RSS and time as JSON."""
-    import jax
-
-    import sand_jax
-    from sand_jax import tiling
-
     h, w = parse_sizes(args.child_size)[0]
     variables = sand_jax.init(jax.random.key(0), args.n_dims)
     image = np.random.default_rng(0).random((h, w, 3), dtype=np.float32)
@@ -76,11 +76,7 @@ def _run_child(size: str, tile: str, n_dims: int, save: str | None) -> dict:
 
 
 def bench_onnx(size: tuple[int, int], runs: int, n_dims: int) -> None:
-    import jax
-    import onnxruntime as ort
-
-    import sand_jax
-    from sand_jax import export
+    import onnxruntime as ort  # deferred: optional (the export extra); only this part needs it
 
     h, w = size
     variables = sand_jax.init(jax.random.key(0), n_dims)
@@ -111,10 +107,8 @@ def bench_onnx(size: tuple[int, int], runs: int, n_dims: int) -> None:
 
 
 def bench_describe(size: tuple[int, int], count: int, n_dims: int) -> None:
-    import contextlib
-    import io
-
-    from sand_jax.__main__ import main
+    # deferred: Orbax and OpenCV stay out of the tiles children, whose peak RSS is the measurement
+    from sand_jax.__main__ import main as sand_jax_main
     from sand_jax.data.formats import write_image
 
     rng = np.random.default_rng(0)
@@ -128,7 +122,8 @@ def bench_describe(size: tuple[int, int], count: int, n_dims: int) -> None:
             out = Path(tmp) / f"out{k}"
             stdout = io.StringIO()
             with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(io.StringIO()):
-                status = main(["describe", f"random:{n_dims}", str(folder), "--out", str(out), "--quiet"])
+                status = sand_jax_main(
+                    ["describe", f"random:{n_dims}", str(folder), "--out", str(out), "--quiet"])
             if status != 0:
                 raise RuntimeError(f"describe exited {status}")
             line = stdout.getvalue().strip().splitlines()[-1]

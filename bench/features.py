@@ -31,8 +31,11 @@ import os
 import tempfile
 import time
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+import sand_jax
 from bench._common import (
     jax_matmul_gflops,
     machine_line,
@@ -42,6 +45,8 @@ from bench._common import (
     torch_matmul_gflops,
     twin_module,
 )
+from sand_jax.conv import check_impl
+from sand_jax.precision import compiler_options
 
 DEFAULT_SIZES = "256x512,376x1248"
 
@@ -74,8 +79,6 @@ def main(argv=None) -> None:
     )
     args = ap.parse_args(argv)
     sizes = parse_sizes(args.sizes)
-    from sand_jax.conv import check_impl
-
     try:
         impls = [check_impl(i.strip()) for i in args.conv_impls.split(",") if i.strip()]
     except ValueError as e:
@@ -84,15 +87,11 @@ def main(argv=None) -> None:
         ap.error("--conv-impls: name at least one implementation")
     args.impls = impls
 
-    import jax
-
-    import sand_jax
-
     tt = twin_module()
     use_torch = not args.no_torch
     if use_torch:
         try:
-            import torch
+            import torch  # deferred: optional (the torch extra); --no-torch runs without it
         except ImportError:
             use_torch = False
     if use_torch:
@@ -186,12 +185,6 @@ def _grad_rows(args, variables, model, sizes, tt) -> None:
     images of each size, compiled with ``jax.jit`` in user code: under XLA's defaults and with
     ``sand_jax.precision.compiler_options`` (the trainer's options), against PyTorch's
     backward of the same loss (eval-mode batch norm, as ``features``)."""
-    import jax
-    import jax.numpy as jnp
-
-    import sand_jax
-    from sand_jax.precision import compiler_options
-
     rows = []
     for h, w in sizes:
         x = np.random.default_rng(0).random((2, h, w, 3), dtype=np.float32)
@@ -208,7 +201,7 @@ def _grad_rows(args, variables, model, sizes, tt) -> None:
                     g = jax.jit(jax.grad(lambda p, dt=dt, impl=impl: loss(p, dt, impl)), compiler_options=opts or None)
                     fns[f"jax {dt} {impl}, {label}"] = (lambda g=g: jax.block_until_ready(g(variables["params"])))
         if model is not None:
-            import torch
+            import torch  # deferred: optional (the torch extra)
 
             xt = tt.to_nchw(x)
 

@@ -32,6 +32,8 @@ import time
 
 import numpy as np
 
+import sand_jax.matching as matching
+
 
 def _data(n: int, kind: str, seed: int = 0):
     rng = np.random.default_rng(seed)
@@ -51,11 +53,9 @@ def _data(n: int, kind: str, seed: int = 0):
 
 def _method(name: str, binary: bool):
     if name == "ours":
-        import sand_jax.matching as matching
-
         return lambda a, b: matching.match_smnn(a, b, 0.9, binary=binary)[1]
     if name == "kornia":
-        import torch
+        import torch  # deferred: optional (the torch extra), as kornia
         from kornia.feature import match_smnn
 
         torch.set_num_threads(os.cpu_count() or 1)

@@ -26,9 +26,13 @@ import dataclasses
 import os
 import time
 
+import jax
 import numpy as np
 
 from bench._common import machine_line, parse_sizes, time_interleaved
+from eval import common
+from sand_jax import baselines, protocol, sgm, stereo
+from sand_jax.data.rendered_stereo import RenderedStereo
 
 CHOICE_SEED = 20190616 + 1  # protocol.EVAL_SEED + 1 (checked in main)
 
@@ -54,10 +58,6 @@ def _peak_growth_mib(fn) -> float:
 
 
 def speed(args) -> None:
-    import jax
-
-    from sand_jax import baselines, sgm
-
     (h, w), n = parse_sizes(args.hw)[0], args.disparities
     rng = np.random.default_rng(0)
     f2 = rng.normal(size=(h, w, 32)).astype(np.float32)
@@ -97,10 +97,6 @@ def speed(args) -> None:
 
 
 def choose(args) -> None:
-    from eval import common
-    from sand_jax import protocol, sgm, stereo
-    from sand_jax.data.rendered_stereo import RenderedStereo
-
     assert CHOICE_SEED == protocol.EVAL_SEED + 1
     (h, w), n_disp = parse_sizes(args.hw)[0], args.disparities
     model = common.load_model(args.choose)

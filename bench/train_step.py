@@ -86,7 +86,7 @@ PRECISIONS = ("fp32", "bf16")  # --precisions: train.main's --precision / torch 
 
 def train_config(h: int, w: int, precision: str = "fp32", conv_impl: str = "custom"):
     """The trainer's resolved config of one benchmarked step (imports JAX: not in the torch child)."""
-    from train.config import TrainConfig, resolve
+    from train.config import TrainConfig, resolve  # deferred: JAX, never in the torch child
 
     return resolve(TrainConfig(preset=PRESET, crop_hw=(h, w), positives=N_POS, negatives=N_NEG,
                                precision=precision, conv_impl=conv_impl))
@@ -114,7 +114,7 @@ def compiler_options(variant: str, crop_hw: tuple[int, int]) -> dict:
     """The XLA options a variant (module doc) compiles a step on ``crop_hw`` images with."""
     import jax
 
-    from train import step as step_lib
+    from train import step as step_lib  # deferred: JAX, never in the torch child
 
     if jax.devices()[0].platform != "cpu":  # the variants are XLA:CPU options
         if variant != "train":
@@ -133,7 +133,7 @@ def _jax_step(config, mesh, variant: str):
     options of another variant, with the trainer's shardings and donation."""
     import jax
 
-    from train import step as step_lib
+    from train import step as step_lib  # deferred: JAX, never in the torch child
 
     if variant == "train":
         return step_lib.jitted_train_step(config, mesh)
@@ -153,7 +153,7 @@ def _miner_loss(config, options: dict):
     same config values as ``train.step``'s update step, without the network and the optimiser."""
     import jax
 
-    from train import step as step_lib
+    from train import step as step_lib  # deferred: JAX, never in the torch child
 
     def miner_loss(dense, batch, key):
         h, w = dense.shape[1], dense.shape[2]
@@ -169,7 +169,7 @@ def _child_jax(weights: str, h: int, w: int, steps: int, warmup: int, variant: s
     import jax.numpy as jnp
     from flax import traverse_util
 
-    from train import step as step_lib
+    from train import step as step_lib  # deferred: JAX, never in the torch child
 
     config = train_config(h, w, precision, conv_impl)
     mesh = step_lib.make_mesh(1)
@@ -282,7 +282,7 @@ def torch_recipe(config, n_calls: int) -> dict:
     """What the torch step needs of ``config`` (plain values, so the torch child never imports
     JAX): the loss's groups, margins and strategies, the clipping norm and the learning rate of
     each of the first ``n_calls`` steps from the trainer's schedule."""
-    from train.step import learning_rate_schedule
+    from train.step import learning_rate_schedule  # deferred: JAX, never in the torch child
 
     # The torch step reproduces the default recipe only; refuse a config it would not match.
     if config.l2_normalize or config.weight_decay or config.hard_negatives or config.bn_momentum != 0.9:
@@ -348,7 +348,7 @@ def _check_losses_agree(config) -> float:
     import jax.numpy as jnp
     import torch
 
-    from sand_jax.losses import hierarchical_contrastive
+    from sand_jax.losses import hierarchical_contrastive  # deferred: JAX, never in the torch child
 
     rng = np.random.default_rng(1)
     h, w, c, n = 23, 31, config.n_dims, 200
@@ -413,7 +413,7 @@ def main(argv=None) -> None:
     for p in precisions:
         if p not in PRECISIONS:
             ap.error(f"--precisions: {p!r} is not one of {', '.join(PRECISIONS)}")
-    from train.config import STEP_CONV_IMPLS
+    from train.config import STEP_CONV_IMPLS  # deferred: JAX, never in the torch child
 
     conv_impls = args.conv_impls.split(",")
     for c in conv_impls:
@@ -426,7 +426,7 @@ def main(argv=None) -> None:
 
     from flax import traverse_util
 
-    from sand_jax.checkpoint import load_torch
+    from sand_jax.checkpoint import load_torch  # deferred: JAX, never in the torch child
 
     tt = twin_module()
     print(machine_line())
