@@ -1,7 +1,7 @@
 """Parity of the Flax branch with an independent PyTorch twin of the published network.
 
 The twin (``tests/torch_twin.py``) is transcribed from the authors' published network,
-independently of ``sand_jax/network.py``; with random weights and random BN statistics, saved
+independently of ``sand_jax/nn/network.py``; with random weights and random BN statistics, saved
 in the published checkpoint format and read back through
 :func:`sand_jax.checkpoint.load_torch`, both must agree to float precision in inference and in
 training mode (outputs and updated running statistics).

@@ -2,7 +2,7 @@
 
 The network is PSMNet's feature extractor as released with Spencer, Bowden and Hadfield,
 *Scale-Adaptive Neural Dense Features*, CVPR 2019 (section 3.1, figure 2), written here in
-PyTorch independently of ``sand_jax/network.py``, so that its ``state_dict`` keys are exactly
+PyTorch independently of ``sand_jax/nn/network.py``, so that its ``state_dict`` keys are exactly
 the published ones and its forward pass is a reference for the parity tests and the
 benchmarks.
 
