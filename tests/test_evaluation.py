@@ -152,6 +152,22 @@ def test_nearest_neighbours_against_brute_force():
     np.testing.assert_array_equal(ham[np.arange(9), idx], ham.min(axis=1))
 
 
+def test_nearest_neighbours_masks_non_finite_rows():
+    """A NaN or inf candidate is never chosen and a NaN query finds nothing (-1, inf); every
+    other row gets the brute-force answer of the finite rows alone."""
+    rng = np.random.default_rng(6)
+    q = rng.normal(size=(7, 4)).astype(np.float32)
+    c = rng.normal(size=(9, 4)).astype(np.float32)
+    q[2, 1], c[3, 0], c[5, 2] = np.nan, np.inf, np.nan
+    idx, dist = evaluation.nearest_neighbours(q, c, max_elements=8)
+    d = np.linalg.norm(q[:, None] - c[None], axis=-1)
+    d[:, [3, 5]] = np.inf
+    rows = [0, 1, 3, 4, 5, 6]
+    np.testing.assert_array_equal(idx[rows], d[rows].argmin(axis=1))
+    np.testing.assert_allclose(dist[rows], d[rows].min(axis=1), rtol=1e-5)
+    assert idx[2] == -1 and dist[2] == np.inf
+
+
 def test_nearest_in_window_against_brute_force():
     rng = np.random.default_rng(5)
     h, w, dim = 15, 20, 3

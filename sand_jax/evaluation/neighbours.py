@@ -45,14 +45,16 @@ def nearest_neighbours(
       queries: ``(N, D)`` descriptors (packed uint8 when ``binary``).
       candidates: ``(M, D)`` descriptors.
       binary: Hamming distance on packed bits instead of Euclidean.
-      candidate_valid: optional ``(M,)`` bool; invalid candidates are never chosen.
+      candidate_valid: optional ``(M,)`` bool; invalid candidates are never chosen, and
+        neither is a candidate with a NaN or inf value.
       max_elements: at most about this many floats (distances, or converted candidates) are
         held at once.
 
     Returns:
       ``(index (N,) int64, distance (N,) float64)``: Euclidean distance, or Hamming bits when
-      ``binary``; index -1 and distance inf when no candidate is valid. Ties go to the lowest
-      index.
+      ``binary``; index -1 and distance inf when no candidate is valid or the query holds a
+      NaN or inf. Ties go to the lowest index; non-finite rows never change the others'
+      results.
     """
     q = np.asarray(queries)
     c = np.asarray(candidates)
@@ -68,7 +70,10 @@ def nearest_neighbours(
     index = np.full(q.shape[0], -1, np.int64)
     if m == 0 or not ok.any() or q.shape[0] == 0:
         return index, np.full(q.shape[0], np.inf)
+    # Non-finite rows are masked and zeroed: one NaN in a product would poison a whole chunk.
     qf = _as_float(q, binary)
+    q_ok = np.all(np.isfinite(qf), axis=1)
+    qf = np.where(q_ok[:, None], qf, np.float32(0))
     dim = qf.shape[1]
     # Candidates in blocks (converted to floats block by block: packed bits expand 32x), queries
     # in blocks, so that no more than about max_elements floats are held for either.
@@ -77,7 +82,10 @@ def nearest_neighbours(
     best = np.full(q.shape[0], np.inf, np.float32)
     for c0 in range(0, m, cols):
         cf = _as_float(c[c0 : c0 + cols], binary)
-        cn = np.where(ok[c0 : c0 + cols], np.einsum("md,md->m", cf, cf), np.inf).astype(np.float32)
+        finite = np.all(np.isfinite(cf), axis=1)
+        cf = np.where(finite[:, None], cf, np.float32(0))
+        usable = ok[c0 : c0 + cols] & finite
+        cn = np.where(usable, np.einsum("md,md->m", cf, cf), np.inf).astype(np.float32)
         for s in range(0, q.shape[0], rows):
             # ||q - c||^2 - ||q||^2: the query's own norm does not change its argmin.
             d2 = cn[None, :] - 2.0 * (qf[s : s + rows] @ cf.T)
@@ -86,8 +94,11 @@ def nearest_neighbours(
             better = v < best[s : s + rows]  # strict: ties keep the lower index
             best[s : s + rows] = np.where(better, v, best[s : s + rows])
             index[s : s + rows] = np.where(better, c0 + j, index[s : s + rows])
+    index[~q_ok] = -1
+    found = index >= 0
     # The winners' distances, computed directly (the expansion loses precision near zero).
-    exact = np.sum((qf - _as_float(c[index], binary)) ** 2, axis=1, dtype=np.float64)
+    exact = np.full(q.shape[0], np.inf)
+    exact[found] = np.sum((qf[found] - _as_float(c[index[found]], binary)) ** 2, axis=1, dtype=np.float64)
     dist = exact if binary else np.sqrt(exact)
     return index, dist
 
