@@ -413,12 +413,12 @@ def main(argv=None) -> None:
     for p in precisions:
         if p not in PRECISIONS:
             ap.error(f"--precisions: {p!r} is not one of {', '.join(PRECISIONS)}")
-    from train.config import STEP_CONV_IMPLS  # deferred: JAX, never in the torch child
+    from sand_jax.nn.conv import CONV_IMPLS  # deferred: JAX, never in the torch child
 
     conv_impls = args.conv_impls.split(",")
     for c in conv_impls:
-        if c not in STEP_CONV_IMPLS:
-            ap.error(f"--conv-impls: {c!r} is not one of {', '.join(STEP_CONV_IMPLS)}")
+        if c not in CONV_IMPLS:
+            ap.error(f"--conv-impls: {c!r} is not one of {', '.join(CONV_IMPLS)}")
     variants = args.jax_variants.split(",")
     for v in variants:
         if v not in VARIANTS:

@@ -30,6 +30,7 @@ def parse(*argv):
         (("--distributed-timeout", "0"), "distributed-timeout"),
         (("--whole-image-stride", "0"), "whole-image-stride"),
         (("--whole-image-weight", "1", "--whole-image-temperatures", "0.1"), "whole-image-temperatures"),
+        (("--conv-impl", "cudnn"), "conv-impl"),
     ],
 )
 def test_resource_bounds_are_refused(argv, field):
@@ -47,6 +48,11 @@ def test_whole_image_defaults():
     c = parse("--whole-image-weight", "0.5")
     assert c.whole_image_temperatures == (config_lib.WHOLE_IMAGE_TEMPERATURE,) * 2
     assert parse().whole_image_temperatures == ()  # the paper's loss alone by default
+
+
+def test_conv_impl_default_keeps_recorded_arithmetic():
+    assert parse().conv_impl == "custom"  # every recorded run's arithmetic
+    assert parse("--conv-impl", "onednn").conv_impl == "onednn"
 
 
 def test_wait_for_coordinator_is_bounded_and_one_line():

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from sand_jax import strategies as strategies_lib
+from sand_jax.nn.conv import CONV_IMPLS
 
 DEFAULT_PRESET = "32D-GL"  # the best of G, L and GL on rendered scenes (docs/evaluation.md, Results)
 
@@ -26,7 +27,6 @@ DATA_SOURCES = ("photos", "scenes", "kitti", "disparity", "flow", "depth")
 
 
 PRECISIONS = ("fp32", "bf16")  # compute dtype of the update step (--precision)
-STEP_CONV_IMPLS = ("custom", "onednn", "xla")  # sand_jax.conv.CONV_IMPLS (--conv-impl)
 
 
 WHOLE_IMAGE_TEMPERATURE = 0.1  # the default temperature of every group's whole-image softmax
@@ -317,7 +317,7 @@ def validate(c: TrainConfig) -> None:
     need(c.weight_decay >= 0, "weight_decay", "must be non-negative")
     need(0 <= c.bn_momentum < 1, "bn_momentum", "must be in [0, 1)")
     need(c.precision in PRECISIONS, "precision", f"must be one of {', '.join(PRECISIONS)}")
-    need(c.conv_impl in STEP_CONV_IMPLS, "conv_impl", f"must be one of {', '.join(STEP_CONV_IMPLS)}")
+    need(c.conv_impl in CONV_IMPLS, "conv_impl", f"must be one of {', '.join(CONV_IMPLS)}")
     need(0 <= c.data_workers <= max_data_workers(), "data_workers",
          f"must be 0 (prepare pairs in this process) up to this machine's {max_data_workers()} CPUs")
     need(1 <= c.distributed_timeout <= MAX_DISTRIBUTED_TIMEOUT, "distributed_timeout",
