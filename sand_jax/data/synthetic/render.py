@@ -66,6 +66,17 @@ def _sample_tiled(texture: np.ndarray, xy: np.ndarray) -> np.ndarray:
     ).astype(np.float32)
 
 
+def _shade(planes: list[Plane], best: np.ndarray, best_ab: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` colours of ray hits: plane ``best[i]``'s texture at its plane coordinates
+    ``best_ab[i]`` (metres), the sky where ``best[i]`` is -1 (both casters share it)."""
+    colour = np.tile(SKY, (best.shape[0], 1))
+    for k, p in enumerate(planes):
+        sel = best == k
+        if sel.any():
+            colour[sel] = _sample_tiled(p.texture, best_ab[sel] * p.pixels_per_metre)
+    return colour
+
+
 class SyntheticScene:
     """A set of planes with nearest-hit ray casting (the generator's ground truth)."""
 
@@ -98,12 +109,7 @@ class SyntheticScene:
             )
             best_t[ok], best[ok] = t[ok], k
             best_ab[ok] = np.stack([a[ok], b[ok]], axis=1)
-        colour = np.tile(SKY, (n, 1))
-        for k, p in enumerate(self.planes):
-            sel = best == k
-            if sel.any():
-                colour[sel] = _sample_tiled(p.texture, best_ab[sel] * p.pixels_per_metre)
-        return best_t, best, colour
+        return best_t, best, _shade(self.planes, best, best_ab)
 
 
 
@@ -300,12 +306,7 @@ class _PlaneBatch:
             best_t[s:s + d.shape[0]] = tk
             best[s:s + d.shape[0]] = np.where(hit, k, -1)
             best_ab[s:s + d.shape[0]] = np.stack([a[rows, k], b[rows, k]], axis=1)
-        colour = np.tile(SKY, (n, 1))
-        for k, p in enumerate(self.planes):
-            sel = best == k
-            if sel.any():
-                colour[sel] = _sample_tiled(p.texture, best_ab[sel] * p.pixels_per_metre)
-        return best_t, best, colour
+        return best_t, best, _shade(self.planes, best, best_ab)
 
 
 def _near(scene: SyntheticScene, centre: np.ndarray, forward: np.ndarray | None) -> _PlaneBatch:

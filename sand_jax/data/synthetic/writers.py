@@ -106,6 +106,20 @@ def check_destination(root: str | os.PathLike, sequence: str, *, overwrite: bool
         raise ValueError(f"{poses} exists: choose another --out or --sequence (nothing is overwritten)")
 
 
+def _kitti_rig(h: int, w: int) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+    """The KITTI-like rig of both writers for ``(h, w)`` images: ``K (3, 3)``, the projections
+    ``P0..P3 (3, 4)`` and ``Tr (4, 4)`` (velodyne -> cam0, slightly tilted as a real
+    calibration is)."""
+    f = 0.58 * w  # KITTI's focal length relative to its image width.
+    k = np.array([[f, 0.0, (w - 1) / 2 + 1.3], [0.0, f, (h - 1) / 2 - 0.7], [0.0, 0.0, 1.0]])
+    projections = [k @ np.hstack([np.eye(3), np.array(t)[:, None]]) for t in CAMERA_T]
+    tilt, _ = cv2.Rodrigues(np.array([0.004, -0.006, 0.003]))
+    velo_to_cam0 = np.eye(4)
+    velo_to_cam0[:3, :3] = tilt @ _VELO_AXES
+    velo_to_cam0[:3, 3] = [0.0, -0.08, -0.27]
+    return k, projections, velo_to_cam0
+
+
 def write_synthetic_kitti(
     root: str | os.PathLike,
     *,
@@ -141,13 +155,7 @@ def write_synthetic_kitti(
     rng = np.random.default_rng([seed, 20190616])
     scene = _build_scene(rng, with_occluders)
 
-    f = 0.58 * w  # KITTI's focal length relative to its image width.
-    k = np.array([[f, 0.0, (w - 1) / 2 + 1.3], [0.0, f, (h - 1) / 2 - 0.7], [0.0, 0.0, 1.0]])
-    projections = [k @ np.hstack([np.eye(3), np.array(t)[:, None]]) for t in CAMERA_T]
-    tilt, _ = cv2.Rodrigues(np.array([0.004, -0.006, 0.003]))
-    velo_to_cam0 = np.eye(4)
-    velo_to_cam0[:3, :3] = tilt @ _VELO_AXES
-    velo_to_cam0[:3, 3] = [0.0, -0.08, -0.27]
+    k, projections, velo_to_cam0 = _kitti_rig(h, w)
 
     yaw_rate = rng.uniform(0.01, 0.02)
     poses = np.tile(np.eye(4), (n_frames, 1, 1))
@@ -308,13 +316,7 @@ def write_synthetic_kitti_route(
     rng = np.random.default_rng([seed, 20190619])
     scene = _build_route_scene(rng, route, with_occluders)
 
-    f = 0.58 * w
-    k = np.array([[f, 0.0, (w - 1) / 2 + 1.3], [0.0, f, (h - 1) / 2 - 0.7], [0.0, 0.0, 1.0]])
-    projections = [k @ np.hstack([np.eye(3), np.array(t)[:, None]]) for t in CAMERA_T]
-    tilt, _ = cv2.Rodrigues(np.array([0.004, -0.006, 0.003]))
-    velo_to_cam0 = np.eye(4)
-    velo_to_cam0[:3, :3] = tilt @ _VELO_AXES
-    velo_to_cam0[:3, 3] = [0.0, -0.08, -0.27]
+    k, projections, velo_to_cam0 = _kitti_rig(h, w)
 
     seq_dir = os.path.join(os.fspath(root), "sequences", sequence)
     k_inv = np.linalg.inv(k)
