@@ -19,13 +19,13 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from sand_jax.atomic import atomic_path
 from sand_jax.data.record import PairRecord, PairSource
 
 __all__ = ["CachedSource", "cache_key"]
@@ -111,18 +111,10 @@ class CachedSource:
     def _write(self, path: Path, record: PairRecord) -> None:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(suffix=".npz.tmp", dir=path.parent)
-        except OSError:
-            return  # an unwritable cache only costs speed: the record is still returned
-        try:
-            with os.fdopen(fd, "wb") as f:
+            with atomic_path(path) as tmp, open(tmp, "wb") as f:
                 np.savez(
                     f, image1=record.image1, image2=record.image2, matches=record.matches,
                     valid=record.valid, num_available=np.int64(record.num_available),
                 )
-            os.replace(tmp, path)
         except OSError:
-            pass
-        finally:
-            if os.path.exists(tmp):
-                os.remove(tmp)
+            return  # an unwritable cache only costs speed: the record is still returned

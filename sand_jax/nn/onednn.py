@@ -5,8 +5,11 @@ XLA:CPU (jaxlib 0.10) widens every bfloat16 convolution to float32, so without t
 bfloat16 SAND branch is no faster on a CPU than a float32 one. Here the three convolutions of
 a training step (forward, input gradient, weight gradient) are XLA FFI custom calls into
 oneDNN, the library PyTorch's CPU convolutions use, which runs bfloat16 on AMX and
-AVX512-BF16. Activations stay in XLA's NHWC buffers (oneDNN reads them in place); kernels
-(HWIO) are reordered to oneDNN's blocked layout per call.
+AVX512-BF16. Float32 convolutions (``conv_impl='onednn'``) go the same way, so that their
+gradients need no XLA options to be fast. Activations stay in XLA's NHWC buffers (oneDNN
+reads them in place) except where :data:`LAYOUTS` says a convolution reads them reordered
+(the float32 weight gradient); kernels (HWIO) are reordered to oneDNN's blocked layout per
+call.
 
 Where it comes from: oneDNN is the ``onednn-cpu-gomp`` wheel (a default dependency on x86-64
 Linux; the ``cpu-bf16`` extra names the same pins), its headers ``onednn-devel-cpu-gomp``. The
@@ -32,12 +35,13 @@ import shutil
 import subprocess
 import sys
 import sysconfig
-import tempfile
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from sand_jax.atomic import atomic_path
 
 _SOURCE = Path(__file__).with_name("csrc") / "onednn_conv.cc"
 _TARGETS = {
@@ -101,17 +105,11 @@ def _build(prefix: Path) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     # Built under a temporary name and renamed: concurrent first uses (test workers, data
     # workers) never load a half-written library.
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
-    os.close(fd)
-    try:
+    with atomic_path(out) as tmp:
         proc = subprocess.run([*command, "-o", tmp], capture_output=True, text=True)
         if proc.returncode != 0:
             last = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
             raise OneDNNUnavailable(f"building {_SOURCE.name} failed ({cxx}): {last}")
-        os.replace(tmp, out)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
     return out
 
 
@@ -202,7 +200,9 @@ def _out_hw(h: int, w: int, k: int, stride: int, dilation: int, padding) -> tupl
     return (h + pt + pb - span) // stride + 1, (w + pl + pr - span) // stride + 1
 
 
-def _call(kind: str, out: jax.ShapeDtypeStruct, a, b, stride, dilation, padding, layouts):
+def _call(kind: str, out: jax.ShapeDtypeStruct, a, b, stride, dilation, padding, layouts: str):
+    """One custom call; ``layouts`` is a :data:`LAYOUTS` value, one letter per kind in the
+    order of ``_TARGETS`` (forward, input gradient, weight gradient)."""
     _library()
     layout = layouts[list(_TARGETS).index(kind)]
     return jax.ffi.ffi_call(_TARGETS[kind], out, vmap_method="sequential")(
@@ -210,25 +210,25 @@ def _call(kind: str, out: jax.ShapeDtypeStruct, a, b, stride, dilation, padding,
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4, 5, 6))
-def _conv(x, w, stride, dilation, padding, out_dtype, layout):
+def _conv(x, w, stride, dilation, padding, out_dtype, layouts):
     n, h, wd, _ = x.shape
     ho, wo = _out_hw(h, wd, w.shape[0], stride, dilation, padding)
     out = jax.ShapeDtypeStruct((n, ho, wo, w.shape[3]), out_dtype)
     # The float32 kernel goes in as it is: oneDNN's reorder into its blocked layout rounds it
     # to x's dtype (one pass instead of an XLA convert per call).
-    return _call("fwd", out, x, w, stride, dilation, padding, layout)
+    return _call("fwd", out, x, w, stride, dilation, padding, layouts)
 
 
-def _conv_fwd(x, w, stride, dilation, padding, out_dtype, layout):
-    return _conv(x, w, stride, dilation, padding, out_dtype, layout), (x, w)
+def _conv_fwd(x, w, stride, dilation, padding, out_dtype, layouts):
+    return _conv(x, w, stride, dilation, padding, out_dtype, layouts), (x, w)
 
 
-def _conv_bwd(stride, dilation, padding, out_dtype, layout, res, g):
+def _conv_bwd(stride, dilation, padding, out_dtype, layouts, res, g):
     x, w = res
     g = g.astype(x.dtype)
-    dx = _call("bwd_data", jax.ShapeDtypeStruct(x.shape, x.dtype), g, w, stride, dilation, padding, layout)
+    dx = _call("bwd_data", jax.ShapeDtypeStruct(x.shape, x.dtype), g, w, stride, dilation, padding, layouts)
     # The weight gradient in float32 (oneDNN accumulates in float32), then w's own dtype.
-    dw = _call("bwd_weights", jax.ShapeDtypeStruct(w.shape, jnp.float32), x, g, stride, dilation, padding, layout)
+    dw = _call("bwd_weights", jax.ShapeDtypeStruct(w.shape, jnp.float32), x, g, stride, dilation, padding, layouts)
     return dx, dw.astype(w.dtype)
 
 
@@ -243,7 +243,10 @@ def conv2d(x: jax.Array, w: jax.Array, stride: int = 1, dilation: int = 1, paddi
     gradient is float32); ``padding`` is ``((top, bottom), (left, right))``, default
     PyTorch's ``dilation * (k - 1) // 2``. Returns (B, Ho, Wo, Co) in ``out_dtype`` (default
     ``x``'s; float32 keeps the float32 accumulator unrounded). The input gradient is in
-    ``x``'s dtype, the kernel gradient float32 then ``w``'s. CPU only: raises
+    ``x``'s dtype, the kernel gradient float32 then ``w``'s. ``layout`` names a
+    :data:`LAYOUTS` policy (how oneDNN reads the activations of each of the three
+    convolutions; default :func:`default_layout` of ``x``'s dtype): the results are the same
+    up to accumulation order, only the speed differs. CPU only: raises
     :class:`OneDNNUnavailable` (with the reason) where the custom calls cannot be built.
     """
     if x.ndim != 4 or w.ndim != 4 or w.shape[2] != x.shape[3] or w.shape[0] != w.shape[1]:
@@ -259,5 +262,5 @@ def conv2d(x: jax.Array, w: jax.Array, stride: int = 1, dilation: int = 1, paddi
         raise ValueError(f"onednn.conv2d: out_dtype must be float32 or bfloat16, got {out_dtype.name}")
     layout = layout or default_layout(x.dtype)
     if layout not in LAYOUTS:
-        raise ValueError(f"onednn.conv2d: layout must be one of {LAYOUTS}, got {layout!r}")
+        raise ValueError(f"onednn.conv2d: layout must be one of {tuple(LAYOUTS)}, got {layout!r}")
     return _conv(x, w, int(stride), int(dilation), padding, out_dtype.name, LAYOUTS[layout])

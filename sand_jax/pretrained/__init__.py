@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from sand_jax.atomic import write_bytes_atomic
+
 __all__ = ["PretrainedError", "WEIGHTS_DIR", "available", "card", "load", "pack"]
 
 WEIGHTS_DIR = Path(__file__).parent
@@ -217,7 +219,7 @@ def pack(
         **(card_fields or {}),
     }
     out.mkdir(parents=True, exist_ok=True)
-    # Each file is written under a temporary name and renamed: a reader never sees half of one.
+    # Each file is written atomically (sand_jax.atomic): a reader never sees half of one.
     payloads = [(out / file, blob) for file, blob in blobs.items()]
     payloads.append((meta, (json.dumps(data, indent=2, sort_keys=True) + "\n").encode()))
     # Stale shards of an earlier, larger packing of the same name would never be read: remove them.
@@ -225,7 +227,5 @@ def pack(
         if stale.name not in blobs and overwrite:
             stale.unlink()
     for path, payload in payloads:
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_bytes(payload)
-        os.replace(tmp, path)
+        write_bytes_atomic(path, payload)
     return data
