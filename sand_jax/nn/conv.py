@@ -25,7 +25,10 @@ bfloat16 (``w`` cast inside), and the weight gradient is accumulated and returne
 bfloat16. With float32 operands nothing of this applies: the arithmetic is unchanged.
 
 ``conv2d(..., impl="xla")`` is the plain ``lax.conv_general_dilated`` (XLA's own gradient),
-kept for A/B benchmarks. The implementation is an explicit argument, not a process-wide
+kept for A/B benchmarks. ``impl="onednn"`` (:data:`DEFAULT_CONV_IMPL`, the library's default)
+sends float32 convolutions and both their gradients to oneDNN on CPUs
+(:mod:`sand_jax.nn.onednn`), fast under XLA's default options; elsewhere it is ``custom``.
+The implementation is an explicit argument, not a process-wide
 setting: it is part of what a caller traces (``SandBranch.conv_impl``, the ``conv_impl``
 keyword of :func:`sand_jax.features` and :func:`sand_jax.apply_train`), so every compiled
 program records the implementation it was built with.
@@ -203,7 +206,7 @@ def _float32_on_cpu(x, w, stride, dilation, padding):
     for a CPU and the custom calls build here, else ``custom`` (GPUs, no oneDNN or compiler).
 
     Why: XLA:CPU's own float32 convolution gradients are slow under its default options
-    (its YNNPACK backward convolutions; 2.5x PyTorch's time for a user's gradient of
+    (its YNNPACK backward convolutions; 2.15x PyTorch's time for a user's gradient of
     ``features``, docs/performance.md), and fast ones need ``precision.compiler_options``.
     oneDNN is what PyTorch runs, so no option is needed. Float32 needs no special
     instructions, only the build (``onednn.build_problem``)."""
@@ -217,7 +220,9 @@ def _float32_on_cpu(x, w, stride, dilation, padding):
 def conv2d(x, w, stride: int = 1, dilation: int = 1, padding=None, impl: str = "custom"):
     """NHWC ``x`` * HWIO ``w``, square ``stride`` / ``dilation``, explicit ``padding``
     ``((top, bottom), (left, right))`` (default: PyTorch's ``dilation * (k - 1) // 2``);
-    ``impl`` in :data:`CONV_IMPLS` picks the weight gradient (the forward is the same).
+    ``impl`` in :data:`CONV_IMPLS` picks the implementation: ``custom`` and ``xla`` differ only
+    in the weight gradient, ``onednn`` runs float32 in oneDNN (below); the outputs agree to
+    float rounding.
 
     A bfloat16 ``x`` with ``impl='custom'`` runs, on a CPU, all three convolutions of its
     gradient in oneDNN (:mod:`sand_jax.nn.onednn`: XLA:CPU would widen them to float32), with
