@@ -18,12 +18,14 @@ from pathlib import Path
 from typing import Any
 
 from sand_jax import strategies as strategies_lib
+from sand_jax.data import photos as photos_lib
 from sand_jax.nn.conv import CONV_IMPLS
 
 DEFAULT_PRESET = "32D-GL"  # the best of G, L and GL on rendered scenes (docs/evaluation.md, Results)
 
 
 DATA_SOURCES = ("photos", "scenes", "kitti", "disparity", "flow", "depth")
+VALIDATION_DOMAINS = ("scenes", "stereo", "photos")  # --validation names
 
 
 PRECISIONS = ("fp32", "bf16")  # compute dtype of the update step (--precision)
@@ -127,6 +129,24 @@ class TrainConfig:
     whole_image_min_radius: float = _field("mining", 3.0)
     # Strength of the photometric change between views (and, for photos, of the homography).
     augment: float = _field("data", 0.5)
+    # --data photos: the homography's ranges at strength 1 (each times --augment; see
+    # sand_jax.data.homography.HomographyPairs): in-plane rotation (+- degrees), the scale of
+    # image 2 (log-uniform), the 2-D perspective term, an out-of-plane tilt (up to this many
+    # degrees: a viewpoint change) and the illumination change (gamma, per-channel gain, a
+    # smooth shading field, JPEG; 0 off).
+    max_rotation_deg: float = _field("data", 20.0)
+    scale_range: tuple[float, float] = _field("data", (0.75, 1.33))
+    perspective: float = _field("data", 0.2)
+    viewpoint_deg: float = _field("data", 0.0)
+    illumination: float = _field("data", 0.0)
+    # --data scenes: the share of surfaces textured with crops of the training photos.
+    scene_photo_fraction: float = _field("data", 0.25)
+    # Validation domains of the learning curves (model selection, train.pretrained): pairs
+    # drawn with the evaluation seed from rendered scenes ("scenes"), rendered rectified stereo
+    # ("stereo") and homography pairs of --validation-photos ("photos"), each with this run's
+    # data settings. (): only the training source's own pairs ("train").
+    validation: tuple[str, ...] = _field("run", ())
+    validation_photos: str = _field("run", "")  # a folder of photos never trained on (the corpus's validation split)
 
     # Optimisation.
     batch_size: int = _field("optim", 1)  # image pairs per step
@@ -247,6 +267,10 @@ def resolve(config: TrainConfig) -> TrainConfig:
         config = dataclasses.replace(
             config, whole_image_temperatures=(WHOLE_IMAGE_TEMPERATURE,) * len(config.strategies)
         )
+    # Folders are stored absolute, so that the run names the same photos from any folder.
+    photos = tuple(os.path.abspath(p) if photos_lib.is_photo_folder(p) else p for p in config.photos)
+    validation_photos = os.path.abspath(config.validation_photos) if config.validation_photos else ""
+    config = dataclasses.replace(config, photos=photos, validation_photos=validation_photos)
     validate(config)
     return config
 
@@ -304,6 +328,18 @@ def validate(c: TrainConfig) -> None:
     need(all(t > 0 for t in c.whole_image_temperatures), "whole_image_temperatures", "must be positive")
     need(c.whole_image_min_radius >= 0, "whole_image_min_radius", "must be non-negative")
     need(0 <= c.augment < math.inf, "augment", "must be finite and non-negative")
+    need(0 <= c.max_rotation_deg <= 180, "max_rotation_deg", "must be in [0, 180] degrees")
+    need(len(c.scale_range) == 2 and 0 < c.scale_range[0] <= c.scale_range[1], "scale_range",
+         "must be LO,HI with 0 < LO <= HI")
+    need(c.perspective >= 0, "perspective", "must be non-negative")
+    need(0 <= c.viewpoint_deg * max(c.augment, 1.0) <= 75, "viewpoint_deg",
+         "must be in [0, 75] degrees times --augment (a plane seen edge-on shows nothing)")
+    need(c.illumination >= 0, "illumination", "must be 0 (off) or positive")
+    need(0 <= c.scene_photo_fraction <= 1, "scene_photo_fraction", "must be in [0, 1]")
+    need(all(v in VALIDATION_DOMAINS for v in c.validation) and len(set(c.validation)) == len(c.validation),
+         "validation", f"must be distinct names of {', '.join(VALIDATION_DOMAINS)}, comma-separated")
+    need(("photos" in c.validation) == bool(c.validation_photos), "validation_photos",
+         "--validation photos and --validation-photos DIR go together")
     need(c.descriptor_init_scale > 0, "descriptor_init_scale", "must be positive")
     need(c.batch_size >= 1, "batch_size", "must be at least 1")
     need(c.devices >= 0 and (c.devices == 0 or c.batch_size % c.devices == 0), "devices",

@@ -27,19 +27,34 @@ from sand_jax import checkpoint, pretrained
 from train.config import TrainConfig, resolve
 
 VALIDATION = "train"  # the learning curves' entry for the training source's evaluation-seed pairs
+DOMAIN_PREFIX = "val_"  # the entries of --validation's domains (train.trainer.LearningCurve)
 
 
-def validation_curve(run: Path) -> dict[int, dict[str, float]]:
-    """``{step: {'global_auc', 'local_auc'}}`` of the run's validation pairs (metrics.jsonl)."""
+def validation_curve(run: Path) -> dict[int, dict[str, Any]]:
+    """``{step: {'global_auc', 'local_auc', 'score', 'domains'}}`` of the run's validation
+    pairs (metrics.jsonl). A run with validation domains (``--validation``) is scored by its
+    worst domain: ``score`` is the least mean of global and local AUC over ``domains`` (each
+    domain's ``{'global_auc', 'local_auc'}``), and the two AUCs are that domain's. A run
+    without them is scored on the training source's pairs (``'train'``) alone."""
     curve = {}
     path = run / "metrics.jsonl"
     if not path.is_file():
         raise SystemExit(f"{path}: no metrics (is {run} a train.main run?)")
     for line in path.read_text().splitlines():
         row = json.loads(line)
-        held = row.get("heldout", {}).get(VALIDATION)
-        if held is not None:
-            curve[int(row["step"])] = {k: float(held[k]) for k in ("global_auc", "local_auc")}
+        heldout = row.get("heldout", {})
+        domains = {k[len(DOMAIN_PREFIX):]: {m: float(v[m]) for m in ("global_auc", "local_auc")}
+                   for k, v in heldout.items() if k.startswith(DOMAIN_PREFIX)}
+        if not domains and heldout.get(VALIDATION) is not None:
+            domains = {VALIDATION: {m: float(heldout[VALIDATION][m]) for m in ("global_auc", "local_auc")}}
+        if domains:
+            worst = min(domains, key=lambda d: (domains[d]["global_auc"] + domains[d]["local_auc"], d))
+            curve[int(row["step"])] = {
+                **domains[worst],
+                "score": (domains[worst]["global_auc"] + domains[worst]["local_auc"]) / 2,
+                "worst": worst,
+                "domains": domains,
+            }
     return curve
 
 
@@ -56,11 +71,13 @@ def training_seconds(run: Path) -> float:
 
 
 def select_step(curve: dict[int, dict[str, float]], steps: list[int]) -> int:
-    """The saved step with the best mean of global and local validation AUC (the later on ties)."""
+    """The saved step with the best validation ``score`` (:func:`validation_curve`: the mean of
+    global and local AUC, of the worst validation domain when the run has several), the later
+    on ties."""
     scored = [s for s in steps if s in curve]
     if not scored:
         raise SystemExit(f"no saved checkpoint (steps {steps}) has a validation score: pass --step")
-    return max(scored, key=lambda s: (curve[s]["global_auc"] + curve[s]["local_auc"], s))
+    return max(scored, key=lambda s: (curve[s]["score"], s))
 
 
 def float16_error(variables: dict[str, Any]) -> float:
@@ -115,8 +132,12 @@ def main(argv: list[str] | None = None) -> int:
     fields = {
         "command": regenerating_command(config),
         "selection": {
-            "rule": f"best mean of global and local AUC on the run's validation pairs ('{VALIDATION}' "
-                    "curve: training-source pairs drawn with the evaluation seed), among saved checkpoints"
+            "rule": (f"best mean of global and local AUC of the worst validation domain "
+                     f"({', '.join(sorted(next(iter(curve.values()))['domains']))}: pairs drawn with the "
+                     "evaluation seed, never trained on), among saved checkpoints"
+                     if curve and VALIDATION not in next(iter(curve.values()))["domains"] else
+                     f"best mean of global and local AUC on the run's validation pairs ('{VALIDATION}' "
+                     "curve: training-source pairs drawn with the evaluation seed), among saved checkpoints")
                     if args.step is None else f"--step {args.step}",
             "validation_auc": {str(s): curve[s] for s in sorted(curve)},
             "saved_steps": steps,
@@ -133,7 +154,8 @@ def main(argv: list[str] | None = None) -> int:
           f"float16 feature error {fields['float16_feature_error']:.2e})")
     for s in sorted(curve):
         mark = " <- shipped" if s == step else ""
-        print(f"  step {s:5d}: validation AUC {curve[s]['global_auc']:.2f} / {curve[s]['local_auc']:.2f}{mark}")
+        per_domain = "  ".join(f"{d} {v['global_auc']:.2f}/{v['local_auc']:.2f}" for d, v in sorted(curve[s]["domains"].items()))
+        print(f"  step {s:5d}: validation score {curve[s]['score']:.2f} ({per_domain}){mark}")
     return 0
 
 

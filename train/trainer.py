@@ -37,7 +37,7 @@ from sand_jax.data.record import DataError
 from train import heldout
 from train import step as step_lib
 from train.config import ConfigError, TrainConfig
-from train.data import build_training_source
+from train.data import build_training_source, validation_sources
 from train.rundir import METRICS_FILE, TrainingError, fmt_time, prepare_workdir  # noqa: F401 (re-exported)
 
 
@@ -280,6 +280,7 @@ def _summed_over_processes(counts: dict[str, int]) -> dict[str, int]:
 
 CURVE_KEYS = ("mu_pos", "global_auc", "local_auc")
 CURVE_TRAIN_PAIRS = 4  # records of the training source (drawn with the evaluation seed)
+CURVE_VALIDATION_PAIRS = 12  # records of each --validation domain (drawn with the evaluation seed)
 
 
 class LearningCurve:
@@ -292,6 +293,8 @@ class LearningCurve:
         self.sets = {
             **protocol.heldout_sets(config.eval_points),
             "train": protocol.source_set(source, CURVE_TRAIN_PAIRS),
+            **{f"val_{name}": protocol.source_set(s, CURVE_VALIDATION_PAIRS)
+               for name, s in validation_sources(config).items()},
         }
 
     def due(self, step: int) -> bool:

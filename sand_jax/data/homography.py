@@ -13,6 +13,16 @@ For record ``index`` the source takes photo ``index % len(photos)`` and, from
    every bilinear tap of image2 around ``c2`` shows the photo (not the black border);
 4. independent photometric changes on each image (blur, contrast, brightness, noise).
 
+Two further changes are off by default and drawn from a stream of their own
+(``np.random.default_rng([seed, index, EXTRA_STREAM])``), so enabling them leaves every other
+draw of a record as it was:
+
+- ``viewpoint_deg``: an out-of-plane tilt of the photo's plane, as a camera with a 60-degree
+  field of view sees it after turning by up to this angle about a random axis in the plane
+  (:func:`tilt_homography`), composed after ``H``;
+- ``illumination``: gamma, per-channel gain and a smooth multiplicative shading field on each
+  image, then JPEG compression of half the images (:func:`illumination_change`).
+
 Both images are warped from the photo with anti-aliasing (a Gaussian pre-blur when a warp
 shrinks the photo), so strong down-scaling does not alias.
 """
@@ -29,7 +39,10 @@ from sand_jax.data.photos import load_photo
 from sand_jax.data.record import DataError, PairRecord, as_rgb_float, make_record
 from sand_jax.geometry import apply_homography, in_image_mask
 
-__all__ = ["HomographyPairs", "random_homography"]
+__all__ = ["EXTRA_STREAM", "HomographyPairs", "illumination_change", "random_homography", "tilt_homography"]
+
+EXTRA_STREAM = 0x7117  # the viewpoint and illumination draws (independent of the base draws)
+TILT_FOV_DEG = 60.0  # the field of view of the camera that sees the tilted plane
 
 
 def _translation(tx: float, ty: float) -> np.ndarray:
@@ -69,6 +82,68 @@ def random_homography(
     scale = np.diag([s, s, 1.0])
     persp = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [a / w, b / h, 1.0]])
     return _translation(cx + tx, cy + ty) @ rot @ scale @ persp @ _translation(-cx, -cy)
+
+
+def tilt_homography(image_hw: tuple[int, int], tilt_deg: float, axis_deg: float,
+                    *, fov_deg: float = TILT_FOV_DEG) -> np.ndarray:
+    """The ``(3, 3)`` homography from a fronto-parallel view of a plane to the view after the
+    plane turns by ``tilt_deg`` about an axis in the plane through the image centre, at
+    ``axis_deg`` from the image x axis; the camera has a horizontal field of view ``fov_deg``.
+
+    With the camera ``K`` (focal ``f = (W / 2) / tan(fov / 2)``, centre ``c``) and the plane
+    ``Z = f`` (so pixel ``u`` sees ``X = f K^-1 u``), a plane point moves to
+    ``X' = R (X - p) + p`` with ``p = (0, 0, f)``: ``H = K (R + (p - R p) n^T / f) K^-1``
+    with ``n = (0, 0, 1)``. A tilt of 0 is the identity.
+    """
+    h, w = image_hw
+    if not 0 <= tilt_deg < 90 or not 0 < fov_deg < 180:
+        raise ValueError(f"need 0 <= tilt_deg < 90 and 0 < fov_deg < 180; got {tilt_deg}, {fov_deg}")
+    f = (w / 2.0) / math.tan(math.radians(fov_deg) / 2.0)
+    k = np.array([[f, 0.0, (w - 1) / 2.0], [0.0, f, (h - 1) / 2.0], [0.0, 0.0, 1.0]])
+    axis = np.array([math.cos(math.radians(axis_deg)), math.sin(math.radians(axis_deg)), 0.0])
+    t = math.radians(tilt_deg)
+    cross = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    rot = math.cos(t) * np.eye(3) + math.sin(t) * cross + (1 - math.cos(t)) * np.outer(axis, axis)
+    p = np.array([0.0, 0.0, f])
+    n = np.array([0.0, 0.0, 1.0])
+    m = rot + np.outer(p - rot @ p, n) / f
+    hom = k @ m @ np.linalg.inv(k)
+    return hom / hom[2, 2]
+
+
+def _shading_field(rng: np.random.Generator, hw: tuple[int, int], grid: int = 3) -> np.ndarray:
+    """A smooth ``(H, W)`` field in [-1, 1]: a ``grid x grid`` uniform draw, bicubically
+    upsampled (clipped)."""
+    coarse = rng.uniform(-1.0, 1.0, size=(grid, grid)).astype(np.float32)
+    return np.clip(cv2.resize(coarse, (hw[1], hw[0]), interpolation=cv2.INTER_CUBIC), -1.0, 1.0)
+
+
+def illumination_change(rng: np.random.Generator, image: np.ndarray, strength: float) -> np.ndarray:
+    """``image`` (``(H, W, 3)`` float32 in [0, 1]) under another illumination and camera:
+    ``clip(image * gain * 2 ** (0.5 s F)) ** gamma`` with ``gamma = 2 ** U(-0.5 s, 0.5 s)``,
+    per-channel ``gain = 2 ** U(-0.3 s, 0.3 s)`` and ``F`` a smooth shading field
+    (:func:`_shading_field`); then, for half the draws, JPEG at quality
+    ``round(100 - (100 - q) min(s, 1))`` with ``q`` uniform in 40..95. ``s = strength``;
+    every draw happens whatever ``s`` is. Returns float32 in [0, 1]."""
+    s = float(strength)
+    gamma = 2.0 ** rng.uniform(-0.5, 0.5)
+    gain = 2.0 ** rng.uniform(-0.3, 0.3, size=3)
+    field = _shading_field(rng, image.shape[:2])
+    jpeg = rng.uniform() < 0.5
+    quality = int(rng.integers(40, 96))
+    if s <= 0:
+        return image
+    shade = np.exp2(np.float32(0.5 * s) * field)[..., None]
+    out = image * (gain ** s).astype(np.float32) * shade
+    out = np.clip(out, 0.0, 1.0) ** np.float32(gamma ** s)
+    out = out.astype(np.float32)
+    if jpeg:
+        q = int(round(100 - (100 - quality) * min(s, 1.0)))
+        ok, buf = cv2.imencode(".jpg", np.round(out * 255).astype(np.uint8), [cv2.IMWRITE_JPEG_QUALITY, q])
+        if not ok:  # cv2 refuses only impossible arrays; keep the uncompressed image then
+            return out
+        out = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED).astype(np.float32) / np.float32(255.0)
+    return out
 
 
 def _warp_antialiased(photo: np.ndarray, m: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
@@ -149,9 +224,14 @@ class HomographyPairs:
       contrast: contrast factor, uniform in ``1 +- contrast`` (per image).
       noise_std: Gaussian noise std, uniform in ``[0, noise_std]`` (per image).
       blur_sigma_max: Gaussian blur sigma, uniform in ``[0, blur_sigma_max]`` (per image).
+      viewpoint_deg: out-of-plane tilt of image2's view, uniform in ``[0, viewpoint_deg]``
+        about a random in-plane axis (:func:`tilt_homography`); 0 (default) draws nothing.
+      illumination: strength of :func:`illumination_change` on each image; 0 (default)
+        draws nothing.
       strength: one knob over all the above differences between the two images: geometric
-        and photometric ranges are multiplied by it (the scale range in log space). 0 gives
-        identical images (up to the crop); 1 the configured ranges.
+        and photometric ranges (the tilt and illumination included) are multiplied by it (the
+        scale range in log space). 0 gives identical images (up to the crop); 1 the
+        configured ranges.
       min_positives: if a draw leaves fewer valid matches, a new homography is drawn, up to
         ``max_tries`` times (deterministically); the last draw is returned otherwise.
       max_tries: see ``min_positives``.
@@ -175,6 +255,8 @@ class HomographyPairs:
         contrast: float = 0.2,
         noise_std: float = 0.02,
         blur_sigma_max: float = 1.0,
+        viewpoint_deg: float = 0.0,
+        illumination: float = 0.0,
         strength: float = 1.0,
         min_positives: int = 64,
         max_tries: int = 8,
@@ -204,9 +286,13 @@ class HomographyPairs:
             ("max_translation", max_translation), ("brightness", brightness),
             ("contrast", contrast), ("noise_std", noise_std),
             ("blur_sigma_max", blur_sigma_max), ("strength", strength),
+            ("viewpoint_deg", viewpoint_deg), ("illumination", illumination),
         ]:
             if not (value >= 0 and math.isfinite(value)):
                 raise ValueError(f"{name} must be finite and >= 0; got {value}")
+        if viewpoint_deg * strength > 75:
+            raise ValueError(f"viewpoint_deg times strength must be at most 75 (a plane seen edge-on "
+                             f"shows nothing); got {viewpoint_deg * strength:g}")
         self.crop_hw = (int(crop_hw[0]), int(crop_hw[1]))
         self.n_positives = int(n_positives)
         self.min_positives = int(min_positives)
@@ -216,6 +302,8 @@ class HomographyPairs:
         self.max_rotation_deg = float(max_rotation_deg) * strength
         self.perspective = float(perspective) * strength
         self.max_translation = float(max_translation) * strength
+        self.viewpoint_deg = float(viewpoint_deg) * strength
+        self.illumination = float(illumination) * strength
         self.photometric = dict(
             brightness=float(brightness) * strength,
             contrast=min(float(contrast) * strength, 1.0),
@@ -237,7 +325,7 @@ class HomographyPairs:
         oy = rng.uniform(0.0, ph - 1 - z * (ch - 1))
         return np.array([[1 / z, 0.0, -ox / z], [0.0, 1 / z, -oy / z], [0.0, 0.0, 1.0]])
 
-    def _draw(self, rng: np.random.Generator, photo: np.ndarray):
+    def _draw(self, rng: np.random.Generator, photo: np.ndarray, extra: np.random.Generator):
         ch, cw = self.crop_hw
         ph, pw = photo.shape[:2]
         a1 = self._window(rng, (ph, pw))
@@ -246,6 +334,9 @@ class HomographyPairs:
             max_rotation_deg=self.max_rotation_deg, perspective=self.perspective,
             max_translation=self.max_translation,
         )
+        if self.viewpoint_deg > 0:
+            tilt = extra.uniform(0.0, self.viewpoint_deg)
+            h = tilt_homography(self.crop_hw, tilt, extra.uniform(0.0, 180.0)) @ h
         m2 = h @ a1
         image1 = _warp_antialiased(photo, a1, self.crop_hw)
         image2 = _warp_antialiased(photo, m2, self.crop_hw)
@@ -269,11 +360,15 @@ class HomographyPairs:
         if index < 0:
             raise ValueError(f"index must be >= 0; got {index}")
         rng = np.random.default_rng([seed, index])
+        extra = np.random.default_rng([seed, index, EXTRA_STREAM])
         photo = self._photos[index % len(self._photos)]
         for _ in range(self.max_tries):
-            image1, image2, matches = self._draw(rng, photo)
+            image1, image2, matches = self._draw(rng, photo, extra)
             if matches.shape[0] >= self.min_positives:
                 break
+        if self.illumination > 0:
+            image1 = illumination_change(extra, image1, self.illumination)
+            image2 = illumination_change(extra, image2, self.illumination)
         image1 = _photometric(rng, image1, **self.photometric)
         image2 = _photometric(rng, image2, **self.photometric)
         return make_record(rng, image1, image2, matches, self.n_positives)

@@ -6,7 +6,9 @@
   Options: ``photos`` (names, default ``TRAIN_PHOTOS``), ``crop_hw``, ``n_positives``,
   ``source_scale_range``, ``scale_range``, ``max_rotation_deg``, ``perspective``,
   ``max_translation``, ``brightness``, ``contrast``, ``noise_std``, ``blur_sigma_max``,
-  ``strength``, ``min_positives``, ``max_tries``.
+  ``strength``, ``viewpoint_deg``, ``illumination``, ``min_positives``, ``max_tries``.
+  ``photos`` (for ``scenes`` too) may name folders of the user's own photos
+  (:func:`sand_jax.data.photos.resolve_photos`); a held-out image among them is refused.
 - ``kitti``: :class:`~sand_jax.data.kitti.KittiOdometry`. Options: ``root`` (required),
   ``sequences``, ``camera``, ``frame_gap``, ``n_positives``, ``crop_hw``, ``min_positives``,
   ``occlusion_radius``, ``depth_tolerance``, ``min_depth``, ``max_tries``.
@@ -21,7 +23,7 @@
   ``occlusion_radius``, ``depth_tolerance``, ``min_depth``, ``check_target_depth``,
   ``min_positives``, ``max_tries``.
 - ``scenes``: :class:`~sand_jax.data.scenes.RenderedScenes`, rendered 3D scenes (nothing
-  read from disk). Options: ``crop_hw``, ``n_positives``, ``cameras``, ``camera_weights``,
+  read from disk but the photo folders named in ``photos``). Options: ``crop_hw``, ``n_positives``, ``cameras``, ``camera_weights``,
   ``max_orbit_deg``, ``fov_deg``, ``n_objects``, ``photos``, ``photo_fraction``, ``strength``,
   ``supersample``, ``min_positives``, ``max_tries``.
 
@@ -54,7 +56,7 @@ from sand_jax.data.dense_maps import DisparityPairs, FlowPairs
 from sand_jax.data.depth_pose import DepthPoseSource
 from sand_jax.data.homography import HomographyPairs
 from sand_jax.data.kitti import KittiOdometry
-from sand_jax.data.photos import EVALUATION_ONLY, HELDOUT_PHOTOS, TRAIN_PHOTOS, load_photo
+from sand_jax.data.photos import EVALUATION_ONLY, HELDOUT_PHOTOS, TRAIN_PHOTOS, is_photo_folder, load_photo, resolve_photos
 from sand_jax.data.record import PairSource, as_rgb_float
 from sand_jax.data.scenes import RenderedScenes
 
@@ -155,6 +157,9 @@ def build_source(name: str = "photos", **options: Any) -> PairSource:
     }
     if key in GENERATED:
         photos = kwargs.pop("photos", TRAIN_PHOTOS)
+        if any(isinstance(p, str) and is_photo_folder(p) for p in photos):
+            photos = resolve_photos([p for p in photos if isinstance(p, str)])[1] + [
+                p for p in photos if not isinstance(p, str)]
         banned = [p for p in photos if isinstance(p, str) and p in EVALUATION_ONLY]
         if banned:
             raise ValueError(f"photos {banned} are held-out evaluation data; train on {TRAIN_PHOTOS}")
