@@ -79,6 +79,7 @@ def _check_manifest(manifest: Any, source: str) -> dict[str, Any]:
     if manifest.get("format") != MANIFEST_FORMAT:
         raise DataError(f"{source}: manifest format {manifest.get('format')!r}, expected {MANIFEST_FORMAT}")
     names: set[str] = set()
+    versions: dict[str, str] = {}
     for i, e in enumerate(manifest["photos"]):
         where = f"{source}: photos[{i}]"
         if not isinstance(e, dict):
@@ -101,6 +102,9 @@ def _check_manifest(manifest: Any, source: str) -> dict[str, Any]:
         for f in ("package", "version", "path", "licence", "copyright"):
             if not (isinstance(e[f], str) and e[f]):
                 raise DataError(f"{where} ({e['name']}): {f} must be a non-empty string")
+        if versions.setdefault(e["package"], e["version"]) != e["version"]:
+            raise DataError(f"{where} ({e['name']}): {e['package']} {e['version']}, but another photo "
+                            f"names {e['package']} {versions[e['package']]}: one version a package")
         if Path(e["path"]).is_absolute() or ".." in Path(e["path"]).parts:
             raise DataError(f"{where} ({e['name']}): path {e['path']!r} must be relative, inside the package")
     return manifest
@@ -256,8 +260,6 @@ def _fetch_and_extract(photos: list[dict[str, Any]], debs_dir: Path | None, work
     downloads = work / "debs"
     downloads.mkdir()
     for package, version in sorted({(p["package"], p["version"]) for p in photos}):
-        if package in roots:
-            raise DataError(f"corpus manifest names two versions of {package}")
         deb = _find_deb(debs_dir, package, version) if debs_dir is not None else _download_deb(package, version, downloads)
         root = work / "x" / package
         root.mkdir(parents=True)
