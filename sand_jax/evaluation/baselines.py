@@ -1,4 +1,4 @@
-"""Hand-crafted baselines computed with OpenCV: ORB, SIFT and raw colour patches at given
+"""Hand-crafted baselines computed with OpenCV: ORB, SIFT, RootSIFT and raw colour patches at given
 points, and the StereoBM / StereoSGBM disparity estimators.
 
 Every descriptor baseline is an object with
@@ -35,6 +35,7 @@ __all__ = [
     "ORB",
     "SIFT",
     "Patches",
+    "RootSIFT",
     "StereoResult",
     "pixel_grid",
     "stereo_bm",
@@ -192,6 +193,40 @@ class SIFT:
         norm = np.linalg.norm(values, axis=1, keepdims=True)
         values = np.where(norm > 0, values / np.maximum(norm, 1e-12), 0.0).astype(np.float32)
         return values, valid
+
+    def dense(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``image (H, W[, 3])`` -> ``(float32 (H, W, 128), valid (H, W))``."""
+        h, w = np.asarray(image).shape[:2]
+        values, valid = self.describe(image, pixel_grid((h, w)))
+        return values.reshape(h, w, -1), valid.reshape(h, w)
+
+
+@dataclasses.dataclass(frozen=True)
+class RootSIFT:
+    """Upright RootSIFT descriptors at a fixed keypoint size (128 floats, unit L2 norm).
+
+    Arandjelovic and Zisserman, "Three things everyone should know to improve object
+    retrieval", CVPR 2012: the SIFT vector ``v`` (OpenCV's, non-negative) is L1-normalised and
+    square-rooted elementwise, ``sqrt(v / sum(v))``, so that the Euclidean distance of two
+    RootSIFT vectors compares the SIFT histograms by the Hellinger kernel. The SIFT vector is
+    :class:`SIFT`'s at the same ``size`` (the same rounded points, padding and validity).
+
+    Attributes:
+      size: OpenCV keypoint diameter in pixels (see :class:`SIFT`).
+    """
+
+    size: float = 5.0
+    binary: bool = dataclasses.field(default=False, init=False)
+    name: str = dataclasses.field(default="RootSIFT", init=False)
+
+    def describe(self, image: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``image (H, W[, 3])``, ``points (M, 2)`` -> ``(float32 (M, 128), valid (M,))``."""
+        points = _check_points("RootSIFT.describe", points)
+        values, valid = SIFT(size=self.size).describe(image, points)
+        # SIFT's L2 normalisation is a positive scale per row, which the L1 step removes.
+        total = values.astype(np.float64).sum(axis=1, keepdims=True)
+        root = np.sqrt(np.where(total > 0, values / np.maximum(total, 1e-300), 0.0))
+        return root.astype(np.float32), valid
 
     def dense(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``image (H, W[, 3])`` -> ``(float32 (H, W, 128), valid (H, W))``."""

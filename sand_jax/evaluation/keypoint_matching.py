@@ -7,12 +7,17 @@ to every method, matched by mutual nearest neighbours of the method's descriptor
 homography (:func:`fit_homography`) maps its first keypoint within ``t`` px of the second (MMA).
 The homography estimated from the matches by RANSAC is scored by its mean corner error, as in
 DeTone et al., "SuperPoint", CVPR Workshops 2018 (:func:`sand_jax.evaluation.metrics.homography_corner_error`).
+
+The pieces are public for pairs whose homography is known rather than fitted to a record (HPatches
+sequences, a user's pairs list): :func:`homography_matching` scores one reference image against
+several targets, describing the reference once, and :func:`summarize_scores` turns the per-pair
+:class:`PairScore` into the table's numbers.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import cv2
 import numpy as np
@@ -24,31 +29,73 @@ from sand_jax.evaluation.eval_points import Method, check_records
 from sand_jax.geometry import apply_homography
 from sand_jax.evaluation.neighbours import nearest_neighbours
 
-__all__ = ["detect_keypoints", "fit_homography", "keypoint_matching", "mutual_nearest_neighbours"]
+__all__ = [
+    "DETECTORS",
+    "PairScore",
+    "detect_keypoints",
+    "fit_homography",
+    "homography_matching",
+    "keypoint_matching",
+    "mutual_nearest_neighbours",
+    "score_matches",
+    "summarize_scores",
+]
+
+DETECTORS = ("shi-tomasi", "sift", "orb")
 
 
 def detect_keypoints(
-    image: np.ndarray, *, max_keypoints: int = 500, min_distance: float = 3.0
+    image: np.ndarray, *, max_keypoints: int = 500, min_distance: float = 3.0,
+    detector: str = "shi-tomasi",
 ) -> np.ndarray:
-    """Shi-Tomasi corners (``cv2.goodFeaturesToTrack``, quality 0.01).
+    """Keypoints of one image, the same for every method, so the comparison is of descriptors only.
 
-    The same keypoints are given to every method, so the comparison is of descriptors only.
+    ``detector``:
+
+    * ``'shi-tomasi'`` (default): ``cv2.goodFeaturesToTrack`` corners, quality 0.01, at least
+      ``min_distance`` px apart, strongest first;
+    * ``'sift'``: the locations of OpenCV's SIFT keypoints (``cv2.SIFT_create(nfeatures)``; a
+      location found at several orientations or scales counts once);
+    * ``'orb'``: the locations of ORB's oriented FAST keypoints (the parameters of
+      :func:`sand_jax.matching.detect_orb`), each once.
+
+    SIFT and ORB locations are ordered by response, then ``y``, then ``x`` (OpenCV's order of
+    equal responses varies with its threads).
 
     Args:
       image: ``(H, W, 3)``, ``(H, W, 1)`` or ``(H, W)``, float in [0, 1] or uint8.
-      max_keypoints: at most this many corners, strongest first.
-      min_distance: minimum distance in pixels between two corners.
+      max_keypoints: at most this many keypoints, >= 1.
+      min_distance: minimum distance in pixels between two Shi-Tomasi corners.
+      detector: one of :data:`DETECTORS`.
 
     Returns:
       ``(K, 2)`` float32 (x, y), ``K <= max_keypoints``.
     """
+    if detector not in DETECTORS:
+        raise ValueError(f"detect_keypoints: detector must be one of {DETECTORS}, got {detector!r}")
+    if isinstance(max_keypoints, bool) or not int(max_keypoints) >= 1:
+        raise ValueError(f"detect_keypoints: max_keypoints must be >= 1, got {max_keypoints!r}")
     gray = to_gray_uint8(np.asarray(image))
-    corners = cv2.goodFeaturesToTrack(
-        gray, maxCorners=int(max_keypoints), qualityLevel=0.01, minDistance=float(min_distance)
-    )
-    if corners is None:
+    if detector == "shi-tomasi":
+        corners = cv2.goodFeaturesToTrack(
+            gray, maxCorners=int(max_keypoints), qualityLevel=0.01, minDistance=float(min_distance)
+        )
+        if corners is None:
+            return np.zeros((0, 2), np.float32)
+        return corners.reshape(-1, 2).astype(np.float32)
+    if detector == "sift":
+        found = cv2.SIFT_create(nfeatures=int(max_keypoints)).detect(gray, None)
+    else:
+        found = cv2.ORB_create(nfeatures=int(max_keypoints), scaleFactor=1.2, nlevels=8,
+                               edgeThreshold=19, fastThreshold=20, patchSize=31).detect(gray, None)
+    if not found:
         return np.zeros((0, 2), np.float32)
-    return corners.reshape(-1, 2).astype(np.float32)
+    pts = np.array([k.pt for k in found], np.float32)
+    response = np.array([k.response for k in found], np.float64)
+    order = np.lexsort((pts[:, 0], pts[:, 1], -response))
+    pts = pts[order]
+    _, first = np.unique(pts, axis=0, return_index=True)  # one row per location, the strongest
+    return pts[np.sort(first)][: int(max_keypoints)]
 
 
 def mutual_nearest_neighbours(
@@ -116,6 +163,115 @@ def fit_homography(record: PairRecord, *, tolerance: float = 0.05) -> np.ndarray
     return h
 
 
+class PairScore(NamedTuple):
+    """Keypoint matching of one pair under its ground-truth homography.
+
+    Attributes:
+      errors: ``(M,)`` float64 reprojection error ``||H p1 - p2||`` of each match, px.
+      corner_error: mean corner error of the RANSAC estimate, px (``inf`` without one).
+      n_matches: ``M``.
+    """
+
+    errors: np.ndarray
+    corner_error: float
+    n_matches: int
+
+
+def score_matches(
+    p1: np.ndarray, p2: np.ndarray, h_gt: np.ndarray, image1_hw: tuple[int, int], *,
+    ransac_threshold: float = 3.0,
+) -> PairScore:
+    """Scores matched points ``p1 (M, 2)`` (image 1) and ``p2 (M, 2)`` (image 2) under the true
+    homography ``h_gt (3, 3)``: each match's reprojection error, and the mean corner error
+    (:func:`sand_jax.evaluation.metrics.homography_corner_error`, corners of ``image1_hw``) of
+    ``cv2.findHomography`` (RANSAC, ``ransac_threshold`` px, OpenCV's RNG seeded 0) on at least
+    4 matches (``inf`` with fewer or without an estimate)."""
+    p1 = np.asarray(p1, np.float64).reshape(-1, 2)
+    p2 = np.asarray(p2, np.float64).reshape(-1, 2)
+    if p1.shape != p2.shape:
+        raise ValueError(f"score_matches: p1 and p2 must both be (M, 2), got {p1.shape} and {p2.shape}")
+    if not ransac_threshold > 0:
+        raise ValueError(f"score_matches: ransac_threshold must be > 0, got {ransac_threshold}")
+    errors = (np.linalg.norm(apply_homography(h_gt, p1) - p2, axis=1) if p1.shape[0]
+              else np.zeros((0,)))
+    h_est = None
+    if p1.shape[0] >= 4:
+        cv2.setRNGSeed(0)
+        h_est, _ = cv2.findHomography(p1, p2, cv2.RANSAC, float(ransac_threshold))
+    corner = metrics.homography_corner_error(h_est, h_gt, tuple(image1_hw))
+    return PairScore(errors, corner, int(p1.shape[0]))
+
+
+def _describe(method: Method, image: np.ndarray, keypoints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The keypoints ``method`` can describe and their descriptors."""
+    k = np.asarray(keypoints, np.float32).reshape(-1, 2)
+    v, ok = method.describe(image, k)
+    return k[ok], np.asarray(v)[ok]
+
+
+def homography_matching(
+    method: Method,
+    image1: np.ndarray,
+    keypoints1: np.ndarray,
+    targets: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
+    *,
+    ransac_threshold: float = 3.0,
+) -> list[PairScore]:
+    """Mutual-nearest-neighbour matching of one reference image against targets related to it
+    by known homographies (an HPatches sequence: image 1 against images 2..6).
+
+    The reference is described once; per target, its keypoints' descriptors, mutual nearest
+    neighbours (:func:`mutual_nearest_neighbours`, Hamming for binary methods) and
+    :func:`score_matches`. Keypoints a method cannot describe are dropped.
+
+    Args:
+      method: a :class:`~sand_jax.evaluation.eval_points.Method`.
+      image1: ``(H1, W1, 3)`` reference image.
+      keypoints1: ``(K1, 2)`` (x, y) keypoints of ``image1``.
+      targets: ``(image2 (H2, W2, 3), keypoints2 (K2, 2), h (3, 3))`` per target, ``h``
+        mapping ``image1`` pixels to ``image2`` pixels.
+      ransac_threshold: RANSAC inlier threshold in pixels.
+
+    Returns:
+      One :class:`PairScore` per target.
+    """
+    image1 = np.asarray(image1)
+    k1, v1 = _describe(method, image1, keypoints1)
+    scores = []
+    for image2, keypoints2, h_gt in targets:
+        k2, v2 = _describe(method, np.asarray(image2), keypoints2)
+        if len(v1) and len(v2):
+            pairs = mutual_nearest_neighbours(v1, v2, binary=method.binary)
+        else:
+            pairs = np.zeros((0, 2), np.int64)
+        scores.append(score_matches(k1[pairs[:, 0]], k2[pairs[:, 1]], h_gt, image1.shape[:2],
+                                    ransac_threshold=ransac_threshold))
+    return scores
+
+
+def summarize_scores(
+    scores: Sequence[PairScore],
+    *,
+    mma_thresholds: Sequence[float] = metrics.MMA_THRESHOLDS,
+    homography_thresholds: Sequence[float] = metrics.HOMOGRAPHY_THRESHOLDS,
+) -> dict[str, Any]:
+    """The numbers of a set of pairs: ``{'mma_thresholds', 'mma' ((T,) %, per D2-Net: the
+    per-pair share of matches within ``t`` px, averaged over pairs, a pair without matches
+    scoring 0), 'homography_thresholds', 'homography_accuracy' ((U,) % of pairs whose corner
+    error is <= ``u``), 'mean_matches', 'corner_errors' ((P,) px)}``."""
+    if not scores:
+        raise ValueError("summarize_scores: needs at least one pair")
+    corner = np.asarray([s.corner_error for s in scores], np.float64)
+    return {
+        "mma_thresholds": [float(t) for t in mma_thresholds],
+        "mma": metrics.mean_matching_accuracy([s.errors for s in scores], mma_thresholds).tolist(),
+        "homography_thresholds": [float(t) for t in homography_thresholds],
+        "homography_accuracy": metrics.homography_accuracy(corner, homography_thresholds).tolist(),
+        "mean_matches": float(np.mean([s.n_matches for s in scores])),
+        "corner_errors": [float(c) for c in corner],
+    }
+
+
 def keypoint_matching(
     method: Method,
     records: Sequence[PairRecord],
@@ -132,7 +288,8 @@ def keypoint_matching(
     descriptors there, mutual nearest neighbours; a match ``(k1, k2)`` has error
     ``||H k1 - k2||`` with ``H`` the ground-truth homography (:func:`fit_homography`).
     ``cv2.findHomography`` (RANSAC, ``ransac_threshold`` px, OpenCV RNG seeded 0 per pair)
-    on the matches gives the estimate scored by its mean corner error.
+    on the matches gives the estimate scored by its mean corner error
+    (:func:`homography_matching`, :func:`summarize_scores`).
 
     Args:
       method: a :class:`~sand_jax.evaluation.eval_points.Method`.
@@ -153,7 +310,7 @@ def keypoint_matching(
         raise ValueError(
             f"keypoint_matching: {len(records)} records but {len(keypoints)} keypoint pairs"
         )
-    errors, corner, counts = [], [], []
+    scores = []
     for i, r in enumerate(records):
         h_gt = fit_homography(r)
         im1, im2 = np.asarray(r.image1), np.asarray(r.image2)
@@ -162,28 +319,7 @@ def keypoint_matching(
             else (detect_keypoints(im1, max_keypoints=max_keypoints),
                   detect_keypoints(im2, max_keypoints=max_keypoints))
         )
-        v1, ok1 = method.describe(im1, k1)
-        v2, ok2 = method.describe(im2, k2)
-        k1, v1 = k1[ok1], v1[ok1]
-        k2, v2 = k2[ok2], v2[ok2]
-        pairs = mutual_nearest_neighbours(v1, v2, binary=method.binary)
-        p1, p2 = k1[pairs[:, 0]].astype(np.float64), k2[pairs[:, 1]].astype(np.float64)
-        if pairs.shape[0]:
-            errors.append(np.linalg.norm(apply_homography(h_gt, p1) - p2, axis=1))
-        else:
-            errors.append(np.zeros((0,)))
-        counts.append(pairs.shape[0])
-        h_est = None
-        if pairs.shape[0] >= 4:
-            cv2.setRNGSeed(0)
-            h_est, _ = cv2.findHomography(p1, p2, cv2.RANSAC, float(ransac_threshold))
-        corner.append(metrics.homography_corner_error(h_est, h_gt, im1.shape[:2]))
-    corner = np.asarray(corner)
-    return {
-        "mma_thresholds": [float(t) for t in mma_thresholds],
-        "mma": metrics.mean_matching_accuracy(errors, mma_thresholds).tolist(),
-        "homography_thresholds": [float(t) for t in homography_thresholds],
-        "homography_accuracy": metrics.homography_accuracy(corner, homography_thresholds).tolist(),
-        "mean_matches": float(np.mean(counts)),
-        "corner_errors": [float(c) for c in corner],
-    }
+        scores += homography_matching(method, im1, k1, [(im2, k2, h_gt)],
+                                      ransac_threshold=ransac_threshold)
+    return summarize_scores(scores, mma_thresholds=mma_thresholds,
+                            homography_thresholds=homography_thresholds)
