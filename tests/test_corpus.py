@@ -101,7 +101,8 @@ def test_resized_copies_match_cv2_resize(fake, built):
 def test_built_manifest_and_corpus_photos(fake, built):
     m = json.loads((built / "manifest.json").read_text())
     assert m["max_side"] == MAX_SIDE
-    assert [p["file"] for p in m["photos"]] == ["train/fake-photos-meadow.png", "validation/fake-photos-quiet.png"]
+    assert [p["file"] for p in m["photos"]] == ["train/fake-photos-meadow.png",
+                                                "validation/fake-photos-quiet.png"]
     assert [p["sha256"] for p in m["photos"]] == [p["sha256"] for p in fake["photos"]]
     assert corpus.corpus_photos(built, "train") == [built / "train" / "fake-photos-meadow.png"]
     assert corpus.validation_photos(built) == [built / "validation" / "fake-photos-quiet.png"]
@@ -121,7 +122,8 @@ def test_second_build_is_a_no_op_and_force_rebuilds(fake, built):
     files = sorted(built.rglob("*"))
     before = {f: f.stat().st_mtime_ns for f in files}
     lines = []
-    corpus.build_corpus(built, max_side=MAX_SIDE, debs_dir=fake["debs"], manifest=fake["manifest"], log=lines.append)
+    corpus.build_corpus(built, max_side=MAX_SIDE, debs_dir=fake["debs"], manifest=fake["manifest"],
+                        log=lines.append)
     assert len(lines) == 1 and "nothing to do" in lines[0]
     assert {f: f.stat().st_mtime_ns for f in sorted(built.rglob("*"))} == before
     # other settings into a built corpus: refused without --force, nothing touched
@@ -182,7 +184,8 @@ def test_apt_get_missing_is_one_line_and_writes_nothing(tmp_path, monkeypatch, c
 def test_download_through_apt_get(fake, tmp_path, monkeypatch):
     # apt-get download NAME=VERSION writes the .deb into the working folder: a stand-in that
     # answers only the manifest's NAME=VERSION
-    script = f'[ "$1" = download ] && [ "$2" = "{PKG}={VER}" ] && {shutil.which("cp")} "{fake["deb"]}" . && exit 0\n' \
+    script = f'[ "$1" = download ] && [ "$2" = "{PKG}={VER}" ] && ' \
+             f'{shutil.which("cp")} "{fake["deb"]}" . && exit 0\n' \
              'echo "E: Version not found" >&2; exit 100\n'
     monkeypatch.setenv("PATH", str(_bin_with(tmp_path, script)))
     out = tmp_path / "corpus"
@@ -252,3 +255,12 @@ def test_shipped_manifest_is_well_formed():
         assert info["photos"] == sum(p["package"] == package for p in photos), package
     assert corpus.VALIDATION_NAMES == tuple(sorted(p["name"] for p in validation))
     corpus.load_manifest()  # and the module's own checks accept it
+
+
+def test_size_mismatch_is_refused_before_anything_is_written(fake, tmp_path):
+    bad = _manifest_with(fake, tmp_path, size=[301, 200])
+    out = tmp_path / "out"
+    message = f"{JPG} of {PKG} {VER} is 300x200, the manifest says 301x200"
+    with pytest.raises(DataError, match=re.escape(message)):
+        corpus.build_corpus(out, max_side=MAX_SIDE, debs_dir=fake["debs"], manifest=bad, log=_quiet)
+    assert not out.exists()

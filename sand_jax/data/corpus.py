@@ -95,7 +95,8 @@ def _check_manifest(manifest: Any, source: str) -> dict[str, Any]:
         if not (isinstance(e["sha256"], str) and _SHA_RE.fullmatch(e["sha256"])):
             raise DataError(f"{where} ({e['name']}): sha256 must be 64 lowercase hex digits")
         size = e["size"]
-        if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
+        if not (isinstance(size, list) and len(size) == 2
+                and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size)):
             raise DataError(f"{where} ({e['name']}): size must be [width, height], got {size!r}")
         if e["split"] not in SPLITS:
             raise DataError(f"{where} ({e['name']}): split {e['split']!r} is not one of {', '.join(SPLITS)}")
@@ -184,7 +185,8 @@ def _download_deb(package: str, version: str, into: Path) -> Path:
     new = sorted(set(into.glob("*.deb")) - before)
     if out.returncode != 0 or len(new) != 1:
         raise DataError(
-            f"cannot download {package}={version} with apt-get download: {_last_line(out.stderr + out.stdout)}"
+            f"cannot download {package}={version} with apt-get download: "
+            f"{_last_line(out.stderr + out.stdout)}"
         )
     return new[0]
 
@@ -196,7 +198,8 @@ def _check_tools(need_apt: bool) -> None:
             "or pass --debs DIR with the .deb files downloaded elsewhere"
         )
     if shutil.which("dpkg-deb") is None:
-        raise DataError("dpkg-deb not found: the corpus is unpacked from Debian packages with dpkg-deb (package dpkg)")
+        raise DataError("dpkg-deb not found: the corpus is unpacked from Debian packages with "
+                        "dpkg-deb (package dpkg)")
 
 
 def _built_manifest(photos: list[dict[str, Any]], max_side: int) -> dict[str, Any]:
@@ -229,7 +232,8 @@ def _check_out_dir(out_dir: Path, wanted: dict[str, Any], force: bool) -> list[P
         return []
     others = sorted(p.name for p in out_dir.iterdir() if p.name not in (*SPLITS, BUILT_MANIFEST))
     if others:
-        raise DataError(f"{out_dir} holds {others[0]}, which is not part of a photo corpus: choose an empty or new folder")
+        raise DataError(f"{out_dir} holds {others[0]}, which is not part of a photo corpus: "
+                        "choose an empty or new folder")
     built = _read_built(out_dir)
     expected = {p["file"] for p in wanted["photos"]}
     stale: list[Path] = []
@@ -260,7 +264,10 @@ def _fetch_and_extract(photos: list[dict[str, Any]], debs_dir: Path | None, work
     downloads = work / "debs"
     downloads.mkdir()
     for package, version in sorted({(p["package"], p["version"]) for p in photos}):
-        deb = _find_deb(debs_dir, package, version) if debs_dir is not None else _download_deb(package, version, downloads)
+        if debs_dir is not None:
+            deb = _find_deb(debs_dir, package, version)
+        else:
+            deb = _download_deb(package, version, downloads)
         root = work / "x" / package
         root.mkdir(parents=True)
         out = _run(["dpkg-deb", "-x", str(deb), str(root)])
@@ -285,23 +292,25 @@ def _verified_sources(photos: list[dict[str, Any]], roots: dict[str, Path]) -> l
     return sources
 
 
-def _write_resized(src: Path, entry: dict[str, Any], dst: Path, max_side: int) -> None:
-    import cv2  # only here: the manifest helpers above need no OpenCV
+def _resized_png(src: Path, entry: dict[str, Any], max_side: int) -> bytes:
+    """The PNG bytes of ``src`` resized to :func:`resized_size`, after checking its size
+    against the manifest's."""
+    import cv2  # where it is used: the manifest helpers and corpus_photos need no OpenCV
 
     image = cv2.imread(str(src), cv2.IMREAD_COLOR)
     if image is None:
-        raise DataError(f"cannot decode {entry['package']} {entry['path']}")
+        raise DataError(f"cannot decode {entry['path']} of {entry['package']} {entry['version']}")
     h, w = image.shape[:2]
     if [w, h] != entry["size"]:
-        raise DataError(f"{entry['package']} {entry['path']} is {w}x{h}, the manifest says "
-                        f"{entry['size'][0]}x{entry['size'][1]}")
+        raise DataError(f"{entry['path']} of {entry['package']} {entry['version']} is {w}x{h}, "
+                        f"the manifest says {entry['size'][0]}x{entry['size'][1]}")
     size = resized_size(w, h, max_side)
     if size != (w, h):
         image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
     ok, png = cv2.imencode(".png", image)
     if not ok:
-        raise DataError(f"cannot encode {dst} as PNG")
-    write_bytes_atomic(dst, png.tobytes())
+        raise DataError(f"cannot encode {entry['name']} as PNG")
+    return png.tobytes()
 
 
 def build_corpus(
@@ -352,6 +361,9 @@ def build_corpus(
     with tempfile.TemporaryDirectory(prefix="sand-corpus-") as tmp:
         roots = _fetch_and_extract(photos, debs_dir, Path(tmp))
         sources = _verified_sources(photos, roots)
+        # Held in memory (the stored copies, 19 MB at the default max side) so that a file
+        # that does not decode or has another size is refused before anything is written.
+        pngs = [_resized_png(src, entry, max_side) for src, entry in zip(sources, wanted["photos"])]
         # Everything is checked: only now is anything written into out_dir.
         for split in SPLITS:
             (out_dir / split).mkdir(parents=True, exist_ok=True)
@@ -359,8 +371,8 @@ def build_corpus(
         (out_dir / BUILT_MANIFEST).unlink(missing_ok=True)
         for f in stale:
             f.unlink()
-        for src, entry in zip(sources, wanted["photos"]):
-            _write_resized(src, entry, out_dir / entry["file"], max_side)
+        for png, entry in zip(pngs, wanted["photos"]):
+            write_bytes_atomic(out_dir / entry["file"], png)
         write_text_atomic(out_dir / BUILT_MANIFEST, json.dumps(wanted, indent=1, ensure_ascii=False) + "\n")
     counts = {s: sum(p["split"] == s for p in photos) for s in SPLITS}
     log(f"{out_dir}: wrote {len(photos)} photos (train {counts['train']}, validation "
@@ -386,7 +398,8 @@ def corpus_photos(corpus_dir: str | os.PathLike, split: str) -> list[Path]:
         if p["split"] == split:
             path = corpus_dir / p["file"]
             if not path.is_file():
-                raise DataError(f"{path} is missing from the corpus: rebuild with {PROG} build {corpus_dir} --force")
+                raise DataError(f"{path} is missing from the corpus: rebuild with "
+                                f"{PROG} build {corpus_dir} --force")
             out.append(path)
     return sorted(out)
 
