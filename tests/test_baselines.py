@@ -139,3 +139,33 @@ def test_fill_background_matches_the_kitti_devkit_by_hand():
         baselines.fill_background(d, valid.astype(np.uint8))
     with pytest.raises(ValueError, match="not finite at some valid"):
         baselines.fill_background(d, np.ones_like(valid))
+
+
+def test_rootsift_is_the_square_root_of_l1_normalised_opencv_sift(image):
+    from sand_jax.evaluation.baselines import RootSIFT
+
+    gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    canvas = cv2.copyMakeBorder(gray, 100, 100, 100, 100, cv2.BORDER_REFLECT_101)
+    points = np.array([[40.0, 30.0], [12.0, 45.0], [66.0, 8.0], [2.0, 57.0]], np.float32)
+    for size in (3.0, 8.0):
+        values, valid = RootSIFT(size=size).describe(image, points)
+        assert values.shape == (4, 128) and values.dtype == np.float32 and valid.all()
+        # Arandjelovic & Zisserman, transcribed: OpenCV's SIFT vector, L1-normalised, square-rooted.
+        _, raw = cv2.SIFT_create().compute(
+            canvas, [cv2.KeyPoint(float(x) + 100, float(y) + 100, size, 0.0) for x, y in points])
+        raw = raw.astype(np.float64)
+        reference = np.sqrt(raw / raw.sum(axis=1, keepdims=True))
+        np.testing.assert_allclose(values, reference, atol=1e-6)
+        # Unit length, and the Euclidean distance is the Hellinger distance of the histograms.
+        np.testing.assert_allclose(np.linalg.norm(values, axis=1), 1.0, rtol=1e-5)
+        p, q = raw[0] / raw[0].sum(), raw[1] / raw[1].sum()
+        assert np.sum((values[0] - values[1]) ** 2) == pytest.approx(2 - 2 * np.sum(np.sqrt(p * q)), abs=1e-5)
+    # Points outside the image stay invalid and zero, as SIFT's; dense is describe at every pixel.
+    values, valid = RootSIFT().describe(image, np.array([[-5.0, 3.0], [10.0, 10.0]], np.float32))
+    np.testing.assert_array_equal(valid, [False, True])
+    assert not values[0].any()
+    small = image[:20, :24]
+    dense, dvalid = RootSIFT().dense(small)
+    at, _ = RootSIFT().describe(small, np.array([[5.0, 7.0]], np.float32))
+    assert dense.shape == (20, 24, 128) and dvalid.all()
+    np.testing.assert_array_equal(dense[7, 5], at[0])
