@@ -21,13 +21,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import functools
 import json
 import logging
 import math
 import os
 import re
-import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -35,12 +33,13 @@ from typing import Any
 import jax
 import numpy as np
 
-from sand_jax import checkpoint, evaluation, protocol
+from sand_jax import evaluation, protocol
 from sand_jax import models as models_lib
 from sand_jax.atomic import atomic_path, write_text_atomic
+from sand_jax.cli import guard
 from sand_jax.data.formats import read_image
 from sand_jax.data.photos import HELDOUT_PHOTOS, TRAIN_PHOTOS
-from sand_jax.data.record import DataError, PairRecord
+from sand_jax.data.record import PairRecord
 from sand_jax.data.sources import build_source, parse_source_spec
 
 # Orbax logs a warning for every read-only checkpoint manager; the scripts only read.
@@ -57,22 +56,10 @@ class EvalError(Exception):
 
 
 def cli(prog: str) -> Callable[[Callable[..., int]], Callable[[Sequence[str] | None], int]]:
-    """Decorates ``main(argv) -> int`` so that the known input errors become one line on stderr
-    (``python -m <prog>: error: ...``) and exit status 2."""
-
-    def decorate(main: Callable[..., int]) -> Callable[[Sequence[str] | None], int]:
-        @functools.wraps(main)
-        def wrapped(argv: Sequence[str] | None = None) -> int:
-            try:
-                return main(argv)
-            except (EvalError, checkpoint.CheckpointError, DataError) as e:
-                message = " ".join(str(e).split())  # one line
-                print(f"python -m {prog}: error: {message}", file=sys.stderr)
-                return 2
-
-        return wrapped
-
-    return decorate
+    """Decorates ``main(argv) -> int`` so that bad input (:class:`EvalError`, the library's
+    one-line ``ValueError`` types, an ``OSError`` on a path given) becomes one line on stderr
+    (``python -m <prog>: error: ...``) and exit status 2 (:func:`sand_jax.cli.run_main`)."""
+    return guard(f"python -m {prog}", errors=(EvalError,))
 
 
 # --------------------------------------------------------------------------------- models
@@ -128,9 +115,10 @@ random_variables = models_lib.random_variables
 
 def load_model(arg: str) -> Model:
     """Loads one model argument (see the module docstring)."""
-    label, sep, spec = arg.partition("=")
-    if not sep:
-        label, spec = "", arg
+    try:
+        label, spec = models_lib.split_label(arg)  # an empty LABEL is refused, not defaulted
+    except models_lib.ModelSpecError as e:
+        raise EvalError(str(e)) from None
     if not spec.strip() or spec.strip() in ("init:", "random:"):
         # An empty path would silently mean the current directory.
         raise EvalError(f"{arg!r}: empty MODEL (expected [LABEL=]RUN, a checkpoint, a .pth file, random:N, init:RUN or pretrained:NAME)")
@@ -206,6 +194,9 @@ def add_data_arguments(parser: argparse.ArgumentParser, *, homography_only: bool
         g.add_argument("--middlebury-scale", type=float, default=0.5,
                        help="resize factor of the Middlebury motorcycle pair (default 0.5: 250x370)")
         g.add_argument("--no-middlebury", action="store_true", help="skip the Middlebury pairs")
+        g.add_argument("--middlebury-all-gt", action="store_true",
+                       help="also the Middlebury pair wherever the ground truth has a disparity "
+                            "(occluded pixels included, 20 px margins, half size: set 'middlebury-all-gt')")
     g.add_argument("--photos", nargs="+", default=None, metavar="PHOTO",
                    help="held-out photos for homography pairs: skimage names or image files "
                         f"(default: {' '.join(sand_jax_heldout())})")
@@ -253,6 +244,8 @@ def heldout_records(args: argparse.Namespace) -> dict[str, list[PairRecord]]:
         if not 0 < args.middlebury_scale <= 1:
             raise EvalError(f"--middlebury-scale must be in (0, 1], got {args.middlebury_scale}")
         sets["middlebury"] = protocol.middlebury_set(args.points, scale=args.middlebury_scale, seed=args.seed)
+    if getattr(args, "middlebury_all_gt", False):
+        sets["middlebury-all-gt"] = protocol.middlebury_all_gt_set(args.points, seed=args.seed)
     if not args.no_homography:
         positive_int("--pairs-per-photo", args.pairs_per_photo)
         if min(args.crop) < 16:

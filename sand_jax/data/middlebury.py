@@ -34,13 +34,14 @@ __all__ = ["MIDDLEBURY_DOFFS", "MiddleburySource", "middlebury_pairs"]
 MIDDLEBURY_DOFFS = 31.086  # Principal point difference of the bundled (4x down-sampled) pair.
 
 
-@functools.lru_cache(maxsize=1)
-def _load() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+@functools.lru_cache(maxsize=2)
+def _load(include_occluded: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     import skimage.data  # Deferred: importing the library does no I/O.
 
     left, right, disparity = skimage.data.stereo_motorcycle()
     matches = disparity_correspondences(
-        disparity, occlusion_radius=1, depth_tolerance=0.03, disparity_offset=MIDDLEBURY_DOFFS
+        disparity, occlusion_radius=None if include_occluded else 1, depth_tolerance=0.03,
+        disparity_offset=MIDDLEBURY_DOFFS,
     )
     left = as_rgb_float(left, "stereo_motorcycle left")
     right = as_rgb_float(right, "stereo_motorcycle right")
@@ -60,21 +61,34 @@ class MiddleburySource:
     Args:
       scale: image resize factor (see the module docstring for the coordinate convention).
       n_positives: matches per record (a random subset of the available ones).
+      include_occluded: keep the GT pixels that the right image does not see (every pixel
+        with a disparity whose match is inside the image), as a protocol that scores
+        wherever the ground truth has a value does.
+      margin: keep only matches at least this many pixels (after scaling) inside both images.
     """
 
-    def __init__(self, *, scale: float = 0.5, n_positives: int = 4096) -> None:
+    def __init__(self, *, scale: float = 0.5, n_positives: int = 4096,
+                 include_occluded: bool = False, margin: float = 0.0) -> None:
         if not (0 < scale <= 4):
             raise ValueError(f"scale must be in (0, 4]; got {scale}")
         if n_positives < 1:
             raise ValueError(f"n_positives must be >= 1; got {n_positives}")
+        if not 0 <= margin < 100:
+            raise ValueError(f"margin must be in [0, 100) px; got {margin}")
         self.scale = float(scale)
         self.n_positives = int(n_positives)
+        self.include_occluded = bool(include_occluded)
+        self.margin = float(margin)
 
     def __len__(self) -> int:
         return 2
 
     def get(self, seed: int, index: int) -> PairRecord:
-        image1, image2, scaled = rescale_pair(*_load(), self.scale)
+        image1, image2, scaled = rescale_pair(*_load(self.include_occluded), self.scale)
+        if self.margin > 0:
+            h, w = image1.shape[:2]
+            inside = np.all((scaled >= self.margin) & (scaled <= np.array([w, h, w, h]) - 1 - self.margin), axis=1)
+            scaled = scaled[inside]
         rng = np.random.default_rng([seed, index // 2])
         if index % 2 == 1:
             image1, image2 = image2, image1

@@ -25,12 +25,13 @@ import numpy as np
 from sand_jax import strategies as strategies_lib
 from sand_jax._api import features, init, normalize_groups
 from sand_jax.data.homography import HomographyPairs
-from sand_jax.data.middlebury import middlebury_pairs
+from sand_jax.data.middlebury import MiddleburySource, middlebury_pairs
 from sand_jax.data.photos import HELDOUT_PHOTOS
 from sand_jax.data.record import PairRecord, PairSource
 from sand_jax.evaluation.distances import evaluate_distances
 
 __all__ = [
+    "ALL_GT_MARGIN",
     "EVAL_SEED",
     "HOMOGRAPHY_EVAL_HW",
     "MIDDLEBURY_SCALE",
@@ -39,6 +40,7 @@ __all__ = [
     "heldout_sets",
     "homography_set",
     "initial_variables",
+    "middlebury_all_gt_set",
     "middlebury_set",
     "run_keys",
     "score",
@@ -53,6 +55,20 @@ MIDDLEBURY_SCALE = 0.5
 def middlebury_set(n_points: int, *, scale: float = MIDDLEBURY_SCALE, seed: int = EVAL_SEED) -> list[PairRecord]:
     """The Middlebury motorcycle pair, left->right and right->left, ``n_points`` positives."""
     return middlebury_pairs(scale=scale, n_positives=n_points, seed=seed)
+
+
+ALL_GT_MARGIN = 20.0  # px: the all-ground-truth Middlebury protocol's border
+
+
+def middlebury_all_gt_set(n_points: int, *, seed: int = EVAL_SEED) -> list[PairRecord]:
+    """The Middlebury pair as a protocol that scores wherever the ground truth has a
+    disparity: half size, occluded GT pixels included, matches at least ``ALL_GT_MARGIN`` px
+    inside both images, both directions. A network that is globally distinctive everywhere
+    scores high here; one that learned to separate occluded content from its GT match does
+    not (their ``positive`` is not visible)."""
+    source = MiddleburySource(scale=MIDDLEBURY_SCALE, n_positives=n_points, include_occluded=True,
+                              margin=ALL_GT_MARGIN)
+    return [source.get(seed, 0), source.get(seed, 1)]
 
 
 def homography_set(
