@@ -252,16 +252,17 @@ class Named:
 
 
 class LastImages:
-    """``dense_fn`` remembering its last ``size`` results by the image object (``is``): a
+    """``dense_fn`` remembering its ``size`` most recently used results by the image object (``is``): a
     network's map of a view is computed once where several scores describe that view (the
     sweeps' shared first view, dense and keypoint matching of one pair)."""
 
-    def __init__(self, dense_fn: Callable[[np.ndarray], np.ndarray], size: int = 3):
+    def __init__(self, dense_fn: Callable[[np.ndarray], np.ndarray], size: int):
         self.dense_fn, self.size, self.entries = dense_fn, size, []
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
-        for seen, out in self.entries:
-            if seen is image:
+        for i, (seen, out) in enumerate(self.entries):
+            if seen is image:  # the most recently used first
+                self.entries.insert(0, self.entries.pop(i))
                 return out
         out = self.dense_fn(image)
         self.entries = [(image, out)] + self.entries[: self.size - 1]
@@ -311,10 +312,11 @@ def baseline_rows(args: argparse.Namespace, sift_sizes: list[float] | None, *, r
     return [orb, *sift_baselines(sift_sizes or [args.sift_size], rootsift=True), patches]
 
 
-def _model_rows(models: Sequence[common.Model], *, cached: bool) -> list:
-    if not cached:
+def _model_rows(models: Sequence[common.Model], *, remember: int = 0) -> list:
+    """The networks as methods; with ``remember``, each keeps its last maps (:class:`LastImages`)."""
+    if not remember:
         return [m.method() for m in models]
-    return [evaluation.DenseModel(LastImages(m.dense), name=m.label) for m in models]
+    return [evaluation.DenseModel(LastImages(m.dense, remember), name=m.label) for m in models]
 
 
 # ------------------------------------------------------------------------------- curves
@@ -570,9 +572,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     models = common.load_models(args.models)
     extra = common.random_init_models(models) if args.random_init else []
     methods = [m.method() for m in models + extra] + (baseline_rows(args, sift_sizes, rootsift=False) if args.baselines else [])
-    # The new sections: RootSIFT beside SIFT, each network's map of a view computed once.
-    more_methods = (_model_rows(models + extra, cached=True)
-                    + (baseline_rows(args, sift_sizes, rootsift=True) if args.baselines else []))
+    # The HPatches, pairs and sweep tables: RootSIFT beside SIFT. A sweep step's views are
+    # described by dense and keypoint matching: each network remembers the step's maps.
+    more_baselines = baseline_rows(args, sift_sizes, rootsift=True) if args.baselines else []
+    pair_methods = _model_rows(models + extra) + more_baselines
+    sweep_methods = _model_rows(models + extra, remember=2 * len(photos) + 1) + more_baselines
     sets = common.heldout_records(args) if heldout else {}
 
     t = list(metrics.PCK_THRESHOLDS)
@@ -661,7 +665,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         results["sources"] = {}
     for spec, files in homography_sources.items():
         start = time.perf_counter()
-        r = evaluate_homography_source(more_methods, files, args)
+        r = evaluate_homography_source(pair_methods, files, args)
         results["sources"][spec] = r
         for group, size in r["groups"].items():
             rows = [_kp_row(name, v[group]) for name, v in r["methods"].items()]
@@ -689,7 +693,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     sweep_md = ["# Robustness sweeps", ""]
     for kind in sweep_names:
         start = time.perf_counter()
-        r = sweep_results[kind] = run_sweep(kind, more_methods, photos, args)
+        r = sweep_results[kind] = run_sweep(kind, sweep_methods, photos, args)
         for title, headers, rows in _sweep_tables(kind, r, len(photos), args):
             print(title)
             print(common.text_table(headers, rows))

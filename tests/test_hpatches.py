@@ -3,7 +3,8 @@ eval.matching: the reader on sequences written here in the published layout (eve
 case a one-line DataError naming the file), and the command's MMA, homography accuracy and
 matches per pair against a NumPy computation of the same protocol (Shi-Tomasi keypoints, mutual
 nearest neighbours, reprojection by the true homography, OpenCV's RANSAC and the corner error),
-for the random:8 network, SIFT and ORB."""
+for the shipped network (pretrained:32D-GL: unlike random:N it needs no compiled
+initialisation, the costliest step of a small run), SIFT and ORB."""
 
 import json
 import math
@@ -13,7 +14,6 @@ import numpy as np
 import pytest
 
 import sand_jax
-from eval import common
 from eval import matching as matching_script
 from sand_jax.data import hpatches
 from sand_jax.data.record import DataError
@@ -235,7 +235,7 @@ def command(root, tmp_path_factory):
     listing.write_text(f"{root}/v_synth/1.ppm {root}/v_synth/2.ppm {root}/v_synth/H_1_2\n"
                        f"{root}/v_synth/1.ppm {root}/v_synth/3.ppm {root}/v_synth/H_1_3\n")
     out = tmp / "out"
-    rc = matching_script.main(["random:8", "--no-random-init", "--no-middlebury", "--no-homography",
+    rc = matching_script.main(["pretrained:32D-GL", "--no-random-init", "--no-middlebury", "--no-homography",
                                "--source", f"hpatches:{root}", "--source", f"pairs:{listing}",
                                "--keypoints", str(K), "--out", str(out)])
     assert rc == 0
@@ -247,9 +247,10 @@ def test_command_matches_the_numpy_protocol(root, command):
     r = result["sources"][f"hpatches:{root}"]
     assert r["groups"] == {"illumination": {"pairs": 2, "sequences": 1}, "viewpoint": {"pairs": 2, "sequences": 1},
                            "overall": {"pairs": 4, "sequences": 2}}
-    variables = common.random_variables(8, 0)
+    variables, config = sand_jax.pretrained.load("32D-GL")
+    assert not config.get("l2_normalize")  # the descriptors are the network's output as it is
     describers = {
-        "random-init 8D": (lambda path, k: _bilinear(np.asarray(sand_jax.features(variables, _rgb(path))), k), False),
+        "pretrained 32D-GL": (lambda path, k: _bilinear(np.asarray(sand_jax.features(variables, _rgb(path))), k), False),
         "SIFT": (lambda path, k: baselines.SIFT().describe(_rgb(path), k)[0], False),
         "ORB": (lambda path, k: baselines.ORB().describe(_rgb(path), k)[0], True),
     }
@@ -279,7 +280,7 @@ def test_command_matches_the_numpy_protocol(root, command):
     assert list(listed["groups"]) == ["overall"]
     for name in describers:
         assert listed["methods"][name]["overall"] == r["methods"][name]["viewpoint"]
-    assert set(r["methods"]) == {"random-init 8D", "ORB", "SIFT", "RootSIFT", "patches"}
+    assert set(r["methods"]) == {"pretrained 32D-GL", "ORB", "SIFT", "RootSIFT", "patches"}
     image = cv2.imread(str(out / "mma.png"))
     assert image is not None and image.shape[0] > 100
     md = (out / "matching.md").read_text()
@@ -302,7 +303,7 @@ def test_bad_sources_exit_2_before_anything_is_written(root, tmp_path, capsys):
         (["--sift-sizes", "3,x"], "--sift-sizes"),
         (["--sift-sizes", "3,-1"], "--sift-sizes"),
     ]:
-        rc = matching_script.main(["random:8", "--no-middlebury", "--no-homography", *argv, "--out", str(out)])
+        rc = matching_script.main(["pretrained:32D-GL", "--no-middlebury", "--no-homography", *argv, "--out", str(out)])
         err = capsys.readouterr().err.strip()
         assert rc == 2 and err.count("\n") == 0 and message in err and "error:" in err, (argv, err)
         assert not out.exists()

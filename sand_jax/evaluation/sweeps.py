@@ -21,8 +21,8 @@ step's homography ``H`` (so it shows real photo content beyond the first view's 
 black only where it sees outside the photo), warped with the anti-aliasing of
 :class:`~sand_jax.data.homography.HomographyPairs`. Ground truth: points of the first view
 (the same draw at every step) with ``c2 = H c1``, kept where every bilinear tap of the second
-view around ``c2`` sees the photo. Step 0 of every sweep is the identity: both views are the
-same array values.
+view around ``c2`` sees the photo. Every sweep holds the identity step (rotation 0, scale 1,
+illumination 0, viewpoint 0), where both views are the same array values.
 """
 
 from __future__ import annotations
@@ -94,8 +94,8 @@ def sweep_homography(kind: str, value: float, image_hw: tuple[int, int]) -> np.n
         if not value > 0:
             raise ValueError(f"sweep_homography: a scale must be > 0, got {value}")
         return _about_centre(np.diag([value, value, 1.0]), image_hw)
-    if kind == "illumination":
-        return np.eye(3)
+    if kind == "illumination" or value == 0:
+        return np.eye(3)  # (tilt_homography's K I K^-1 is the identity only up to rounding)
     return tilt_homography(image_hw, value, VIEWPOINT_AXIS_DEG)
 
 
