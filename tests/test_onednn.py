@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import os
 import platform
+import stat
+import subprocess
+import sys
 import warnings
 
 import jax
@@ -11,7 +15,7 @@ import numpy as np
 import pytest
 
 import sand_jax
-from sand_jax import conv, onednn
+from sand_jax import _native, conv, onednn
 
 # The wheels of the cpu-bf16 extra exist for x86-64 Linux only; there (CI included) the custom
 # calls must build, so a broken build fails here instead of silently falling back.
@@ -275,3 +279,81 @@ def test_float32_gpu_lowering_keeps_xla_convolutions():
     fn = jax.jit(jax.grad(lambda x_, w_: jnp.sum(conv.conv2d(x_, w_, impl="onednn") ** 2), (0, 1)))
     text = jax.export.export(fn, platforms=["cuda"])(jnp.zeros((1, 8, 8, 4)), jnp.zeros((3, 3, 4, 4))).mlir_module()
     assert "sand_onednn" not in text and "stablehlo.convolution" in text
+
+
+# Stands in for the C++ compiler in the cache tests below: "builds" by copying the library this
+# test process already built with the real compiler to the -o path, so that a rebuild takes no
+# compile time (the real compile is what every other test here loads).
+_COPYING_CXX = """#!/bin/sh
+while [ $# -gt 0 ]; do
+  if [ "$1" = -o ]; then cp "$SAND_TEST_GOOD_LIBRARY" "$2"; exit 0; fi
+  shift
+done
+exit 1
+"""
+
+
+def damaged_cache_env(tmp_path, good: str) -> dict[str, str]:
+    """The environment of a process whose cache is ``tmp_path/cache`` and whose compiler copies
+    ``good`` (a library built with the real compiler)."""
+    cxx = tmp_path / "copying-cxx"
+    cxx.write_text(_COPYING_CXX)
+    cxx.chmod(cxx.stat().st_mode | stat.S_IXUSR)
+    return {**os.environ, "CXX": str(cxx), "SAND_JAX_CACHE": str(tmp_path / "cache"),
+            "SAND_TEST_GOOD_LIBRARY": good, "JAX_PLATFORMS": "cpu"}
+
+
+def test_truncated_cached_library_is_rebuilt_with_a_warning_not_loaded(monkeypatch, tmp_path):
+    """Issue 36 F4: a cached library truncated to 5000 bytes (a full disk) killed every later
+    process with SIGBUS on loading; it must be found damaged (its manifest's size and SHA-256),
+    rebuilt with a warning, and the float32 path give the right result."""
+    good = onednn._build(onednn._onednn_prefix())  # the real build (cached)
+    env = damaged_cache_env(tmp_path, str(good))
+    for key in ("CXX", "SAND_JAX_CACHE", "SAND_TEST_GOOD_LIBRARY"):
+        monkeypatch.setenv(key, env[key])
+    path = onednn._build(onednn._onednn_prefix())
+    assert path.parent == tmp_path / "cache" and _native.damage(path) is None
+    whole = path.read_bytes()
+    path.write_bytes(whole[:5000])
+    assert _native.damage(path) == f"5000 bytes where the build wrote {len(whole)}"
+    script = (
+        "import numpy as np, jax, jax.numpy as jnp\n"
+        "from sand_jax.nn import onednn\n"
+        "x = jnp.arange(2 * 5 * 6 * 3, dtype=jnp.float32).reshape(2, 5, 6, 3) / 50\n"
+        "w = jnp.ones((3, 3, 3, 4), jnp.float32) / 7\n"
+        "y = onednn.conv2d(x, w)\n"
+        "want = jax.lax.conv_general_dilated(x, w, (1, 1), ((1, 1), (1, 1)),"
+        " dimension_numbers=('NHWC', 'HWIO', 'NHWC'), precision='highest')\n"
+        "np.testing.assert_allclose(np.asarray(y), np.asarray(want), rtol=1e-5, atol=1e-5)\n"
+        "print('ok')\n")
+    proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.strip().endswith("ok")
+    assert f"the cached library {path} is damaged (5000 bytes where the build wrote {len(whole)}); rebuilding it" \
+        in proc.stderr
+    assert path.read_bytes() == whole and _native.damage(path) is None
+
+
+def test_library_without_or_with_a_wrong_manifest_is_rebuilt(monkeypatch, tmp_path):
+    """The other damages (a flipped bit, a lost or unreadable manifest) are rebuilt too; an
+    intact entry is loaded as it is, with no warning."""
+    good = onednn._build(onednn._onednn_prefix())
+    env = damaged_cache_env(tmp_path, str(good))
+    for key in ("CXX", "SAND_JAX_CACHE", "SAND_TEST_GOOD_LIBRARY"):
+        monkeypatch.setenv(key, env[key])
+    path = onednn._build(onednn._onednn_prefix())
+    whole = path.read_bytes()
+    manifest = path.with_name(path.name + ".json")
+    flipped = bytearray(whole)
+    flipped[len(whole) // 2] ^= 1
+    for damage, why in ((lambda: path.write_bytes(bytes(flipped)), "its SHA-256 differs from the build's"),
+                        (manifest.unlink, "it has no manifest"),
+                        (lambda: manifest.write_text("{"), "its manifest is unreadable")):
+        damage()
+        assert _native.damage(path) == why
+        with pytest.warns(RuntimeWarning, match=why):
+            assert onednn._build(onednn._onednn_prefix()) == path
+        assert path.read_bytes() == whole and _native.damage(path) is None
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert onednn._build(onednn._onednn_prefix()) == path

@@ -16,7 +16,9 @@ Linux; the ``cpu-bf16`` extra names the same pins), its headers ``onednn-devel-c
 custom calls (``sand_jax/nn/csrc/onednn_conv.cc``) are compiled with the system's C++ compiler
 (``$CXX``, else ``g++``) on first use, against the installed jaxlib's FFI headers, into
 ``$SAND_JAX_CACHE`` (default ``~/.cache/sand_jax``), named by a digest of the source, the
-compiler command and the jaxlib version, so a changed source or jaxlib gets its own build.
+compiler command and the jaxlib version, so a changed source or jaxlib gets its own build; a
+cached library is checked against the size and SHA-256 its build recorded before it is loaded,
+and rebuilt with a warning where it is damaged (:mod:`sand_jax._native`).
 :func:`unavailable` says why the path cannot be used (no oneDNN, no compiler, a failed
 build); the network then keeps XLA's convolutions (``sand_jax.nn.conv``).
 
@@ -29,10 +31,6 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import hashlib
-import os
-import shutil
-import subprocess
 import sys
 import sysconfig
 from pathlib import Path
@@ -41,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sand_jax.atomic import atomic_path
+from sand_jax import _native
 
 _SOURCE = Path(__file__).with_name("csrc") / "onednn_conv.cc"
 _TARGETS = {
@@ -80,37 +78,21 @@ def _libdir(prefix: Path) -> Path:
 
 
 def _cache_dir() -> Path:
-    return Path(os.environ.get("SAND_JAX_CACHE") or Path.home() / ".cache" / "sand_jax")
+    return _native.cache_dir()
 
 
 def _build(prefix: Path) -> Path:
     """Compile the custom calls (once per source, compiler command and jaxlib) and return the
-    shared library's path."""
-    cxx = shutil.which(os.environ.get("CXX", "g++"))
-    if cxx is None:
-        raise OneDNNUnavailable(f"no C++ compiler ({os.environ.get('CXX', 'g++')!r} not found) to build {_SOURCE.name}")
+    shared library's path; a cached library is checked against its build's size and SHA-256
+    first and rebuilt, with a warning, where it is damaged (:mod:`sand_jax._native`)."""
+    cxx = _native.compiler(_SOURCE.name, OneDNNUnavailable)
     libdir = _libdir(prefix)
     command = [
         cxx, "-O2", "-std=c++17", "-shared", "-fPIC", "-w",
         f"-I{jax.ffi.include_dir()}", f"-I{prefix / 'include'}", str(_SOURCE),
         f"-L{libdir}", "-l:libdnnl.so.3", f"-Wl,-rpath,{libdir}",
     ]
-    digest = hashlib.sha256()
-    digest.update(_SOURCE.read_bytes())
-    digest.update("\0".join(command).encode())
-    digest.update(jax.lib.version_str.encode() if hasattr(jax.lib, "version_str") else jax.__version__.encode())
-    out = _cache_dir() / f"libsand_onednn_{digest.hexdigest()[:16]}.so"
-    if out.is_file():
-        return out
-    out.parent.mkdir(parents=True, exist_ok=True)
-    # Built under a temporary name and renamed: concurrent first uses (test workers, data
-    # workers) never load a half-written library.
-    with atomic_path(out) as tmp:
-        proc = subprocess.run([*command, "-o", tmp], capture_output=True, text=True)
-        if proc.returncode != 0:
-            last = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
-            raise OneDNNUnavailable(f"building {_SOURCE.name} failed ({cxx}): {last}")
-    return out
+    return _native.build("libsand_onednn", _SOURCE, command, what="sand_jax.nn.onednn", error=OneDNNUnavailable)
 
 
 @functools.cache
