@@ -37,11 +37,11 @@ negatives.
 
 JAX variants (``--jax-variants``, one row each) name what XLA:CPU hands to YNNPACK: ``train``
 is the trainer's step as it is (``train.step.cpu_compiler_options``: ``dot`` up to
-``train.step.EIGEN_CONV_MAX_PIXELS`` padded pixels and ``default`` above, where Eigen's
+``sand_jax.nn.precision.EIGEN_CONV_MAX_PIXELS`` padded pixels and ``default`` above, where Eigen's
 convolution buffers cost more memory); the others compile the same step function
 (``train.step._step_fn``, with the trainer's shardings and donation) with other
 ``compiler_options``: ``default`` (XLA's defaults: dots and convolutions), ``dot``
-(``train.step.CPU_TRAIN_COMPILER_OPTIONS``: dots and reductions only; convolutions and their
+(``sand_jax.nn.precision.CPU_GRAD_COMPILER_OPTIONS``: dots and reductions only; convolutions and their
 gradients go to Eigen) or ``none`` (nothing). ``--conv-impls`` gives each variant one row per
 ``train.main --conv-impl`` (``custom``, the trainer's default: XLA's convolutions with the
 reformulated weight gradient; ``onednn``: the float32 convolutions and both gradients in
@@ -114,7 +114,8 @@ def compiler_options(variant: str, crop_hw: tuple[int, int]) -> dict:
     """The XLA options a variant (module doc) compiles a step on ``crop_hw`` images with."""
     import jax
 
-    from train import step as step_lib  # deferred: JAX, never in the torch child
+    from sand_jax.nn import precision  # deferred: JAX, never in the torch child
+    from train import step as step_lib
 
     if jax.devices()[0].platform != "cpu":  # the variants are XLA:CPU options
         if variant != "train":
@@ -123,7 +124,7 @@ def compiler_options(variant: str, crop_hw: tuple[int, int]) -> dict:
     return {
         "train": step_lib.cpu_compiler_options(crop_hw),
         "default": {},
-        "dot": step_lib.CPU_TRAIN_COMPILER_OPTIONS,
+        "dot": precision.CPU_GRAD_COMPILER_OPTIONS,
         "none": {"xla_cpu_experimental_ynn_fusion_type": ""},
     }[variant]
 

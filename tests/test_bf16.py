@@ -116,9 +116,9 @@ def test_compiler_options_are_the_trainers_for_gradients():
     assert precision.compiler_options((256, 512), backend="gpu") == {}
 
 
-def test_step_compute_dtype_follows_precision():
+def test_step_network_dtype_follows_precision():
     from train.config import TrainConfig
-    from train.step import compute_dtype
+    from train.step import network_dtype
 
-    assert compute_dtype(TrainConfig()) == jnp.float32
-    assert compute_dtype(TrainConfig(precision="bf16")) == jnp.bfloat16
+    assert network_dtype(TrainConfig()) == jnp.float32
+    assert network_dtype(TrainConfig(precision="bf16")) == jnp.bfloat16

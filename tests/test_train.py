@@ -236,7 +236,8 @@ def test_the_command_line_trains_on_a_synthetic_kitti_sequence(tmp_path, capsys)
 
 
 def test_cpu_compiler_options_keep_ynnpack_convolutions_for_large_crops():
-    from train.step import CPU_TRAIN_COMPILER_OPTIONS, cpu_compiler_options
+    from sand_jax.nn.precision import CPU_GRAD_COMPILER_OPTIONS as CPU_TRAIN_COMPILER_OPTIONS
+    from train.step import cpu_compiler_options
 
     # Padded by 50 on each side: 260*260 and 356*612 pixels go to Eigen, 476*1348 does not.
     assert cpu_compiler_options((160, 160)) == CPU_TRAIN_COMPILER_OPTIONS

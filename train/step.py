@@ -14,7 +14,7 @@ import sand_jax
 from sand_jax import losses, mining, models, protocol
 from sand_jax.hard_negatives import hardest_negatives
 from sand_jax.network import DEFAULT_PADDING
-from sand_jax.precision import CPU_GRAD_COMPILER_OPTIONS, EIGEN_CONV_MAX_PIXELS, compiler_options
+from sand_jax.nn.precision import compiler_options
 from train.config import ConfigError, TrainConfig
 
 State = dict[str, Any]  # {'step': int32 scalar, 'variables': {...}, 'opt_state': ...}
@@ -28,7 +28,7 @@ DATA_AXIS = "data"
 COMPUTE_DTYPES = {"fp32": jnp.float32, "bf16": jnp.bfloat16}
 
 
-def compute_dtype(config: TrainConfig):
+def network_dtype(config: TrainConfig):
     """The network's compute dtype of ``config.precision``."""
     return COMPUTE_DTYPES[config.precision]
 
@@ -161,7 +161,7 @@ def _step_fn(config: TrainConfig) -> Callable[[State, Batch, jax.Array], tuple[S
                 jnp.concatenate([image1, image2], axis=0),
                 bn_momentum=config.bn_momentum,
                 conv_impl=config.conv_impl,
-                dtype=compute_dtype(config),
+                dtype=network_dtype(config),
             )
             loss, metrics = pair_loss(config, dense, batch, negatives)
             return loss, (metrics, new_stats)
@@ -202,11 +202,6 @@ def jitted_train_step(config: TrainConfig, mesh: Mesh):
     state.
     """
     return _jitted_train_step(config.step_key(), mesh)
-
-
-# The XLA:CPU options of the step live in sand_jax.precision (compiler_options), where user
-# code that differentiates sand_jax.features finds the same ones; the reasons are there.
-CPU_TRAIN_COMPILER_OPTIONS = CPU_GRAD_COMPILER_OPTIONS
 
 
 def cpu_compiler_options(crop_hw: tuple[int, int], padding: int = DEFAULT_PADDING) -> dict:

@@ -85,14 +85,6 @@ class PoseNet(nn.Module):
         return nn.Dense(OUTPUTS, kernel_init=nn.initializers.zeros)(x)
 
 
-def check_blocks(blocks: Sequence[int], width: int) -> None:
-    """Raises ``ValueError`` (one line) unless ``blocks`` is 1-5 positive counts and ``width >= 1``."""
-    if not 1 <= len(blocks) <= 5 or any(int(b) < 1 for b in blocks):
-        raise ValueError(f"blocks must be 1 to 5 positive counts per stage (ResNet34: 3,4,6,3); got {tuple(blocks)}")
-    if width < 1:
-        raise ValueError(f"width must be at least 1; got {width}")
-
-
 def split_output(out: jax.Array, position_ref: jax.Array, quaternion_ref: jax.Array) -> tuple[jax.Array, jax.Array]:
     """``(B, 7)`` network output -> ``(positions (B, 3), quaternions (B, 4))``: the output is an
     offset from the scene's reference pose (e.g. the training mean position and mean
