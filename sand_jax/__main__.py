@@ -1,13 +1,18 @@
-"""``python -m sand_jax export|describe``: SAND features outside sand-jax's Python.
+"""``python -m sand_jax export|describe|match``: SAND features outside sand-jax's Python.
 
     python -m sand_jax export MODEL --onnx OUT.onnx [--stablehlo OUT.jaxexport] --hw H,W
                                     [--batch N | --dims B|none] [--force]
     python -m sand_jax describe MODEL INPUT... --out DIR [--half] [--stride K]
                                     [--keypoints N [--detector orb|gftt]] [--tile TH,TW]
                                     [--batch-size N] [--force]
+    python -m sand_jax match MODEL IMAGE1 IMAGE2 --out DIR [--detector sand|sift|orb|gftt|dense]
+                                    [--keypoints N] [--matcher mnn|snn|smnn] [--ratio R]
+                                    [--model homography|fundamental|none] [--threshold PX]
+                                    [--resolution F] [--compare sift,orb] [--tile TH,TW] [--force]
 
 MODEL is what the evaluation scripts accept (:mod:`sand_jax.models`): a run directory, a
-checkpoint folder, a published ``.pt``/``.pth`` file, ``random:N[:SEED]`` or ``init:RUN``.
+checkpoint folder, a published ``.pt``/``.pth`` file, ``random:N[:SEED]``, ``init:RUN`` or
+``pretrained:NAME``.
 
 Exit status: 0 on success; 2 with one ``python -m sand_jax <command>: error: ...`` line on
 stderr for bad arguments or a MODEL that cannot be loaded (nothing is written then); 1 when
@@ -15,7 +20,10 @@ stderr for bad arguments or a MODEL that cannot be loaded (nothing is written th
 pixels or values outside [0, 1], non-finite features: each is named on stderr, all others are
 written). A failure during ``describe`` that is not one image's (the network's features are
 non-finite for the whole first batch, an output that cannot be written) is exit status 2
-with one line.
+with one line. ``match`` (:mod:`sand_jax.match`) exits 2 with one line, before writing
+anything, for an image that cannot be read, a grey image against a colour one, a non-empty
+``--out`` without ``--force``, maps too large for the memory available (naming the ``--tile``
+that fits) and fewer SAND matches than ``--model`` needs.
 """
 
 from __future__ import annotations
@@ -23,9 +31,10 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import time
 from collections.abc import Sequence
 
-from sand_jax import describe, export, models
+from sand_jax import describe, export, match, models
 from sand_jax.checkpoint import CheckpointError
 from sand_jax.describe import MAX_BATCH_PIXELS, MAX_BATCH_SIZE, MAX_KEYPOINTS
 from sand_jax.models import MODEL_HELP
@@ -118,7 +127,51 @@ def _parser() -> argparse.ArgumentParser:
                     help=f"the network's zero border, 0..{MAX_PADDING} px (default 50, the published network's)")
     de.add_argument("--force", action="store_true", help="overwrite existing .npz files")
     de.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_match_parser(sub)
     return ap
+
+
+def _add_match_parser(sub) -> None:
+    d = match.MatchOptions()
+    ma = sub.add_parser("match", help="match two images: keypoints, SAND descriptors, a matcher, a robust model",
+                        description="Keypoints of both images, SAND descriptors sampled there, a matcher "
+                        "and a robust model (sand_jax.match). Writes DIR/matches.jpg (the images side by "
+                        "side, inlier lines green, outliers red) and DIR/matches.npz (points1, points2, "
+                        "scores, inliers, matrix, ...); with --compare the same per descriptor "
+                        "(matches_<name>.*) and DIR/compare.jpg. Prints one line per descriptor.")
+    ma.add_argument("model", metavar="MODEL", help=MODEL_HELP)
+    ma.add_argument("image1", metavar="IMAGE1", help="the first image file")
+    ma.add_argument("image2", metavar="IMAGE2", help="the second image file")
+    ma.add_argument("--out", required=True, metavar="DIR", help="output folder (created; an existing "
+                    "non-empty one needs --force)")
+    ma.add_argument("--detector", choices=match.DETECTORS, default=d.detector,
+                    help=f"keypoints: SAND's own (sand_jax.keypoints), SIFT's, ORB's, Shi-Tomasi corners "
+                    f"(gftt) or every --stride-th pixel (dense); default {d.detector}")
+    ma.add_argument("--keypoints", type=_positive, default=d.keypoints, metavar="N",
+                    help=f"keypoints per image (default {d.keypoints}; not used by dense)")
+    ma.add_argument("--stride", type=_positive, default=d.stride, metavar="K",
+                    help=f"dense: every K-th pixel of each row and column (default {d.stride})")
+    ma.add_argument("--matcher", choices=match.MATCHERS, default=d.matcher,
+                    help="mutual nearest neighbours, Lowe's ratio test, or both (kornia's semantics; "
+                    f"default {d.matcher})")
+    ma.add_argument("--ratio", type=float, default=None, metavar="R",
+                    help="the ratio test's threshold of snn / smnn (default 0.8 / 0.95)")
+    ma.add_argument("--model", dest="fit", choices=match.MODELS, default=d.model,
+                    help=f"the robust model fitted to the matches (default {d.model})")
+    ma.add_argument("--estimator", choices=match.ESTIMATORS, default=d.estimator,
+                    help=f"cv2.USAC_MAGSAC or cv2.RANSAC (default {d.estimator})")
+    ma.add_argument("--threshold", type=float, default=d.threshold, metavar="PX",
+                    help=f"the model's inlier threshold in pixels (default {d.threshold:g})")
+    ma.add_argument("--resolution", type=float, default=d.resolution, metavar="F",
+                    help="compute the dense maps on the images resized by F in (0, 1] (faster; "
+                    "keypoints stay in full-resolution pixels; default 1)")
+    ma.add_argument("--compare", default="", metavar="sift,orb",
+                    help="also match these descriptors at the same keypoints, and write compare.jpg")
+    ma.add_argument("--tile", type=_pair, default=None, metavar="TH,TW",
+                    help=f"compute each map tile by tile (bounded memory; each side at least {MIN_TILE} px)")
+    ma.add_argument("--padding", type=int, default=None,
+                    help=f"the network's zero border, 0..{MAX_PADDING} px (default 50, the published network's)")
+    ma.add_argument("--force", action="store_true", help="write into an existing non-empty --out")
 
 
 def _fail(command: str, message: str) -> int:
@@ -213,12 +266,46 @@ def _describe(args: argparse.Namespace) -> int:
     return 1 if summary.failed else 0
 
 
+def _match(args: argparse.Namespace) -> int:
+    start = time.perf_counter()
+    padding = DEFAULT_PADDING if args.padding is None else args.padding
+    try:
+        if not 0 <= padding <= MAX_PADDING:
+            raise match.MatchError(f"--padding must be 0..{MAX_PADDING}, got {padding}")
+        options = match.MatchOptions(
+            detector=args.detector, keypoints=args.keypoints, stride=args.stride, matcher=args.matcher,
+            ratio=args.ratio, model=args.fit, estimator=args.estimator, threshold=args.threshold,
+            resolution=args.resolution, tile=args.tile, padding=padding,
+            compare=tuple(c.strip().lower() for c in args.compare.split(",") if c.strip()),
+        )
+        options.check()
+        match.check_output_dir(args.out, force=args.force)
+        image1, image2 = match.read_pair(args.image1, args.image2)
+        variables, info = models.load_model_spec(args.model)
+        result = match.match_pair(
+            variables, image1, image2, options, group_sizes=info.group_sizes,
+            l2_normalize=bool(info.config.get("l2_normalize")), memory_limit=match.available_memory(),
+        )
+    except (match.MatchError, models.ModelSpecError, CheckpointError) as e:
+        return _fail("match", str(e))
+    try:
+        written = match.write_outputs(args.out, result, image1, image2)
+    except OSError as e:  # e.g. a full disk (each file is whole or absent: sand_jax.atomic)
+        return _fail("match", f"{e.filename or args.out}: cannot be written ({e.strerror or e})")
+    lines = result.summary()
+    lines[0] += f"; {len(written)} files -> {args.out} in {time.perf_counter() - start:.1f} s"
+    print("\n".join(lines))
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Runs one subcommand; returns the exit status (module docstring)."""
     logging.getLogger("absl").setLevel(logging.ERROR)  # Orbax's read-only manager warnings
     args = _parser().parse_args(argv)
     if args.command == "export":
         return _export(args)
+    if args.command == "match":
+        return _match(args)
     return _describe(args)
 
 

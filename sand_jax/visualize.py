@@ -8,6 +8,7 @@ No file I/O except :func:`save_png`. Plots are drawn with OpenCV (no plotting de
   channel group (:func:`group_panels`).
 * Plots: distance histograms (:func:`histogram_plot`), curves such as PCK
   (:func:`line_plot`), disparity and error maps (:func:`colorize`).
+* Matches: two images side by side with a line per match (:func:`match_picture`).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ __all__ = [
     "histogram_plot",
     "labelled",
     "line_plot",
+    "match_picture",
     "mosaic",
     "save_png",
     "to_uint8",
@@ -235,6 +237,50 @@ def mosaic(images: Sequence[np.ndarray], *, columns: int | None = None, gap: int
             out[y : y + im.shape[0], x : x + im.shape[1]] = im
             x += cell_w[j] + gap
         y += hgt + gap
+    return out
+
+
+def match_picture(
+    image1: np.ndarray,
+    image2: np.ndarray,
+    points1: np.ndarray,
+    points2: np.ndarray,
+    inliers: np.ndarray,
+    *,
+    gap: int = 8,
+    max_lines: int = 3000,
+) -> np.ndarray:
+    """Two images side by side (tops aligned, ``gap`` px of white between), a line per match:
+    inliers green, the others red (drawn first, so inliers stay visible), a dot at each end.
+
+    Args:
+      image1, image2: ``(H, W[, 1|3])`` uint8 or float in [0, 1].
+      points1, points2: ``(M, 2)`` matched points ``(x, y)`` in each image.
+      inliers: ``(M,)`` bool.
+      max_lines: at most this many lines, every ``ceil(M / max_lines)``-th match beyond it.
+
+    Returns:
+      uint8 ``(max(H1, H2), W1 + gap + W2, 3)``.
+    """
+    a, b = to_uint8(image1), to_uint8(image2)
+    p1, p2 = np.asarray(points1, np.float64).reshape(-1, 2), np.asarray(points2, np.float64).reshape(-1, 2)
+    inliers = np.asarray(inliers, bool).reshape(-1)
+    if not (p1.shape == p2.shape and inliers.shape == (p1.shape[0],)):
+        raise ValueError(f"match_picture: points1 {p1.shape}, points2 {p2.shape} and inliers "
+                         f"{inliers.shape} must be (M, 2), (M, 2), (M,)")
+    out = np.full((max(a.shape[0], b.shape[0]), a.shape[1] + gap + b.shape[1], 3), 255, np.uint8)
+    out[: a.shape[0], : a.shape[1]] = a
+    out[: b.shape[0], a.shape[1] + gap :] = b
+    keep = np.arange(p1.shape[0])[:: max(1, -(-p1.shape[0] // max(1, int(max_lines))))]
+    shift = np.array([a.shape[1] + gap, 0.0])
+    shift_bits = 4  # sub-pixel line ends (cv2's fixed-point ``shift``)
+    for good, color in ((False, (220, 30, 30)), (True, (40, 200, 40))):
+        for i in keep[inliers[keep] == good]:
+            q1 = tuple(int(v) for v in np.rint(p1[i] * 2**shift_bits))
+            q2 = tuple(int(v) for v in np.rint((p2[i] + shift) * 2**shift_bits))
+            cv2.line(out, q1, q2, color, 1, cv2.LINE_AA, shift_bits)
+            cv2.circle(out, q1, 2 << shift_bits, color, -1, cv2.LINE_AA, shift_bits)
+            cv2.circle(out, q2, 2 << shift_bits, color, -1, cv2.LINE_AA, shift_bits)
     return out
 
 
