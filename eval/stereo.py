@@ -99,8 +99,10 @@ def add_sgm_arguments(p: argparse.ArgumentParser) -> None:
     """The SGM options shared with ``eval.disparity`` (defaults: :data:`sand_jax.sgm.DEFAULT_PARAMS`)."""
     d = sgm.DEFAULT_PARAMS
     g = p.add_argument_group("semi-global matching (--method sgm)")
-    g.add_argument("--sgm-p1", type=float, default=d.p1, help=f"penalty P1 (default {d.p1})")
-    g.add_argument("--sgm-p2", type=float, default=d.p2, help=f"penalty P2 (default {d.p2})")
+    g.add_argument("--sgm-p1", type=float, default=d.p1,
+                   help=f"penalty P1, in [0, --sgm-p2] (default {d.p1})")
+    g.add_argument("--sgm-p2", type=float, default=d.p2,
+                   help=f"penalty P2, in [--sgm-p1, {sgm.PENALTY_BOUND:g}] (default {d.p2})")
     g.add_argument("--sgm-directions", type=int, default=d.directions, choices=(4, 8),
                    help=f"paths (default {d.directions})")
     g.add_argument("--sgm-cbca", type=int, default=d.cbca_before,
@@ -300,6 +302,7 @@ def opencv_methods(left, right, *, n_cv: int, bm_block: int, sgbm_block: int) ->
 @common.cli("eval.stereo")
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    common.check_model_args(args.models)  # the MODEL strings first: nothing slow before them
     common.check_out(args.out)
     methods = parse_methods(args.method)
     if args.lr_check is not None and args.lr_check < 0:

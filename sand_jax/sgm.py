@@ -9,8 +9,10 @@ cost is
                               min_k L_r(p - r, k) + P2) - min_k L_r(p - r, k)
 
 (``L_r(p, d) = C(p, d)`` where ``p - r`` is outside the image: the path starts there), over 4
-directions (right, left, down, up; MC-CNN's choice) or 8 (and the diagonals). Each direction is
-one :func:`jax.lax.scan` along rows or columns, all of them in one jitted function; the
+directions (right, left, down, up; MC-CNN's choice) or 8 (and the diagonals). On CPUs the
+recursion runs in a compiled kernel (:mod:`sand_jax.sgm_cpu`: an XLA custom call over vectors of
+disparities); on GPUs, and where no C++ compiler builds the kernel, each direction is one
+:func:`jax.lax.scan` along rows or columns, all of them in one jitted function. The
 aggregated cost is the *mean* of the path costs (MC-CNN divides their sum by 4; the mean keeps
 the volume on the scale of ``C``, which matters for the refinement steps after it) and the
 disparity its argmin.
@@ -83,16 +85,20 @@ import math
 from collections.abc import Sequence
 from typing import NamedTuple
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
-from sand_jax import stereo
+from sand_jax import sgm_cpu, stereo
 from sand_jax._api import normalize_groups
 
 __all__ = [
+    "COST_BOUND",
     "DEFAULT_PARAMS",
     "DIRECTIONS",
+    "PENALTY_BOUND",
     "EDGE_GRADIENT",
     "SGMParams",
     "SGMResult",
@@ -106,6 +112,7 @@ __all__ = [
     "match",
     "median_filter",
     "path_gradient",
+    "penalty_problem",
     "sand_cost",
     "standardized_gray",
     "subpixel",
@@ -117,8 +124,34 @@ DIRECTIONS: dict[int, tuple[tuple[int, int], ...]] = {
     8: ((0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (1, -1), (-1, 1), (-1, -1)),
 }
 EDGE_GRADIENT = 10.0  # MC-CNN's D2 where the match or its predecessor is outside the image
+# Finite costs and penalties beyond these overflow float32 inside the recursion (C + best is up
+# to 2 |C| + 2 P2; the mean is summed from path costs scaled by 1 / paths, so it cannot): refused.
+COST_BOUND = 1e38
+PENALTY_BOUND = 1e37
 
 OUTLIER_MATCH, OUTLIER_OCCLUSION, OUTLIER_MISMATCH = 0, 1, 2
+
+
+def penalty_problem(p1: float, p2: float) -> str | None:
+    """Why ``(p1, p2)`` cannot be SGM's penalties, or None: both in ``[0, PENALTY_BOUND]`` and
+    ``p1 <= p2`` (with ``P1 > P2`` a one-level step costs more than any jump, so P1 is never
+    used: every disparity change would cost P2)."""
+    if not (0 <= p1 <= PENALTY_BOUND and 0 <= p2 <= PENALTY_BOUND):
+        return f"p1 and p2 must lie in [0, {PENALTY_BOUND:g}], got p1 {p1:g}, p2 {p2:g}"
+    if p1 > p2:
+        return (f"p1 must be <= p2 (with P1 > P2 a one-level step costs more than any jump and P1 "
+                f"is never used), got p1 {p1:g}, p2 {p2:g}")
+    return None
+
+
+def _levels(name: str, max_disparity) -> int:
+    """``max_disparity`` as an int >= 1; a float (2.5, or 2.0) or a bool is refused, as NumPy
+    refuses them for a size, instead of being cut to a whole number of levels."""
+    if isinstance(max_disparity, (bool, np.bool_)) or not isinstance(max_disparity, (int, np.integer)):
+        raise ValueError(f"{name}: max_disparity must be a whole number of levels >= 1, got {max_disparity!r}")
+    if max_disparity < 1:
+        raise ValueError(f"{name}: max_disparity must be >= 1, got {max_disparity}")
+    return int(max_disparity)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -170,6 +203,9 @@ class SGMParams:
             if not (math.isfinite(v) and v >= (1.0 if name in ("q1", "q2", "slant") else 0.0)):
                 raise ValueError(f"SGMParams: {name} must be finite and >= "
                                  f"{1 if name in ('q1', 'q2', 'slant') else 0}, got {v}")
+        problem = penalty_problem(self.p1, self.p2)
+        if problem:
+            raise ValueError(f"SGMParams: {problem}")
         if not self.tau > 0:
             raise ValueError(f"SGMParams: tau must be > 0 (inf: constant penalties), got {self.tau}")
         if min(self.cbca_before, self.cbca_after) < 0 or self.cbca_distance < 1 or not self.cbca_intensity > 0:
@@ -212,29 +248,41 @@ def sand_cost(
 ) -> np.ndarray:
     """The left cost volume of dense descriptors, ``-(1/G) sum_g cos_g`` (module docstring).
 
+    Computed as ``-(1/G) <F1(p), F2(p - d)>`` of the group-normalised features (the sum of the
+    groups' cosines is the dot product of the concatenated unit-length groups), in float32: in
+    C (:func:`sand_jax.sgm_cpu.dot_cost`) where the kernels build, else with NumPy.
+
     Args:
       f1, f2: ``(H, W, C)`` left and right features (any scale: each group is normalised).
-      max_disparity: ``D``, levels ``0 .. D - 1``.
+      max_disparity: ``D``, levels ``0 .. D - 1`` (an integer).
       group_sizes: channels per group (None: one group of ``C``).
 
     Returns:
-      ``(H, W, D)`` float32 in ``[-1, 1]``, ``+inf`` where ``x - d < 0``.
+      ``(H, W, D)`` float32 in ``[-1, 1]`` (up to rounding), ``+inf`` where ``x - d < 0``.
     """
+    n_disp = _levels("sand_cost", max_disparity)
     f1 = np.asarray(f1, np.float32)
     f2 = np.asarray(f2, np.float32)
     if f1.ndim != 3 or f1.shape != f2.shape:
         raise ValueError(f"sand_cost: features must be two (H, W, C) maps of one shape, got {f1.shape} and {f2.shape}")
     sizes = tuple(int(s) for s in (group_sizes or (f1.shape[-1],)))
-    n1 = np.asarray(normalize_groups(f1, sizes))
-    n2 = np.asarray(normalize_groups(f2, sizes))
-    dist = stereo.cost_volume(n1, n2, max_disparity)
-    return (dist * dist / np.float32(2 * len(sizes)) - np.float32(1.0)).astype(np.float32)
+    n1 = np.asarray(normalize_groups(f1, sizes), np.float32)
+    n2 = np.asarray(normalize_groups(f2, sizes), np.float32)
+    if sgm_cpu.build_problem() is None:
+        return sgm_cpu.dot_cost(n1, n2, n_disp, len(sizes))
+    h, w, _ = n1.shape
+    cost = np.full((h, w, n_disp), np.inf, np.float32)
+    g = np.float32(len(sizes))
+    for d in range(min(n_disp, w)):
+        cost[:, d:, d] = -(np.einsum("hwc,hwc->hw", n1[:, d:], n2[:, : w - d]) / g)
+    return cost
 
 
 def cost_contrast(cost: np.ndarray, *, stride: int = 4) -> float:
     """The typical contrast of a cost volume: the median over pixels (every ``stride``-th row
-    and column) of ``median_d C(p, d) - min_d C(p, d)`` over the finite costs; 1 where that is
-    not positive (a constant volume).
+    and column) of ``median_d C(p, d) - min_d C(p, d)`` over the finite costs (the median of an
+    even count being the mean of the middle two, as ``np.nanmedian``); pixels with fewer than
+    two finite costs are skipped; 1 where that is not positive (a constant volume).
 
     Args:
       cost: ``(H, W, D)`` costs (``+inf`` for impossible disparities).
@@ -242,14 +290,21 @@ def cost_contrast(cost: np.ndarray, *, stride: int = 4) -> float:
     Returns:
       A positive float.
     """
-    c = np.asarray(cost, np.float64)[::stride, ::stride]
+    c = np.asarray(cost)[::stride, ::stride]
     if c.ndim != 3:
         raise ValueError(f"cost_contrast: cost must be (H, W, D), got shape {np.shape(cost)}")
-    c = np.where(np.isfinite(c), c, np.nan).reshape(-1, c.shape[-1])
-    c = c[np.isfinite(c).sum(axis=1) >= 2]
-    if not len(c):
+    c = c.astype(np.float64).reshape(-1, c.shape[-1])
+    finite = np.isfinite(c)
+    count = finite.sum(axis=1)
+    keep = count >= 2
+    if not keep.any():
         return 1.0
-    gap = float(np.median(np.nanmedian(c, axis=1) - np.nanmin(c, axis=1)))
+    # Sorting with every non-finite value last (+inf) gives the finite values' order statistics.
+    srt = np.sort(np.where(finite, c, np.inf)[keep], axis=1)
+    k = count[keep]
+    rows = np.arange(len(k))
+    med = (srt[rows, (k - 1) // 2] + srt[rows, k // 2]) / 2
+    gap = float(np.median(med - srt[:, 0]))
     return gap if gap > 0 else 1.0
 
 
@@ -309,8 +364,8 @@ def _step(prev: jax.Array, c: jax.Array, d1: jax.Array, d2: jax.Array, p: jax.Ar
     return c + best - m
 
 
-def _path(total, cost, gl, gr, p, dy: int, dx: int, sign: int):
-    """Adds one direction's path costs to ``total (H, W, D)``."""
+def _path(total, cost, gl, gr, p, dy: int, dx: int, sign: int, scale: float):
+    """Adds one direction's path costs, times ``scale``, to ``total (H, W, D)``."""
     h, w, n_disp = cost.shape
     ds = jnp.arange(n_disp)
     if dy == 0:  # along rows: scan over the columns, one (H, D) slice per step
@@ -323,7 +378,7 @@ def _path(total, cost, gl, gr, p, dy: int, dx: int, sign: int):
             d2 = jnp.where(ok[None, :], jnp.take(gr, jnp.clip(idx, 0, w - 1), axis=1), EDGE_GRADIENT)
             cur = _step(prev, c, d1, d2, p, 0)
             old = jax.lax.dynamic_index_in_dim(total, x, 1, keepdims=False)
-            total = jax.lax.dynamic_update_index_in_dim(total, old + cur, x, 1)
+            total = jax.lax.dynamic_update_index_in_dim(total, old + cur * scale, x, 1)
             return (cur, total), None
 
         init = (jnp.zeros((h, n_disp), cost.dtype), total)
@@ -348,7 +403,7 @@ def _path(total, cost, gl, gr, p, dy: int, dx: int, sign: int):
         d2 = jnp.where(ok, row[idx], EDGE_GRADIENT)
         cur = _step(prev, c, d1, d2, p, dy)
         old = jax.lax.dynamic_index_in_dim(total, y, 0, keepdims=False)
-        total = jax.lax.dynamic_update_index_in_dim(total, old + cur, y, 0)
+        total = jax.lax.dynamic_update_index_in_dim(total, old + cur * scale, y, 0)
         return (cur, total), None
 
     init = (jnp.zeros((w, n_disp), cost.dtype), total)
@@ -356,27 +411,125 @@ def _path(total, cost, gl, gr, p, dy: int, dx: int, sign: int):
     return total
 
 
-def _aggregate_impl(cost, gls, grs, p, directions: tuple[tuple[int, int], ...], sign: int):
-    """``cost (H, W, D)``, per-direction gradients ``gls, grs (R, H, W)``, ``p (6,)`` -> the mean
-    of the path costs ``(H, W, D)``. Penalty values are traced: changing them does not recompile."""
+def _shear(cost):
+    """The right view's volume of a left one, ``C_R(y, x, d) = C_L(y, x + d, d)`` (+inf past
+    the right edge): :func:`sand_jax.stereo.right_view_cost` in JAX."""
+    _, w, n_disp = cost.shape
+    xs = jnp.arange(w)[:, None] + jnp.arange(n_disp)[None, :]
+    picked = cost[:, jnp.clip(xs, 0, w - 1), jnp.arange(n_disp)[None, :]]
+    return jnp.where((xs < w)[None], picked, jnp.inf)
+
+
+def _scan_paths(cost, gls, grs, p, *, directions, sign: int, shear: bool):
+    """The ``lax.scan`` recursion (GPUs, and CPUs without the kernel): ``(mean, argmin)``.
+
+    Each path's costs are scaled by ``1 / len(directions)`` (4 or 8: exact) before they are
+    summed, so that the mean of costs near :data:`COST_BOUND` does not overflow; the sum is
+    the same as summing first and dividing."""
+    if jnp.issubdtype(cost.dtype, jnp.integer):  # the kernel's integer input: max = impossible
+        cost = jnp.where(cost == jnp.iinfo(cost.dtype).max, jnp.inf, cost.astype(jnp.float32))
+    if shear:
+        cost = _shear(cost)
+    p = p.astype(cost.dtype)
     total = jnp.zeros_like(cost)
+    scale = 1.0 / len(directions)
     for k, (dy, dx) in enumerate(directions):
-        total = _path(total, cost, gls[k], grs[k], p, dy, dx, sign)
-    return total / len(directions)
+        total = _path(total, cost, gls[k].astype(cost.dtype), grs[k].astype(cost.dtype), p, dy, dx, sign, scale)
+    return total, jnp.argmin(total, axis=-1).astype(jnp.int32)
+
+
+def _aggregate_argmin_impl(cost, gls, grs, p, directions: tuple[tuple[int, int], ...], sign: int,
+                           shear: bool = False, threads: int | None = None):
+    """``cost (H, W, D)``, per-direction gradients ``gls, grs (R, H, W)``, ``p (6,)`` -> the mean
+    of the path costs ``(H, W, D)`` and its argmin ``(H, W)`` int32. Penalty values are traced:
+    changing them does not recompile. On CPUs the compiled kernel (:mod:`sand_jax.sgm_cpu`)
+    where it builds, for float32, int16 and int32 costs; elsewhere (GPUs, float64, no kernel)
+    the ``lax.scan`` recursion. ``shear``: ``cost`` is a left volume and the right view's is
+    aggregated (``sign`` +1)."""
+    scan = functools.partial(_scan_paths, directions=directions, sign=sign, shear=shear)
+    if cost.dtype not in (jnp.float32, jnp.int16, jnp.int32) or sgm_cpu.build_problem() is not None:
+        return scan(cost, gls, grs, p)
+    threads = threads or sgm_cpu.default_threads()
+    kernel = functools.partial(sgm_cpu.paths, directions=directions, sign=sign, shear=shear, threads=threads)
+    return lax.platform_dependent(cost, gls, grs, p, cpu=kernel, default=scan)
+
+
+def _aggregate_impl(cost, gls, grs, p, directions: tuple[tuple[int, int], ...], sign: int):
+    """:func:`_aggregate_argmin_impl`'s mean alone."""
+    return _aggregate_argmin_impl(cost, gls, grs, p, directions, sign)[0]
 
 
 _aggregate = jax.jit(_aggregate_impl, static_argnames=("directions", "sign"))
+_aggregate_argmin = jax.jit(_aggregate_argmin_impl, static_argnames=("directions", "sign", "shear", "threads"))
 
 
 def _check_cost(name: str, cost: np.ndarray) -> np.ndarray:
-    cost = np.asarray(cost, np.float32)
+    """The volume as the recursion takes it: float32 (from any float type; integers as they
+    are), with its one-line errors: not ``(H, W, D)``, NaN or ``-inf``, a pixel without a finite
+    (integers: non-maximal) cost, a finite cost beyond :data:`COST_BOUND`."""
+    cost = np.asarray(cost)
     if cost.ndim != 3 or min(cost.shape) < 1:
         raise ValueError(f"{name}: cost must be a non-empty (H, W, D) volume, got shape {cost.shape}")
-    if np.isnan(cost).any() or (cost == -np.inf).any():
+    if np.issubdtype(cost.dtype, np.integer):
+        if not (cost != np.iinfo(cost.dtype).max).any(axis=-1).all():
+            raise ValueError(f"{name}: every pixel needs at least one possible cost (integer costs: below "
+                             f"{np.iinfo(cost.dtype).max}, the {cost.dtype} maximum, which marks an impossible one)")
+        return np.ascontiguousarray(cost)
+    if not np.issubdtype(cost.dtype, np.floating):
+        raise ValueError(f"{name}: cost must be a float or integer volume, got {cost.dtype}")
+    if cost.dtype != np.float32:  # checked before float32 could turn a large value into +inf
+        with np.errstate(invalid="ignore"):
+            if (np.abs(np.where(np.isfinite(cost), cost, 0)) > COST_BOUND).any():
+                raise ValueError(f"{name}: finite costs must lie within +-{COST_BOUND:g} (larger ones overflow "
+                                 "float32 path costs); rescale the volume")
+    cost = np.ascontiguousarray(cost, np.float32)
+    if sgm_cpu.build_problem() is None:
+        bad, empty, beyond = sgm_cpu.check_cost(cost, COST_BOUND)
+    else:
+        lo = cost.min(axis=-1)  # NaN where any NaN, -inf where any -inf, +inf where none is finite
+        bad = bool(np.isnan(lo).any() or (lo == -np.inf).any())
+        empty = int((lo == np.inf).sum())
+        with np.errstate(invalid="ignore"):
+            beyond = bool((np.abs(np.where(np.isfinite(cost), cost, 0)) > COST_BOUND).any())
+    if bad:
         raise ValueError(f"{name}: cost holds NaN or -inf (use +inf for impossible disparities)")
-    if not np.isfinite(cost).any(axis=-1).all():
-        raise ValueError(f"{name}: every pixel needs at least one finite cost")
+    if empty:
+        raise ValueError(f"{name}: every pixel needs at least one finite cost ({empty} have none)")
+    if beyond:
+        raise ValueError(f"{name}: finite costs must lie within +-{COST_BOUND:g} (larger ones overflow float32 "
+                         "path costs); rescale the volume")
     return cost
+
+
+def _gradients(h: int, w: int, dirs, reference_image, matched_image, name: str):
+    """Per-direction gradients ``(R, H, W)`` of both images, or zeros (constant penalties)."""
+    if reference_image is None:
+        zeros = np.zeros((len(dirs), h, w), np.float32)
+        return zeros, zeros
+    a, b = standardized_gray(reference_image), standardized_gray(matched_image)
+    if a.shape != (h, w) or b.shape != (h, w):
+        raise ValueError(f"{name}: images {a.shape} and {b.shape} do not match the cost's {(h, w)}")
+    return (np.stack([path_gradient(a, dy, dx) for dy, dx in dirs]),
+            np.stack([path_gradient(b, dy, dx) for dy, dx in dirs]))
+
+
+def _as_kernel_input(cost: np.ndarray, p: np.ndarray, n_paths: int, adaptive: bool) -> np.ndarray:
+    """Integer costs as the integer kernel takes them (int16 or int32, the type's maximum where
+    impossible) where that is exact (:func:`sand_jax.sgm_cpu.integer_plan`), else as float32
+    (+inf where impossible); float32 as it is."""
+    if not np.issubdtype(cost.dtype, np.integer):
+        return cost
+    impossible = cost == np.iinfo(cost.dtype).max
+    low = int(cost.min())
+    high = int(np.max(cost, where=~impossible, initial=0))
+    plan = None
+    if low >= 0 and sgm_cpu.build_problem() is None:
+        plan = sgm_cpu.integer_plan(high, p, n_paths, adaptive=adaptive)
+    if plan is None:
+        return np.where(impossible, np.float32(np.inf), cost.astype(np.float32))
+    out = cost.astype(plan)
+    out[impossible] = np.iinfo(plan).max
+    return out
 
 
 def aggregate(
@@ -395,10 +548,16 @@ def aggregate(
 ) -> np.ndarray:
     """Semi-global matching: the mean over ``directions`` paths of ``L_r`` (module docstring).
 
+    On CPUs the recursion runs in the compiled kernel of :mod:`sand_jax.sgm_cpu` (where the
+    system's C++ compiler builds it; else, and on GPUs, in ``lax.scan``). Float costs are
+    computed in float32. Integer costs (any integer dtype, the dtype's maximum marking an
+    impossible disparity) are computed exactly in int16 or int32 where they are non-negative,
+    the penalties the pixels meet are integers and the path costs fit; otherwise in float32.
+
     Args:
       cost: ``(H, W, D)`` matching costs, ``+inf`` for impossible disparities (at least one
-        finite cost per pixel, no NaN).
-      p1, p2: penalties ``pi1``, ``pi2``.
+        finite cost per pixel, no NaN, finite ones within :data:`COST_BOUND`).
+      p1, p2: penalties ``pi1 <= pi2``, each in ``[0, PENALTY_BOUND]``.
       directions: 4 (horizontal and vertical) or 8 (and the diagonals).
       reference_image, matched_image: ``(H, W[, 3])`` images of the volume's own view and of
         the other view, for the adaptive penalties (both or neither; standardised here with
@@ -418,23 +577,31 @@ def aggregate(
         raise ValueError(f"aggregate: view must be 'left' or 'right', got {view!r}")
     if (reference_image is None) != (matched_image is None):
         raise ValueError("aggregate: give both reference_image and matched_image, or neither")
+    if not (all(math.isfinite(v) for v in (p1, p2, q1, q2, slant)) and p1 >= 0 and p2 >= 0
+            and min(q1, q2, slant) >= 1):
+        raise ValueError(f"aggregate: need finite p1, p2 >= 0 and q1, q2, slant >= 1, got {p1}, {p2}, {q1}, {q2}, {slant}")
+    problem = penalty_problem(p1, p2)
+    if problem:
+        raise ValueError(f"aggregate: {problem}")
     h, w, _ = cost.shape
     dirs = DIRECTIONS[directions]
+    gl, gr = _gradients(h, w, dirs, reference_image, matched_image, "aggregate")
     if reference_image is None:
-        gl = gr = np.zeros((len(dirs), h, w), np.float32)
         tau = math.inf
-    else:
-        a, b = standardized_gray(reference_image), standardized_gray(matched_image)
-        if a.shape != (h, w) or b.shape != (h, w):
-            raise ValueError(f"aggregate: images {a.shape} and {b.shape} do not match the cost's {(h, w)}")
-        gl = np.stack([path_gradient(a, dy, dx) for dy, dx in dirs])
-        gr = np.stack([path_gradient(b, dy, dx) for dy, dx in dirs])
     p = np.array([p1, p2, tau, q1, q2, slant], np.float32)
-    if not (np.all(np.isfinite(p[[0, 1, 3, 4, 5]])) and p[0] >= 0 and p[1] >= 0 and min(q1, q2, slant) >= 1):
-        raise ValueError(f"aggregate: need finite p1, p2 >= 0 and q1, q2, slant >= 1, got {p1}, {p2}, {q1}, {q2}, {slant}")
-    out = _aggregate(jnp.asarray(cost), jnp.asarray(gl), jnp.asarray(gr), jnp.asarray(p),
+    cost = _as_kernel_input(cost, p, len(dirs), adaptive=reference_image is not None)
+    out = _aggregate(sgm_cpu.to_device(cost), jnp.asarray(gl), jnp.asarray(gr), jnp.asarray(p),
                      directions=dirs, sign=-1 if view == "left" else 1)
     return np.asarray(out)
+
+
+def _match_view(cost, p, dirs, reference, other, *, sign: int, shear: bool):
+    """The aggregated volume and its argmin of one view of :func:`match` (``cost`` checked)."""
+    h, w, _ = cost.shape
+    gl, gr = _gradients(h, w, dirs, reference, other, "match")
+    vol, raw = _aggregate_argmin(sgm_cpu.to_device(cost), jnp.asarray(gl), jnp.asarray(gr), jnp.asarray(p),
+                                 directions=dirs, sign=sign, shear=shear, threads=sgm_cpu.default_threads())
+    return np.asarray(vol), np.asarray(raw)
 
 
 # ------------------------------------------------------------------- cross-based aggregation
@@ -561,11 +728,23 @@ def lr_outliers(disp_left: np.ndarray, disp_right: np.ndarray, max_disparity: in
     inside = src >= 0
     back = dr[rows, np.clip(src, 0, w - 1)]
     match = inside & (np.abs(dl - back) < 1.1)
+    n_disp = int(max_disparity)
     consistent_any = np.zeros((h, w), bool)
-    for d in range(int(max_disparity)):
-        s = xs - d
-        ok = s >= 0
-        consistent_any |= ok & (np.abs(d - dr[rows, np.clip(s, 0, w - 1)]) < 1.1)
+    if np.all(np.isfinite(dr)) and np.all(dr == np.rint(dr)):
+        # Integer d_R: |d - d_R(x - d)| < 1.1 holds exactly for d = d_R(x') + (-1, 0, 1) at
+        # x' = x - d, so each right pixel marks three left pixels (instead of D passes).
+        e = dr.astype(np.int64)
+        ys = np.broadcast_to(rows, (h, w))
+        for delta in (-1, 0, 1):
+            d = e + delta
+            target = xs + d
+            ok = (d >= 0) & (d < n_disp) & (target < w)
+            consistent_any[ys[ok], target[ok]] = True
+    else:
+        for d in range(n_disp):
+            s = xs - d
+            ok = s >= 0
+            consistent_any |= ok & (np.abs(d - dr[rows, np.clip(s, 0, w - 1)]) < 1.1)
     out = np.full((h, w), OUTLIER_OCCLUSION, np.uint8)
     out[inside & ~match & consistent_any] = OUTLIER_MISMATCH
     out[match] = OUTLIER_MATCH
@@ -669,12 +848,7 @@ def subpixel(disparity: np.ndarray, cost: np.ndarray) -> np.ndarray:
     return np.where(ok, di - step, di).astype(np.float32)
 
 
-def median_filter(disparity: np.ndarray, size: int = 5) -> np.ndarray:
-    """MC-CNN's ``median2d``: the upper median (``sorted[n // 2]``) of the ``size x size``
-    window's pixels inside the image. ``(H, W)`` -> float32 ``(H, W)``."""
-    d = np.asarray(disparity, np.float32)
-    if d.ndim != 2 or size < 1 or size % 2 == 0:
-        raise ValueError(f"median_filter: need an (H, W) map and an odd size, got {d.shape} and {size}")
+def _median_numpy(d: np.ndarray, size: int) -> np.ndarray:
     r = size // 2
     padded = np.pad(d, r, constant_values=np.nan)
     win = np.lib.stride_tricks.sliding_window_view(padded, (size, size)).reshape(*d.shape, -1)
@@ -683,15 +857,56 @@ def median_filter(disparity: np.ndarray, size: int = 5) -> np.ndarray:
     return np.take_along_axis(srt, (count // 2)[..., None], axis=-1)[..., 0].astype(np.float32)
 
 
+def median_filter(disparity: np.ndarray, size: int = 5) -> np.ndarray:
+    """MC-CNN's ``median2d``: the upper median (``sorted[n // 2]``) of the ``size x size``
+    window's pixels inside the image. ``(H, W)`` -> float32 ``(H, W)``.
+
+    Where every window is whole (``size // 2`` pixels from the border) this is OpenCV's
+    ``medianBlur``, which is used there for sizes 3 and 5 (its float32 limit) on finite maps;
+    the border band, whose windows shrink (OpenCV replicates the edge instead), is computed
+    as everywhere else: sorting each window in NumPy."""
+    d = np.asarray(disparity, np.float32)
+    if d.ndim != 2 or size < 1 or size % 2 == 0:
+        raise ValueError(f"median_filter: need an (H, W) map and an odd size, got {d.shape} and {size}")
+    r = size // 2
+    h, w = d.shape
+    if size not in (3, 5) or min(h, w) <= 3 * r or not np.isfinite(d).all():
+        return _median_numpy(d, size)
+    out = cv2.medianBlur(np.ascontiguousarray(d), size)
+    # A band of r rows or columns only sees 2 r more of the image: sort those windows.
+    out[:r] = _median_numpy(d[: 3 * r], size)[:r]
+    out[h - r:] = _median_numpy(d[h - 3 * r:], size)[-r:]
+    out[:, :r] = _median_numpy(d[:, : 3 * r], size)[:, :r]
+    out[:, w - r:] = _median_numpy(d[:, w - 3 * r:], size)[:, -r:]
+    return out
+
+
+def _bilateral_kernel(sigma: float) -> np.ndarray:
+    r = int(math.ceil(3 * sigma))
+    return np.array([[math.exp(-(dx * dx + dy * dy) / (2 * sigma * sigma)) for dx in range(-r, r + 1)]
+                     for dy in range(-r, r + 1)])
+
+
 def bilateral_filter(disparity: np.ndarray, *, sigma: float, threshold: float) -> np.ndarray:
     """MC-CNN's ``mean2d`` (its "bilateral filter"): per pixel the mean of the disparities in a
     ``(2 ceil(3 sigma) + 1)^2`` window weighted by ``exp(-(dx^2 + dy^2) / (2 sigma^2))``, over
     the pixels inside the image whose disparity differs from the centre's by less than
-    ``threshold``. ``(H, W)`` -> float32 ``(H, W)``."""
+    ``threshold``. ``(H, W)`` -> float32 ``(H, W)``.
+
+    Summed in float64, offset by offset (window rows, then columns); in C
+    (:func:`sand_jax.sgm_cpu.bilateral`, the same sums in the same order, equal bit for bit)
+    where the kernels build, else with NumPy."""
     d = np.asarray(disparity, np.float64)
-    if d.ndim != 2 or not sigma > 0 or not threshold > 0:
-        raise ValueError(f"bilateral_filter: need an (H, W) map, sigma > 0 and threshold > 0, got {d.shape}, {sigma}, {threshold}")
-    r = int(math.ceil(3 * sigma))
+    if d.ndim != 2 or not sigma > 0 or not threshold > 0 or not math.isfinite(sigma):
+        raise ValueError(f"bilateral_filter: need an (H, W) map, finite sigma > 0 and threshold > 0, got {d.shape}, {sigma}, {threshold}")
+    kernel = _bilateral_kernel(sigma)
+    if sgm_cpu.build_problem() is None:
+        return sgm_cpu.bilateral(d, kernel, threshold)
+    return _bilateral_numpy(d, kernel, threshold)
+
+
+def _bilateral_numpy(d: np.ndarray, kernel: np.ndarray, threshold: float) -> np.ndarray:
+    r = kernel.shape[0] // 2
     h, w = d.shape
     padded = np.pad(d, r, constant_values=np.nan)
     total = np.zeros((h, w))
@@ -699,13 +914,14 @@ def bilateral_filter(disparity: np.ndarray, *, sigma: float, threshold: float) -
     ok = np.empty((h, w), bool)
     for dy in range(-r, r + 1):
         for dx in range(-r, r + 1):
-            k = math.exp(-(dx * dx + dy * dy) / (2 * sigma * sigma))
+            k = kernel[dy + r, dx + r]
             q = padded[r + dy: r + dy + h, r + dx: r + dx + w]
             with np.errstate(invalid="ignore"):
                 np.less(np.abs(q - d), threshold, out=ok)  # False for NaN (outside)
             total += np.where(ok, q, 0.0) * k
             weight += ok * k
-    return (total / weight).astype(np.float32)  # the centre always counts
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return (total / weight).astype(np.float32)  # the centre always counts (NaN where it is NaN)
 
 
 # -------------------------------------------------------------------------------- pipeline
@@ -744,23 +960,29 @@ def match(
     gray_l, gray_r = standardized_gray(left), standardized_gray(right)
     if gray_l.shape != (h, w) or gray_r.shape != (h, w):
         raise ValueError(f"match: images {gray_l.shape} and {gray_r.shape} do not match the features' {(h, w)}")
-    views = [("left", cost_l, left, right, gray_l, gray_r)]
-    if params.lr_check:
-        views.append(("right", stereo.right_view_cost(cost_l), right, left, gray_r, gray_l))
     use_cbca = params.cbca_before or params.cbca_after
     results = {}
-    for view, cost, ref, other, g_ref, g_other in views:
-        if use_cbca:
-            arms_ref = cross_arms(g_ref, distance=params.cbca_distance, intensity=params.cbca_intensity)
-            arms_other = cross_arms(g_other, distance=params.cbca_distance, intensity=params.cbca_intensity)
-            for _ in range(params.cbca_before):
-                cost = cbca(cost, arms_ref, arms_other, view=view)
+    if not use_cbca:  # SGM straight on the cost: the right view's volume is read from the left one
+        cost_l = _check_cost("match", cost_l)
+        dirs = DIRECTIONS[params.directions]
+        p = np.array([params.p1, params.p2, params.tau, params.q1, params.q2, params.slant], np.float32)
+        results["left"] = _match_view(cost_l, p, dirs, left, right, sign=-1, shear=False)
+        if params.lr_check:
+            results["right"] = _match_view(cost_l, p, dirs, right, left, sign=1, shear=True)
+    else:  # cross-based aggregation needs each view's own volume
+        views = [("left", cost_l, left, right, gray_l, gray_r)]
+        if params.lr_check:
+            views.append(("right", stereo.right_view_cost(cost_l), right, left, gray_r, gray_l))
+    for view, cost, ref, other, g_ref, g_other in views if use_cbca else ():
+        arms_ref = cross_arms(g_ref, distance=params.cbca_distance, intensity=params.cbca_intensity)
+        arms_other = cross_arms(g_other, distance=params.cbca_distance, intensity=params.cbca_intensity)
+        for _ in range(params.cbca_before):
+            cost = cbca(cost, arms_ref, arms_other, view=view)
         cost = aggregate(cost, p1=params.p1, p2=params.p2, directions=params.directions,
                          reference_image=ref, matched_image=other, tau=params.tau, q1=params.q1,
                          q2=params.q2, slant=params.slant, view=view)
-        if use_cbca:
-            for _ in range(params.cbca_after):
-                cost = cbca(cost, arms_ref, arms_other, view=view)
+        for _ in range(params.cbca_after):
+            cost = cbca(cost, arms_ref, arms_other, view=view)
         results[view] = (cost, np.argmin(cost, axis=-1).astype(np.int32))
     cost, raw = results["left"]
     disparity = raw.astype(np.float32)

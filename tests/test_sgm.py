@@ -494,6 +494,69 @@ def test_bilateral_filter():
                                _bilateral_reference(d, 1.0, 1.0), rtol=1e-5)
 
 
+def test_median_filter_with_opencv_inside_equals_the_loop_reference():
+    rng = np.random.default_rng(16)
+    d = rng.integers(0, 9, size=(17, 23)).astype(np.float32)  # ties, as disparities have
+    for size in (3, 5, 7):  # 7: all NumPy (OpenCV's float32 median stops at 5)
+        np.testing.assert_array_equal(sgm.median_filter(d, size), _median_reference(d, size))
+    d[4, 5] = np.inf  # not finite: NumPy throughout (it is outside for the count, as before)
+    np.testing.assert_array_equal(sgm.median_filter(d, 5), sgm._median_numpy(d, 5))
+
+
+def test_lr_outliers_fast_path_and_fallback_against_the_loops():
+    rng = np.random.default_rng(17)
+    d0 = rng.integers(0, 12, size=(4, 15)).astype(np.float32)
+    d1 = rng.integers(0, 14, size=(4, 15)).astype(np.float32)  # also levels >= D = 10
+    np.testing.assert_array_equal(sgm.lr_outliers(d0, d1, 10), _outliers_reference(d0, d1, 10))
+    d1f = d1 + rng.uniform(-0.3, 0.3, size=d1.shape)  # not integers: the D-pass loop
+    np.testing.assert_array_equal(sgm.lr_outliers(d0, d1f, 10), _outliers_reference(d0, d1f, 10))
+
+
+# ------------------------------------------------------------------ bounds (issue 36 S1-S3)
+
+
+def test_p1_above_p2_is_refused_in_one_line():
+    cost = np.zeros((2, 3, 2), np.float32)
+    with pytest.raises(ValueError, match=r"^aggregate: p1 must be <= p2 .*got p1 50, p2 1$"):
+        sgm.aggregate(cost, p1=50, p2=1)
+    with pytest.raises(ValueError, match=r"^SGMParams: p1 must be <= p2"):
+        sgm.SGMParams(p1=50.0, p2=1.0)
+    with pytest.raises(ValueError, match=r"p1 and p2 must lie in \[0, 1e\+37\]"):
+        sgm.aggregate(cost, p1=1, p2=1e38)
+    sgm.aggregate(cost, p1=2, p2=2)  # equal is allowed
+    from eval import stereo as eval_stereo  # the command's options, refused before anything runs
+    args = eval_stereo.build_parser().parse_args(["random:8", "--sgm-p1", "50", "--sgm-p2", "1"])
+    with pytest.raises(eval_stereo.common.EvalError, match="p1 must be <= p2"):
+        eval_stereo.sgm_params(args)
+
+
+def test_costs_near_the_float_range_keep_the_right_argmin():
+    """S2: finite costs up to COST_BOUND sum without overflow (each path scaled by 1 / paths
+    before the sum) and keep the float64 recursion's argmin; beyond it they are refused."""
+    cost = np.array([[[9e37, 8e37], [9e37, 8e37], [9e37, 8e37]]], np.float32)
+    want = _sgm_reference(cost, np.zeros((1, 3)), np.zeros((1, 3)), p1=1.0, p2=2.0, tau=np.inf, q1=1.0,
+                          q2=1.0, slant=1.0, directions=4, sign=-1)
+    got = sgm.aggregate(cost, p1=1.0, p2=2.0)
+    assert np.isfinite(got).all()
+    np.testing.assert_array_equal(np.argmin(got, -1), np.argmin(want, -1))
+    np.testing.assert_allclose(got, want, rtol=1e-6)
+    for bad in (np.float32(3e38), 1e39):
+        with pytest.raises(ValueError, match=r"^aggregate: finite costs must lie within \+-1e\+38"):
+            sgm.aggregate(np.full((1, 2, 2), bad), p1=1.0, p2=2.0)
+
+
+def test_fractional_disparity_counts_are_refused():
+    """S3: max_disparity = 2.5 was cut to 2 levels; 2.0 and True are refused too."""
+    f = np.ones((2, 5, 4), np.float32)
+    for bad in (2.5, 2.0, True, 0):
+        with pytest.raises(ValueError, match=r"^sand_cost: max_disparity must be"):
+            sgm.sand_cost(f, f, max_disparity=bad)
+    img = np.zeros((2, 5))
+    with pytest.raises(ValueError, match="max_disparity"):
+        sgm.match(f, f, img, img, max_disparity=2.5)
+    assert sgm.sand_cost(f, f, max_disparity=np.int64(3)).shape == (2, 5, 3)
+
+
 # ----------------------------------------------------------------------------- pipeline
 
 

@@ -1,0 +1,741 @@
+// Semi-global matching on the CPU (sand_jax/sgm.py, sand_jax/sgm_cpu.py): the path recursion as
+// an XLA FFI custom call, and two plain C functions the refinement calls through ctypes (the
+// "bilateral" filter) and the cost (the negative descriptor dot product).
+//
+// The recursion is the one of sand_jax/sgm.py's docstring (Hirschmueller's, with MC-CNN's
+// image-adaptive penalties), computed with the same operations in the same order per path as
+// the lax.scan path there: best = min(min(L[d], m + P2), min(L[d-1] + P1, L[d+1] + P1)),
+// L' = (C + best) - m. Only the order in which the paths are summed differs: the paths are
+// split into two sweeps, one down the image (the rightward path and every path with dy = +1)
+// and one up (the leftward path and every path with dy = -1), which run at the same time on
+// two threads, each summing its paths into a row buffer; the two row sums are added once per
+// row, so the result does not depend on which thread gets there first (a + b == b + a).
+// Each path's contribution is scaled by 1 / n (n = 4 or 8, a power of two: exact) before it
+// is summed, so that the mean of costs near the float range does not overflow.
+//
+// Path costs are float32 (costs +inf where impossible) or, for integer costs, int16 / int32
+// (the input dtype's maximum marks an impossible disparity; the Python side checks that every
+// intermediate fits, see sgm_cpu.integer_bounds). With integer costs and integer penalties
+// every step is exact, so the result equals the float64 recursion.
+//
+// Why two sweeps: memory, not arithmetic, bounds this on a CPU (a 376x1248x128 volume is
+// 229 MiB); each sweep reads the cost once and every output voxel is written once by the first
+// sweep to reach its row and read-modified-written once by the second.
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <exception>
+#include <limits>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <thread>
+#include <type_traits>
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+constexpr int kVecBytes = 32;  // one AVX2 register; GCC splits it where the target is narrower
+constexpr float kEdgeGradient = 10.0f;  // sgm.EDGE_GRADIENT
+constexpr int64_t kPrefetch = 4;         // pixels ahead whose costs are prefetched
+
+template <typename T>
+struct Vec {
+  typedef T type __attribute__((vector_size(kVecBytes)));
+  static constexpr int kLanes = kVecBytes / sizeof(T);
+};
+
+template <typename T>
+inline typename Vec<T>::type Load(const T* p) {
+  typename Vec<T>::type v;
+  std::memcpy(&v, p, kVecBytes);
+  return v;
+}
+
+template <typename T>
+inline void Store(T* p, typename Vec<T>::type v) {
+  std::memcpy(p, &v, kVecBytes);
+}
+
+template <typename V>
+inline V VMin(V a, V b) {
+  return a < b ? a : b;
+}
+
+template <typename T>
+struct Kind;
+template <>
+struct Kind<float> {
+  using Acc = float;
+  static constexpr bool kInt = false;
+};
+template <>
+struct Kind<int16_t> {
+  using Acc = int32_t;
+  static constexpr bool kInt = true;
+};
+template <>
+struct Kind<int32_t> {
+  using Acc = int32_t;
+  static constexpr bool kInt = true;
+};
+
+// Penalty classes of MC-CNN's rule: both gradients below tau, neither of the other two, both
+// above tau (divisors 1, q1, q1 q2).
+enum { kLow = 0, kMid = 1, kHigh = 2 };
+
+template <typename T>
+struct Penalties {
+  T p1[3], p1s[3], p2[3];  // P1, P1 / slant, P2 per class
+  T big;                    // the value of an impossible disparity (int paths; +inf for float)
+};
+
+struct Direction {
+  int dy, dx, k;  // k: the index of its gradients in gl / gr
+};
+
+struct Geometry {
+  int64_t h, w, nd, dp;  // dp: nd rounded up to whole vectors
+  int sign;              // -1: the match of x at d is x - d (left view), +1: x + d
+  bool shear;            // the input is the left view's volume, read as the right view's
+  int n_paths;
+};
+
+// One row of path costs: ``pad`` lanes on both sides of ``dp`` values, so that the loads at
+// d - 1 and d + 1 stay inside the buffer; the pads hold ``big`` and are never written.
+template <typename T>
+struct Rows {
+  std::vector<T> data;
+  int64_t stride, pad;
+  Rows(int64_t n, int64_t dp, T big) : stride(dp + 2 * Vec<T>::kLanes), pad(Vec<T>::kLanes) {
+    data.assign(static_cast<size_t>(n * stride), big);
+  }
+  T* at(int64_t i) { return data.data() + i * stride + pad; }
+};
+
+template <typename T>
+inline T HorizontalMin(const T* v, int64_t dp) {
+  using V = typename Vec<T>::type;
+  constexpr int n = Vec<T>::kLanes;
+  V m = Load(v);
+  for (int64_t d = n; d < dp; d += n) m = VMin(m, Load(v + d));
+  T r = m[0];
+  for (int l = 1; l < n; ++l) r = m[l] < r ? m[l] : r;
+  return r;
+}
+
+// One step of the recursion for one pixel and path: prev (the predecessor's path costs),
+// c (this pixel's costs), the per-disparity penalties from d - 1 (ql), from d + 1 (qu) and P2.
+template <typename T>
+inline void Step(const T* __restrict c, const T* __restrict prev, const T* __restrict ql,
+                 const T* __restrict qu, const T* __restrict q2, T* __restrict cur, int64_t dp, T big) {
+  using V = typename Vec<T>::type;
+  constexpr int n = Vec<T>::kLanes;
+  const T m = HorizontalMin(prev, dp);
+  for (int64_t d = 0; d < dp; d += n) {
+    V best = VMin(VMin(Load(prev + d), m + Load(q2 + d)),
+                  VMin(Load(prev + d - 1) + Load(ql + d), Load(prev + d + 1) + Load(qu + d)));
+    V out = (Load(c + d) + best) - m;
+    if constexpr (Kind<T>::kInt) out = VMin(out, V{} + big);  // impossible stays big
+    Store(cur + d, out);
+  }
+}
+
+// Per-row merge of the two sweeps' row sums into the output, and the argmin.
+class Merger {
+ public:
+  Merger(const Geometry& g, float* out, int32_t* argmin, int groups, float scale, int64_t impossible_sum)
+      : g_(g), out_(out), argmin_(argmin), groups_(groups), scale_(scale), impossible_(impossible_sum),
+        locks_(new std::mutex[g.h]), count_(g.h, 0) {}
+
+  template <typename Acc>
+  void Row(int64_t y, const Acc* acc) {
+    std::lock_guard<std::mutex> lock(locks_[y]);
+    const bool last = ++count_[y] == groups_;
+    const int64_t w = g_.w, nd = g_.nd, dp = g_.dp;
+    float* out = out_ + y * w * nd;
+    if (!last) {  // the first sweep here: its sum, as it is (int: the bits of an int32)
+      for (int64_t x = 0; x < w; ++x) {
+        if constexpr (std::is_same_v<Acc, float>) {
+          std::memcpy(out + x * nd, acc + x * dp, nd * sizeof(float));
+        } else {
+          std::memcpy(out + x * nd, acc + x * dp, nd * sizeof(int32_t));
+        }
+      }
+      return;
+    }
+    for (int64_t x = 0; x < w; ++x) {
+      float* o = out + x * nd;
+      const Acc* a = acc + x * dp;
+      if constexpr (std::is_same_v<Acc, float>) {
+        if (groups_ > 1) {
+          for (int64_t d = 0; d < nd; ++d) o[d] = o[d] + a[d];
+        } else {
+          for (int64_t d = 0; d < nd; ++d) o[d] = a[d];
+        }
+      } else {
+        int32_t* oi = reinterpret_cast<int32_t*>(o);
+        for (int64_t d = 0; d < nd; ++d) {
+          const int32_t t = groups_ > 1 ? oi[d] + a[d] : a[d];
+          o[d] = t >= impossible_ ? std::numeric_limits<float>::infinity() : static_cast<float>(t) * scale_;
+        }
+      }
+      argmin_[y * w + x] = ArgMin(o, nd);
+    }
+  }
+
+ private:
+  // np.argmin's answer: the first index of the smallest value (lane-wise first minima, then
+  // the smallest value and among its lanes the smallest index).
+  static int32_t ArgMin(const float* v, int64_t nd) {
+    constexpr int n = Vec<float>::kLanes;
+    int64_t d = 0;
+    float best = std::numeric_limits<float>::infinity();
+    int32_t arg = 0;
+    if (nd >= n) {
+      using V = Vec<float>::type;
+      using I = Vec<int32_t>::type;
+      V bv = Load(v);
+      I bi, cur;
+      for (int l = 0; l < n; ++l) bi[l] = cur[l] = l;
+      for (d = n; d + n <= nd; d += n) {
+        cur = cur + n;
+        V x = Load(v + d);
+        auto better = x < bv;
+        bv = better ? x : bv;
+        bi = better ? cur : bi;
+      }
+      best = bv[0];
+      arg = bi[0];
+      for (int l = 1; l < n; ++l) {
+        if (bv[l] < best || (bv[l] == best && bi[l] < arg)) {
+          best = bv[l];
+          arg = bi[l];
+        }
+      }
+    }
+    for (; d < nd; ++d) {
+      if (v[d] < best) {
+        best = v[d];
+        arg = static_cast<int32_t>(d);
+      }
+    }
+    return arg;
+  }
+
+  Geometry g_;
+  float* out_;
+  int32_t* argmin_;
+  int groups_;
+  float scale_;
+  int64_t impossible_;
+  std::unique_ptr<std::mutex[]> locks_;
+  std::vector<int> count_;
+};
+
+// The previous row's path costs of one vertical or diagonal path, updated in place: ptr[x]
+// holds pixel x's block (the previous row's until x is done in this row, then this row's), and
+// the blocks rotate instead of being copied. Where the predecessor x - dx is done earlier in
+// the row (``carry``), its previous-row block is kept aside (last_old) when it is replaced.
+template <typename T>
+struct Column {
+  Rows<T> blocks;
+  std::vector<T*> ptr;
+  T* free;
+  T* last_old = nullptr;
+  bool carry;
+  Column(int64_t w, int64_t dp, T big, bool carry_) : blocks(w + 2, dp, big), ptr(w), carry(carry_) {
+    for (int64_t x = 0; x < w; ++x) ptr[x] = blocks.at(x);
+    free = blocks.at(w);
+    spare_ = blocks.at(w + 1);
+  }
+  // Pixel x's new block is ``cur`` (== free): the old one becomes free, or, where the next
+  // pixel still needs it, last_old (and the last_old just consumed becomes free).
+  // The last pixel's previous-row block is needed by no one once a row is done.
+  void NewRow() {
+    if (last_old != nullptr) spare_ = last_old;
+    last_old = nullptr;
+  }
+  void Advance(int64_t x, T* cur) {
+    T* old = ptr[x];
+    ptr[x] = cur;
+    if (carry) {
+      free = last_old != nullptr ? last_old : spare_;
+      spare_ = last_old != nullptr ? spare_ : nullptr;
+      last_old = old;
+    } else {
+      free = old;
+    }
+  }
+
+ private:
+  T* spare_;
+};
+
+// The paths of one sweep (down: rows top to bottom, columns left to right; up: the reverse).
+template <typename T, typename In>
+class Sweep {
+ public:
+  using Acc = typename Kind<T>::Acc;
+
+  Sweep(const Geometry& g, const In* cost, const float* gl, const float* gr, float tau, const Penalties<T>& pen,
+        std::vector<Direction> dirs, int order, float scale)
+      : g_(g), cost_(cost), gl_(gl), gr_(gr), tau_(tau), pen_(pen), dirs_(std::move(dirs)), order_(order),
+        scale_(scale), hrows_(2, g.dp, BigOf(pen)),
+        acc_(static_cast<size_t>(g.w * g.dp)) {
+    const int64_t span = g.w + g.dp;
+    for (const Direction& d : dirs_) {
+      if (d.dy != 0) columns_.emplace_back(new Column<T>(g.w, g.dp, BigOf(pen), d.dx == order));
+      tables_.emplace_back(static_cast<size_t>(6 * span));
+    }
+    mid_.resize(static_cast<size_t>(3 * span));
+    for (int64_t j = 0; j < span; ++j) {
+      mid_[j] = pen_.p1[kMid];
+      mid_[span + j] = pen_.p1s[kMid];
+      mid_[2 * span + j] = pen_.p2[kMid];
+    }
+  }
+
+  void Run(Merger& merger) {
+    const int64_t h = g_.h, w = g_.w, dp = g_.dp;
+    // float costs already padded to whole vectors are read in place; others are converted (the
+    // integer maximum to big, the right view's shear, the padding) a row at a time into rowbuf_.
+    const bool direct = std::is_same_v<T, In> && !Kind<T>::kInt && !g_.shear && g_.nd == dp;
+    if (!direct) rowbuf_.assign(static_cast<size_t>(w * dp), Big());
+    for (int64_t step = 0; step < h; ++step) {
+      const int64_t y = order_ > 0 ? step : h - 1 - step;
+      BuildTables(y);
+      if (!direct) FillRow(y);
+      for (auto& col : columns_) col->NewRow();
+      for (int64_t xs = 0; xs < w; ++xs) {
+        const int64_t x = order_ > 0 ? xs : w - 1 - xs;
+        const T* c;
+        if (direct) {
+          c = reinterpret_cast<const T*>(cost_) + (y * w + x) * dp;
+          // The cost streams from memory once per sweep: ask for a pixel a few ahead.
+          const int64_t ahead = x + kPrefetch * order_;
+          if (ahead >= 0 && ahead < w) {
+            const char* next = reinterpret_cast<const char*>(c + (ahead - x) * dp);
+            for (int64_t b = 0; b < dp * static_cast<int64_t>(sizeof(T)); b += 64) __builtin_prefetch(next + b);
+          }
+        } else {
+          c = rowbuf_.data() + x * dp;
+        }
+        Acc* acc = acc_.data() + x * dp;
+        bool first = true;
+        size_t v = 0;
+        for (size_t i = 0; i < dirs_.size(); ++i) {
+          const Direction& d = dirs_[i];
+          T* cur;
+          const T* prev = nullptr;
+          Column<T>* col = nullptr;
+          if (d.dy == 0) {
+            cur = hrows_.at(xs & 1);
+            if (xs > 0) prev = hrows_.at((xs + 1) & 1);
+          } else {
+            col = columns_[v++].get();
+            cur = col->free;
+            const int64_t px = x - d.dx;
+            if (step > 0 && px >= 0 && px < w) prev = col->carry ? col->last_old : col->ptr[px];
+          }
+          if (prev == nullptr) {  // a path starts here: L = C
+            std::memcpy(cur, c, dp * sizeof(T));
+          } else {
+            const T *ql, *qu, *q2;
+            Pointers(i, d, y, x, &ql, &qu, &q2);
+            Step(c, prev, ql, qu, q2, cur, dp, pen_.big);
+          }
+          if (col != nullptr) col->Advance(x, cur);
+          Accumulate(cur, acc, first);
+          first = false;
+        }
+      }
+      merger.Row(y, acc_.data());
+    }
+  }
+
+ private:
+  // The path cost of an impossible disparity: +inf, or big for integer paths.
+  static T BigOf(const Penalties<T>& pen) {
+    if constexpr (Kind<T>::kInt) return pen.big;
+    return std::numeric_limits<T>::infinity();
+  }
+
+  // Row y's costs as the recursion reads them, pixel x at rowbuf_[x * dp]: converted, padded
+  // with big past nd and, for the right view, sheared. The shear C_R(y, x, d) = C_L(y, x + d, d)
+  // is written walking the input in order (x + d, d), so that it is read once, sequentially;
+  // the entries it never writes (x + d >= w, d >= nd) keep the big that Run put there.
+  void FillRow(int64_t y) {
+    const int64_t w = g_.w, nd = g_.nd, dp = g_.dp;
+    const In* row = cost_ + y * w * nd;
+    T* buf = rowbuf_.data();
+    if (!g_.shear) {
+      for (int64_t x = 0; x < w; ++x)
+        for (int64_t d = 0; d < nd; ++d) buf[x * dp + d] = Convert(row[x * nd + d]);
+      return;
+    }
+    for (int64_t xs = 0; xs < w; ++xs) {
+      const In* src = row + xs * nd;
+      const int64_t n_ok = std::min(nd, xs + 1);
+      T* dst = buf + xs * dp;  // (x, d) = (xs - d, d) lies at dst - d dp + d
+      for (int64_t d = 0; d < n_ok; ++d) dst[d * (1 - dp)] = Convert(src[d]);
+    }
+  }
+
+  T Big() const { return BigOf(pen_); }
+
+  T Convert(In v) const {
+    if constexpr (Kind<T>::kInt) {
+      return v == std::numeric_limits<In>::max() ? pen_.big : static_cast<T>(v);
+    } else {
+      return static_cast<T>(v);
+    }
+  }
+
+  // The per-disparity penalty rows of every path of this sweep for row y: for a pixel whose
+  // own gradient is below tau, the class is low where the match's gradient is below tau and
+  // mid elsewhere; above tau, high or mid; at tau, mid. Indexed by j = base(x) + d with the
+  // match x' = x + sign d laid out so that consecutive d are consecutive j.
+  void BuildTables(int64_t y) {
+    const int64_t w = g_.w, span = w + g_.dp;
+    for (size_t i = 0; i < dirs_.size(); ++i) {
+      const float* grow = gr_ + (static_cast<int64_t>(dirs_[i].k) * g_.h + y) * w;
+      T* t = tables_[i].data();
+      for (int64_t j = 0; j < span; ++j) {
+        const int64_t xm = g_.sign < 0 ? w - 1 - j : j;
+        const float g2 = (xm >= 0 && xm < w) ? grow[xm] : kEdgeGradient;
+        const bool low = g2 < tau_, high = g2 > tau_;
+        t[j] = low ? pen_.p1[kLow] : pen_.p1[kMid];
+        t[span + j] = low ? pen_.p1s[kLow] : pen_.p1s[kMid];
+        t[2 * span + j] = low ? pen_.p2[kLow] : pen_.p2[kMid];
+        t[3 * span + j] = high ? pen_.p1[kHigh] : pen_.p1[kMid];
+        t[4 * span + j] = high ? pen_.p1s[kHigh] : pen_.p1s[kMid];
+        t[5 * span + j] = high ? pen_.p2[kHigh] : pen_.p2[kMid];
+      }
+    }
+  }
+
+  void Pointers(size_t i, const Direction& d, int64_t y, int64_t x, const T** ql, const T** qu,
+                const T** q2) const {
+    const int64_t w = g_.w, span = w + g_.dp;
+    const float g1 = gl_[(static_cast<int64_t>(d.k) * g_.h + y) * w + x];
+    const T* base = g1 < tau_ ? tables_[i].data() : g1 > tau_ ? tables_[i].data() + 3 * span : mid_.data();
+    const int64_t j = g_.sign < 0 ? w - 1 - x : x;
+    const T* p1 = base + j;
+    const T* p1s = base + span + j;
+    *q2 = base + 2 * span + j;
+    // The slant: disparity growing along a downward path (from d - 1) or an upward one (from d + 1).
+    *ql = d.dy == 1 ? p1s : p1;
+    *qu = d.dy == -1 ? p1s : p1;
+  }
+
+  void Accumulate(const T* cur, Acc* acc, bool first) const {
+    const int64_t dp = g_.dp;
+    if constexpr (Kind<T>::kInt) {
+      if (first) {
+        for (int64_t d = 0; d < dp; ++d) acc[d] = static_cast<Acc>(cur[d]);
+      } else {
+        for (int64_t d = 0; d < dp; ++d) acc[d] += static_cast<Acc>(cur[d]);
+      }
+    } else {
+      const float s = scale_;
+      if (first) {
+        for (int64_t d = 0; d < dp; ++d) acc[d] = cur[d] * s;
+      } else {
+        for (int64_t d = 0; d < dp; ++d) acc[d] = acc[d] + cur[d] * s;
+      }
+    }
+  }
+
+  Geometry g_;
+  const In* cost_;
+  const float* gl_;
+  const float* gr_;
+  float tau_;
+  Penalties<T> pen_;
+  std::vector<Direction> dirs_;
+  int order_;
+  float scale_;
+  Rows<T> hrows_;
+  std::vector<T> rowbuf_;
+  std::vector<std::unique_ptr<Column<T>>> columns_;
+  std::vector<std::vector<T>> tables_;
+  std::vector<T> mid_;
+  std::vector<Acc> acc_;
+};
+
+template <typename T>
+Penalties<T> MakePenalties(const float* p, int n_paths) {
+  // The same float32 operations as sgm._penalties and sgm._step: P / div, then P1 / slant.
+  const float p1 = p[0], p2 = p[1], q1 = p[3], q2 = p[4], slant = p[5];
+  const float div[3] = {1.0f, q1, q1 * q2};
+  Penalties<T> out;
+  for (int k = 0; k < 3; ++k) {
+    const float a = p1 / div[k], b = p2 / div[k], s = a / slant;
+    if constexpr (Kind<T>::kInt) {
+      out.p1[k] = static_cast<T>(std::lrint(a));
+      out.p2[k] = static_cast<T>(std::lrint(b));
+      out.p1s[k] = static_cast<T>(std::lrint(s));
+    } else {
+      out.p1[k] = a;
+      out.p2[k] = b;
+      out.p1s[k] = s;
+    }
+  }
+  if constexpr (Kind<T>::kInt) {
+    T pmax = 0;
+    for (int k = 0; k < 3; ++k) pmax = std::max({pmax, out.p1[k], out.p1s[k], out.p2[k]});
+    // big + big + P1 must fit in T (c + best for an impossible voxel) and n_paths big in the
+    // int32 sums (sgm_cpu.integer_big, which the Python side checks the costs against).
+    const int64_t fit = (static_cast<int64_t>(std::numeric_limits<T>::max()) - pmax) / 2;
+    out.big = static_cast<T>(std::min<int64_t>(fit, std::numeric_limits<int32_t>::max() / n_paths));
+  } else {
+    out.big = std::numeric_limits<T>::infinity();
+  }
+  return out;
+}
+
+template <typename T, typename In>
+ffi::Error Run(const Geometry& g, const In* cost, const float* gl, const float* gr, const float* p,
+               const std::vector<Direction>& dirs, int64_t threads, float* out, int32_t* argmin) {
+  const Penalties<T> pen = MakePenalties<T>(p, g.n_paths);
+  const float scale = 1.0f / static_cast<float>(g.n_paths);
+  std::vector<Direction> down, up;
+  for (const Direction& d : dirs) {
+    if (d.dy == 1 || (d.dy == 0 && d.dx == 1)) {
+      (d.dy == 0 ? down.insert(down.begin(), d) : down.insert(down.end(), d));
+    } else {
+      (d.dy == 0 ? up.insert(up.begin(), d) : up.insert(up.end(), d));
+    }
+  }
+  const int groups = (down.empty() ? 0 : 1) + (up.empty() ? 0 : 1);
+  const int64_t impossible = static_cast<int64_t>(pen.big) * g.n_paths;
+  Merger merger(g, out, argmin, groups, scale, impossible);
+  std::string error;
+  std::mutex error_mu;
+  auto run = [&](std::vector<Direction>* group, int order) {
+    try {
+      Sweep<T, In> sweep(g, cost, gl, gr, p[2], pen, *group, order, scale);
+      sweep.Run(merger);
+    } catch (const std::exception& e) {
+      std::lock_guard<std::mutex> lock(error_mu);
+      error = e.what();
+    }
+  };
+  if (threads >= 2 && groups == 2) {
+    std::thread other(run, &down, 1);
+    run(&up, -1);
+    other.join();
+  } else {
+    if (!down.empty()) run(&down, 1);
+    if (!up.empty()) run(&up, -1);
+  }
+  if (!error.empty()) return ffi::Error(ffi::ErrorCode::kResourceExhausted, "sand_sgm_paths: " + error);
+  return ffi::Error::Success();
+}
+
+ffi::Error Paths(ffi::AnyBuffer cost, ffi::Buffer<ffi::F32> gl, ffi::Buffer<ffi::F32> gr,
+                 ffi::Buffer<ffi::F32> p, ffi::Result<ffi::Buffer<ffi::F32>> out,
+                 ffi::Result<ffi::Buffer<ffi::S32>> argmin, ffi::Span<const int64_t> dirs, int64_t sign,
+                 int64_t shear, int64_t threads) {
+  auto dims = cost.dimensions();
+  if (dims.size() != 3) return ffi::Error::InvalidArgument("sand_sgm_paths: cost must be (H, W, D)");
+  if (dirs.size() % 2 != 0 || dirs.size() == 0) return ffi::Error::InvalidArgument("sand_sgm_paths: bad directions");
+  const int n_paths = static_cast<int>(dirs.size() / 2);
+  auto same = [&](ffi::Span<const int64_t> g) {
+    return g.size() == 3 && g[0] == n_paths && g[1] == dims[0] && g[2] == dims[1];
+  };
+  if (!same(gl.dimensions()) || !same(gr.dimensions()) || p.element_count() != 6) {
+    return ffi::Error::InvalidArgument("sand_sgm_paths: gradients must be (R, H, W) and p (6,)");
+  }
+  std::vector<Direction> list;
+  int horizontal[2] = {0, 0};
+  for (int k = 0; k < n_paths; ++k) {
+    const int dy = static_cast<int>(dirs[2 * k]), dx = static_cast<int>(dirs[2 * k + 1]);
+    if (std::abs(dy) > 1 || std::abs(dx) > 1 || (dy == 0 && dx == 0)) {
+      return ffi::Error::InvalidArgument("sand_sgm_paths: directions must be unit steps");
+    }
+    if (dy == 0 && ++horizontal[dx > 0] > 1) return ffi::Error::InvalidArgument("sand_sgm_paths: repeated direction");
+    list.push_back({dy, dx, k});
+  }
+  Geometry g;
+  g.h = dims[0];
+  g.w = dims[1];
+  g.nd = dims[2];
+  g.sign = sign < 0 ? -1 : 1;
+  g.shear = shear != 0;
+  g.n_paths = n_paths;
+  const float* glp = gl.typed_data();
+  const float* grp = gr.typed_data();
+  const float* pp = p.typed_data();
+  float* o = out->typed_data();
+  int32_t* a = argmin->typed_data();
+  switch (cost.element_type()) {
+    case ffi::DataType::F32:
+      g.dp = (g.nd + Vec<float>::kLanes - 1) / Vec<float>::kLanes * Vec<float>::kLanes;
+      return Run<float, float>(g, reinterpret_cast<const float*>(cost.untyped_data()), glp, grp, pp, list, threads, o, a);
+    case ffi::DataType::S16:
+      g.dp = (g.nd + Vec<int16_t>::kLanes - 1) / Vec<int16_t>::kLanes * Vec<int16_t>::kLanes;
+      return Run<int16_t, int16_t>(g, reinterpret_cast<const int16_t*>(cost.untyped_data()), glp, grp, pp, list,
+                                   threads, o, a);
+    case ffi::DataType::S32:
+      g.dp = (g.nd + Vec<int32_t>::kLanes - 1) / Vec<int32_t>::kLanes * Vec<int32_t>::kLanes;
+      return Run<int32_t, int32_t>(g, reinterpret_cast<const int32_t*>(cost.untyped_data()), glp, grp, pp, list,
+                                   threads, o, a);
+    default:
+      return ffi::Error::InvalidArgument("sand_sgm_paths: cost must be float32, int16 or int32");
+  }
+}
+
+template <typename F>
+void ParallelRows(int64_t h, int64_t threads, F&& body) {
+  threads = std::max<int64_t>(1, std::min(threads, h));
+  if (threads == 1) {
+    body(0, h);
+    return;
+  }
+  std::vector<std::thread> pool;
+  const int64_t chunk = (h + threads - 1) / threads;
+  for (int64_t t = 1; t < threads; ++t) {
+    const int64_t lo = t * chunk, hi = std::min(h, lo + chunk);
+    if (lo < hi) pool.emplace_back([&body, lo, hi] { body(lo, hi); });
+  }
+  body(0, std::min(h, chunk));
+  for (auto& t : pool) t.join();
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(SandSgmPaths, Paths,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::AnyBuffer>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::S32>>()
+                                  .Attr<ffi::Span<const int64_t>>("dirs")
+                                  .Attr<int64_t>("sign")
+                                  .Attr<int64_t>("shear")
+                                  .Attr<int64_t>("threads"));
+
+// One pass over a float32 cost volume for sgm's input check: out[0] = 1 where a value is NaN or
+// -inf, out[1] = the number of pixels (rows of nd values) without a finite value, out[2] = 1
+// where a finite value's magnitude exceeds ``bound``. Returns 0.
+extern "C" int sand_sgm_check_cost(const float* c, int64_t pixels, int64_t nd, double bound, int64_t* out,
+                                   int64_t threads) {
+  std::mutex mu;
+  out[0] = out[1] = out[2] = 0;
+  const float b = static_cast<float>(bound), top = std::numeric_limits<float>::max();
+  const float neg_inf = -std::numeric_limits<float>::infinity();
+  ParallelRows(pixels, threads, [&](int64_t p0, int64_t p1) {
+    int64_t bad = 0, empty = 0, beyond = 0;
+    for (int64_t i = p0; i < p1; ++i) {
+      const float* v = c + i * nd;
+      int finite = 0, odd = 0, big = 0;
+      for (int64_t d = 0; d < nd; ++d) {
+        const float a = std::fabs(v[d]);
+        odd |= (v[d] != v[d]) | (v[d] == neg_inf);
+        finite |= a <= top;
+        big |= (a > b) & (a <= top);
+      }
+      bad |= odd;
+      empty += !finite;
+      beyond |= big;
+    }
+    std::lock_guard<std::mutex> lock(mu);
+    out[0] |= bad;
+    out[1] += empty;
+    out[2] |= beyond;
+  });
+  return 0;
+}
+
+// MC-CNN's "bilateral" filter exactly as sgm.bilateral_filter's NumPy loop computes it: per
+// pixel, in float64 and in the same order (window rows, then columns), total += (ok ? q : 0) * k
+// and weight += (ok ? 1 : 0) * k over the (2r + 1)^2 offsets inside the image, ok meaning
+// |q - d| < threshold; out = float32(total / weight). kernel: the (2r + 1)^2 spatial weights,
+// row-major, as Python's math.exp gave them. Returns 0.
+extern "C" int sand_sgm_bilateral(const double* d, int64_t h, int64_t w, const double* kernel, int64_t r,
+                                  double threshold, float* out, int64_t threads) {
+  ParallelRows(h, threads, [&](int64_t y0, int64_t y1) {
+    std::vector<double> total(w), weight(w);
+    for (int64_t y = y0; y < y1; ++y) {
+      std::fill(total.begin(), total.end(), 0.0);
+      std::fill(weight.begin(), weight.end(), 0.0);
+      const double* centre = d + y * w;
+      for (int64_t dy = -r; dy <= r; ++dy) {
+        const int64_t yy = y + dy;
+        if (yy < 0 || yy >= h) continue;  // outside the image: NumPy adds 0.0, which changes nothing
+        const double* row = d + yy * w;
+        for (int64_t dx = -r; dx <= r; ++dx) {
+          const double k = kernel[(dy + r) * (2 * r + 1) + (dx + r)];
+          const int64_t x0 = std::max<int64_t>(0, -dx), x1 = std::min<int64_t>(w, w - dx);
+          double* __restrict t = total.data();
+          double* __restrict wt = weight.data();
+          const double* q = row + dx;
+          for (int64_t x = x0; x < x1; ++x) {
+            const bool ok = std::fabs(q[x] - centre[x]) < threshold;
+            t[x] = t[x] + (ok ? q[x] : 0.0) * k;
+            wt[x] = wt[x] + (ok ? 1.0 : 0.0) * k;
+          }
+        }
+      }
+      for (int64_t x = 0; x < w; ++x) out[y * w + x] = static_cast<float>(total[x] / weight[x]);
+    }
+  });
+  return 0;
+}
+
+// The negative dot-product cost of normalised features, C(y, x, d) = -(sum_c f1(y, x, c)
+// f2(y, x - d, c)) / groups, +inf where x - d < 0; summed channel by channel in float32.
+// f1, f2: (H, W, C) float32; out: (H, W, D). Returns 0.
+extern "C" int sand_sgm_dot_cost(const float* f1, const float* f2, int64_t h, int64_t w, int64_t c, int64_t nd,
+                                 double groups, float* out, int64_t threads) {
+  using V = Vec<float>::type;
+  constexpr int n = Vec<float>::kLanes;
+  constexpr int kBlock = 4 * n;  // disparities per block, kept in four registers
+  const int64_t dp = (nd + kBlock - 1) / kBlock * kBlock;
+  const int64_t span = w + dp;
+  const float g = static_cast<float>(groups);
+  ParallelRows(h, threads, [&](int64_t y0, int64_t y1) {
+    std::vector<float> rev(static_cast<size_t>(c * span));  // rev[ch][j] = f2(y, w - 1 - j, ch), 0 past the edge
+    std::vector<float> acc(static_cast<size_t>(dp));
+    for (int64_t y = y0; y < y1; ++y) {
+      std::fill(rev.begin(), rev.end(), 0.0f);
+      const float* r2 = f2 + y * w * c;
+      for (int64_t x = 0; x < w; ++x)
+        for (int64_t ch = 0; ch < c; ++ch) rev[ch * span + (w - 1 - x)] = r2[x * c + ch];
+      for (int64_t x = 0; x < w; ++x) {
+        const float* a = f1 + (y * w + x) * c;
+        const float* b0 = rev.data() + (w - 1 - x);  // f2(y, x - d, ch) = b0[ch * span + d]
+        for (int64_t d0 = 0; d0 < dp; d0 += kBlock) {
+          V s0 = {}, s1 = {}, s2 = {}, s3 = {};
+          for (int64_t ch = 0; ch < c; ++ch) {
+            const float* b = b0 + ch * span + d0;
+            const V s = V{} + a[ch];
+            s0 = s0 + s * Load(b);
+            s1 = s1 + s * Load(b + n);
+            s2 = s2 + s * Load(b + 2 * n);
+            s3 = s3 + s * Load(b + 3 * n);
+          }
+          Store(acc.data() + d0, s0);
+          Store(acc.data() + d0 + n, s1);
+          Store(acc.data() + d0 + 2 * n, s2);
+          Store(acc.data() + d0 + 3 * n, s3);
+        }
+        float* o = out + (y * w + x) * nd;
+        const int64_t n_ok = std::min(nd, x + 1);
+        for (int64_t d = 0; d < n_ok; ++d) o[d] = -(acc[d] / g);
+        for (int64_t d = n_ok; d < nd; ++d) o[d] = std::numeric_limits<float>::infinity();
+      }
+    }
+  });
+  return 0;
+}

@@ -1,0 +1,239 @@
+"""Semi-global matching compiled for CPUs: the path recursion as an XLA FFI custom call, and
+the pipeline's heavy NumPy steps (the cost, its input check, the "bilateral" filter) as C
+functions (``sand_jax/csrc/sgm.cc``).
+
+Why: XLA runs :mod:`sand_jax.sgm`'s ``lax.scan`` recursion one row or column at a time with
+no vectorisation across the disparities it could use, about 9 ns per voxel and path on a 2-core
+CPU (9-11x OpenCV's StereoSGBM at KITTI size). The kernel here is the same recursion, the same
+float32 operations per path, over AVX2 vectors of disparities, with the downward and upward
+paths on two threads (the source's header says how). It is built like the oneDNN
+convolutions (:mod:`sand_jax.nn.onednn`): compiled with ``$CXX`` (else ``g++``) on first use
+into the validated cache of :mod:`sand_jax._native`, loaded with ctypes, registered with
+``jax.ffi``. :func:`build_problem` says why it cannot be used (no compiler, a failed build);
+:mod:`sand_jax.sgm` then keeps its ``lax.scan`` path, which is also what GPUs run
+(``lax.platform_dependent``).
+
+Results: float32 costs give float32 path costs, the scan path's operations in the same order
+per path; the paths are summed in another order (the down sweep's paths, then the up sweep's),
+so the two differ by float32 rounding of the sum (the tests bound it against float64). Integer
+costs (int16 / int32 path costs, :func:`integer_plan`) and integer-valued float32 costs with
+integer penalties below :data:`FLOAT_EXACT` are exact: equal to the float64 recursion.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import os
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sand_jax import _native
+
+__all__ = [
+    "FLOAT_EXACT",
+    "KernelUnavailable",
+    "bilateral",
+    "build_problem",
+    "check_cost",
+    "default_threads",
+    "dot_cost",
+    "integer_big",
+    "integer_plan",
+    "paths",
+]
+
+_SOURCE = Path(__file__).with_name("csrc") / "sgm.cc"
+TARGET = "sand_sgm_paths"
+# Integer-valued float32 costs and penalties are summed exactly while max |C| + P2 stays below
+# this: every path cost then is an integer below 2^21 and every scaled sum a multiple of 1/8.
+FLOAT_EXACT = 2**21
+
+
+class KernelUnavailable(RuntimeError):
+    """The SGM kernels cannot be built or loaded here (the message says why)."""
+
+
+def _isa_flags() -> list[str]:
+    """``-mavx2`` where this CPU has AVX2 (the flag is part of the build's name, so a cache
+    shared by other machines keeps one build per instruction set)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
+    except OSError:
+        return []
+    return ["-mavx2"] if "avx2" in flags else []
+
+
+def _build() -> Path:
+    cxx = _native.compiler(_SOURCE.name, KernelUnavailable)
+    command = [
+        # -ffp-contract=off: no fused multiply-adds, so float32 results are the scan path's
+        # operations and the bilateral filter's float64 sums NumPy's, rounding for rounding.
+        cxx, "-O3", "-std=c++17", "-shared", "-fPIC", "-w", "-ffp-contract=off", "-fno-strict-aliasing",
+        *_isa_flags(), f"-isystem{jax.ffi.include_dir()}", str(_SOURCE), "-pthread",
+    ]
+    return _native.build("libsand_sgm", _SOURCE, command, what="sand_jax.sgm_cpu", error=KernelUnavailable)
+
+
+_I64 = ctypes.c_int64
+_PTR = ctypes.c_void_p
+
+
+@functools.cache
+def _library() -> ctypes.CDLL:
+    """The loaded kernels, the custom call registered with XLA for the CPU (once per process)."""
+    lib = ctypes.CDLL(str(_build()))
+    jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.SandSgmPaths), platform="cpu")
+    lib.sand_sgm_check_cost.argtypes = [_PTR, _I64, _I64, ctypes.c_double, _PTR, _I64]
+    lib.sand_sgm_bilateral.argtypes = [_PTR, _I64, _I64, _PTR, _I64, ctypes.c_double, _PTR, _I64]
+    lib.sand_sgm_dot_cost.argtypes = [_PTR, _PTR, _I64, _I64, _I64, _I64, ctypes.c_double, _PTR, _I64]
+    return lib
+
+
+@functools.cache
+def build_problem() -> str | None:
+    """None if the kernels build and load here, else the reason (one line)."""
+    try:
+        _library()
+    except KernelUnavailable as e:
+        return str(e)
+    except OSError as e:
+        return f"loading the SGM kernels failed: {e}"
+    return None
+
+
+def default_threads() -> int:
+    """The CPUs this process may run on (its affinity), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+# ------------------------------------------------------------------------------ the paths
+
+
+def integer_big(dtype, penalties: np.ndarray, n_paths: int) -> int:
+    """The path cost the kernel gives an impossible disparity on ``dtype`` path costs, for the
+    penalty table ``penalties`` (the rounded P1, P1 / slant and P2 of the three classes): the
+    largest value with ``2 big + max P`` inside ``dtype`` and ``n_paths big`` inside int32
+    (the kernel's ``MakePenalties``)."""
+    top = int(np.iinfo(dtype).max)
+    return min((top - int(np.max(penalties))) // 2, int(np.iinfo(np.int32).max) // n_paths)
+
+
+def penalty_table(p: np.ndarray) -> np.ndarray:
+    """``(3, 3)`` float32: P1, P1 / slant and P2 (rows) of the penalty classes low, mid, high
+    (columns), with the float32 operations of the kernel and of ``sgm._penalties``."""
+    p = np.asarray(p, np.float32)
+    div = np.array([np.float32(1.0), p[3], p[3] * p[4]], np.float32)
+    a = p[0] / div
+    return np.stack([a, a / p[5], p[1] / div]).astype(np.float32)
+
+
+def integer_plan(cost_max: int, p: np.ndarray, n_paths: int, *, adaptive: bool):
+    """The path-cost dtype (int16 or int32) that computes SGM on non-negative integer costs
+    at most ``cost_max`` exactly, or None (the penalties the pixels can meet are not integers,
+    or no integer type holds the path costs: the costs then run as float32).
+
+    Every path cost of a possible disparity lies in ``[0, cost_max + P2]`` and every
+    intermediate below ``2 big + P1``; the impossible disparities' ``big`` must exceed
+    ``cost_max + 2 P2`` so that it never wins a minimum.
+    """
+    table = penalty_table(p)
+    used = table if adaptive else table[:, :1]  # without images every pixel is class low
+    if not np.all(np.isfinite(used)) or not np.all(used == np.rint(used)):
+        return None
+    rounded = np.rint(np.where(np.isfinite(table), table, 0.0))
+    p2 = float(np.max(rounded[2] if adaptive else rounded[2, :1]))
+    for dtype in (np.int16, np.int32):
+        if cost_max + 2 * p2 < integer_big(dtype, rounded, n_paths):
+            return np.dtype(dtype)
+    return None
+
+
+def paths(cost, gl, gr, p, *, directions, sign: int, shear: bool, threads: int):
+    """The custom call: ``cost (H, W, D)`` float32 (+inf: impossible) or int16 / int32 (the
+    dtype's maximum: impossible), gradients ``gl, gr (R, H, W)``, ``p (6,)`` -> the mean of the
+    ``R`` path costs ``(H, W, D)`` float32 and its argmin ``(H, W)`` int32. ``shear``: ``cost``
+    is a left view's volume and the right view's is read from it (``C_R(y, x, d) =
+    C_L(y, x + d, d)``). CPU only (traced: any platform, but it runs on CPUs)."""
+    _library()
+    h, w, n = cost.shape
+    dirs = np.array([v for dy_dx in directions for v in dy_dx], np.int64)
+    out = (jax.ShapeDtypeStruct((h, w, n), jnp.float32), jax.ShapeDtypeStruct((h, w), jnp.int32))
+    return jax.ffi.ffi_call(TARGET, out, vmap_method="sequential")(
+        cost, gl.astype(jnp.float32), gr.astype(jnp.float32), p.astype(jnp.float32),
+        dirs=dirs, sign=np.int64(sign), shear=np.int64(bool(shear)), threads=np.int64(threads))
+
+
+# ----------------------------------------------------------------------- host-side helpers
+
+
+def _ptr(a: np.ndarray) -> int:
+    return a.ctypes.data
+
+
+ALIGN = 64  # bytes: XLA:CPU takes a NumPy array this aligned without copying it (jax.device_put)
+
+
+def aligned_empty(shape, dtype) -> np.ndarray:
+    """An uninitialised C-contiguous array whose data starts on an :data:`ALIGN`-byte boundary."""
+    dtype = np.dtype(dtype)
+    n = int(np.prod(shape)) * dtype.itemsize
+    raw = np.empty(n + ALIGN, np.uint8)
+    offset = (-raw.ctypes.data) % ALIGN
+    return raw[offset: offset + n].view(dtype).reshape(shape)
+
+
+def as_aligned(a: np.ndarray) -> np.ndarray:
+    """``a`` itself where it is C-contiguous and aligned, else an aligned copy."""
+    if a.flags.c_contiguous and a.ctypes.data % ALIGN == 0:
+        return a
+    out = aligned_empty(a.shape, a.dtype)
+    np.copyto(out, a)
+    return out
+
+
+def to_device(a: np.ndarray) -> jax.Array:
+    """A JAX array of ``a`` on the default device; on a CPU the same memory (no copy of a
+    229 MiB volume) where ``a`` is aligned (:func:`as_aligned`). ``a`` must not change while
+    the result is in use."""
+    return jax.device_put(as_aligned(a))
+
+
+def check_cost(cost: np.ndarray, bound: float) -> tuple[bool, int, bool]:
+    """One pass over a C-contiguous float32 ``(H, W, D)`` volume: (whether a value is NaN or
+    -inf, the number of pixels without a finite cost, whether a finite ``|C|`` exceeds
+    ``bound``)."""
+    out = np.zeros(3, np.int64)
+    h, w, n = cost.shape
+    _library().sand_sgm_check_cost(_ptr(cost), h * w, n, float(bound), _ptr(out), default_threads())
+    return bool(out[0]), int(out[1]), bool(out[2])
+
+
+def bilateral(disparity: np.ndarray, kernel: np.ndarray, threshold: float) -> np.ndarray:
+    """``sgm.bilateral_filter``'s sums in C, equal to its NumPy loop bit for bit: ``disparity``
+    ``(H, W)`` float64, ``kernel`` ``(2r + 1, 2r + 1)`` float64 spatial weights -> float32."""
+    d = np.ascontiguousarray(disparity, np.float64)
+    k = np.ascontiguousarray(kernel, np.float64)
+    h, w = d.shape
+    out = np.empty((h, w), np.float32)
+    _library().sand_sgm_bilateral(_ptr(d), h, w, _ptr(k), k.shape[0] // 2, float(threshold), _ptr(out),
+                                  default_threads())
+    return out
+
+
+def dot_cost(f1: np.ndarray, f2: np.ndarray, n_disp: int, groups: int) -> np.ndarray:
+    """``-(f1(y, x) . f2(y, x - d)) / groups`` ``(H, W, D)`` float32 (+inf where ``x - d < 0``)
+    of two ``(H, W, C)`` float32 feature maps, summed channel by channel in float32."""
+    a = np.ascontiguousarray(f1, np.float32)
+    b = np.ascontiguousarray(f2, np.float32)
+    h, w, c = a.shape
+    out = aligned_empty((h, w, n_disp), np.float32)
+    _library().sand_sgm_dot_cost(_ptr(a), _ptr(b), h, w, c, n_disp, float(groups), _ptr(out), default_threads())
+    return out

@@ -1,0 +1,256 @@
+"""The compiled SGM kernels (sand_jax/csrc/sgm.cc, sand_jax.sgm_cpu) against independent references.
+
+The path recursion against the float64 loop transcription of tests/test_sgm.py: exactly equal
+on integer costs (int16 and int32 path costs, 4 and 8 paths, both views, the right view read
+sheared from the left volume, widths and disparity counts that are not whole vectors, D = 1),
+within a stated float32 bound on float costs; the helpers (the cost, its check, the
+"bilateral" and median filters, the left-right labels) against NumPy loops or OpenCV; the
+bounds of issue 36 (S1 P1 > P2, S2 costs near the float range, S3 a fractional disparity
+count) refused in one line; the lax.scan path where the kernel cannot be built; a damaged
+cached library rebuilt, not loaded (F4).
+"""
+
+from __future__ import annotations
+
+import os
+import stat
+import subprocess
+import sys
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from test_sgm import (
+    _bilateral_reference,
+    _gradients_reference,
+    _sgm_reference,
+    _volume,
+)
+
+from sand_jax import _native, sgm, sgm_cpu, stereo
+
+# On Linux (CI included) the kernels must build: a broken build fails here instead of silently
+# falling back to the scan path.
+pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="the kernels are built and tested on Linux")
+
+# Integer penalties in every class (P1 / div, P1 / div / slant, P2 / div with div 1, 2, 4).
+INT_KW = dict(p1=8.0, p2=32.0, tau=0.8, q1=2.0, q2=2.0, slant=2.0)
+
+
+def _p(kw):
+    return np.array([kw["p1"], kw["p2"], kw["tau"], kw["q1"], kw["q2"], kw["slant"]], np.float32)
+
+
+def _case(seed, h, w, n, *, scale=40.0, view="left"):
+    """Integer-valued costs (+inf where the left view's match leaves the image), two images,
+    their per-direction gradients."""
+    rng = np.random.default_rng(seed)
+    cost = np.rint(_volume(rng, h, w, n) * scale)
+    cost[np.isfinite(cost)] += scale  # non-negative
+    g_ref, g_other = rng.normal(size=(h, w)), rng.normal(size=(h, w))
+    return cost, g_ref, g_other
+
+
+def _kernel(cost, g_ref, g_other, kw, *, directions, sign, shear=False, threads=2):
+    dirs = sgm.DIRECTIONS[directions]
+    gl = _gradients_reference(g_ref, dirs).astype(np.float32)
+    gr = _gradients_reference(g_other, dirs).astype(np.float32)
+    out, arg = sgm_cpu.paths(jnp.asarray(cost), jnp.asarray(gl), jnp.asarray(gr), jnp.asarray(_p(kw)),
+                             directions=dirs, sign=sign, shear=shear, threads=threads)
+    return np.asarray(out), np.asarray(arg)
+
+
+def _as_int(cost, dtype):
+    return np.where(np.isinf(cost), np.iinfo(dtype).max, cost).astype(dtype)
+
+
+# ----------------------------------------------------------------------------- the paths
+
+
+@pytest.mark.parametrize("dtype", [np.int16, np.int32, np.float32])
+@pytest.mark.parametrize("directions", [4, 8])
+@pytest.mark.parametrize("hwn", [(4, 11, 9), (3, 13, 17), (5, 7, 1)])
+def test_integer_costs_equal_the_float64_recursion(dtype, directions, hwn):
+    """Both views (the right one read sheared from the left volume), integer path costs of
+    either width and integer-valued float32 costs: equal to the float64 loops, argmin too.
+    Widths 7, 11, 13 and D = 1, 9, 17 are not whole vectors of 8 or 16 lanes."""
+    h, w, n = hwn
+    cost, g_ref, g_other = _case(directions * 100 + n, h, w, n)
+    c = cost.astype(np.float32) if dtype == np.float32 else _as_int(cost, dtype)
+    for sign, shear, volume in ((-1, False, cost), (1, True, stereo.right_view_cost(cost))):
+        want = _sgm_reference(volume, g_ref, g_other, directions=directions, sign=sign, **INT_KW)
+        got, arg = _kernel(c, g_ref, g_other, INT_KW, directions=directions, sign=sign, shear=shear)
+        assert got.dtype == np.float32 and arg.dtype == np.int32
+        np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(arg, np.argmin(want, axis=-1))
+
+
+def test_one_thread_equals_two_and_the_right_view_volume_equals_the_shear():
+    cost, g_ref, g_other = _case(5, 6, 19, 12)
+    a = _kernel(cost.astype(np.float32), g_ref, g_other, INT_KW, directions=8, sign=1, shear=True, threads=1)
+    b = _kernel(cost.astype(np.float32), g_ref, g_other, INT_KW, directions=8, sign=1, shear=True, threads=2)
+    c = _kernel(stereo.right_view_cost(cost).astype(np.float32), g_ref, g_other, INT_KW, directions=8, sign=1)
+    for x, y in ((a, b), (a, c)):
+        np.testing.assert_array_equal(x[0], y[0])
+        np.testing.assert_array_equal(x[1], y[1])
+
+
+def test_public_aggregate_picks_an_exact_integer_plan():
+    """Integer volumes (any integer dtype, its maximum marking an impossible level) through
+    sgm.aggregate: int16 path costs where they fit, int32 where int16 would overflow, exact
+    either way; non-integer penalties run in float32."""
+    cost, g_ref, g_other = _case(7, 4, 10, 6)
+    left, right = np.repeat(g_ref[..., None], 3, 2), np.repeat(g_other[..., None], 3, 2)
+    p = _p(INT_KW)
+    for scale, plan in ((1.0, np.int16), (4000.0, np.int32)):  # costs up to 80 and 320000
+        c = np.where(np.isinf(cost), cost, cost * scale)
+        assert sgm_cpu.integer_plan(int(np.max(c[np.isfinite(c)])), p, 4, adaptive=True) == plan
+        ci = np.where(np.isinf(c), 0, c).astype(np.int64)
+        ci[np.isinf(c)] = np.iinfo(np.int64).max
+        got = sgm.aggregate(ci, reference_image=left, matched_image=right, directions=4, **INT_KW)
+        want = _sgm_reference(c, sgm.standardized_gray(left), sgm.standardized_gray(right), directions=4,
+                              sign=-1, **INT_KW)
+        np.testing.assert_array_equal(got, want)
+    assert sgm_cpu.integer_plan(80, np.array([2.3, 24.3, 0.08, 4, 2, 1.5], np.float32), 4, adaptive=True) is None
+    assert sgm_cpu.integer_plan(2**31, p, 4, adaptive=True) is None  # no integer type holds it
+
+
+def test_float_costs_within_the_float32_bound():
+    """Random float costs in [-1, 1]: the kernel differs from the float64 recursion by float32
+    rounding only: |error| <= 1e-6 (max |L| + 1) per step along the longest path (h + w steps;
+    measured: ~1e-6 here)."""
+    h, w, n = 9, 23, 13
+    rng = np.random.default_rng(12)
+    cost = _volume(rng, h, w, n)
+    g_ref, g_other = rng.normal(size=(h, w)), rng.normal(size=(h, w))
+    kw = dict(p1=0.3, p2=1.1, tau=0.8, q1=4.0, q2=2.0, slant=1.5)
+    for directions in (4, 8):
+        want = _sgm_reference(cost, g_ref, g_other, directions=directions, sign=-1, **kw)
+        got, _ = _kernel(cost.astype(np.float32), g_ref, g_other, kw, directions=directions, sign=-1)
+        finite = np.isfinite(want)
+        np.testing.assert_array_equal(np.isfinite(got), finite)
+        bound = 1e-6 * (np.abs(want[finite]).max() + 1) * (h + w)
+        assert np.abs(got[finite] - want[finite]).max() <= bound
+
+
+def test_scan_path_where_the_kernel_is_missing_gives_the_same_result(monkeypatch):
+    """The lax.scan path (GPUs, or CPUs without a compiler) on the same inputs: equal to the
+    kernel on integer-valued costs (both exact), and what a CUDA lowering holds."""
+    cost, g_ref, g_other = _case(13, 5, 12, 7)
+    dirs = sgm.DIRECTIONS[4]
+    gl = _gradients_reference(g_ref, dirs).astype(np.float32)
+    gr = _gradients_reference(g_other, dirs).astype(np.float32)
+    args = (jnp.asarray(cost, jnp.float32), jnp.asarray(gl), jnp.asarray(gr), jnp.asarray(_p(INT_KW)))
+    static = dict(directions=dirs, sign=1, shear=True)
+    # A new function each time: jit's trace cache would otherwise keep the first decision.
+    fresh = lambda: jax.jit(lambda *a: sgm._aggregate_argmin_impl(*a, **static))  # noqa: E731
+    kernel = fresh()(*args)
+    assert "sand_sgm_paths" in fresh().lower(*args).as_text()
+    cuda = jax.export.export(fresh(), platforms=["cuda"])(*args).mlir_module()
+    assert "sand_sgm_paths" not in cuda and "stablehlo.while" in cuda
+    monkeypatch.setattr(sgm_cpu, "build_problem", lambda: "no C++ compiler (test)")
+    assert "sand_sgm_paths" not in fresh().lower(*args).as_text()
+    scan = fresh()(*args)
+    for a, b in zip(kernel, scan):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+# ------------------------------------------------------------------------ host-side helpers
+
+
+def test_dot_cost_and_check_cost_against_numpy():
+    rng = np.random.default_rng(14)
+    f1, f2 = rng.normal(size=(2, 5, 21, 6)).astype(np.float32)
+    for n in (1, 7, 16, 30):  # 30 > W - 1: levels without any candidate
+        got = sgm_cpu.dot_cost(f1, f2, n, 2)
+        want = np.full((5, 21, n), np.inf)
+        for d in range(min(n, 21)):
+            want[:, d:, d] = -np.einsum("hwc,hwc->hw", f1[:, d:].astype(np.float64), f2[:, : 21 - d]) / 2
+        np.testing.assert_array_equal(np.isinf(got), np.isinf(want))
+        np.testing.assert_allclose(got[np.isfinite(got)], want[np.isfinite(want)], rtol=0, atol=1e-5)
+        assert got.ctypes.data % sgm_cpu.ALIGN == 0
+    c = rng.normal(size=(3, 4, 5)).astype(np.float32)
+    assert sgm_cpu.check_cost(c, 1e38) == (False, 0, False)
+    c[0, 0] = np.inf
+    c[1, 2, 3] = np.nan
+    c[2, 3, 1] = 3e38
+    assert sgm_cpu.check_cost(c, 1e38) == (True, 1, True)
+
+
+def test_bilateral_in_c_equals_numpy_bit_for_bit_and_the_loop_reference():
+    rng = np.random.default_rng(15)
+    d = rng.uniform(0, 4, size=(13, 17))
+    d[3, 4] = np.nan  # counts nowhere; its own output is NaN, as in NumPy
+    for sigma, t in ((1.0, 1.5), (2.0, 0.7)):
+        kernel = sgm._bilateral_kernel(sigma)
+        got = sgm_cpu.bilateral(d, kernel, t)
+        np.testing.assert_array_equal(got, sgm._bilateral_numpy(d, kernel, t))
+        ok = np.isfinite(d)
+        want = _bilateral_reference(np.where(ok, d, 1e9), sigma, t)  # far from every value: never counted
+        np.testing.assert_allclose(got[ok], want[ok], rtol=1e-6)
+        assert np.isnan(got[3, 4])
+
+
+# ------------------------------------------------------------- no compiler; a damaged cache
+
+
+_COPYING_CXX = """#!/bin/sh
+while [ $# -gt 0 ]; do
+  if [ "$1" = -o ]; then cp "$SAND_TEST_GOOD_LIBRARY" "$2"; exit 0; fi
+  shift
+done
+exit 1
+"""
+
+_SCRIPT = """
+import sys, numpy as np
+from sand_jax import sgm, sgm_cpu
+cost = np.load(sys.argv[1])
+print("problem:", sgm_cpu.build_problem())
+np.save(sys.argv[2], sgm.aggregate(cost, p1=8.0, p2=32.0, directions=4))
+"""
+
+
+def _run(tmp_path, env, cost):
+    np.save(tmp_path / "cost.npy", cost)
+    proc = subprocess.run([sys.executable, "-c", _SCRIPT, str(tmp_path / "cost.npy"), str(tmp_path / "out.npy")],
+                          env={**os.environ, "JAX_PLATFORMS": "cpu", **env}, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return proc, np.load(tmp_path / "out.npy")
+
+
+def test_without_a_compiler_and_with_a_truncated_library(tmp_path):
+    """A process with no compiler (CXX names none, an empty cache) keeps the scan path and the
+    same result; one whose cached kernel was truncated to 5000 bytes (issue 36 F4) rebuilds it
+    with a warning instead of mapping it. The rebuild's compiler stands in by copying the
+    library this process built with the real one (no compile time)."""
+    cost, _, _ = _case(18, 4, 9, 5)
+    want = _sgm_reference(cost, np.zeros((4, 9)), np.zeros((4, 9)), p1=8.0, p2=32.0, tau=np.inf, q1=1.0,
+                          q2=1.0, slant=1.0, directions=4, sign=-1)
+    proc, got = _run(tmp_path, {"CXX": "no-such-compiler-xyz", "SAND_JAX_CACHE": str(tmp_path / "empty")},
+                     cost.astype(np.float32))
+    assert "problem: no C++ compiler ('no-such-compiler-xyz' not found)" in proc.stdout
+    np.testing.assert_array_equal(got, want)
+
+    good = sgm_cpu._build()
+    cxx = tmp_path / "copying-cxx"
+    cxx.write_text(_COPYING_CXX)
+    cxx.chmod(cxx.stat().st_mode | stat.S_IXUSR)
+    env = {"CXX": str(cxx), "SAND_JAX_CACHE": str(tmp_path / "cache"), "SAND_TEST_GOOD_LIBRARY": str(good)}
+    with pytest.MonkeyPatch.context() as mp:
+        for k, v in env.items():
+            mp.setenv(k, v)
+        path = sgm_cpu._build()  # the entry a later process will find
+    whole = path.read_bytes()
+    path.write_bytes(whole[:5000])
+    proc, got = _run(tmp_path, env, cost.astype(np.float32))
+    assert "problem: None" in proc.stdout
+    assert f"{path} is damaged (5000 bytes where the build wrote {len(whole)}); rebuilding it" in proc.stderr
+    np.testing.assert_array_equal(got, want)
+    assert path.read_bytes() == whole and _native.damage(path) is None
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert sgm_cpu._build() == good  # this process's own entry untouched
