@@ -129,8 +129,26 @@ def load_model(arg: str) -> Model:
     return Model(label or info.label, spec, variables, info.config, info.group_sizes, info.group_names)
 
 
+def check_model_args(args: Sequence[str]) -> None:
+    """Refuses (:class:`EvalError`, one line naming it) every ``[LABEL=]MODEL`` argument whose
+    string alone is wrong (an empty LABEL or MODEL, ``random:32:-1``, a seed beyond 2**32,
+    ``pretrained:../x``: :func:`sand_jax.models.check_spec`), reading no file and compiling
+    nothing, so that the programs can call it before their slow steps (opening data sets)."""
+    for arg in args:
+        try:
+            label, spec = models_lib.split_label(arg)
+        except models_lib.ModelSpecError as e:
+            raise EvalError(str(e)) from None
+        try:
+            models_lib.check_spec(spec)
+        except models_lib.ModelSpecError as e:  # named as typed: 'G=' is "'G=': empty MODEL"
+            raise EvalError(str(e) if spec == arg else f"{arg!r}: {e}") from None
+
+
 def load_models(args: Sequence[str]) -> list[Model]:
-    """Loads every model argument; labels are made unique by a ``#k`` suffix."""
+    """Loads every model argument (each checked first: :func:`check_model_args`); labels are
+    made unique by a ``#k`` suffix."""
+    check_model_args(args)
     models = [load_model(a) for a in args]
     seen: dict[str, int] = {}
     for m in models:

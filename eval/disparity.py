@@ -54,6 +54,7 @@ from eval import stereo as stereo_eval
 from eval.stereo import _panel, middlebury_ground_truth
 from sand_jax import baselines, heads, protocol, sgm, stereo, visualize
 from sand_jax.data.rendered_stereo import CLASSES, RenderedStereo
+from sand_jax.models import split_label
 
 METRICS = ("epe", "bad_1", "bad_2", "bad_3", "d1")
 HEADERS = ["set", "method", "EPE", ">1px", ">2px", ">3px", "D1", "density"]
@@ -85,9 +86,7 @@ class Run:
     """A loaded run: its head, SAND dense function and config."""
 
     def __init__(self, arg: str) -> None:
-        label, sep, spec = arg.partition("=")
-        if not sep:
-            label, spec = "", arg
+        label, spec = split_label(arg)  # an empty LABEL is refused, not defaulted
         if not Path(spec).exists():
             raise common.EvalError(f"{spec}: no such run directory")
         loaded = heads.load_run(spec)

@@ -63,6 +63,7 @@ def _row(label: str, dims: str, mining: str, r: dict) -> list[str]:
 @common.cli("eval.distances")
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    common.check_model_args(args.models)  # the MODEL strings first: nothing slow before them
     common.check_out(args.out)
     common.positive_int("--negatives", args.negatives)
     if not args.local_radius > 1:

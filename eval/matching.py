@@ -544,6 +544,7 @@ def _cli(main: Callable[..., int]) -> Callable[[Sequence[str] | None], int]:
 @_cli
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    common.check_model_args(args.models)  # the MODEL strings first: nothing slow before them
     common.check_out(args.out)
     common.positive_int("--max-queries", args.max_queries)
     common.positive_int("--keypoints", args.keypoints)

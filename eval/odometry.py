@@ -376,6 +376,7 @@ def _metrics(gt: np.ndarray, est: np.ndarray, lengths: tuple[float, ...]) -> tup
 @common.cli("eval.odometry")
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    common.check_model_args(args.models)  # the MODEL strings first: nothing slow before them
     if args.frames < 0 or args.frames == 1:
         raise common.EvalError(f"--frames must be 0 (all) or >= 2, got {args.frames}")
     if not 8 <= args.max_keypoints <= odometry.MAX_KEYPOINTS:

@@ -28,6 +28,7 @@ import sand_jax
 from eval import common
 from sand_jax.data import cambridge
 from sand_jax.heads import posenet
+from sand_jax.models import split_label
 
 ALIKE = ("scene", "image_hw", "blocks", "width", "steps", "batch_size", "learning_rate", "beta", "seed")
 HEADERS = ["run", "features", "fine-tuned", "step", "median pos m", "median rot deg", "mean pos m", "mean rot deg",
@@ -44,9 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def load(arg: str) -> tuple[str, posenet.PoseRun]:
-    label, sep, spec = arg.partition("=")
-    if not sep:
-        label, spec = "", arg
+    label, spec = split_label(arg)  # an empty LABEL is refused, not defaulted
     if not spec.strip():
         raise common.EvalError(f"{arg!r}: empty RUN")
     if not Path(spec).exists():

@@ -40,6 +40,7 @@ from sand_jax import evaluation, metrics, visualize
 from sand_jax.data.formats import read_image
 from sand_jax.data.middlebury import middlebury_pairs
 from sand_jax.data.photos import load_photo
+from sand_jax.models import split_label
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -182,10 +183,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     common.positive_int("--max-queries", args.max_queries)
     curves = {}
     for spec in args.models:
-        label, sep, path = spec.partition("=")
-        found = read_curves(path if sep else spec)
+        label, path = split_label(spec)  # an empty LABEL is refused, not defaulted
+        found = read_curves(path)
         if found:
-            curves[label if sep else Path(spec).name] = found
+            curves[label or Path(spec).name] = found
     if args.curves_only:
         if not curves:
             raise common.EvalError("--curves-only: none of the models is a run with held-out scores in metrics.jsonl")

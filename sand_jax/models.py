@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
+import re
 from pathlib import Path
 from typing import Any
 
@@ -32,9 +34,16 @@ from sand_jax import checkpoint, pretrained
 from sand_jax.evaluation import protocol
 from sand_jax._api import init, n_dims_of
 
-__all__ = ["ModelInfo", "ModelSpecError", "load_model_spec", "random_variables", "MODEL_HELP"]
+__all__ = ["ModelInfo", "ModelSpecError", "absolute_spec", "check_spec", "load_model_spec", "random_variables",
+           "split_label", "MODEL_HELP", "MAX_RANDOM_DIMS", "SEED_LIMIT"]
 
-MODEL_HELP = "run directory, checkpoint step folder, .pt/.pth file, random:N, init:RUN or pretrained:NAME"
+MAX_RANDOM_DIMS = 4096  # random:N's N: a 512 x 512 dense map of 4096 channels already holds 4 GiB
+SEED_LIMIT = 2**32  # random:N:SEED's SEED: jax.random.key wraps larger seeds (repeating another's)
+MODEL_HELP = (f"run directory, checkpoint step folder, .pt/.pth file, random:N[:SEED] (N 1..{MAX_RANDOM_DIMS}, "
+              "SEED 0..2**32-1), init:RUN or pretrained:NAME")
+# The grammar's prefixes that name no file (everything else is a path, or init: and a path).
+_NOT_PATHS = ("random:", "pretrained:")
+_RANDOM = re.compile(r"random:([0-9]+)(?::([0-9]+))?", re.ASCII)
 
 
 class ModelSpecError(ValueError):
@@ -68,10 +77,88 @@ class ModelInfo:
         return sum(self.group_sizes)
 
 
-@functools.lru_cache(maxsize=None)
 def random_variables(n_dims: int, seed: int = 0) -> dict[str, Any]:
-    """Random-init variables (cached: initialising compiles the network once per n_dims)."""
+    """Random-init variables of ``n_dims`` (1..:data:`MAX_RANDOM_DIMS`) channels from ``seed``
+    (0..:data:`SEED_LIMIT` - 1), cached: initialising compiles the network once per n_dims.
+
+    Raises:
+      ModelSpecError: ``n_dims`` or ``seed`` not an integer in its range (one line, named).
+    """
+    for name, value, hi in (("n_dims", n_dims, MAX_RANDOM_DIMS + 1), ("seed", seed, SEED_LIMIT)):
+        low = 1 if name == "n_dims" else 0
+        if isinstance(value, bool) or not isinstance(value, int) or not low <= value < hi:
+            raise ModelSpecError(f"random_variables: {name} must be an integer in [{low}, {hi}), got {value!r}")
+    return _random_variables(n_dims, seed)
+
+
+@functools.lru_cache(maxsize=None)
+def _random_variables(n_dims: int, seed: int) -> dict[str, Any]:
     return init(jax.random.key(seed), n_dims)
+
+
+def split_label(arg: str) -> tuple[str, str]:
+    """``[LABEL=]MODEL`` -> ``(label, spec)``, ``label`` ``''`` where the argument has no
+    ``=``. The label is what precedes the first ``=``.
+
+    Raises:
+      ModelSpecError: an empty or blank LABEL (``=random:8``: a default label would be taken
+        silently), or a LABEL with leading or trailing spaces.
+    """
+    label, sep, spec = arg.partition("=")
+    if not sep:
+        return "", arg
+    if not label.strip():
+        raise ModelSpecError(f"{arg!r}: empty LABEL before '=' (write LABEL=MODEL, or MODEL alone)")
+    if label != label.strip():
+        raise ModelSpecError(f"{arg!r}: LABEL {label!r} has leading or trailing spaces")
+    return label, spec
+
+
+def absolute_spec(spec: str) -> str:
+    """``spec`` with the path it names made absolute (``init:runs/a`` -> ``init:/cwd/runs/a``;
+    ``random:`` and ``pretrained:`` specs unchanged), so that a run storing it (``--init-from``)
+    names the same network from any folder. ``''`` stays ``''``."""
+    if not spec or spec.startswith(_NOT_PATHS):
+        return spec
+    prefix = "init:" if spec.startswith("init:") else ""
+    path = spec[len(prefix):]
+    return prefix + os.path.abspath(path) if path.strip() else spec
+
+
+def _random_spec(spec: str) -> tuple[int, int]:
+    """``random:N[:SEED]`` -> ``(N, SEED)``.
+
+    Digits only: '-1', '+8', '8_0', ' 8' and a seed beyond 2**32 are refused, not read by
+    int() as something else (or raised as an OverflowError inside JAX)."""
+    found = _RANDOM.fullmatch(spec)
+    n_dims = int(found.group(1)) if found else 0
+    seed = int(found.group(2)) if found and found.group(2) is not None else 0
+    if not found or not 1 <= n_dims <= MAX_RANDOM_DIMS or not seed < SEED_LIMIT:
+        raise ModelSpecError(f"{spec!r}: expected random:N or random:N:SEED with N in 1..{MAX_RANDOM_DIMS} "
+                             "and SEED in 0..2**32-1 (decimal digits)")
+    return n_dims, seed
+
+
+def check_spec(spec: str) -> None:
+    """Refuses what the MODEL string alone shows to be wrong, reading no file and building no
+    network (so a command can check every MODEL before its slow steps): an empty MODEL, a
+    ``random:`` spec outside ``random:N[:SEED]`` and its bounds, a ``pretrained:`` name that
+    is not a plain name. Whether the files it names exist is :func:`load_model_spec`'s to say.
+
+    Raises:
+      ModelSpecError: one line naming the argument.
+    """
+    if not isinstance(spec, str):
+        raise ModelSpecError(f"MODEL must be a string, got {type(spec).__name__}")
+    if not spec.strip() or spec.strip() in ("init:", "random:", "pretrained:"):
+        # An empty path would silently mean the current directory.
+        raise ModelSpecError(f"{spec!r}: empty MODEL (expected a {MODEL_HELP})")
+    if spec.startswith("random:"):
+        _random_spec(spec)
+    elif spec.startswith("pretrained:"):
+        name = spec[len("pretrained:"):]
+        if "/" in name or "\\" in name or name.startswith("."):
+            raise ModelSpecError(f"{spec!r}: NAME must be a plain model name, e.g. pretrained:32D-GL")
 
 
 def load_model_spec(spec: str) -> tuple[dict[str, Any], ModelInfo]:
@@ -82,18 +169,9 @@ def load_model_spec(spec: str) -> tuple[dict[str, Any], ModelInfo]:
         exist, an ``init:`` run whose config cannot be rebuilt.
       sand_jax.checkpoint.CheckpointError: a path that is not a readable checkpoint.
     """
-    if not spec.strip() or spec.strip() in ("init:", "random:", "pretrained:"):
-        # An empty path would silently mean the current directory.
-        raise ModelSpecError(f"{spec!r}: empty MODEL (expected a {MODEL_HELP})")
+    check_spec(spec)
     if spec.startswith("random:"):
-        parts = spec.split(":")
-        try:
-            n_dims = int(parts[1])
-            seed = int(parts[2]) if len(parts) > 2 else 0
-            if n_dims < 1 or len(parts) > 3:
-                raise ValueError
-        except (ValueError, IndexError):
-            raise ModelSpecError(f"{spec!r}: expected random:N or random:N:SEED with N >= 1") from None
+        n_dims, seed = _random_spec(spec)
         variables = random_variables(n_dims, seed)
         return variables, ModelInfo("random", spec, f"random-init {n_dims}D", {"n_dims": n_dims}, (n_dims,), ())
     if spec.startswith("init:"):
@@ -148,6 +226,11 @@ def _initial_model(spec: str) -> tuple[dict[str, Any], ModelInfo]:
     if start:  # a run fine-tuned from another network starts from that network
         if start.startswith("init:") or Path(start).absolute() == run.absolute():
             raise ModelSpecError(f"{spec}: the run starts from {start!r}, which cannot be rebuilt here")
+        if not start.startswith(_NOT_PATHS) and not os.path.isabs(start):
+            # Stored before --init-from was stored absolute: relative to a folder nobody
+            # recorded, so here it could name another run (or none).
+            raise ModelSpecError(f"{spec}: the run starts from the relative path {start!r}, which names "
+                                 "no particular folder; load the network it started from instead")
         variables, _ = load_model_spec(start)
     else:
         variables = protocol.initial_variables(init_key, n_dims, descriptor_init_scale=scale)

@@ -8,14 +8,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from sand_jax.atomic import write_text_atomic
-from sand_jax.checkpoint import KIND_PROGRAMS, CheckpointError, NonFiniteStateError
-from sand_jax.data.record import DataError
+from sand_jax.checkpoint import KIND_PROGRAMS, NonFiniteStateError
+from sand_jax.cli import run_main
 from train.config import ConfigError, dataclass_from_json, dataclass_to_json
 
 CONFIG_FILE = "config.json"
@@ -90,13 +89,12 @@ def fmt_time(seconds: float) -> str:
 def exit_status(run: Callable[[], Any]) -> int:
     """Runs a command's body and maps its known errors to one line on stderr and an exit code:
     3 for a run stopped on a non-finite loss or state (:class:`TrainingError`,
-    :class:`sand_jax.checkpoint.NonFiniteStateError`), 2 for bad settings, data or checkpoints."""
-    try:
-        run()
-    except (TrainingError, NonFiniteStateError) as e:
-        print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
-        return 3
-    except (ConfigError, DataError, CheckpointError) as e:
-        print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
-        return 2
-    return 0
+    :class:`sand_jax.checkpoint.NonFiniteStateError`), 2 for bad settings, data, checkpoints or
+    paths (:func:`sand_jax.cli.run_main`)."""
+    # sand_jax.cli.run_main: ConfigError, DataError and CheckpointError are ValueErrors, and any
+    # other ValueError or OSError from bad input is one line too (exit 2), not a traceback.
+    def body() -> int:
+        run()  # its value is not an exit status
+        return 0
+
+    return run_main("", body, codes={TrainingError: 3, NonFiniteStateError: 3})
