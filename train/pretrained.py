@@ -9,6 +9,12 @@ training time, the float16 rounding error of the features, and, with ``--scores`
 held-out tables of ``eval.distances`` / ``eval.matching`` (their JSON files) for the packed
 model itself (``pretrained:NAME``): pack, evaluate, then pack again with ``--scores`` and
 ``--overwrite`` (the weights, and so their digest, are the same).
+
+Bad input is one ``python -m train.pretrained: error: ...`` line and exit status 2, before
+anything is loaded or written: a name that is not plain, an ``--out`` that cannot take the
+files, a packed model of that name without ``--overwrite``, a run that is not a ``train.main``
+SAND run (a ``train.disparity`` or ``train.posenet`` run is refused by its kind), unreadable
+metrics or ``--scores`` files.
 """
 
 from __future__ import annotations
@@ -24,10 +30,17 @@ import numpy as np
 
 import sand_jax
 from sand_jax import checkpoint, pretrained
+from sand_jax.cli import run_main
 from train.config import TrainConfig, resolve
+from train.rundir import CONFIG_FILE
 
 VALIDATION = "train"  # the learning curves' entry for the training source's evaluation-seed pairs
 DOMAIN_PREFIX = "val_"  # the entries of --validation's domains (train.trainer.LearningCurve)
+PROG = "python -m train.pretrained"
+
+
+class PackError(ValueError):
+    """A run, option or file the packer cannot use (one line naming it; exit status 2)."""
 
 
 def validation_curve(run: Path) -> dict[int, dict[str, Any]]:
@@ -39,14 +52,20 @@ def validation_curve(run: Path) -> dict[int, dict[str, Any]]:
     curve = {}
     path = run / "metrics.jsonl"
     if not path.is_file():
-        raise SystemExit(f"{path}: no metrics (is {run} a train.main run?)")
-    for line in path.read_text().splitlines():
-        row = json.loads(line)
-        heldout = row.get("heldout", {})
-        domains = {k[len(DOMAIN_PREFIX):]: {m: float(v[m]) for m in ("global_auc", "local_auc")}
-                   for k, v in heldout.items() if k.startswith(DOMAIN_PREFIX)}
-        if not domains and heldout.get(VALIDATION) is not None:
-            domains = {VALIDATION: {m: float(heldout[VALIDATION][m]) for m in ("global_auc", "local_auc")}}
+        raise PackError(f"{path}: no metrics (is {run} a train.main run?)")
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        try:
+            row = json.loads(line)
+            heldout = row.get("heldout", {})
+            domains = {k[len(DOMAIN_PREFIX):]: {m: float(v[m]) for m in ("global_auc", "local_auc")}
+                       for k, v in heldout.items() if k.startswith(DOMAIN_PREFIX)}
+            if not domains and heldout.get(VALIDATION) is not None:
+                domains = {VALIDATION: {m: float(heldout[VALIDATION][m]) for m in ("global_auc", "local_auc")}}
+            if domains:
+                int(row["step"])
+        except (ValueError, KeyError, TypeError, AttributeError) as e:
+            raise PackError(f"{path}: line {number} is not a metrics row of train.main "
+                            f"({type(e).__name__}: {e})") from None
         if domains:
             worst = min(domains, key=lambda d: (domains[d]["global_auc"] + domains[d]["local_auc"], d))
             curve[int(row["step"])] = {
@@ -76,7 +95,7 @@ def select_step(curve: dict[int, dict[str, float]], steps: list[int]) -> int:
     on ties."""
     scored = [s for s in steps if s in curve]
     if not scored:
-        raise SystemExit(f"no saved checkpoint (steps {steps}) has a validation score: pass --step")
+        raise PackError(f"no saved checkpoint (steps {steps}) has a validation score: pass --step")
     return max(scored, key=lambda s: (curve[s]["score"], s))
 
 
@@ -109,26 +128,61 @@ def regenerating_command(config: dict[str, Any]) -> str:
     return "python -m train.main " + " ".join(flags)
 
 
+def check_run(run: Path) -> None:
+    """Refuses a RUN that is not a ``train.main`` SAND run by the kind its ``config.json``
+    names (a ``train.disparity`` or ``train.posenet`` run would otherwise be packed as a SAND
+    model whose card command ``train.main`` refuses); the checkpoint's own kind is checked again
+    when it is loaded."""
+    if not run.is_dir():
+        raise PackError(f"{run}: no such run directory")
+    config_path = run / CONFIG_FILE
+    if config_path.is_file():
+        try:
+            stored = json.loads(config_path.read_text())
+        except (OSError, UnicodeDecodeError, ValueError) as e:
+            raise PackError(f"{config_path}: unreadable ({type(e).__name__}: {e})") from None
+        if not isinstance(stored, dict):
+            raise PackError(f"{config_path}: not a run's config (a JSON {type(stored).__name__})")
+        checkpoint.check_kind(stored, "sand", str(run))
+
+
+def read_scores(paths: list[str]) -> dict[str, Any]:
+    """``{stem: table}`` of the ``--scores`` JSON files (one line naming a file that cannot be
+    read or parsed)."""
+    scores = {}
+    for path in paths:
+        try:
+            scores[Path(path).stem] = json.loads(Path(path).read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, ValueError) as e:
+            raise PackError(f"--scores {path}: unreadable ({getattr(e, 'strerror', None) or e})") from None
+    return scores
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m train.pretrained", description=__doc__.split("\n\n")[1])
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[1])
     p.add_argument("run", help="a train.main run directory")
-    p.add_argument("--name", required=True, help="the shipped model's name, e.g. 32D-GL")
+    p.add_argument("--name", required=True, help="the shipped model's name, e.g. 32D-GL (a plain name)")
     p.add_argument("--step", type=int, default=None, help="the checkpoint (default: best validation AUC)")
     p.add_argument("--out", default=str(pretrained.WEIGHTS_DIR), help="folder of the packed files")
     p.add_argument("--scores", nargs="*", default=[], help="eval.distances / eval.matching JSON files")
     p.add_argument("--note", action="append", default=[], help="a line for the card's notes")
     p.add_argument("--overwrite", action="store_true", help="replace an existing packed model")
     args = p.parse_args(argv)
+    # Bad input is one line and exit 2 (sand_jax.cli), never a traceback.
+    return run_main(PROG, lambda: _pack(args))
+
+
+def _pack(args: argparse.Namespace) -> int:
+    # Everything that can be refused is checked before the checkpoint is loaded.
+    pretrained.check_destination(args.name, args.out, overwrite=args.overwrite)
     run = Path(args.run)
+    check_run(run)
+    scores = read_scores(args.scores)
     curve = validation_curve(run)
     folder = run / checkpoint.CHECKPOINT_SUBDIR
     steps = sorted(int(d.name) for d in folder.iterdir() if d.is_dir() and d.name.isdigit()) if folder.is_dir() else []
     step = args.step if args.step is not None else select_step(curve, steps)
-    variables, config = checkpoint.load(run, step=step)
-    scores = {}
-    for path in args.scores:
-        data = json.loads(Path(path).read_text())
-        scores[Path(path).stem] = data
+    variables, config = checkpoint.load(run, step=step, kind="sand")
     fields = {
         "command": regenerating_command(config),
         "selection": {

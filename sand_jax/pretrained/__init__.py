@@ -6,19 +6,32 @@
 scripts, ``describe``, ``export``, the trainers' ``--features``; :mod:`sand_jax.models`).
 
 Each model lives in this package's folder ``sand_jax/pretrained/``: its arrays in one or more
-``.npz`` shards of at most :data:`SHARD_BYTES` (``NAME.npz``, then ``NAME.1.npz``, ...: the
-parameters in float16, the batch-norm statistics in float32, since running variances can exceed
-float16's range) and ``NAME.json``, its card: the SHA-256 of every shard (checked on every
-load), the run's config and step, the command that regenerates it, the training time and the held-out scores
-(``docs/pretrained.md`` tells its story). :func:`pack` writes both from a training run.
+``.npz`` shards of at most :data:`SHARD_BYTES` (the parameters in float16, the batch-norm
+statistics in float32, since running variances can exceed float16's range) and ``NAME.json``,
+its card: the SHA-256 of every shard (checked on every load), every array's path and shape
+(``leaves``: the loaded tree must be exactly that), the run's config and step, the command
+that regenerates it, the training time and the held-out scores (``docs/pretrained.md`` tells
+its story). :func:`pack` writes both from a training run.
+
+Shards are named ``NAME.<k>.<digest>.npz`` (``k`` its index, ``digest`` the first 16 hex
+digits of its SHA-256; the shipped 32D-GL keeps the older ``NAME.npz``, ``NAME.1.npz``), so a
+new packing never writes over the files the old card names: the card is replaced last, in one
+rename, and a packing that fails at any point leaves the old model whole.
+
+What a card may name is checked before anything is read (docs/reliability.md): a JSON object
+with ``sha256`` (shard file -> 64 hex digits), ``config`` (an object) and ``step`` (a
+non-negative integer); shard names of this model only, plain files in its folder (never
+``../x.npz``, another model's shard or a link out of the folder).
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
 import os
+import re
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -27,7 +40,7 @@ import numpy as np
 
 from sand_jax.atomic import write_bytes_atomic
 
-__all__ = ["PretrainedError", "WEIGHTS_DIR", "available", "card", "load", "pack"]
+__all__ = ["PretrainedError", "WEIGHTS_DIR", "available", "card", "check_destination", "load", "pack"]
 
 WEIGHTS_DIR = Path(__file__).parent
 _PARAMS_DTYPE = np.float16
@@ -44,11 +57,21 @@ def available() -> tuple[str, ...]:
     """The names of the shipped models (sorted), e.g. ``('32D-GL',)``."""
     if not WEIGHTS_DIR.is_dir():
         return ()
-    return tuple(sorted(p.stem for p in WEIGHTS_DIR.glob("*.json") if (WEIGHTS_DIR / f"{p.stem}.npz").is_file()))
+    return tuple(sorted(p.stem for p in WEIGHTS_DIR.glob("*.json") if p.is_file() and _is_plain(p.stem)))
 
 
-def _shard_name(name: str, index: int) -> str:
-    return f"{name}.npz" if index == 0 else f"{name}.{index}.npz"
+def _is_plain(name: Any) -> bool:
+    return isinstance(name, str) and bool(name) and "/" not in name and "\\" not in name and not name.startswith(".")
+
+
+def _shard_name(name: str, index: int, digest: str) -> str:
+    return f"{name}.{index}.{digest[:16]}.npz"
+
+
+def _shard_pattern(name: str) -> re.Pattern:
+    """The shard file names of model ``name``: ``NAME.<k>.<16 hex>.npz`` and the older
+    ``NAME.npz``, ``NAME.<k>.npz``."""
+    return re.compile(re.escape(name) + r"(?:\.[0-9]+)?(?:\.[0-9a-f]{16})?\.npz", re.ASCII)
 
 
 def _shards(arrays: dict[str, np.ndarray]) -> list[dict[str, np.ndarray]]:
@@ -66,27 +89,65 @@ def _shards(arrays: dict[str, np.ndarray]) -> list[dict[str, np.ndarray]]:
     return shards
 
 
-def _paths(name: str, root: Path) -> tuple[Path, Path]:
-    if not isinstance(name, str) or not name or "/" in name or name.startswith("."):
+def _paths(name: str, root: Path) -> Path:
+    if not _is_plain(name):
         raise PretrainedError(f"pretrained model name {name!r} is not a plain name")
-    return root / f"{name}.npz", root / f"{name}.json"
+    return root / f"{name}.json"
+
+
+_HEX64 = re.compile(r"[0-9a-f]{64}", re.ASCII)
+_SHAPE = re.compile(r"(?:[0-9]+(?:x[0-9]+)*)?", re.ASCII)
+
+
+def _check_card(data: Any, meta: Path, name: str) -> dict[str, Any]:
+    """``data`` (a parsed card) checked field by field before anything it names is read."""
+    if not isinstance(data, dict):
+        raise PretrainedError(f"{meta}: a model card must be a JSON object, not a {type(data).__name__}")
+    for key in ("sha256", "config", "step"):
+        if key not in data:
+            raise PretrainedError(f"{meta}: model card lacks {key!r}")
+    digests, config, step = data["sha256"], data["config"], data["step"]
+    if not isinstance(digests, dict) or not digests:
+        raise PretrainedError(f"{meta}: 'sha256' must map each shard file to its digest")
+    pattern = _shard_pattern(name)
+    for file, digest in digests.items():
+        if not pattern.fullmatch(file):
+            raise PretrainedError(f"{meta}: shard {file!r} is not a shard name of {name!r} "
+                                  f"({name}.<k>.<digest>.npz in the card's folder)")
+        if not isinstance(digest, str) or not _HEX64.fullmatch(digest):
+            raise PretrainedError(f"{meta}: the SHA-256 of {file} must be 64 lowercase hex digits, got {digest!r}")
+        named = file.split(".")[-2]
+        if len(named) == 16 and re.fullmatch(r"[0-9a-f]{16}", named) and not digest.startswith(named):
+            raise PretrainedError(f"{meta}: shard {file} names the digest {named}, the card {digest[:16]}...")
+    if not isinstance(config, dict):
+        raise PretrainedError(f"{meta}: 'config' must be a JSON object, not a {type(config).__name__}")
+    if isinstance(step, bool) or not isinstance(step, int) or step < 0:
+        raise PretrainedError(f"{meta}: 'step' must be a non-negative integer, got {step!r}")
+    strategies = config.get("strategies", [])
+    if not isinstance(strategies, list) or not all(isinstance(x, str) for x in strategies):
+        raise PretrainedError(f"{meta}: config 'strategies' must be a list of names, got {strategies!r}")
+    leaves = data.get("leaves")
+    if leaves is not None and not (
+        isinstance(leaves, dict) and leaves
+        and all(isinstance(k, str) and isinstance(v, str) and _SHAPE.fullmatch(v) for k, v in leaves.items())
+    ):
+        raise PretrainedError(f"{meta}: 'leaves' must map each array's path to its shape, e.g. '3x3x3x32'")
+    return data
 
 
 def card(name: str, *, root: str | os.PathLike | None = None) -> dict[str, Any]:
-    """The model card of ``name`` (the parsed ``NAME.json``)."""
+    """The model card of ``name`` (the parsed ``NAME.json``), its fields checked
+    (:class:`PretrainedError` naming the file and the field)."""
     root = Path(root) if root is not None else WEIGHTS_DIR
-    npz, meta = _paths(name, root)
-    if not meta.is_file() or not npz.is_file():
+    meta = _paths(name, root)
+    if not meta.is_file():
         names = ", ".join(available()) if root == WEIGHTS_DIR else "(see the folder)"
         raise PretrainedError(f"no pretrained model {name!r} in {root} (shipped: {names or 'none'})")
     try:
         data = json.loads(meta.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
         raise PretrainedError(f"{meta}: unreadable model card ({type(e).__name__}: {e})") from None
-    for key in ("sha256", "config", "step"):
-        if key not in data:
-            raise PretrainedError(f"{meta}: model card lacks {key!r}")
-    return data
+    return _check_card(data, meta, name)
 
 
 def _unflatten(flat: dict[str, np.ndarray]) -> dict[str, Any]:
@@ -111,6 +172,34 @@ def _flatten(tree: Any, prefix: str = "") -> dict[str, np.ndarray]:
     return out
 
 
+def _expected_leaves(meta: dict[str, Any], flat: dict[str, np.ndarray]) -> dict[str, tuple[int, ...]]:
+    """Every array path and shape the model must hold: the card's ``leaves``, or (a card of an
+    older packer) those of the SAND network with the descriptor size of the shards' final layer."""
+    if meta.get("leaves") is not None:
+        return {k: _parse_shape(v) for k, v in meta["leaves"].items()}
+    final = flat.get("params/final/kernel")
+    n_dims = int(final.shape[-1]) if final is not None and final.ndim == 4 and final.shape[-1] >= 1 else 0
+    if not n_dims:
+        return {"params/final/kernel": (1, 1, 0, 0)}  # the final layer itself is missing or malformed
+    # Imported here: a card that lists its leaves (every card pack writes) needs neither.
+    import jax
+
+    from sand_jax._api import init
+
+    shapes = jax.eval_shape(lambda: init(jax.random.key(0), n_dims))  # shapes only: nothing is computed
+    return {"/".join(str(k.key) for k in path): tuple(leaf.shape)
+            for path, leaf in jax.tree_util.tree_flatten_with_path(shapes)[0]}
+
+
+def _shape_text(shape: tuple[int, ...]) -> str:
+    """A card's shape: ``(3, 3, 3, 32)`` -> ``'3x3x3x32'`` (``''``: a scalar)."""
+    return "x".join(str(int(d)) for d in shape)
+
+
+def _parse_shape(text: str) -> tuple[int, ...]:
+    return tuple(int(d) for d in text.split("x")) if text else ()
+
+
 def load(name: str, *, root: str | os.PathLike | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
     """The shipped model ``name``: ``(variables, config)``.
 
@@ -120,17 +209,21 @@ def load(name: str, *, root: str | os.PathLike | None = None) -> tuple[dict[str,
     ``root`` reads another folder of packed models (default: the package's ``weights/``).
 
     Raises:
-      PretrainedError: an unknown name, a missing or damaged file (its SHA-256 differs from the
-        card's), non-finite values.
+      PretrainedError: an unknown name; a card that is not an object of the right fields, or
+        that names a file outside the model's shards; a missing or damaged shard (its SHA-256
+        differs from the card's); non-finite values; arrays missing, extra or of another shape
+        than the card's ``leaves`` (a card listing some of the shards only).
     """
     root = Path(root) if root is not None else WEIGHTS_DIR
     meta = card(name, root=root)
-    digests = meta["sha256"]
-    if not isinstance(digests, dict) or not digests:
-        raise PretrainedError(f"{root / (name + '.json')}: 'sha256' must map each shard to its digest")
+    card_path = _paths(name, root)
+    folder = root.resolve()
     flat: dict[str, np.ndarray] = {}
-    for file, want in sorted(digests.items()):
+    where: dict[str, str] = {}
+    for file, want in sorted(meta["sha256"].items()):
         npz = root / file
+        if npz.resolve().parent != folder:  # a link out of the folder
+            raise PretrainedError(f"{card_path}: shard {file} leads out of {root} (to {npz.resolve()})")
         if not npz.is_file():
             raise PretrainedError(f"{npz}: missing shard of {name!r} (reinstall the package)")
         blob = npz.read_bytes()
@@ -142,16 +235,33 @@ def load(name: str, *, root: str | os.PathLike | None = None) -> tuple[dict[str,
             )
         try:
             with np.load(io.BytesIO(blob), allow_pickle=False) as z:
-                flat.update({k: z[k].astype(np.float32) for k in z.files})
-        except (ValueError, OSError, KeyError) as e:
+                arrays = {k: z[k] for k in z.files}
+        except (ValueError, OSError, KeyError, EOFError, zipfile.BadZipFile, NotImplementedError) as e:
             raise PretrainedError(f"{npz}: unreadable weights ({type(e).__name__}: {e})") from None
-    bad = next((k for k, v in flat.items() if not np.all(np.isfinite(v))), None)
-    if bad is not None:
-        raise PretrainedError(f"{npz}: {bad} holds non-finite values")
+        for key, value in arrays.items():
+            if key in flat:
+                raise PretrainedError(f"{npz}: {key} is also in {where[key]}")
+            if not np.issubdtype(value.dtype, np.floating):
+                raise PretrainedError(f"{npz}: {key} is {value.dtype}, not floating point")
+            flat[key], where[key] = value.astype(np.float32), file
+        bad = next((k for k in arrays if not np.all(np.isfinite(flat[k]))), None)
+        if bad is not None:
+            raise PretrainedError(f"{npz}: {bad} holds non-finite values")
+    expected = _expected_leaves(meta, flat)
+    missing = sorted(set(expected) - set(flat))
+    extra = sorted(set(flat) - set(expected))
+    if missing or extra:
+        what = (f"lack {len(missing)} of its {len(expected)} arrays (e.g. {missing[0]})" if missing
+                else f"hold {len(extra)} arrays it does not list (e.g. {extra[0]} in {where[extra[0]]})")
+        raise PretrainedError(f"{card_path}: the shards it lists ({', '.join(sorted(meta['sha256']))}) {what}")
+    shape = next((k for k in sorted(expected) if tuple(flat[k].shape) != tuple(expected[k])), None)
+    if shape is not None:
+        raise PretrainedError(f"{root / where[shape]}: {shape} has shape {flat[shape].shape}, "
+                              f"the card's {tuple(expected[shape])}")
     variables = _unflatten(flat)
     if set(variables) != {"params", "batch_stats"}:
-        raise PretrainedError(f"{npz}: expected params and batch_stats, found {sorted(variables)}")
-    config = {**meta["config"], "step": int(meta["step"]), "pretrained": name}
+        raise PretrainedError(f"{card_path}: expected params and batch_stats, found {sorted(variables)}")
+    config = {**meta["config"], "step": meta["step"], "pretrained": name}
     return variables, config
 
 
@@ -170,6 +280,34 @@ def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
     return buf.getvalue()
 
 
+def check_destination(
+    name: str, out_dir: str | os.PathLike, *, overwrite: bool = False, shards: tuple[str, ...] = ()
+) -> None:
+    """Refuses (:class:`PretrainedError`, one line) what :func:`pack` could not write, before
+    anything is: a name that is not plain, an ``out_dir`` that cannot be a folder (a file,
+    under a file, not writable), a card or ``shards`` path that is a folder, and an existing
+    card (or shard) without ``overwrite``."""
+    out = Path(out_dir)
+    meta = _paths(name, out)
+    if out.exists() and not out.is_dir():
+        raise PretrainedError(f"{out}: exists and is not a folder: nothing written")
+    ancestor = out.absolute()
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise PretrainedError(f"{out}: cannot be created: {ancestor} is a file: nothing written")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise PretrainedError(f"{out}: cannot be written: {ancestor} is not writable: nothing written")
+    paths = [meta, *(out / f for f in shards)]
+    for path in paths:
+        if path.is_dir() or (path.is_symlink() and not path.exists()):
+            raise PretrainedError(f"{path}: a folder (or a broken link) where a file is to be written: nothing written")
+    if not overwrite:
+        taken = next((p for p in paths if p.exists()), None)
+        if taken is not None:
+            raise PretrainedError(f"{taken} exists (pass overwrite=True to replace it)")
+
+
 def pack(
     variables: dict[str, Any],
     config: dict[str, Any],
@@ -180,19 +318,23 @@ def pack(
     overwrite: bool = False,
 ) -> dict[str, Any]:
     """Writes ``variables`` (a trained network) as the shipped model ``name`` in ``out_dir``:
-    ``NAME.npz`` (and ``NAME.1.npz``, ... beyond :data:`SHARD_BYTES`; params rounded to
-    float16, batch-norm statistics float32) and ``NAME.json`` (the card: ``config`` without its
-    step, ``step``, each shard's SHA-256 and ``card_fields``, e.g.
-    the command, training time and held-out scores). Returns the card.
+    its shards ``NAME.<k>.<digest>.npz`` (more than one beyond :data:`SHARD_BYTES`; params
+    rounded to float16, batch-norm statistics float32) and ``NAME.json`` (the card: ``config``
+    without its step, ``step``, each shard's SHA-256, every array's shape under ``leaves`` and
+    ``card_fields``, e.g. the command, training time and held-out scores). Returns the card.
+
+    The set is replaced as a whole: every destination is checked first; the new shards are
+    written under names the old card does not use, the card last (one rename), then the old
+    card's other shards are removed. A failure at any point (a full disk, a card path that is a
+    folder) leaves the old model loading as before.
 
     Raises:
-      PretrainedError: non-finite values, a parameter that float16 cannot hold (overflow), or
-        existing files without ``overwrite``.
+      PretrainedError: non-finite values, a parameter that float16 cannot hold (overflow), a
+        destination that cannot be written, or existing files without ``overwrite``; nothing
+        is written then.
     """
     out = Path(out_dir)
-    npz, meta = _paths(name, out)
-    if not overwrite and (npz.exists() or meta.exists()):
-        raise PretrainedError(f"{npz if npz.exists() else meta} exists (pass overwrite=True to replace it)")
+    meta = _paths(name, out)
     if set(variables) != {"params", "batch_stats"}:
         raise PretrainedError(f"variables must hold params and batch_stats; got {sorted(variables)}")
     flat = _flatten({k: variables[k] for k in ("params", "batch_stats")})
@@ -208,24 +350,48 @@ def pack(
             arrays[path] = rounded
         else:
             arrays[path] = value
-    blobs = {_shard_name(name, i): _npz_bytes(shard) for i, shard in enumerate(_shards(arrays))}
+    blobs: dict[str, bytes] = {}
+    for i, shard in enumerate(_shards(arrays)):
+        blob = _npz_bytes(shard)
+        blobs[_shard_name(name, i, hashlib.sha256(blob).hexdigest())] = blob
+    check_destination(name, out, overwrite=overwrite, shards=tuple(blobs))
+    old_shards: list[str] = []
+    if meta.is_file():  # the files the old card names, removed once the new card is in place
+        try:
+            old_shards = list(card(name, root=out)["sha256"])
+        except PretrainedError:
+            old_shards = []  # a damaged old card: its shards are left where they are
     stored = {k: v for k, v in config.items() if k not in ("step", "pretrained")}
     data = {
         "name": name,
         "sha256": {file: hashlib.sha256(blob).hexdigest() for file, blob in blobs.items()},
         "dtype": {"params": np.dtype(_PARAMS_DTYPE).name, "batch_stats": "float32"},
+        "leaves": {k: _shape_text(v.shape) for k, v in sorted(arrays.items())},
         "step": int(config.get("step", 0)),
         "config": stored,
         **(card_fields or {}),
     }
-    out.mkdir(parents=True, exist_ok=True)
-    # Each file is written atomically (sand_jax.atomic): a reader never sees half of one.
-    payloads = [(out / file, blob) for file, blob in blobs.items()]
-    payloads.append((meta, (json.dumps(data, indent=2, sort_keys=True) + "\n").encode()))
-    # Stale shards of an earlier, larger packing of the same name would never be read: remove them.
-    for stale in out.glob(f"{name}.*.npz"):
-        if stale.name not in blobs and overwrite:
-            stale.unlink()
-    for path, payload in payloads:
-        write_bytes_atomic(path, payload)
+    text = json.dumps(data, indent=2, sort_keys=True) + "\n"  # before any write: a card that cannot be JSON
+    # Each file atomically (sand_jax.atomic); the shards' names are new unless their bytes are
+    # the same, so until the card's rename the old card and its shards stay as they were.
+    payloads = [(out / file, blob) for file, blob in blobs.items()] + [(meta, text.encode())]
+    written: list[Path] = []
+    target = out
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        for target, payload in payloads:
+            existed = target.exists()
+            write_bytes_atomic(target, payload)
+            if not existed:
+                written.append(target)
+    except OSError as e:
+        for path in written:  # the new shards no card names (the card is the last write)
+            with contextlib.suppress(OSError):
+                path.unlink()
+        raise PretrainedError(f"{target}: cannot be written ({e.strerror or e}); "
+                              "the model that was there before is unchanged") from None
+    for file in old_shards:
+        if file not in blobs and _shard_pattern(name).fullmatch(file):
+            with contextlib.suppress(OSError):  # a stale shard left behind costs space only
+                (out / file).unlink()
     return data
