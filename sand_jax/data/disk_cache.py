@@ -10,15 +10,25 @@ Layout: ``DIR/<key>/<seed>/<index>.npz``, where ``key`` is a digest of the sourc
 options **and of the data package's source code**, so a changed renderer never serves stale
 pairs. Each file holds the record's arrays exactly (float32 images, float32 matches, bool
 valid): a cached run logs the same losses as an uncached one. Files are written under a
-temporary name and renamed, so concurrent runs and data workers never read half a file; an
-unreadable file is rendered again and replaced.
+temporary name and renamed, so concurrent runs and data workers never read half a file.
+
+Every entry is validated on read before it is used (docs/reliability.md): each member's CRC-32
+(the whole member is read, so a changed header byte fails it), the ``.npy`` header's dtype and
+shape against the record's (float32 ``(H, W, 3)`` images of the source's crop, float32
+``(N, 4)`` matches and bool ``(N,)`` valid of its ``n_positives``), nothing after the array's
+bytes, finite images in [0, 1] and finite valid matches. An entry failing any check (or one
+the zip reader cannot decode at all: an unknown compression method, a damaged stream) is
+rendered again and replaced, with a :class:`CacheWarning` naming the file and the reason; a run
+never dies of its cache.
 """
 
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
+import warnings
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -28,7 +38,7 @@ import numpy as np
 from sand_jax.atomic import atomic_path
 from sand_jax.data.record import PairRecord, PairSource
 
-__all__ = ["CachedSource", "cache_key"]
+__all__ = ["CacheWarning", "CachedSource", "cache_key", "read_entry"]
 
 _DATA_PACKAGE = Path(__file__).parent
 
@@ -54,6 +64,78 @@ def _jsonable(value: Any) -> Any:
     return repr(value)
 
 
+class CacheWarning(RuntimeWarning):
+    """A damaged cache entry, rendered again (the message names the file and what was wrong)."""
+
+
+class _Damaged(Exception):
+    """Why an entry cannot be used (internal: becomes a :class:`CacheWarning`)."""
+
+
+_ARRAYS = {"image1": np.float32, "image2": np.float32, "matches": np.float32, "valid": np.bool_,
+           "num_available": np.int64}
+
+
+def _member(zf: zipfile.ZipFile, key: str) -> np.ndarray:
+    """One ``.npy`` member read whole (so its CRC-32 is checked) and parsed from those bytes."""
+    try:
+        blob = zf.read(f"{key}.npy")
+    except KeyError:
+        raise _Damaged(f"no {key}") from None
+    buffer = io.BytesIO(blob)
+    version = np.lib.format.read_magic(buffer)
+    read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+    shape, fortran, dtype = read_header(buffer)  # the header only (a literal: never unpickled)
+    if dtype != np.dtype(_ARRAYS[key]) or fortran:
+        raise _Damaged(f"{key} is {dtype.str}{' (Fortran order)' if fortran else ''}, not {np.dtype(_ARRAYS[key]).str}")
+    count = int(np.prod(shape, dtype=np.int64))
+    data = blob[buffer.tell():]
+    if len(data) != count * dtype.itemsize:
+        raise _Damaged(f"{key}: its header's shape {shape} needs {count * dtype.itemsize} bytes, the entry holds {len(data)}")
+    return np.frombuffer(data, dtype=dtype).reshape(shape).copy()
+
+
+def read_entry(path: str | os.PathLike, crop_hw: tuple[int, int] | None = None,
+               n_positives: int | None = None) -> PairRecord:
+    """The record in the cache file ``path``, validated (module docstring); ``crop_hw`` and
+    ``n_positives``, where known, are the shapes it must have.
+
+    Raises:
+      ValueError: the entry is damaged or is not such a record (the message says how).
+      OSError: it cannot be read.
+    """
+    with open(path, "rb") as f:  # an OSError here is the disk's, and the caller's to judge
+        blob = f.read()
+    try:
+        with zipfile.ZipFile(io.BytesIO(blob)) as zf:
+            arrays = {key: _member(zf, key) for key in _ARRAYS}
+    except _Damaged as e:
+        raise ValueError(str(e)) from None
+    except Exception as e:  # noqa: BLE001
+        # Whatever decoding these bytes raises, they are damaged: BadZipFile (a CRC-32 mismatch,
+        # a damaged directory), NotImplementedError (an unknown compression method), LZMAError
+        # or zlib.error (a damaged stream), a ValueError of a damaged .npy header, ...
+        raise ValueError(f"{type(e).__name__}: {e}") from None
+    image1, image2, matches, valid, available = (arrays[k] for k in _ARRAYS)
+    if image1.ndim != 3 or image1.shape[2] != 3 or image2.shape != image1.shape:
+        raise ValueError(f"images of shapes {image1.shape} and {image2.shape}, not two (H, W, 3)")
+    if crop_hw is not None and image1.shape[:2] != tuple(crop_hw):
+        raise ValueError(f"images of {image1.shape[0]}x{image1.shape[1]} px, not the source's {crop_hw[0]}x{crop_hw[1]}")
+    n = matches.shape[0] if matches.ndim == 2 else -1
+    if matches.ndim != 2 or matches.shape[1] != 4 or valid.shape != (n,):
+        raise ValueError(f"matches {matches.shape} and valid {valid.shape}, not (N, 4) and (N,)")
+    if n_positives is not None and n != n_positives:
+        raise ValueError(f"{n} match rows, not the source's {n_positives}")
+    for name, image in (("image1", image1), ("image2", image2)):
+        if not np.all(np.isfinite(image)) or image.min(initial=0.0) < 0 or image.max(initial=0.0) > 1:
+            raise ValueError(f"{name} holds values that are not finite or outside [0, 1]")
+    if not np.all(np.isfinite(matches[valid])):
+        raise ValueError("valid matches that are not finite")
+    if available.shape != () or not int(valid.sum()) <= int(available):
+        raise ValueError(f"num_available {available.tolist()} below the {int(valid.sum())} valid matches")
+    return PairRecord(image1=image1, image2=image2, matches=matches, valid=valid, num_available=int(available))
+
+
 def cache_key(name: str, options: dict[str, Any]) -> str:
     """The folder name of source ``name`` built with ``options`` under the current code."""
     text = json.dumps({"name": name, "options": _jsonable(options), "code": _code_digest()}, sort_keys=True)
@@ -74,6 +156,12 @@ class CachedSource:
             raise ValueError(f"cache key {key!r} must be a plain folder name")
         self.source = source
         self.folder = Path(root) / key
+        # The shapes every entry must have, where the source says (records of a source without
+        # a crop, e.g. KITTI at full size, are checked for consistency only).
+        crop = getattr(source, "crop_hw", None)
+        self._crop_hw = (int(crop[0]), int(crop[1])) if crop is not None else None
+        n = getattr(source, "n_positives", None)
+        self._n_positives = int(n) if n is not None else None
         self.hits = 0
         self.misses = 0
 
@@ -88,14 +176,13 @@ class CachedSource:
 
     def _read(self, path: Path) -> PairRecord | None:
         try:
-            with np.load(path, allow_pickle=False) as z:
-                record = PairRecord(
-                    image1=z["image1"], image2=z["image2"], matches=z["matches"], valid=z["valid"],
-                    num_available=int(z["num_available"]),
-                )
-        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
-            return None  # missing, or damaged (a disk error, a killed writer on another FS)
-        return record
+            return read_entry(path, self._crop_hw, self._n_positives)
+        except FileNotFoundError:
+            return None  # removed since it was listed (another run's cleanup): rendered again
+        except (OSError, ValueError) as e:  # a disk error, a killed writer on another FS, bit rot
+            warnings.warn(f"{path}: damaged cache entry ({' '.join(str(e).split())}); rendered again",
+                          CacheWarning, stacklevel=3)
+            return None
 
     def get(self, seed: int, index: int) -> PairRecord:
         path = self._path(seed, index)
