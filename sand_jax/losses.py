@@ -222,8 +222,10 @@ def whole_image_nce(
 
     Returns:
       ``(loss, metrics)``: ``whole_image_loss`` (the scalar), ``whole_image_group_loss``
-      ``(S,)`` and ``whole_image_top1`` ``(S,)`` (the fraction of valid positives whose true
-      match is nearer than every candidate: nearest-neighbour accuracy inside the annulus).
+      ``(S,)`` and ``whole_image_top1`` ``(S,)`` (the fraction of the valid positives with at
+      least one candidate whose true match is nearer than every candidate: nearest-neighbour
+      accuracy inside the annulus; 0 where no positive has a candidate, never 1 from an empty
+      annulus).
     """
     if f1.ndim != 3 or f2.ndim != 3 or f1.shape[-1] != f2.shape[-1]:
         raise ValueError(
@@ -289,7 +291,10 @@ def whole_image_nce(
         nll = lse - logit_pos  # (N,), >= 0
         group_losses.append(jnp.sum(nll * w) / denom)
         nearest_neg = jnp.min(jnp.where(inside, d_neg, jnp.inf), axis=-1)
-        top1.append(jnp.sum((d_pos < nearest_neg).astype(jnp.float32) * w) / denom)
+        # Only positives that have a candidate compete: without one, d_pos < inf would count
+        # as a hit, and an empty annulus would report a perfect 1.0.
+        competes = w * jnp.any(inside, axis=-1).astype(jnp.float32)
+        top1.append(jnp.sum((d_pos < nearest_neg).astype(jnp.float32) * competes) / jnp.maximum(jnp.sum(competes), 1.0))
 
     group_loss = jnp.stack(group_losses)
     loss = jnp.sum(group_loss)

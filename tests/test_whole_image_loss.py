@@ -16,7 +16,8 @@ import numpy_reference  # tests/ is on sys.path under pytest
 
 def np_whole_image(f1, f2, matches, valid, annuli, temps, stride, min_radius, sizes):
     """Per group: mean over valid positives of -log softmax of the true match among itself and
-    every stride-th pixel of image 2 inside the group's annulus; summed over groups."""
+    every stride-th pixel of image 2 inside the group's annulus; summed over groups. Top-1: the
+    fraction of the positives with a candidate whose true match is nearer than all (0 if none)."""
     f1, f2 = f1.astype(np.float64), f2.astype(np.float64)
     bounds = np.cumsum([0] + list(sizes))
     h, w = f2.shape[:2]
@@ -43,7 +44,8 @@ def np_whole_image(f1, f2, matches, valid, annuli, temps, stride, min_radius, si
             logits = np.array(logits)
             m = logits.max()
             nlls.append(m + math.log(np.sum(np.exp(logits - m))) - logits[0])
-            hits.append(float(all(d_pos < d for d in d_negs)))
+            if d_negs:  # a positive without any candidate has no nearest neighbour to beat
+                hits.append(float(all(d_pos < d for d in d_negs)))
         total.append(np.mean(nlls) if nlls else 0.0)
         top1.append(np.mean(hits) if hits else 0.0)
     return float(np.sum(total)), np.array(total), np.array(top1)
@@ -132,6 +134,32 @@ def test_hand_computed_one_candidate():
     want = -math.log(math.exp(-0.4) / (math.exp(-0.4) + math.exp(-2.0)))
     np.testing.assert_allclose(float(loss), want, rtol=1e-6)
     assert float(m["whole_image_top1"][0]) == 1.0
+
+
+def test_an_annulus_without_candidates_never_reports_a_perfect_top1():
+    """C8: a min_radius beyond every pixel leaves no candidate: the loss is exactly 0 and the
+    top-1 accuracy 0 (it was 1.0: 'nearer than every candidate' holds for no candidate). In a
+    group where only some positives have candidates, only those count (the NumPy reference)."""
+    f1, f2, matches, valid = problem(7)
+    temps = np.array([0.1, 0.3], np.float32)
+    loss, m = losses.whole_image_nce(f1, f2, matches, valid, annuli=ANNULI, temperatures=temps,
+                                     stride=2, min_radius=1e6, group_sizes=SIZES)
+    assert float(loss) == 0.0
+    np.testing.assert_array_equal(np.asarray(m["whole_image_top1"]), [0.0, 0.0])
+    # Local annulus 0..2 px at stride 4 (candidates on a 4 px grid): 6 of the 8 valid positives
+    # of problem(8) have a candidate, 2 none. Those 2 do not count: 4 hits of 6 (the old rule
+    # counted them as hits, (4 + 2) / 8).
+    f1, f2, matches, valid = problem(8)
+    annuli = ((0.0, math.inf), (0.0, 2.0))
+    grid_x, grid_y = np.meshgrid(np.arange(0, 17, 4), np.arange(0, 13, 4))
+    has = [bool(np.any(np.hypot(grid_x - x2, grid_y - y2) <= 2.0)) for (_, _, x2, y2) in matches[valid]]
+    assert (sum(has), len(has)) == (6, 8)
+    loss, m = losses.whole_image_nce(f1, f2, matches, valid, annuli=annuli, temperatures=temps,
+                                     stride=4, min_radius=0.0, group_sizes=SIZES)
+    want, _, want_top1 = np_whole_image(f1, f2, matches, valid, annuli, temps, 4, 0.0, SIZES)
+    np.testing.assert_allclose(float(loss), want, rtol=2e-4)
+    np.testing.assert_allclose(np.asarray(m["whole_image_top1"]), want_top1)
+    np.testing.assert_allclose(float(m["whole_image_top1"][1]), 4 / 6, rtol=1e-6)
 
 
 def test_batched_means_over_pairs_with_positives():

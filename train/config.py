@@ -19,7 +19,9 @@ from typing import Any
 
 from sand_jax import strategies as strategies_lib
 from sand_jax.data import photos as photos_lib
+from sand_jax.models import ModelSpecError, absolute_spec, check_spec
 from sand_jax.nn.conv import CONV_IMPLS
+from sand_jax.nn.network import DEFAULT_PADDING
 
 DEFAULT_PRESET = "32D-GL"  # the best of G, L and GL on rendered scenes (docs/evaluation.md, Results)
 
@@ -44,6 +46,59 @@ MAX_POSITIVES = 65536  # per pair
 MAX_DISTRIBUTED_TIMEOUT = 86400
 
 
+# The update step's memory, estimated from its sizes before anything is allocated (--crop-hw,
+# --batch-size; docs/reliability.md): XLA:CPU's buffer assignment of the float32 step of the
+# default 32D-GL, measured at 64 and 128 px crops, batches 1 and 2, 1024 and 4096 positives,
+# 10 and 64 candidates and the whole-image objective at stride 1, grows by about 6.6 KiB per
+# pixel of a pair (the image padded by the network's border), 0.2-0.4 KiB per mined candidate
+# and 16.5 B per whole-image (positive, candidate) of a group; the figures below round each up.
+STEP_FIXED_BYTES = 256 * 2**20  # weights, optimiser state, compiled program
+STEP_BYTES_PER_PIXEL = 6 * 1024  # per padded pixel of a pair, plus the next per descriptor channel
+STEP_BYTES_PER_PIXEL_CHANNEL = 32  # (7 KiB a pixel at 32 channels, against 6.6 measured)
+STEP_BYTES_PER_CANDIDATE = 512  # per (positive, mined candidate, strategy)
+STEP_BYTES_PER_WHOLE_IMAGE_PAIR = 24  # per (positive, whole-image candidate, group)
+MIN_WHOLE_IMAGE_TEMPERATURE = 1e-3  # below: logits -d/t of 1e3 d and gradients that scale as 1/t
+MAX_WHOLE_IMAGE_TEMPERATURE = 10.0  # above: a near-uniform softmax over distances of order 1 (inert)
+
+
+def machine_memory_bytes() -> int:
+    """This machine's physical memory (0 where the system does not say)."""
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (AttributeError, ValueError, OSError):
+        return 0
+
+
+def whole_image_candidates(crop_hw: tuple[int, int], stride: int) -> int:
+    """The whole-image objective's candidate pixels of one image (every ``stride``-th row and
+    column, from 0)."""
+    return -(-int(crop_hw[0]) // int(stride)) * -(-int(crop_hw[1]) // int(stride))
+
+
+def step_memory_bytes(c: "TrainConfig") -> int:
+    """The estimated peak memory of one process's update step (see ``STEP_BYTES_*``): the
+    pairs of its share of the batch, padded by the network's border, their mined candidates
+    and, with the whole-image objective, its (positive, candidate) matrices."""
+    h, w = (int(v) for v in c.crop_hw)
+    pairs = -(-c.batch_size // c.num_processes) if c.num_processes > 0 else c.batch_size
+    pixels = (h + 2 * DEFAULT_PADDING) * (w + 2 * DEFAULT_PADDING)
+    groups = max(len(c.strategies), 1)
+    per_pair = pixels * (STEP_BYTES_PER_PIXEL + STEP_BYTES_PER_PIXEL_CHANNEL * max(c.n_dims, 0))
+    per_pair += STEP_BYTES_PER_CANDIDATE * c.positives * max(c.hard_negatives, c.negatives) * groups
+    if c.whole_image_weight > 0:
+        candidates = whole_image_candidates((h, w), max(c.whole_image_stride, 1))
+        per_pair += STEP_BYTES_PER_WHOLE_IMAGE_PAIR * c.positives * candidates * groups
+    return STEP_FIXED_BYTES + pairs * per_pair
+
+
+def _memory_help() -> str:
+    memory = machine_memory_bytes()
+    return (f"with --batch-size, the step's estimated memory (about {STEP_BYTES_PER_PIXEL / 1024:.0f} KiB + "
+            f"{STEP_BYTES_PER_PIXEL_CHANNEL} B per descriptor channel per pixel of each pair, the image "
+            f"padded by {DEFAULT_PADDING} px) must fit in this machine's "
+            + (f"{memory / 2**30:.0f} GiB" if memory else "memory"))
+
+
 def max_data_workers() -> int:
     """The most --data-workers this machine takes: one per CPU (more only contend for cores
     with the training step and each other)."""
@@ -58,6 +113,13 @@ FIELD_HELP = {
     "distributed_timeout": f"seconds, 1..{MAX_DISTRIBUTED_TIMEOUT}",
     "coordinator_address": "HOST:PORT, port 1..65535",
     "conv_impl": "custom (XLA's, every recorded recipe's arithmetic), onednn (faster on CPUs) or xla",
+    "crop_hw": "H,W of at least 16 px; " + _memory_help(),
+    "batch_size": "at least 1; with --crop-hw, " + _memory_help().removeprefix("with --batch-size, "),
+    "whole_image_temperatures": f"each in [{MIN_WHOLE_IMAGE_TEMPERATURE:g}, {MAX_WHOLE_IMAGE_TEMPERATURE:g}]",
+    "whole_image_min_radius": "px, below every group's outer radius and the crop's diagonal (else a group "
+                              "has no candidate and its objective is inert)",
+    "whole_image_stride": "px, 1..half the smaller --crop-hw side (at least 2 x 2 candidates)",
+    "eval_points": f"0..{MAX_POSITIVES}",
 }
 
 
@@ -271,8 +333,21 @@ def resolve(config: TrainConfig) -> TrainConfig:
     photos = tuple(os.path.abspath(p) if photos_lib.is_photo_folder(p) else p for p in config.photos)
     validation_photos = os.path.abspath(config.validation_photos) if config.validation_photos else ""
     config = dataclasses.replace(config, photos=photos, validation_photos=validation_photos)
+    config = _absolute_paths(config)
     validate(config)
     return config
+
+
+def _absolute_paths(config: TrainConfig) -> TrainConfig:
+    """``--init-from`` (the path of its MODEL), ``--data-root`` and ``--kitti-root`` stored
+    absolute: the run then names the same network and data from any folder (a relative
+    ``init_from`` made ``init:RUN`` load whatever that name meant in the reader's folder)."""
+    return dataclasses.replace(
+        config,
+        init_from=absolute_spec(config.init_from),
+        data_root=os.path.abspath(config.data_root) if config.data_root else "",
+        kitti_root=os.path.abspath(config.kitti_root) if config.kitti_root else "",
+    )
 
 
 def validate(c: TrainConfig) -> None:
@@ -292,6 +367,14 @@ def validate(c: TrainConfig) -> None:
             need(all(math.isfinite(v) for v in values), f.name, "must be finite")
     need(0 <= c.seed < SEED_LIMIT, "seed", f"must be in [0, 2**32) ({SEED_LIMIT})")
     need(c.n_dims >= 1, "n_dims", "must be at least 1")
+    if c.init_from:  # the MODEL string's grammar and bounds, before any data is built (B6)
+        try:
+            check_spec(c.init_from)
+        except ModelSpecError as e:
+            raise ConfigError(f"init-from: {e}") from None
+        if c.init_from.startswith("random:"):  # its size is in the string: no network needed
+            need(int(c.init_from.split(":")[1]) == c.n_dims, "init_from", f"must have the run's {c.n_dims} "
+                 "descriptor channels (random:N with N = --n-dims)")
     strategies = c.strategy_list  # raises on unparsable or alpha >= beta
     need(len(strategies) >= 1, "strategies", "at least one strategy is needed")
     need(
@@ -323,10 +406,20 @@ def validate(c: TrainConfig) -> None:
          "candidates' descriptors are held in memory for every positive)")
     need(c.whole_image_weight >= 0, "whole_image_weight", "must be 0 (off) or positive")
     need(c.whole_image_stride >= 1, "whole_image_stride", "must be at least 1 px")
+    need(c.whole_image_weight == 0 or 2 * c.whole_image_stride <= min(c.crop_hw), "whole_image_stride",
+         f"must be at most half the smaller crop side ({min(c.crop_hw) // 2} px): fewer than 2 x 2 "
+         "candidates leave the whole-image softmax nearly empty")
     need(not c.whole_image_temperatures or len(c.whole_image_temperatures) == len(strategies),
          "whole_image_temperatures", f"needs one temperature per strategy ({len(strategies)})")
     need(all(t > 0 for t in c.whole_image_temperatures), "whole_image_temperatures", "must be positive")
+    need(all(MIN_WHOLE_IMAGE_TEMPERATURE <= t <= MAX_WHOLE_IMAGE_TEMPERATURE for t in c.whole_image_temperatures),
+         "whole_image_temperatures",
+         f"each must be in [{MIN_WHOLE_IMAGE_TEMPERATURE:g}, {MAX_WHOLE_IMAGE_TEMPERATURE:g}] (descriptor "
+         f"distances are of order 1: below, logits of 1e3 times the distance and gradients growing as 1/t; "
+         "above, a near-uniform softmax, an inert objective)")
     need(c.whole_image_min_radius >= 0, "whole_image_min_radius", "must be non-negative")
+    if c.whole_image_weight > 0:
+        _check_whole_image_annuli(c, strategies, need)
     need(0 <= c.augment < math.inf, "augment", "must be finite and non-negative")
     need(0 <= c.max_rotation_deg <= 180, "max_rotation_deg", "must be in [0, 180] degrees")
     need(len(c.scale_range) == 2 and 0 < c.scale_range[0] <= c.scale_range[1], "scale_range",
@@ -342,6 +435,7 @@ def validate(c: TrainConfig) -> None:
          "--validation photos and --validation-photos DIR go together")
     need(c.descriptor_init_scale > 0, "descriptor_init_scale", "must be positive")
     need(c.batch_size >= 1, "batch_size", "must be at least 1")
+    _check_step_memory(c)
     need(c.devices >= 0 and (c.devices == 0 or c.batch_size % c.devices == 0), "devices",
          f"must be 0 (automatic) or divide the batch size {c.batch_size}")
     need(c.steps >= 1, "steps", "must be at least 1")
@@ -371,8 +465,36 @@ def validate(c: TrainConfig) -> None:
     need(c.log_every >= 1, "log_every", "must be at least 1")
     need(c.checkpoint_every >= 1, "checkpoint_every", "must be at least 1")
     need(c.keep_checkpoints >= 1, "keep_checkpoints", "must be at least 1")
-    need(c.eval_points >= 0, "eval_points", "must be non-negative")
+    need(0 <= c.eval_points <= MAX_POSITIVES, "eval_points", f"must be in 0..{MAX_POSITIVES} (0 skips)")
     need(c.eval_every >= 0, "eval_every", "must be non-negative (0 disables)")
+
+
+def _check_whole_image_annuli(c: TrainConfig, strategies, need) -> None:
+    """Every group's whole-image candidates lie in ``[max(alpha, min_radius), beta]`` px of its
+    true match, and no two pixels of the crop are farther apart than its diagonal: a group
+    whose ring is empty there has no candidate for any positive, a loss of exactly 0 (inert)."""
+    diagonal = math.hypot(c.crop_hw[0] - 1, c.crop_hw[1] - 1)
+    for s in strategies:
+        inner, outer = max(s.alpha, c.whole_image_min_radius), min(s.beta, diagonal)
+        need(inner <= outer, "whole_image_min_radius",
+             f"leaves group {s.name} (annulus {s.alpha:g}..{s.beta:g} px) no candidate in a "
+             f"{c.crop_hw[0]}x{c.crop_hw[1]} crop (diagonal {diagonal:.0f} px): its whole-image objective "
+             "would be inert; it must be below every group's outer radius and the crop's diagonal")
+
+
+def _check_step_memory(c: TrainConfig) -> None:
+    """Refuses a crop and batch whose step cannot fit in this machine's memory, before anything
+    is allocated or rendered (:func:`step_memory_bytes`)."""
+    memory = machine_memory_bytes()
+    if not memory or len(c.crop_hw) != 2:
+        return
+    need = step_memory_bytes(c)
+    if need > memory:
+        raise ConfigError(
+            f"crop-hw, batch-size: a step of {c.batch_size} pair(s) of {c.crop_hw[0]}x{c.crop_hw[1]} px needs "
+            f"about {need / 2**30:.1f} GiB (estimated before allocating), more than this machine's "
+            f"{memory / 2**30:.1f} GiB; use a smaller --crop-hw or --batch-size"
+        )
 
 
 # --------------------------------------------------------------------------------------------

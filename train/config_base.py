@@ -14,14 +14,16 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import typing
 from collections.abc import Callable
 from typing import Any, TypeVar
 
+from sand_jax.models import ModelSpecError, absolute_spec, check_spec
 from train.config import SEED_LIMIT, ConfigError, dataclass_from_json, dataclass_to_json, field_parser
 
-__all__ = ["SECTIONS", "ConfigError", "SectionedConfig", "build_parser", "checker", "command_line", "dumps", "field",
-           "validate_loop"]
+__all__ = ["SECTIONS", "ConfigError", "SectionedConfig", "absolute_paths", "build_parser", "check_model_fields",
+           "checker", "command_line", "dumps", "field", "validate_loop"]
 
 SECTIONS = ("model", "optim", "data", "run")
 
@@ -103,6 +105,8 @@ def command_line(cls: type[C], validate: Callable[[C], None], *, prog: str, desc
     def parse_args(argv: list[str] | None) -> tuple[C, str | None]:
         ns = build().parse_args(argv)
         config = cls(**{k: v for k, v in vars(ns).items() if k != "workdir" and v is not None})
+        config = absolute_paths(config)
+        check_model_fields(config)
         validate(config)
         return config, ns.workdir
 
@@ -112,6 +116,32 @@ def command_line(cls: type[C], validate: Callable[[C], None], *, prog: str, desc
     parse_args.__doc__ = f"Flags of ``{prog}`` -> a validated {cls.__name__} and the workdir (None: default)."
     from_json.__doc__ = f"The {cls.__name__} saved by its ``to_json`` (other keys are ignored; types checked)."
     return build, parse_args, from_json
+
+
+def absolute_paths(config: C) -> C:
+    """``config`` with its path fields absolute: ``features`` (a MODEL: the path it names;
+    ``''``, ``none`` and ``random:``/``pretrained:`` specs unchanged) and ``data_root``, so that
+    a run names the same network and data from any folder."""
+    names = {f.name for f in dataclasses.fields(config)}
+    updates: dict[str, Any] = {}
+    if "features" in names and config.features not in ("", "none"):
+        updates["features"] = absolute_spec(config.features)
+    if "data_root" in names and config.data_root:
+        updates["data_root"] = os.path.abspath(config.data_root)
+    return dataclasses.replace(config, **updates)
+
+
+def check_model_fields(config: Any) -> None:
+    """Refuses a ``features`` MODEL whose string alone is wrong (``random:32:-1``, a seed
+    beyond 2**32: :func:`sand_jax.models.check_spec`) as a :class:`ConfigError` naming the
+    flag, before the data or the network is loaded; ``''`` and ``none`` are the trainer's
+    own to judge."""
+    features = getattr(config, "features", None)
+    if isinstance(features, str) and features.strip() and features != "none":
+        try:
+            check_spec(features)
+        except ModelSpecError as e:
+            raise ConfigError(f"features: {e}") from None
 
 
 def dumps(config: Any) -> str:
