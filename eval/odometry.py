@@ -15,14 +15,17 @@ and Euclidean distance; SAND models sampled bilinearly from their dense maps). C
 
 Metrics against ``poses/XX.txt`` (cam0; the left camera's estimate is carried into cam0 by the
 calibration), computed with the ``evo`` package: APE, the RMSE of the position error after an
-SE(3) Umeyama alignment (no scale: stereo has metric scale), and RPE over consecutive frames
+SE(3) Umeyama alignment (no scale: stereo has metric scale; where evo finds that alignment
+degenerate, a straight or static path, the same minimum in closed form, :func:`se3_ape_rmse`,
+marked ``*`` in the table), and RPE over consecutive frames
 (RMSE of the relative translation error, m, and rotation angle, degrees). KITTI's devkit errors
 (:func:`sand_jax.odometry.kitti_errors`, translation % and rotation deg / 100 m over segments of
 100..800 m; ``--segment-lengths`` for sequences shorter than 100 m, and the lengths are written
 next to the numbers). A sequence without a poses file gives trajectories without metrics (said
 on stderr and in the outputs).
 
-Writes into ``--out``: ``odometry.json`` (per method and sequence: ``ape_rmse_m``,
+Writes into ``--out``: ``odometry.json`` (per method and sequence: ``ape_rmse_m`` (evo's),
+``ape_se3_rmse_m`` (the closed-form minimum, also where evo's is null),
 ``rpe_trans_m``, ``rpe_rot_deg``, ``kitti_t_err_pct``, ``kitti_r_err_deg_per_100m``,
 ``tracked_frames``, ``frames``, frames/s and the time shares), ``odometry.md`` (the table),
 ``odometry_<seq>.png`` (top view, x-z, of every trajectory and the ground truth) and
@@ -32,9 +35,10 @@ Failures (docs/reliability.md): bad input (a layout, a calibration that is not t
 implausible rig, left and right images or frames of different sizes, a bound exceeded, labels
 that collide, an ``--out`` whose files cannot be written) is one line and exit status 2 before
 any method runs. A method's own failure degrades that method only: a metric that cannot be
-computed (evo's alignment is degenerate where the ground truth is straight or static, or the
-estimate never moves; a method that raises) is NA in the table and ``null`` in the JSON with its
-reason under ``na_reasons``; every other number is written.
+computed (a method that raises, an estimate that is not finite) is NA in the table and ``null``
+in the JSON with its reason under ``na_reasons``; every other number is written. Where evo's
+alignment is degenerate (the ground truth is straight or static, the estimate never moves, two
+frames) ``ape_rmse_m`` is ``null`` with that reason and the table shows ``ape_se3_rmse_m``.
 """
 
 from __future__ import annotations
@@ -272,6 +276,31 @@ def evo_errors(gt: np.ndarray, est: np.ndarray) -> tuple[dict[str, float | None]
     return out, reasons
 
 
+def se3_ape_rmse(gt: np.ndarray, est: np.ndarray) -> float:
+    """The RMSE (m) of ``est``'s positions after the rigid motion (rotation and translation, no
+    scale) that brings them closest to ``gt``'s, in closed form (Umeyama 1991 without scale).
+
+    Umeyama's minimum over SE(3) is ``var(gt) + var(est) - 2 (d1 + d2 + s d3)``, with ``d`` the
+    singular values of the positions' cross-covariance and ``s`` the sign of
+    ``det(U) det(V)``. evo refuses the alignment where that covariance has rank below 2 (a
+    straight or static path, two frames): the rotation about the path's axis is then free,
+    but the minimum is the same for every choice of it (``d3 = 0``), so the error is still
+    defined. This returns it there too: where evo aligns, the same number.
+
+    Args:
+      gt, est: ``(N, 4, 4)`` poses ``t -> 0``, finite (their positions are compared).
+    """
+    y = np.asarray(gt, np.float64)[:, :3, 3]
+    x = np.asarray(est, np.float64)[:, :3, 3]
+    if y.shape != x.shape or len(y) < 1 or not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+        raise ValueError(f"se3_ape_rmse: needs finite positions of one shape, got {y.shape} and {x.shape}")
+    y, x = y - y.mean(0), x - x.mean(0)
+    u, d, vt = np.linalg.svd(y.T @ x / len(y))
+    s = 1.0 if np.linalg.det(u) * np.linalg.det(vt) >= 0 else -1.0
+    mse = np.mean(np.sum(y * y, 1)) + np.mean(np.sum(x * x, 1)) - 2.0 * (d[0] + d[1] + s * d[2])
+    return float(math.sqrt(max(mse, 0.0)))  # >= 0 up to rounding
+
+
 def _top_view(path: str, title: str, gt: np.ndarray | None, trajectories: dict[str, np.ndarray]) -> None:
     import matplotlib
 
@@ -342,7 +371,18 @@ def _destinations(out: str, sequences: Sequence[_Sequence], labels: Sequence[str
     return paths
 
 
-NA_METRICS = ("ape_rmse_m", "rpe_trans_m", "rpe_rot_deg", "kitti_t_err_pct", "kitti_r_err_deg_per_100m")
+NA_METRICS = ("ape_rmse_m", "ape_se3_rmse_m", "rpe_trans_m", "rpe_rot_deg", "kitti_t_err_pct",
+              "kitti_r_err_deg_per_100m")
+# The table's mark of an APE that evo could not align (the closed-form minimum, se3_ape_rmse).
+CLOSED_FORM_MARK = "*"
+
+
+def _ape_cell(row: dict[str, Any], f) -> str:
+    """evo's APE, or where evo could not align the closed-form one marked
+    :data:`CLOSED_FORM_MARK` (the table's note says so), or NA."""
+    if row.get("ape_rmse_m") is not None or row.get("ape_se3_rmse_m") is None:
+        return f(row.get("ape_rmse_m"))
+    return f(row["ape_se3_rmse_m"]) + CLOSED_FORM_MARK
 
 
 def _metrics(gt: np.ndarray, est: np.ndarray, lengths: tuple[float, ...]) -> tuple[dict[str, Any], dict[str, str]]:
@@ -358,6 +398,12 @@ def _metrics(gt: np.ndarray, est: np.ndarray, lengths: tuple[float, ...]) -> tup
     except ValueError as e:
         return values, {k: str(e) for k in NA_METRICS}
     values.update(evo)
+    # The same error where evo's alignment is degenerate (O7: a straight estimate was NA where
+    # a noisier one of the same drive had a number): the better the estimate, never the less
+    # reported. ape_rmse_m stays evo's; the table shows this one, marked, where evo's is NA.
+    values["ape_se3_rmse_m"] = se3_ape_rmse(gt, est)
+    if values["ape_rmse_m"] is None and "ape_rmse_m" in reasons:
+        reasons["ape_rmse_m"] += "; ape_se3_rmse_m holds the minimum over rigid alignments, in closed form"
     try:
         k = odometry.kitti_errors(gt, est, lengths=lengths)
     except ValueError as e:
@@ -462,7 +508,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     said = "; ".join(f"{', '.join(keys)}: {why}" for why, keys in by_reason.items())
                     print(f"{d.name} {s.name}: NA {said}", file=sys.stderr)
             results[d.name][s.name] = row
-            rows.append([d.name, s.name, str(n), str(row["tracked_frames"]), f(row["ape_rmse_m"]),
+            rows.append([d.name, s.name, str(n), str(row["tracked_frames"]), _ape_cell(row, f),
                          f(row["rpe_trans_m"]), f(row["rpe_rot_deg"]), f(row["kitti_t_err_pct"], 2),
                          f(row["kitti_r_err_deg_per_100m"], 2), f(row["frames_per_s"], 2),
                          f"{100 * row['descriptor_share']:.0f} %"])
@@ -471,7 +517,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     seg = ",".join(f"{v:g}" for v in lengths)
     title = (f"stereo VO, {args.detector} keypoints ({args.max_keypoints} per image), window {args.window}; "
              f"APE after SE(3) alignment and RPE (1 frame) by evo; KITTI errors over {seg} m segments "
-             "(NA: not computable, the reason in odometry.json's na_reasons, or no poses)")
+             "(NA: not computable, the reason in odometry.json's na_reasons, or no poses; "
+             f"APE{CLOSED_FORM_MARK}: evo's alignment is degenerate on a straight or static path, the same minimum "
+             "over rigid alignments in closed form, ape_se3_rmse_m)")
     print(title)
     print(common.text_table(HEADERS, rows))
     info = {"kitti_root": args.kitti_root, "segment_lengths_m": list(lengths),
