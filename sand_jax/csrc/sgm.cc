@@ -593,6 +593,19 @@ ffi::Error Paths(ffi::AnyBuffer cost, ffi::Buffer<ffi::F32> gl, ffi::Buffer<ffi:
   }
 }
 
+// Four doubles (the bilateral filter's float64 sums).
+typedef double D4 __attribute__((vector_size(32)));
+typedef int64_t I4 __attribute__((vector_size(32)));
+inline D4 Load4(const double* p) {
+  D4 v;
+  std::memcpy(&v, p, sizeof(v));
+  return v;
+}
+inline void Store4(double* p, D4 v) { std::memcpy(p, &v, sizeof(v)); }
+inline D4 Abs4(D4 v) {  // |v|: the sign bit cleared, as std::fabs (NaN stays NaN)
+  return reinterpret_cast<D4>(reinterpret_cast<I4>(v) & (I4{} + 0x7fffffffffffffffLL));
+}
+
 template <typename F>
 void ParallelRows(int64_t h, int64_t threads, F&& body) {
   threads = std::max<int64_t>(1, std::min(threads, h));
@@ -680,7 +693,16 @@ extern "C" int sand_sgm_bilateral(const double* d, int64_t h, int64_t w, const d
           double* __restrict t = total.data();
           double* __restrict wt = weight.data();
           const double* q = row + dx;
-          for (int64_t x = x0; x < x1; ++x) {
+          // Four pixels at a time with explicit vectors (GCC does not if-convert the selects
+          // of the scalar loop, which is kept for the tail); the same operations per pixel.
+          int64_t x = x0;
+          for (; x + 4 <= x1; x += 4) {
+            const D4 qv = Load4(q + x), diff = qv - Load4(centre + x);
+            const I4 ok = Abs4(diff) < (D4{} + threshold);
+            Store4(t + x, Load4(t + x) + (ok ? qv : D4{}) * k);
+            Store4(wt + x, Load4(wt + x) + (ok ? D4{} + 1.0 : D4{}) * k);
+          }
+          for (; x < x1; ++x) {
             const bool ok = std::fabs(q[x] - centre[x]) < threshold;
             t[x] = t[x] + (ok ? q[x] : 0.0) * k;
             wt[x] = wt[x] + (ok ? 1.0 : 0.0) * k;
