@@ -36,6 +36,7 @@ from collections.abc import Sequence
 
 from sand_jax import describe, export, match, models
 from sand_jax.checkpoint import CheckpointError
+from sand_jax.cli import run_main
 from sand_jax.describe import MAX_BATCH_PIXELS, MAX_BATCH_SIZE, MAX_KEYPOINTS
 from sand_jax.models import MODEL_HELP
 from sand_jax.nn.network import DEFAULT_PADDING
@@ -302,6 +303,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Runs one subcommand; returns the exit status (module docstring)."""
     logging.getLogger("absl").setLevel(logging.ERROR)  # Orbax's read-only manager warnings
     args = _parser().parse_args(argv)
+    # Bad input the subcommand does not catch itself (a ValueError or OSError from underneath)
+    # is one line and exit 2 too, never a traceback (sand_jax.cli).
+    return run_main(f"{PROG} {args.command}", lambda: _dispatch(args))
+
+
+def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "export":
         return _export(args)
     if args.command == "match":
