@@ -1,13 +1,16 @@
 """Semi-global matching: speed against OpenCV's StereoSGBM, and the choice of its parameters.
 
-``python -m bench.stereo [--hw 376x1248] [--disparities 128] [--runs 2]``
-    times :func:`sand_jax.sgm.aggregate` (4 paths, adaptive penalties) on a KITTI-size cost
-    volume and ``cv2.StereoSGBM`` (:func:`sand_jax.baselines.stereo_sgbm`) on a pair of the same
-    size with the same disparities, in the same invocation, taking turns run by run; prints the
-    median times, their ratio and the peak memory growth of the SGM call (Linux ``VmHWM``
-    reset through ``/proc/self/clear_refs``, minus ``VmRSS`` before it), beside the size of one
-    ``(H, W, D)`` float32 volume. The whole pipeline (:func:`sand_jax.sgm.match`: cost, both
-    views' SGM, refinement) is timed once as well.
+``python -m bench.stereo [--hw 376x1248] [--disparities 128] [--runs 3] [--no-scan]``
+    times, on a KITTI-size pair and its SAND-style cost volume, in one invocation and taking
+    turns run by run: OpenCV's StereoSGBM (:func:`sand_jax.baselines.stereo_sgbm`, its whole
+    pipeline, with the same disparities), SGM alone (:func:`sand_jax.sgm.aggregate`, adaptive
+    penalties) with 4 and 8 paths in the compiled kernel (:mod:`sand_jax.sgm_cpu`) and with 4
+    paths in the ``lax.scan`` recursion GPUs run, and SAND's whole pipeline
+    (:func:`sand_jax.sgm.match` with the defaults: cost, both views' SGM, left-right check,
+    subpixel, median, bilateral). Prints the median wall and CPU (this process, all threads)
+    seconds, each as a ratio to StereoSGBM's in the same invocation, and the peak memory growth
+    of each method's first call in a fresh process (Linux ``VmHWM`` reset through ``/proc/self/clear_refs``, minus ``VmRSS``
+    before it), beside the size of one ``(H, W, D)`` float32 volume.
 
 ``python -m bench.stereo --choose MODEL [--pairs 8] [--hw 128x256]``
     scores a small grid of SGM parameters on rendered stereo pairs drawn with
@@ -23,15 +26,18 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import os
+import subprocess
+import sys
 import time
 
 import jax
 import numpy as np
 
-from bench._common import machine_line, parse_sizes, time_interleaved
+from bench._common import machine_line, parse_sizes
 from eval import common
-from sand_jax import baselines, protocol, sgm, stereo
+from sand_jax import baselines, protocol, sgm, sgm_cpu, stereo
 from sand_jax.data.rendered_stereo import RenderedStereo
 
 CHOICE_SEED = 20190616 + 1  # protocol.EVAL_SEED + 1 (checked in main)
@@ -57,7 +63,23 @@ def _peak_growth_mib(fn) -> float:
     return (_status_kib("VmHWM") - before) / 1024
 
 
-def speed(args) -> None:
+def _interleaved(fns: dict, *, runs: int) -> dict[str, tuple[list[float], list[float]]]:
+    """(wall s, CPU s of this process) per run of each ``fn()``, the functions taking turns run
+    by run, so that load from other processes falls on all of them alike (one warm-up each)."""
+    for fn in fns.values():
+        fn()
+    out = {name: ([], []) for name in fns}
+    for _ in range(runs):
+        for name, fn in fns.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            fn()
+            out[name][0].append(time.perf_counter() - t0)
+            out[name][1].append(time.process_time() - c0)
+    return out
+
+
+def _methods(args):
+    """The inputs and the timed methods of :func:`speed`: (cost volume, {name: fn})."""
     (h, w), n = parse_sizes(args.hw)[0], args.disparities
     rng = np.random.default_rng(0)
     f2 = rng.normal(size=(h, w, 32)).astype(np.float32)
@@ -67,33 +89,63 @@ def speed(args) -> None:
     texture = np.kron(base, np.ones((4, 4), np.float32))[:h, : w + 20]
     right = np.repeat(texture[:, :w, None], 3, axis=2)
     left = np.repeat(texture[:, 20: w + 20, None], 3, axis=2)
+    # The lax.scan recursion (what GPUs, and CPUs without a compiler, run) on the same inputs.
+    dirs4 = sgm.DIRECTIONS[4]
+    gl, gr = (jax.numpy.asarray(g) for g in sgm._gradients(h, w, dirs4, left, right, "bench"))
+    d = sgm.DEFAULT_PARAMS
+    p = jax.numpy.asarray(np.array([d.p1, d.p2, d.tau, d.q1, d.q2, d.slant], np.float32))
+    scan = jax.jit(functools.partial(sgm._scan_paths, directions=dirs4, sign=-1, shear=False))
+    cost_dev = sgm_cpu.to_device(cost)
+    n_cv = 16 * ((n + 15) // 16)
+    fns = {
+        "StereoSGBM (OpenCV, whole pipeline)": lambda: baselines.stereo_sgbm(
+            left, right, num_disparities=n_cv, block_size=5),
+        "SGM alone, 4 paths (kernel)": lambda: sgm.aggregate(cost, reference_image=left, matched_image=right),
+        "SGM alone, 8 paths (kernel)": lambda: sgm.aggregate(cost, reference_image=left, matched_image=right,
+                                                             directions=8),
+        "SGM alone, 4 paths (lax.scan)": lambda: jax.block_until_ready(scan(cost_dev, gl, gr, p)),
+        "SAND pipeline (sgm.match, defaults)": lambda: sgm.match(f1, f2, left, right, max_disparity=n),
+    }
+    if args.no_scan:
+        del fns["SGM alone, 4 paths (lax.scan)"]
+    return cost, fns
+
+
+def _peak_in_child(args, index: int) -> float:
+    """The peak memory growth of the first call of method ``index`` in a fresh process (a
+    warm process reuses what earlier calls freed, which hides it), MiB."""
+    cmd = [sys.executable, "-m", "bench.stereo", "--hw", args.hw, "--disparities", str(args.disparities),
+           "--peak-of", str(index)] + (["--no-scan"] if args.no_scan else [])
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        return float("nan")
+    return float(proc.stdout.strip().splitlines()[-1])
+
+
+def speed(args) -> None:
+    cost, fns = _methods(args)
+    if args.peak_of is not None:
+        fn = list(fns.values())[args.peak_of]
+        print(f"{_peak_growth_mib(fn):.1f}")
+        return
     print(machine_line())
-    print(f"cost volume {h}x{w}x{n} float32 = {cost.nbytes / 2**20:.0f} MiB")
-
-    def run_sgm():
-        return sgm.aggregate(cost, reference_image=left, matched_image=right)
-
-    def run_cv():
-        return baselines.stereo_sgbm(left, right, num_disparities=16 * ((n + 15) // 16), block_size=5)
-
-    t0 = time.perf_counter()
-    run_sgm()
-    compile_s = time.perf_counter() - t0
-    times = time_interleaved({"SGM (ours)": run_sgm, "StereoSGBM": run_cv}, warmup=1, runs=args.runs)
-    med = {k: float(np.median(v)) for k, v in times.items()}
-    peak = _peak_growth_mib(run_sgm)
-    t0 = time.perf_counter()
-    sgm.match(f1, f2, left, right, max_disparity=n)
-    pipeline_s = time.perf_counter() - t0
-    print(f"jax {jax.__version__}; first SGM call (compiling) {compile_s:.2f} s")
-    print("| method | median s | runs |")
-    print("|---|---|---|")
-    for k, v in times.items():
-        print(f"| {k} | {med[k]:.3f} | {', '.join(f'{x:.3f}' for x in v)} |")
-    print(f"SGM / StereoSGBM time ratio: {med['SGM (ours)'] / med['StereoSGBM']:.1f}")
-    print(f"SGM peak memory growth: {peak:.0f} MiB ({peak / (cost.nbytes / 2**20):.1f} volumes)")
-    print(f"whole pipeline (cost, both views' SGM, LR check, subpixel, median, bilateral), once, "
-          f"including the first (compiling) call of the right view's SGM: {pipeline_s:.2f} s")
+    print(f"cost volume {'x'.join(map(str, cost.shape))} float32 = {cost.nbytes / 2**20:.0f} MiB; SGM kernel: "
+          f"{sgm_cpu.build_problem() or f'built, {sgm_cpu.default_threads()} threads'}")
+    times = _interleaved(fns, runs=args.runs)
+    peaks = {name: _peak_in_child(args, i) for i, name in enumerate(fns)}
+    ref = next(iter(fns))
+    med = {k: (float(np.median(v[0])), float(np.median(v[1]))) for k, v in times.items()}
+    print(f"jax {jax.__version__}; {args.runs} runs each after one warm-up, taking turns; CPU s: this "
+          "process's CPU time (all its threads), less sensitive than wall time to other load; memory: "
+          "the peak RSS growth of a first call in a fresh process (compiling included)")
+    print("| method | median wall s | / SGBM | median CPU s | / SGBM | peak memory growth MiB |")
+    print("|---|---|---|---|---|---|")
+    for k in fns:
+        print(f"| {k} | {med[k][0]:.3f} | {med[k][0] / med[ref][0]:.2f} | {med[k][1]:.3f} | "
+              f"{med[k][1] / med[ref][1]:.2f} | {peaks[k]:.0f} |")
+    for k, (wall, cpu) in times.items():
+        print(f"{k}: wall {', '.join(f'{x:.3f}' for x in wall)}; CPU {', '.join(f'{x:.3f}' for x in cpu)}")
+    print(f"(one (H, W, D) float32 volume is {cost.nbytes / 2**20:.0f} MiB)")
 
 
 def choose(args) -> None:
@@ -152,7 +204,9 @@ def main() -> None:
     p = argparse.ArgumentParser(prog="python -m bench.stereo", description=__doc__.split("\n\n")[0])
     p.add_argument("--hw", default=None, help="H x W (default 376x1248; --choose: 128x256)")
     p.add_argument("--disparities", type=int, default=None, help="D (default 128; --choose: 64)")
-    p.add_argument("--runs", type=int, default=2, help="timed runs of each method (default 2)")
+    p.add_argument("--runs", type=int, default=3, help="timed runs of each method (default 3)")
+    p.add_argument("--no-scan", action="store_true", help="skip the lax.scan path (slow on CPUs)")
+    p.add_argument("--peak-of", type=int, default=None, help=argparse.SUPPRESS)  # the memory child
     p.add_argument("--choose", default=None, metavar="MODEL", help="score the parameter grid for MODEL")
     p.add_argument("--pairs", type=int, default=8, help="--choose: rendered pairs (default 8)")
     p.add_argument("--data-disparity", type=int, default=40, help="--choose: the pairs' data range (default 40)")

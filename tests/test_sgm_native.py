@@ -157,6 +157,25 @@ def test_scan_path_where_the_kernel_is_missing_gives_the_same_result(monkeypatch
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_the_default_pipeline_runs_both_views_in_the_kernel(monkeypatch):
+    """sgm.match with the defaults (what eval.stereo's --method sgm runs) traces the kernel once
+    per view (a shape no other test uses, so both are traced here) and its left view equals
+    sgm.aggregate's."""
+    calls = []
+    real = sgm_cpu.paths
+    monkeypatch.setattr(sgm_cpu, "paths", lambda *a, **k: calls.append(k["shear"]) or real(*a, **k))
+    rng = np.random.default_rng(19)
+    f1, f2 = rng.normal(size=(2, 7, 29, 4)).astype(np.float32)
+    left, right = rng.uniform(size=(2, 7, 29))
+    params = sgm.SGMParams(subpixel=False, median=0, blur_sigma=0.0)
+    result = sgm.match(f1, f2, left, right, max_disparity=5, params=params)
+    assert calls == [False, True]
+    cost = sgm.sand_cost(f1, f2, max_disparity=5)
+    cost /= np.float32(sgm.cost_contrast(cost))
+    vol = sgm.aggregate(cost, reference_image=left, matched_image=right, slant=params.slant)
+    np.testing.assert_array_equal(result.raw, np.argmin(vol, axis=-1))
+
+
 # ------------------------------------------------------------------------ host-side helpers
 
 
