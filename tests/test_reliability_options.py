@@ -147,3 +147,26 @@ def test_init_of_a_run_names_the_network_it_started_from_in_any_folder(tmp_path,
     checkpoint.save(tmp_path / "old", variables, {**stored, "n_dims": 4, "init_from": "base"}, 0)
     with pytest.raises(models.ModelSpecError, match="starts from the relative path 'base'"):
         models.load_model_spec(f"init:{tmp_path / 'old'}")
+
+
+def test_a_run_stored_with_relative_paths_still_resumes_and_a_new_one_is_tied_to_its_folder(tmp_path, monkeypatch):
+    """A config.json written before paths were stored absolute (relative --data-root and
+    --init-from) still matches the same command rerun (its paths read in the current folder,
+    as they were before: where it was started is not recorded). A run written now stores the
+    absolute paths: the same relative flags from another folder name other data, and the run
+    is refused instead of resumed on them."""
+    import dataclasses
+
+    from train import rundir
+
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    monkeypatch.chdir(tmp_path / "a")
+    config = parse("--data-root", "data", "--init-from", "base")
+    old = dataclasses.replace(config, data_root="data", init_from="base")  # as typed, as stored before
+    assert rundir.prepare_workdir(old, tmp_path / "old") is False  # a new run: config.json written
+    assert rundir.prepare_workdir(config, tmp_path / "old") is True  # the same command: resumed
+    assert rundir.prepare_workdir(config, tmp_path / "new") is False
+    monkeypatch.chdir(tmp_path / "b")
+    with pytest.raises(config_lib.ConfigError, match=r"different config \(differs in: init_from, data_root\)"):
+        rundir.prepare_workdir(parse("--data-root", "data", "--init-from", "base"), tmp_path / "new")

@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -15,6 +16,7 @@ from typing import Any
 from sand_jax.atomic import write_text_atomic
 from sand_jax.checkpoint import KIND_PROGRAMS, NonFiniteStateError
 from sand_jax.cli import run_main
+from sand_jax.models import absolute_spec
 from train.config import ConfigError, dataclass_from_json, dataclass_to_json
 
 CONFIG_FILE = "config.json"
@@ -61,6 +63,7 @@ def prepare_workdir(config: Any, workdir: Path, *, what: str = "a sand-jax train
             program = KIND_PROGRAMS.get(saved_kind, repr(saved_kind))
             raise ConfigError(f"workdir: {workdir} holds a {program} run, not a {KIND_PROGRAMS[kind]} run; "
                               f"refusing to write into it — use another --workdir")
+        saved = _stored_paths_read_here(saved)
         if saved != config:
             differ = [f.name for f in dataclasses.fields(config) if getattr(saved, f.name) != getattr(config, f.name)]
             raise ConfigError(
@@ -75,6 +78,24 @@ def prepare_workdir(config: Any, workdir: Path, *, what: str = "a sand-jax train
     except OSError as e:
         raise ConfigError(f"workdir: cannot create {workdir} ({e.strerror or e})") from None
     return False
+
+
+def _stored_paths_read_here(saved: Any) -> Any:
+    """A config.json written before the path fields were stored absolute holds them as typed:
+    they are read relative to this folder, as the command being rerun reads its own, so that
+    the same command still resumes its run (where it was started is not recorded: such a run
+    compares as it did before). A run written now holds absolute paths, which this leaves
+    unchanged: the same relative flags from another folder differ, and the run is refused."""
+    updates: dict[str, Any] = {}
+    for name in ("init_from", "features"):
+        value = getattr(saved, name, None)
+        if isinstance(value, str) and value not in ("", "none"):
+            updates[name] = absolute_spec(value)
+    for name in ("data_root", "kitti_root"):
+        value = getattr(saved, name, None)
+        if isinstance(value, str) and value:
+            updates[name] = os.path.abspath(value)
+    return dataclasses.replace(saved, **updates) if updates else saved
 
 
 def fmt_time(seconds: float) -> str:
