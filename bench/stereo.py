@@ -9,8 +9,9 @@
     (:func:`sand_jax.sgm.match` with the defaults: cost, both views' SGM, left-right check,
     subpixel, median, bilateral). Prints the median wall and CPU (this process, all threads)
     seconds, each as a ratio to StereoSGBM's in the same invocation, and the peak memory growth
-    of each method's first call in a fresh process (Linux ``VmHWM`` reset through ``/proc/self/clear_refs``, minus ``VmRSS``
-    before it), beside the size of one ``(H, W, D)`` float32 volume.
+    of each method's first call in a fresh process (Linux ``VmHWM`` reset through
+    ``/proc/self/clear_refs``, minus ``VmRSS`` before it), beside the size of one ``(H, W, D)``
+    float32 volume.
 
 ``python -m bench.stereo --choose MODEL [--pairs 8] [--hw 128x256]``
     scores a small grid of SGM parameters on rendered stereo pairs drawn with

@@ -579,7 +579,8 @@ def aggregate(
         raise ValueError("aggregate: give both reference_image and matched_image, or neither")
     if not (all(math.isfinite(v) for v in (p1, p2, q1, q2, slant)) and p1 >= 0 and p2 >= 0
             and min(q1, q2, slant) >= 1):
-        raise ValueError(f"aggregate: need finite p1, p2 >= 0 and q1, q2, slant >= 1, got {p1}, {p2}, {q1}, {q2}, {slant}")
+        raise ValueError(f"aggregate: need finite p1, p2 >= 0 and q1, q2, slant >= 1, "
+                         f"got {p1}, {p2}, {q1}, {q2}, {slant}")
     problem = penalty_problem(p1, p2)
     if problem:
         raise ValueError(f"aggregate: {problem}")
@@ -898,7 +899,8 @@ def bilateral_filter(disparity: np.ndarray, *, sigma: float, threshold: float) -
     where the kernels build, else with NumPy."""
     d = np.asarray(disparity, np.float64)
     if d.ndim != 2 or not sigma > 0 or not threshold > 0 or not math.isfinite(sigma):
-        raise ValueError(f"bilateral_filter: need an (H, W) map, finite sigma > 0 and threshold > 0, got {d.shape}, {sigma}, {threshold}")
+        raise ValueError(f"bilateral_filter: need an (H, W) map, finite sigma > 0 and threshold > 0, "
+                         f"got {d.shape}, {sigma}, {threshold}")
     kernel = _bilateral_kernel(sigma)
     if sgm_cpu.build_problem() is None:
         return sgm_cpu.bilateral(d, kernel, threshold)

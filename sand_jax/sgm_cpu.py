@@ -161,7 +161,9 @@ def paths(cost, gl, gr, p, *, directions, sign: int, shear: bool, threads: int):
     dtype's maximum: impossible), gradients ``gl, gr (R, H, W)``, ``p (6,)`` -> the mean of the
     ``R`` path costs ``(H, W, D)`` float32 and its argmin ``(H, W)`` int32. ``shear``: ``cost``
     is a left view's volume and the right view's is read from it (``C_R(y, x, d) =
-    C_L(y, x + d, d)``). CPU only (traced: any platform, but it runs on CPUs)."""
+    C_L(y, x + d, d)``). Integer path costs use the penalties rounded to integers, which is
+    exact only where they are integers (:func:`integer_plan` checks that for
+    :func:`sand_jax.sgm.aggregate`). CPU only (traced: any platform, but it runs on CPUs)."""
     _library()
     h, w, n = cost.shape
     dirs = np.array([v for dy_dx in directions for v in dy_dx], np.int64)
