@@ -9,7 +9,7 @@ Each mode runs in its own subprocess (so that its peak RSS, ``ru_maxrss``, is it
   (inference, BN in inference mode: what ``eval.disparity`` runs per pair);
 - ``frozen``: one training step of ``train.disparity`` with the SAND branch frozen;
 - ``finetune``: one training step with the SAND branch fine-tuned too;
-- ``sgbm``: OpenCV's StereoSGBM on the same pair (``sand_jax.baselines.stereo_sgbm``).
+- ``sgbm``: OpenCV's StereoSGBM on the same pair (``sand_jax.evaluation.baselines.stereo_sgbm``).
 
 Per mode: the median wall time of ``--runs`` calls after one warm-up (compilation excluded),
 its ratio to ``features``, XLA's temporary buffer size of the compiled program
@@ -37,7 +37,8 @@ import numpy as np
 
 import sand_jax
 from bench._common import machine_line, print_table
-from sand_jax import baselines, heads
+from sand_jax import heads
+from sand_jax.evaluation import baselines
 from train import disparity
 from train.disparity_config import DisparityConfig
 

@@ -19,7 +19,7 @@ and, when bfloat16 is asked for, under ``torch.autocast("cpu", dtype=torch.bfloa
 interleaved run by run; every row's time is divided by both torch rows', and its output is
 compared with XLA's float32 one (relative L2 difference). ``--grad`` adds the gradient rows
 (issues 18, 30): a user's ``jax.jit(jax.grad(...))`` over ``features`` for two images, per
-implementation, compiled with XLA's defaults and with ``sand_jax.precision.compiler_options``,
+implementation, compiled with XLA's defaults and with ``sand_jax.nn.precision.compiler_options``,
 against torch's backward.
 """
 
@@ -45,8 +45,8 @@ from bench._common import (
     torch_matmul_gflops,
     twin_module,
 )
-from sand_jax.conv import check_impl
-from sand_jax.precision import compiler_options
+from sand_jax.nn.conv import check_impl
+from sand_jax.nn.precision import compiler_options
 
 DEFAULT_SIZES = "256x512,376x1248"
 
@@ -69,13 +69,13 @@ def main(argv=None) -> None:
     )
     ap.add_argument(
         "--conv-impls", default="onednn,custom",
-        help="sand_jax.conv implementations of the float32 rows (the first is the library's "
+        help="sand_jax.nn.conv implementations of the float32 rows (the first is the library's "
              "default, 'onednn'; default %(default)s)",
     )
     ap.add_argument(
         "--grad", action="store_true",
         help="also time a user's jax.jit(jax.grad(mean(features**2))) over two images, with "
-             "XLA's defaults and with sand_jax.precision.compiler_options, against torch",
+             "XLA's defaults and with sand_jax.nn.precision.compiler_options, against torch",
     )
     args = ap.parse_args(argv)
     sizes = parse_sizes(args.sizes)
@@ -183,7 +183,7 @@ def main(argv=None) -> None:
 def _grad_rows(args, variables, model, sizes, tt) -> None:
     """A user's gradient of ``mean(features(v, x) ** 2)`` w.r.t. the parameters, for two
     images of each size, compiled with ``jax.jit`` in user code: under XLA's defaults and with
-    ``sand_jax.precision.compiler_options`` (the trainer's options), against PyTorch's
+    ``sand_jax.nn.precision.compiler_options`` (the trainer's options), against PyTorch's
     backward of the same loss (eval-mode batch norm, as ``features``)."""
     rows = []
     for h, w in sizes:

@@ -2,7 +2,7 @@
 
 ``python -m bench.stereo [--hw 376x1248] [--disparities 128] [--runs 3] [--no-scan]``
     times, on a KITTI-size pair and its SAND-style cost volume, in one invocation and taking
-    turns run by run: OpenCV's StereoSGBM (:func:`sand_jax.baselines.stereo_sgbm`, its whole
+    turns run by run: OpenCV's StereoSGBM (:func:`sand_jax.evaluation.baselines.stereo_sgbm`, its whole
     pipeline, with the same disparities), SGM alone (:func:`sand_jax.sgm.aggregate`, adaptive
     penalties) with 4 and 8 paths in the compiled kernel (:mod:`sand_jax.sgm_cpu`) and with 4
     paths in the ``lax.scan`` recursion GPUs run, and SAND's whole pipeline
@@ -38,7 +38,8 @@ import numpy as np
 
 from bench._common import machine_line, parse_sizes
 from eval import common
-from sand_jax import baselines, protocol, sgm, sgm_cpu, stereo
+from sand_jax import sgm, sgm_cpu, stereo
+from sand_jax.evaluation import baselines, protocol
 from sand_jax.data.rendered_stereo import RenderedStereo
 
 CHOICE_SEED = 20190616 + 1  # protocol.EVAL_SEED + 1 (checked in main)

@@ -9,7 +9,7 @@ the row (e.g. ``G=runs/g L=runs/l``):
 * ``random:N``: the network with random weights and N descriptor channels (``random:N:SEED``
   for another seed), the "random-init" baseline;
 * ``init:RUN``: the step-0 network of the training run ``RUN``, rebuilt from its config and
-  seed exactly as ``train.main`` initialised it (:mod:`sand_jax.protocol`): the run's *own*
+  seed exactly as ``train.main`` initialised it (:mod:`sand_jax.evaluation.protocol`): the run's *own*
   random initialisation.
 
 Bad input (a path that is neither a run nor a checkpoint, a checkpoint of another format
@@ -33,7 +33,9 @@ from typing import Any
 import jax
 import numpy as np
 
-from sand_jax import evaluation, protocol
+from sand_jax import evaluation
+
+from sand_jax.evaluation import protocol
 from sand_jax import models as models_lib
 from sand_jax.atomic import atomic_path, write_text_atomic
 from sand_jax.cli import guard

@@ -10,7 +10,7 @@ run's training size and range, drawn with the evaluation seed, which training ne
 against winner-take-all on the *same* SAND features of the run (:func:`sand_jax.stereo.wta_disparity`,
 the features as fine-tuned) and OpenCV's StereoBM and StereoSGBM, both as they come (EPE over the
 pixels they predict) and filled to full density by the KITTI devkit's background interpolation
-(:func:`sand_jax.baselines.fill_background`, the way KITTI scores semi-dense methods). Metrics: EPE (px), bad-1/2/3
+(:func:`sand_jax.evaluation.baselines.fill_background`, the way KITTI scores semi-dense methods). Metrics: EPE (px), bad-1/2/3
 (% of ground-truth pixels with error above 1, 2, 3 px; unpredicted pixels count bad) and KITTI
 2015's D1 (error > 3 px and > 5 %). The head runs over ``D`` levels (default: the smallest
 multiple of 16 above the ground truth's largest disparity, at least the run's own), since its
@@ -52,7 +52,8 @@ import numpy as np
 from eval import common
 from eval import stereo as stereo_eval
 from eval.stereo import _panel, middlebury_ground_truth
-from sand_jax import baselines, heads, protocol, sgm, stereo, visualize
+from sand_jax import heads, sgm, stereo, visualize
+from sand_jax.evaluation import baselines, protocol
 from sand_jax.data.rendered_stereo import CLASSES, RenderedStereo
 from sand_jax.models import split_label
 

@@ -26,8 +26,8 @@ import time
 from collections.abc import Sequence
 
 from eval import common
-from sand_jax import baselines, evaluation
-
+from sand_jax import evaluation
+from sand_jax.evaluation import baselines
 HEADERS = ["method", "D", "mining", "mu+", "global AUC", "global mu-", "local AUC", "local mu-"]
 
 

@@ -20,8 +20,8 @@
    :func:`sand_jax.matching.match_mnn` (or ``--matcher smnn`` with ``--ratio``),
    ``cv2.findHomography`` with RANSAC (``--ransac-threshold`` px, OpenCV's RNG seeded 0 per pair)
    and the mean corner error of the estimate against the true homography
-   (:func:`sand_jax.metrics.homography_corner_error`; the true one is fitted exactly to the
-   record's correspondences, :func:`sand_jax.keypoint_matching.fit_homography`): the share of
+   (:func:`sand_jax.evaluation.metrics.homography_corner_error`; the true one is fitted exactly to the
+   record's correspondences, :func:`sand_jax.evaluation.keypoint_matching.fit_homography`): the share of
    pairs under 1, 3 and 5 px, as HPatches reports it (:func:`estimate_homographies`).
 
 4. HPatches sequences and a user's pairs (``--source hpatches:DIR``, ``--source pairs:FILE``,
@@ -65,12 +65,13 @@ import numpy as np
 
 from eval import common
 from eval.distances import baseline_methods
-from sand_jax import evaluation, matching, metrics, visualize
+from sand_jax import evaluation, matching, visualize
+from sand_jax.evaluation import metrics
 from sand_jax.data import hpatches
 from sand_jax.data.formats import read_image
 from sand_jax.data.photos import HELDOUT_PHOTOS, load_photo
 from sand_jax.data.record import DataError, PairRecord
-from sand_jax.eval_points import Method
+from sand_jax.evaluation.eval_points import Method
 from sand_jax.evaluation import baselines, sweeps
 from sand_jax.evaluation.keypoint_matching import (
     DETECTORS,
@@ -79,7 +80,7 @@ from sand_jax.evaluation.keypoint_matching import (
     homography_matching,
     summarize_scores,
 )
-from sand_jax.keypoint_matching import fit_homography
+from sand_jax.evaluation.keypoint_matching import fit_homography
 
 MATCHERS = ("mnn", "smnn")
 HOMOGRAPHY_SOURCES = ("hpatches:", "pairs:")  # --source kinds read here, not by sand_jax.data.sources
@@ -166,10 +167,10 @@ def estimate_homographies(
     ``cv2.findHomography`` (RANSAC, ``ransac_threshold`` px, OpenCV's RNG seeded 0 per pair, so
     that the result is reproducible) on at least 4 matches; the mean distance of the four image
     corners mapped by the estimate and by the true homography
-    (:func:`sand_jax.metrics.homography_corner_error`; ``inf`` without an estimate).
+    (:func:`sand_jax.evaluation.metrics.homography_corner_error`; ``inf`` without an estimate).
 
     Args:
-      method: a :class:`~sand_jax.eval_points.Method` (``describe(image, points (M, 2))``).
+      method: a :class:`~sand_jax.evaluation.eval_points.Method` (``describe(image, points (M, 2))``).
       records: homography-related records (their matches fit one homography exactly).
       keypoints: ``(k1 (K1, 2), k2 (K2, 2))`` per record, in image 1 and image 2.
       matcher: ``'mnn'`` or ``'smnn'``.
@@ -479,7 +480,7 @@ def run_sweep(
     for step in steps:
         keypoints = [(_keypoints(r.image1, args), _keypoints(r.image2, args)) for r in step.records]
         for m in methods:
-            dense = evaluation.dense_matching(m, step.records, radius=args.radius, thresholds=(3.0,),
+            dense = evaluation.score_dense_matching(m, step.records, radius=args.radius, thresholds=(3.0,),
                                               max_queries=args.max_queries, seed=args.seed)
             scores = []
             for r, (k1, k2) in zip(step.records, keypoints):
@@ -598,7 +599,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         rows, out = [], {}
         curves[name] = {}
         for m in methods:
-            r = evaluation.dense_matching(
+            r = evaluation.score_dense_matching(
                 m, records, radius=args.radius, thresholds=t, max_queries=args.max_queries,
                 seed=args.seed,
             )
@@ -626,7 +627,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         ]
         rows = []
         for m in methods:
-            r = evaluation.keypoint_matching(m, records, keypoints=keypoints)
+            r = evaluation.score_keypoint_matching(m, records, keypoints=keypoints)
             results["keypoints"][m.name] = r
             rows.append(_kp_row(m.name, r))
         detector = "Shi-Tomasi corners" if args.detector == "shi-tomasi" else f"{args.detector} keypoints"

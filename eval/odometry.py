@@ -9,7 +9,7 @@ Without KITTI at hand, ``python -m sand_jax.data.synthetic --out DIR [--frames N
 long synthetic sequence with exact poses in this layout (a drive through streets with turns).
 
 Every method runs the same pipeline (:func:`sand_jax.odometry.run`) on the same keypoints:
-only the descriptor differs (ORB and SIFT from :mod:`sand_jax.baselines`, compared by Hamming
+only the descriptor differs (ORB and SIFT from :mod:`sand_jax.evaluation.baselines`, compared by Hamming
 and Euclidean distance; SAND models sampled bilinearly from their dense maps). Cameras 2 and 3
 (colour) are used, or the grey 0 and 1 where the colour folders do not exist (``--cameras``).
 
@@ -58,7 +58,8 @@ import cv2
 import numpy as np
 
 from eval import common
-from sand_jax import baselines, odometry
+from sand_jax import odometry
+from sand_jax.evaluation import baselines
 from sand_jax.models import MODEL_HELP
 from sand_jax.data import formats
 from sand_jax.data.record import DataError

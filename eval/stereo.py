@@ -17,7 +17,7 @@ disparity ``delta in [0, D)``. ``--method`` picks how a disparity is read from i
 
 The random-init network (``--no-random-init``) and OpenCV's StereoBM and StereoSGBM
 (``--no-baselines``), as they come and filled to full density by the KITTI devkit's background
-interpolation (:func:`sand_jax.baselines.fill_background`), run on the same pairs with the same ``D``.
+interpolation (:func:`sand_jax.evaluation.baselines.fill_background`), run on the same pairs with the same ``D``.
 
 Data: by default the bundled Middlebury motorcycle pair at ``--scale`` 0.5; ``--source
 kitti:DIR`` (the KITTI stereo layout) or ``--source middlebury:DIR`` (Middlebury 2014 scenes)
@@ -54,7 +54,8 @@ import cv2
 import numpy as np
 
 from eval import common
-from sand_jax import baselines, sgm, stereo, visualize
+from sand_jax import sgm, stereo, visualize
+from sand_jax.evaluation import baselines
 from sand_jax.data import stereo_sets
 from sand_jax.data.middlebury import MIDDLEBURY_DOFFS, middlebury_pairs
 from sand_jax.geometry import disparity_correspondences

@@ -36,7 +36,8 @@ import numpy as np
 
 from eval import common
 from eval.distances import baseline_methods
-from sand_jax import evaluation, metrics, visualize
+from sand_jax import evaluation, visualize
+from sand_jax.evaluation import metrics
 from sand_jax.data.formats import read_image
 from sand_jax.data.middlebury import middlebury_pairs
 from sand_jax.data.photos import load_photo
@@ -227,7 +228,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     plots = []
     t = list(metrics.PCK_THRESHOLDS)
     for name, recs in sets.items():
-        results = {m.name: evaluation.dense_matching(m, recs, radius=args.radius, thresholds=t,
+        results = {m.name: evaluation.score_dense_matching(m, recs, radius=args.radius, thresholds=t,
                                                      max_queries=args.max_queries, seed=args.seed)
                    for m in methods}
         for scope, title in (("global", "over the whole image"), ("local", f"within {args.radius:g} px")):

@@ -18,7 +18,7 @@ import pytest
 
 import sand_jax
 from sand_jax import _api
-from sand_jax.network import DEFAULT_PADDING
+from sand_jax.nn.network import DEFAULT_PADDING
 
 import numpy_reference  # tests/ is on sys.path under pytest
 
@@ -179,7 +179,7 @@ def test_tiny_images_work(variables, hw):
 
 
 def test_avg_pool_floor_falls_back_to_whole_axis():
-    from sand_jax.network import avg_pool_floor
+    from sand_jax.nn.network import avg_pool_floor
 
     x = jnp.arange(2 * 5 * 70 * 3, dtype=jnp.float32).reshape(2, 5, 70, 3)
     out = avg_pool_floor(x, 64)

@@ -4,9 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from sand_jax import baselines, metrics
-
-
+from sand_jax.evaluation import baselines, metrics
 @pytest.fixture(scope="module")
 def image():
     rng = np.random.default_rng(0)

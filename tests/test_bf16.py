@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 
 import sand_jax
-from sand_jax import conv, precision
-
+from sand_jax.nn import conv, precision
 FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
 
@@ -48,7 +47,7 @@ def test_other_compute_dtypes_are_refused(variables, dtype):
 
 @pytest.mark.parametrize("k,stride,dilation", [(3, 1, 1), (3, 1, 2), (3, 2, 1), (1, 1, 1), (1, 2, 1)])
 def test_bf16_conv_weight_gradient_is_float32_and_matches(k, stride, dilation):
-    """Every weight-gradient formulation of sand_jax.conv with a bfloat16 input and a float32
+    """Every weight-gradient formulation of sand_jax.nn.conv with a bfloat16 input and a float32
     kernel: the kernel gradient is float32 (accumulated there) and matches the float32 one
     within bfloat16's rounding of the operands; the input gradient is bfloat16."""
     k1, k2, k3 = jax.random.split(jax.random.key(1), 3)

@@ -1,4 +1,4 @@
-"""The custom-VJP convolution (sand_jax.conv) against autodiff of lax.conv_general_dilated, and
+"""The custom-VJP convolution (sand_jax.nn.conv) against autodiff of lax.conv_general_dilated, and
 the network's conv_impl reaching every convolution it traces."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import pytest
 from jax import lax
 
 import sand_jax
-from sand_jax.conv import conv2d
+from sand_jax.nn.conv import conv2d
 
 # (kernel, stride, dilation, Ci, Co, H, W): every configuration the network uses, odd and
 # even sizes (stride 2 floors), channel counts both ways for the 1x1 products.

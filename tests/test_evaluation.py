@@ -10,12 +10,12 @@ import jax
 import numpy as np
 import pytest
 
-from sand_jax import (
+from sand_jax import evaluation
+from sand_jax.evaluation import (
     baselines,
     dense_matching,
     distances,
     eval_points,
-    evaluation,
     keypoint_matching,
     metrics,
     neighbours,
@@ -190,7 +190,7 @@ def test_nearest_in_window_against_brute_force():
 def test_dense_matching_pck_on_a_known_shift():
     rng = np.random.default_rng(6)
     records = [_shift_record(rng, shift=(3, 2))]
-    out = evaluation.dense_matching(baselines.Patches(size=7), records, radius=10)
+    out = evaluation.score_dense_matching(baselines.Patches(size=7), records, radius=10)
     # identical patches on a random texture: every interior point is found exactly
     assert out["global_pck"] == [100.0] * 5 and out["local_pck"] == [100.0] * 5
     assert out["n"] == 55
@@ -209,7 +209,7 @@ def test_dense_matching_pck_on_a_known_shift():
             # image-2 pixel (x, y) looks like image-1 point (x - sx - 2, y - sy)
             return np.stack([xs - 5.0, ys - 2.0], -1).astype(np.float32), np.ones((h, w), bool)
 
-    out = evaluation.dense_matching(Shifted(), records, radius=10, max_queries=20)
+    out = evaluation.score_dense_matching(Shifted(), records, radius=10, max_queries=20)
     np.testing.assert_allclose(out["global_pck"], [0.0, 100.0, 100.0, 100.0, 100.0])
     assert out["n"] == 20
 
@@ -217,14 +217,14 @@ def test_dense_matching_pck_on_a_known_shift():
 def test_keypoint_matching_on_a_translation():
     rng = np.random.default_rng(7)
     record = _shift_record(rng, h=60, w=80, shift=(4, 3), n=100)
-    out = evaluation.keypoint_matching(baselines.Patches(size=9), [record], max_keypoints=200)
+    out = evaluation.score_keypoint_matching(baselines.Patches(size=9), [record], max_keypoints=200)
     assert out["mean_matches"] > 20
     assert out["mma"][0] > 90.0
     assert out["homography_accuracy"] == [100.0, 100.0, 100.0]
     # a record that is not homography-related is refused
     bad = record._replace(matches=record.matches + rng.normal(0, 2, record.matches.shape).astype(np.float32))
     with pytest.raises(ValueError, match="not a homography"):
-        evaluation.keypoint_matching(baselines.Patches(), [bad])
+        evaluation.score_keypoint_matching(baselines.Patches(), [bad])
 
 
 def test_evaluation_re_exports_every_public_name_from_its_module():

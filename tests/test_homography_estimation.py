@@ -10,7 +10,7 @@ import pytest
 
 from eval import matching as matching_script
 from eval.matching import estimate_homographies, orb_keypoints
-from sand_jax import baselines, metrics
+from sand_jax.evaluation import baselines, metrics
 from sand_jax.data.photos import load_photo
 from sand_jax.data.record import PairRecord
 

@@ -33,9 +33,10 @@ import numpy as np
 import pytest
 
 import sand_jax
-from sand_jax import _api, conv, heads, inputs, matching, tiling
+from sand_jax import _api, heads, matching, tiling
+from sand_jax.nn import conv, inputs
 from sand_jax.heads import conv3d, hourglass, inference, posenet
-from sand_jax.keypoint_matching import mutual_nearest_neighbours
+from sand_jax.evaluation.keypoint_matching import mutual_nearest_neighbours
 
 
 def _counted(fn, counter: list):

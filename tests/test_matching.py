@@ -202,7 +202,7 @@ def test_bad_inputs_name_the_problem():
 def test_non_finite_rows_never_match_and_leave_the_others_unchanged(bad):
     """One NaN or inf row in either set is a masked row: it never matches, and every other
     row's match is the one it has without it (unmasked, one NaN made every row fail)."""
-    from sand_jax.keypoint_matching import mutual_nearest_neighbours
+    from sand_jax.evaluation.keypoint_matching import mutual_nearest_neighbours
 
     rng = np.random.default_rng(3)
     a = rng.normal(size=(40, 16)).astype(np.float32)

@@ -9,9 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from sand_jax import metrics
-
-
+from sand_jax.evaluation import metrics
 def test_auc_with_ties_hand_computed():
     d_pos = np.array([1.0, 2.0])
     d_neg = np.array([[2.0, 1.0, 0.0], [2.0, 3.0, 1.0]])

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import sand_jax.odometry as odometry
-from sand_jax import baselines
+from sand_jax.evaluation import baselines
 from sand_jax.data import formats
 from sand_jax.data.synthetic import CAMERA_T, write_synthetic_kitti
 

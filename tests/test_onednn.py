@@ -15,9 +15,10 @@ import numpy as np
 import pytest
 
 import sand_jax
-from sand_jax import _native, conv, onednn
+from sand_jax import _native
+from sand_jax.nn import conv, onednn
 
-# The wheels of the cpu-bf16 extra exist for x86-64 Linux only; there (CI included) the custom
+# The oneDNN wheels exist for x86-64 Linux only; there (CI included) the custom
 # calls must build, so a broken build fails here instead of silently falling back.
 ONEDNN_PLATFORM = platform.system() == "Linux" and platform.machine() == "x86_64"
 pytestmark = pytest.mark.skipif(not ONEDNN_PLATFORM, reason="oneDNN wheels are x86-64 Linux only")

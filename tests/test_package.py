@@ -27,28 +27,32 @@ def test_every_public_name_resolves():
         raise AssertionError("an unknown attribute must raise AttributeError")
 
 
-def test_old_module_paths_are_the_moved_modules():
+def test_moved_flat_paths_are_gone():
+    """One import path per module: the flat paths of the nn/ and evaluation/ modules are
+    ordinary missing modules (no alias, no finder on sys.meta_path, also after a reload)."""
     import importlib
 
-    import sand_jax.conv
-    import sand_jax.protocol as protocol
-    from sand_jax import onednn
-    from sand_jax.conv import conv2d
+    import pytest
 
-    for old, new in sand_jax._MOVED.items():
-        module = importlib.import_module(old)
-        assert module is importlib.import_module(new) is sys.modules[old], old
-        assert getattr(sand_jax, old.rpartition(".")[2]) is module, old
-        assert module.__name__ == module.__spec__.name == new, old  # the module keeps its own spec
-    assert conv2d is sand_jax.nn.conv.conv2d and sand_jax.conv is sand_jax.nn.conv
-    assert onednn is sand_jax.nn.onednn and protocol is sand_jax.evaluation.protocol
-    # the package re-exports keep their meaning: the function, not its module of the same name
-    assert sand_jax.evaluation.dense_matching is sand_jax.dense_matching.dense_matching
-    assert sand_jax.evaluation.keypoint_matching is sand_jax.keypoint_matching.keypoint_matching
+    for old in ("sand_jax.conv", "sand_jax.onednn", "sand_jax.protocol", "sand_jax.metrics", "sand_jax.baselines"):
+        with pytest.raises(ModuleNotFoundError, match=f"No module named '{old}'"):
+            importlib.import_module(old)
+        assert not hasattr(sand_jax, old.rpartition(".")[2]), old
+    importlib.reload(sand_jax)
+    assert not [f for f in sys.meta_path if type(f).__module__.startswith("sand_jax")]
+    proc = subprocess.run([sys.executable, "-m", "sand_jax.protocol"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1 and "No module named sand_jax.protocol" in proc.stderr, proc.stderr[-500:]
 
 
-def test_old_path_patches_reach_the_library(monkeypatch):
-    import sand_jax.nn.onednn
+def test_submodules_load_from_the_one_public_list():
+    import importlib
 
-    monkeypatch.setattr(sand_jax.onednn, "unavailable", lambda: "patched")
-    assert sand_jax.nn.onednn.unavailable() == "patched"
+    # every submodule named in __all__ is the module of its own path; the scoring functions of
+    # the evaluation package do not shadow their modules
+    for name in sand_jax.__all__:
+        value = getattr(sand_jax, name)
+        if type(value).__name__ == "module":
+            assert value is importlib.import_module(f"sand_jax.{name}"), name
+    assert sand_jax.evaluation.dense_matching is importlib.import_module("sand_jax.evaluation.dense_matching")
+    assert sand_jax.evaluation.keypoint_matching is importlib.import_module("sand_jax.evaluation.keypoint_matching")
+    assert sand_jax.evaluation.score_dense_matching is sand_jax.evaluation.dense_matching.score_dense_matching

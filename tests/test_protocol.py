@@ -1,11 +1,12 @@
-"""The held-out protocol shared by training and evaluation (``sand_jax.protocol``)."""
+"""The held-out protocol shared by training and evaluation (``sand_jax.evaluation.protocol``)."""
 
 import numpy as np
 import pytest
 
 from eval import common
 from eval import distances as distances_script
-from sand_jax import checkpoint, protocol
+from sand_jax import checkpoint
+from sand_jax.evaluation import protocol
 from sand_jax.data.homography import HomographyPairs
 
 

@@ -11,8 +11,7 @@ import numpy as np
 import pytest
 from absl.testing import parameterized
 
-from sand_jax import resample
-
+from sand_jax.nn import resample
 torch = pytest.importorskip("torch")
 F = torch.nn.functional
 
@@ -108,8 +107,7 @@ def test_shifted_taps_are_zero_outside_and_sum_to_one_inside():
 
 
 def test_upsample_is_fused_only_into_3x3_stride_1_convolutions():
-    from sand_jax import network
-
+    from sand_jax.nn import network
     with pytest.raises(ValueError, match=r"upsample_to is only fused into 3x3, stride-1"):
         network._conv(8, 1, upsample_to=(4, 4))
     with pytest.raises(ValueError, match=r"upsample_to is only fused into 3x3, stride-1"):

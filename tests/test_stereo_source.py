@@ -9,7 +9,8 @@ import pytest
 
 from eval import disparity as eval_disparity
 from eval import stereo as eval_stereo
-from sand_jax import heads, metrics
+from sand_jax import heads
+from sand_jax.evaluation import metrics
 from sand_jax.data import formats, stereo_sets
 from sand_jax.data.record import DataError
 

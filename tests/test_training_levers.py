@@ -12,7 +12,7 @@ import pytest
 
 import numpy_reference  # tests/ is on sys.path under pytest
 import sand_jax
-from sand_jax import protocol
+from sand_jax.evaluation import protocol
 from sand_jax.data.mixture import Mixture
 from sand_jax.data.record import PairRecord
 from sand_jax.hard_negatives import hardest_negatives

@@ -224,7 +224,7 @@ class TrainConfig:
     # Compute dtype of the update step: fp32, or bf16 (bfloat16 compute, float32 master weights,
     # optimiser state, loss and batch-norm statistics).
     precision: str = _field("optim", "fp32")
-    # The step's convolutions (sand_jax.conv.CONV_IMPLS): custom (XLA's, the arithmetic of
+    # The step's convolutions (sand_jax.nn.conv.CONV_IMPLS): custom (XLA's, the arithmetic of
     # every recorded recipe and shipped run) or onednn (float32 through oneDNN on CPUs: about
     # 10 % faster a step at 160x160 on an AVX2 CPU, docs/performance.md; other rounding).
     conv_impl: str = _field("optim", "custom")

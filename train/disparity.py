@@ -43,7 +43,9 @@ from typing import Any, Callable
 import jax.numpy as jnp
 import numpy as np
 
-from sand_jax import heads, protocol, stereo
+from sand_jax import heads, stereo
+
+from sand_jax.evaluation import protocol
 from sand_jax.data import formats
 from sand_jax.data.dense_maps import DisparityPairs, read_disparity
 from sand_jax.data.loader import candidate_index

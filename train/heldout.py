@@ -1,6 +1,6 @@
 """The short held-out evaluation that closes a training run (paper table 1 metrics).
 
-The protocol (sets, seed, dense function) is :mod:`sand_jax.protocol`'s, shared with
+The protocol (sets, seed, dense function) is :mod:`sand_jax.evaluation.protocol`'s, shared with
 ``python -m eval.distances``, which computes the full table with baselines; this is the quick
 look printed at the end of ``python -m train.main``.
 """
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Any, Callable
 
-from sand_jax import protocol
+from sand_jax.evaluation import protocol
 from train.config import TrainConfig
 
 

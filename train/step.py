@@ -11,9 +11,10 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 import sand_jax
-from sand_jax import losses, mining, models, protocol
+from sand_jax import losses, mining, models
+from sand_jax.evaluation import protocol
 from sand_jax.hard_negatives import hardest_negatives
-from sand_jax.network import DEFAULT_PADDING
+from sand_jax.nn.network import DEFAULT_PADDING
 from sand_jax.nn.precision import compiler_options
 from train.config import ConfigError, TrainConfig
 
@@ -24,7 +25,7 @@ DATA_AXIS = "data"
 
 # --precision -> the network's compute dtype. Master weights, optimiser state, batch-norm
 # statistics, the weight gradients, the descriptors and the loss stay float32 either way
-# (sand_jax.precision); bfloat16's exponent range needs no loss scaling.
+# (sand_jax.nn.precision); bfloat16's exponent range needs no loss scaling.
 COMPUTE_DTYPES = {"fp32": jnp.float32, "bf16": jnp.bfloat16}
 
 
@@ -64,13 +65,13 @@ def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
 
 
 def seed_keys(config: TrainConfig) -> tuple[jax.Array, jax.Array]:
-    """``(init_key, step_key)`` of a run, both from its seed (:func:`sand_jax.protocol.run_keys`)."""
+    """``(init_key, step_key)`` of a run, both from its seed (:func:`sand_jax.evaluation.protocol.run_keys`)."""
     return protocol.run_keys(config.seed)
 
 
 def initial_variables(config: TrainConfig, key: jax.Array | None = None) -> dict[str, Any]:
     """The network a run starts from (``key``: the run's init key by default): random, or the
-    variables of the MODEL ``config.init_from`` names (:func:`sand_jax.protocol.initial_variables`)."""
+    variables of the MODEL ``config.init_from`` names (:func:`sand_jax.evaluation.protocol.initial_variables`)."""
     if config.init_from:
         return start_from_model(config.init_from, config.n_dims)
     if key is None:
@@ -206,7 +207,7 @@ def jitted_train_step(config: TrainConfig, mesh: Mesh):
 
 def cpu_compiler_options(crop_hw: tuple[int, int], padding: int = DEFAULT_PADDING) -> dict:
     """The XLA:CPU options a training step on ``crop_hw`` images is compiled with
-    (:func:`sand_jax.precision.compiler_options`, gradient programs)."""
+    (:func:`sand_jax.nn.precision.compiler_options`, gradient programs)."""
     return compiler_options(crop_hw, padding=padding, gradient=True, backend="cpu")
 
 

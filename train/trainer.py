@@ -29,7 +29,7 @@ import jax
 import numpy as np
 
 from sand_jax import checkpoint as ckpt
-from sand_jax import protocol
+from sand_jax.evaluation import protocol
 from sand_jax.atomic import write_text_atomic
 from sand_jax.data.loader import usable_record
 from sand_jax.data.pipeline import Pipeline

@@ -13,13 +13,11 @@ is re-exported here unchanged:
 - :mod:`.keypoint_matching`: keypoint MMA and homography accuracy;
 - :mod:`.metrics`, :mod:`.baselines`: the metrics; the ORB / SIFT / patch baselines;
 - :mod:`.protocol`: the held-out protocol (seed, sets, a run's dense function); its names are
-  not re-exported here (as before the package existed): ``sand_jax.evaluation.protocol``.
+  not re-exported here: ``sand_jax.evaluation.protocol``.
 
-The functions :func:`dense_matching` and :func:`keypoint_matching` share their modules' names:
-``sand_jax.evaluation.dense_matching`` is the function, as before the package existed, and
-``from sand_jax.evaluation.dense_matching import ...`` reaches the module (library code imports
-that way). The flat paths ``sand_jax.protocol``, ``sand_jax.metrics``, ... are aliases of these
-modules (``sand_jax._MOVED``).
+The scoring functions are named for what they do (:func:`score_dense_matching`,
+:func:`score_keypoint_matching`), so that ``sand_jax.evaluation.dense_matching`` and
+``sand_jax.evaluation.keypoint_matching`` are always the modules.
 
 A *method* is anything with the descriptor protocol of :mod:`sand_jax.evaluation.baselines`:
 ``describe(image, points) -> (values (M, D), valid (M,))``, ``dense(image) -> (values (H, W, D),
@@ -38,7 +36,7 @@ Memory: every descriptor-distance computation is chunked (``max_elements`` float
 
 from __future__ import annotations
 
-from sand_jax.evaluation.dense_matching import dense_matching
+from sand_jax.evaluation.dense_matching import score_dense_matching
 from sand_jax.evaluation.distances import (
     Distances,
     collect_distances,
@@ -50,10 +48,10 @@ from sand_jax.evaluation.eval_points import DEFAULT_STRATEGIES, DenseModel, Eval
 from sand_jax.evaluation.keypoint_matching import (
     detect_keypoints,
     fit_homography,
-    keypoint_matching,
+    score_keypoint_matching,
     mutual_nearest_neighbours,
 )
-# DEFAULT_MAX_ELEMENTS stays importable from here, outside __all__ as before.
+# DEFAULT_MAX_ELEMENTS is importable from here but not public (outside __all__).
 from sand_jax.evaluation.neighbours import (
     DEFAULT_MAX_ELEMENTS,  # noqa: F401
     nearest_in_window,
@@ -67,13 +65,11 @@ __all__ = [
     "EvalPoints",
     "Method",
     "collect_distances",
-    "dense_matching",
     "detect_keypoints",
     "distance_table",
     "draw_points",
     "evaluate_distances",
     "fit_homography",
-    "keypoint_matching",
     "mutual_nearest_neighbours",
     "nearest_in_window",
     "nearest_neighbours",

@@ -21,7 +21,7 @@ from sand_jax.data.record import PairRecord
 from sand_jax.evaluation.eval_points import Method, check_records
 from sand_jax.evaluation.neighbours import DEFAULT_MAX_ELEMENTS, nearest_in_window, nearest_neighbours
 
-__all__ = ["dense_matching"]
+__all__ = ["score_dense_matching"]
 
 
 def _pixel_of(index: np.ndarray, w: int) -> np.ndarray:
@@ -36,7 +36,7 @@ def _errors(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(e), e, np.inf)
 
 
-def dense_matching(
+def score_dense_matching(
     method: Method,
     records: Sequence[PairRecord],
     *,

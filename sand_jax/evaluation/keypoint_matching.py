@@ -35,7 +35,7 @@ __all__ = [
     "detect_keypoints",
     "fit_homography",
     "homography_matching",
-    "keypoint_matching",
+    "score_keypoint_matching",
     "mutual_nearest_neighbours",
     "score_matches",
     "summarize_scores",
@@ -272,7 +272,7 @@ def summarize_scores(
     }
 
 
-def keypoint_matching(
+def score_keypoint_matching(
     method: Method,
     records: Sequence[PairRecord],
     *,
@@ -308,7 +308,7 @@ def keypoint_matching(
     check_records(records)
     if keypoints is not None and len(keypoints) != len(records):
         raise ValueError(
-            f"keypoint_matching: {len(records)} records but {len(keypoints)} keypoint pairs"
+            f"score_keypoint_matching: {len(records)} records but {len(keypoints)} keypoint pairs"
         )
     scores = []
     for i, r in enumerate(records):

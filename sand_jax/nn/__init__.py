@@ -6,6 +6,5 @@ align-corners resizes (:mod:`sand_jax.nn.resample`), compute dtypes and compiler
 
 Nothing is imported here, so importing one of these modules costs that module and its own
 imports. The public entry points are re-exported by :mod:`sand_jax` (``features``, ``init``,
-``SandBranch``, ...); the flat paths of earlier releases (``sand_jax.conv``, ...) are aliases
-of these modules (``sand_jax._MOVED``).
+``SandBranch``, ...); each module has one import path, ``sand_jax.nn.<module>``.
 """

@@ -12,7 +12,7 @@ reads them in place) except where :data:`LAYOUTS` says a convolution reads them 
 call.
 
 Where it comes from: oneDNN is the ``onednn-cpu-gomp`` wheel (a default dependency on x86-64
-Linux; the ``cpu-bf16`` extra names the same pins), its headers ``onednn-devel-cpu-gomp``. The
+Linux), its headers ``onednn-devel-cpu-gomp``. The
 custom calls (``sand_jax/nn/csrc/onednn_conv.cc``) are compiled with the system's C++ compiler
 (``$CXX``, else ``g++``) on first use, against the installed jaxlib's FFI headers, into
 ``$SAND_JAX_CACHE`` (default ``~/.cache/sand_jax``), named by a digest of the source, the
