@@ -1,6 +1,7 @@
 """Shipped weights (sand_jax.pretrained): packing, loading, digests, the pretrained:NAME spec."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -209,9 +210,11 @@ def test_a_card_listing_some_shards_only_is_refused(tmp_path, monkeypatch):
     meta.pop("leaves")
     (shipped / "32D-GL.json").write_text(json.dumps(meta))
     pretrained.load("32D-GL", root=shipped)  # all shards: the network's leaves, loads
-    meta["sha256"] = {"32D-GL.npz": meta["sha256"]["32D-GL.npz"]}
+    first_shipped = sorted(meta["sha256"])[0]  # the shard holding the first arrays
+    meta["sha256"] = {first_shipped: meta["sha256"][first_shipped]}
     (shipped / "32D-GL.json").write_text(json.dumps(meta))
-    with pytest.raises(pretrained.PretrainedError, match=r"32D-GL.json: the shards it lists \(32D-GL.npz\) lack"):
+    with pytest.raises(pretrained.PretrainedError,
+                       match=rf"32D-GL.json: the shards it lists \({re.escape(first_shipped)}\) lack"):
         pretrained.load("32D-GL", root=shipped)
 
 
@@ -304,6 +307,7 @@ def test_pack_cli_refuses_bad_names_existing_models_and_blocked_outs_in_one_line
         ([tiny_run, "--name", "tiny", "--out", blocker / "sub"], "is a file"),
         ([tmp_path / "missing", "--name", "new", "--out", out], "no such run directory"),
         ([tiny_run, "--name", "new", "--out", out, "--scores", tmp_path / "none.json"], "--scores"),
+        ([tiny_run, "--name", "new", "--out", out, "--version", "0"], "--version must be >= 1, got 0"),
     ):
         code, err = _pack_cli(argv, capsys)
         assert code == 2 and err.startswith("python -m train.pretrained: error: ") and message in err, err
@@ -332,3 +336,12 @@ def test_pack_cli_refuses_a_run_of_another_trainer(tiny_run, tmp_path, capsys):
     code, err = _pack_cli([bare, "--name", "x", "--out", tmp_path / "out"], capsys)
     assert code == 2 and "a train.posenet run, not a train.main run" in err, err
     assert not (tmp_path / "out").exists()
+
+
+def test_pack_cli_writes_the_release_number_and_notes_on_the_card(tiny_run, tmp_path, capsys):
+    out = tmp_path / "models"
+    code, err = _pack_cli([tiny_run, "--name", "tiny", "--out", out, "--version", "3", "--note", "a line"], capsys)
+    assert code == 0, err
+    card = json.loads((out / "tiny.json").read_text())
+    assert card["version"] == 3 and card["notes"] == ["a line"] and card["step"] == 0
+    pretrained.load("tiny", root=out)  # the extra fields leave the card loadable

@@ -166,6 +166,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=str(pretrained.WEIGHTS_DIR), help="folder of the packed files")
     p.add_argument("--scores", nargs="*", default=[], help="eval.distances / eval.matching JSON files")
     p.add_argument("--note", action="append", default=[], help="a line for the card's notes")
+    p.add_argument("--version", type=int, default=1,
+                   help="the model's release number on its card (1 for a new NAME; one more than the "
+                        "card it replaces, whose figures go to docs/changelog.md)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing packed model")
     args = p.parse_args(argv)
     # Bad input is one line and exit 2 (sand_jax.cli), never a traceback.
@@ -174,6 +177,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def _pack(args: argparse.Namespace) -> int:
     # Everything that can be refused is checked before the checkpoint is loaded.
+    if args.version < 1:
+        raise PackError(f"--version must be >= 1, got {args.version}")
     pretrained.check_destination(args.name, args.out, overwrite=args.overwrite)
     run = Path(args.run)
     check_run(run)
@@ -184,6 +189,7 @@ def _pack(args: argparse.Namespace) -> int:
     step = args.step if args.step is not None else select_step(curve, steps)
     variables, config = checkpoint.load(run, step=step, kind="sand")
     fields = {
+        "version": args.version,
         "command": regenerating_command(config),
         "selection": {
             "rule": (f"best mean of global and local AUC of the worst validation domain "
