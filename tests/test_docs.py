@@ -26,7 +26,7 @@ PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 # Modules of other projects that the docs run with `python -m` (set-up, the test runner).
 EXTERNAL_MODULES = {"venv", "pip", "pytest"}
 # `python -m sand_jax <command>`: the package's subcommands, each with its own --help.
-SUBCOMMANDS = {"sand_jax": {"export", "describe"}}
+SUBCOMMANDS = {"sand_jax": {"export", "describe", "match"}}
 
 _FENCE = re.compile(r"^ {0,3}(```|~~~).*?^ {0,3}\1[^\n]*$", re.M | re.S)
 _CODE_SPAN = re.compile(r"(`+)(?:(?!\1).)+?\1", re.S)
