@@ -53,8 +53,21 @@ Variables = dict[str, Any]
 
 
 class NonFiniteStateError(CheckpointError):
-    """A state holding NaN or inf that :func:`write_step` refused to save (the message names
-    the first such leaf); trainers stop on it (exit status 3), as on a non-finite loss."""
+    """A state holding NaN or inf that :func:`write_step` refused to save; trainers stop on it
+    (exit status 3), as on a non-finite loss.
+
+    Attributes:
+      leaf: the first such leaf's tree path (``'head/batch_stats/var'``).
+      step: the step that was not saved.
+      problem: what is wrong, without the refusal (``'non-finite values (NaN or inf) in LEAF
+        at step STEP'``), for a caller that words its own consequence (the fine-tuning loop's
+        "stopped without saving it").
+    """
+
+    def __init__(self, leaf: str, step: int):
+        self.leaf, self.step = leaf, int(step)
+        self.problem = f"non-finite values (NaN or inf) in {leaf} at step {self.step}"
+        super().__init__(f"{self.problem}; refusing to save the state")
 
 
 class WrongKindError(CheckpointError):
@@ -255,9 +268,7 @@ def write_step(
     Orbax handler: every process writes its own file (the others' items are process 0's)."""
     bad = first_non_finite(state)
     if bad is not None:
-        raise NonFiniteStateError(
-            f"non-finite values (NaN or inf) in {bad} at step {step}; refusing to save the state"
-        )
+        raise NonFiniteStateError(bad, step)
     items = dict(
         state=ocp.args.StandardSave(state),
         config=ocp.args.JsonSave(stored_config),

@@ -21,8 +21,11 @@ def test_write_step_refuses_non_finite_state_and_writes_nothing(tmp_path):
     try:
         for bad in (np.inf, np.nan):
             with pytest.raises(checkpoint.NonFiniteStateError,
-                               match=r"non-finite values \(NaN or inf\) in head/bn/var at step 3; refusing"):
+                               match=r"non-finite values \(NaN or inf\) in head/bn/var at step 3; refusing") as e:
                 checkpoint.write_step(mngr, 3, _state(bad), checkpoint.checkpoint_config({}, None, kind="posenet"))
+            # The fields a caller words its own message from (the fine-tuning loop), never parsed.
+            assert (e.value.leaf, e.value.step) == ("head/bn/var", 3)
+            assert e.value.problem == "non-finite values (NaN or inf) in head/bn/var at step 3"
         assert mngr.all_steps() == [] and not list((tmp_path / "run" / "checkpoints").iterdir())
         assert issubclass(checkpoint.NonFiniteStateError, checkpoint.CheckpointError)
         checkpoint.write_step(mngr, 3, _state(), checkpoint.checkpoint_config({}, None, kind="posenet"))
@@ -66,8 +69,8 @@ def test_every_trainer_exits_3_on_refused_non_finite_state(capsys):
     """train.main's trainer lets write_step's error through: its command ends in one line, exit 3."""
 
     def run():
-        raise checkpoint.NonFiniteStateError("non-finite values (NaN or inf) in variables/params/x at step 5;\nrefusing")
+        raise checkpoint.NonFiniteStateError("variables/params/x", 5)
 
     assert rundir.exit_status(run) == 3
     err = capsys.readouterr().err
-    assert err == "error: non-finite values (NaN or inf) in variables/params/x at step 5; refusing\n"
+    assert err == "error: non-finite values (NaN or inf) in variables/params/x at step 5; refusing to save the state\n"

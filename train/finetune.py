@@ -422,7 +422,7 @@ def train(
                     ckpt.write_step(mngr, done, state, stored)
                 except ckpt.NonFiniteStateError as e:
                     # A finite loss can hide an overflowed batch-norm variance (x / sqrt(inf) = 0).
-                    raise stopped(str(e).split("; refusing")[0]) from None
+                    raise stopped(e.problem) from None
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
         mngr.close()
