@@ -233,8 +233,8 @@ def test_evaluation_re_exports_every_public_name_from_its_module():
         distances: ["Distances", "collect_distances", "distance_table", "evaluate_distances",
                     "summarize_distances"],
         neighbours: ["DEFAULT_MAX_ELEMENTS", "nearest_in_window", "nearest_neighbours"],
-        dense_matching: ["dense_matching"],
-        keypoint_matching: ["detect_keypoints", "fit_homography", "keypoint_matching",
+        dense_matching: ["score_dense_matching"],
+        keypoint_matching: ["detect_keypoints", "fit_homography", "score_keypoint_matching",
                             "mutual_nearest_neighbours"],
     }
     for module, names in homes.items():

@@ -73,5 +73,7 @@ __all__ = [
     "mutual_nearest_neighbours",
     "nearest_in_window",
     "nearest_neighbours",
+    "score_dense_matching",
+    "score_keypoint_matching",
     "summarize_distances",
 ]
