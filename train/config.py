@@ -22,6 +22,7 @@ from sand_jax.data import photos as photos_lib
 from sand_jax.models import ModelSpecError, absolute_spec, check_spec
 from sand_jax.nn.conv import CONV_IMPLS
 from sand_jax.nn.network import DEFAULT_PADDING
+from train.config_base import SEED_LIMIT, ConfigError, dataclass_from_json, dataclass_to_json, field_parser
 
 DEFAULT_PRESET = "32D-GL"  # the best of G, L and GL on rendered scenes (docs/evaluation.md, Results)
 
@@ -125,10 +126,6 @@ FIELD_HELP = {
 
 def _field(section: str, default: Any) -> Any:
     return dataclasses.field(default=default, metadata={"section": section})
-
-
-class ConfigError(ValueError):
-    """An impossible or unknown setting; the message names it."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -282,17 +279,6 @@ class TrainConfig:
 
     def to_json(self) -> dict[str, Any]:
         return dataclass_to_json(self)
-
-
-def _jsonable(v):
-    if isinstance(v, tuple):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, float) and not math.isfinite(v):
-        return str(v)  # 'inf', '-inf', 'nan': JSON has no such numbers
-    return v
-
-
-SEED_LIMIT = 2**32  # jax.random.key(seed) wraps seeds at 2**32: larger ones would repeat runs
 
 
 def parse_strategy(text: str) -> strategies_lib.Strategy:
@@ -501,28 +487,6 @@ def _check_step_memory(c: TrainConfig) -> None:
 # Command line
 
 
-def field_parser(tp) -> Any:
-    """The argparse ``type=`` of a config field of type ``tp``: tuples as comma-separated
-    lists, bools as true/false (also 1/0, yes/no, on/off). Shared by every trainer's flags."""
-    return _field_parser(tp)
-
-
-def _field_parser(tp) -> Any:
-    origin = typing.get_origin(tp)
-    if origin is tuple:
-        conv = _field_parser(typing.get_args(tp)[0])  # tuple[int, int] and tuple[str, ...]
-        return lambda s: tuple(conv(x) for x in s.split(",") if x != "")
-    if tp is bool:
-        def parse_bool(s: str) -> bool:
-            if s.lower() in ("1", "true", "yes", "on"):
-                return True
-            if s.lower() in ("0", "false", "no", "off"):
-                return False
-            raise argparse.ArgumentTypeError(f"expected true/false, got {s!r}")
-        return parse_bool
-    return tp
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m train.main",
@@ -541,7 +505,7 @@ def build_parser() -> argparse.ArgumentParser:
         default = f.default
         shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
         bound = f"; {FIELD_HELP[f.name]}" if f.name in FIELD_HELP else ""
-        parser.add_argument(flag, dest=f.name, type=_field_parser(tp), default=None,
+        parser.add_argument(flag, dest=f.name, type=field_parser(tp), default=None,
                             metavar=f.name.upper(), help=f"(default: {shown or 'from preset'}{bound})")
     return parser
 
@@ -569,47 +533,6 @@ def parse_args(argv: list[str] | None) -> tuple[TrainConfig, str | None]:
     """Parses flags into a resolved, validated config and the workdir (None: default)."""
     config, workdir, _ = parse_command(argv)
     return config, workdir
-
-
-def _from_jsonable(tp: Any, v: Any, name: str) -> Any:
-    """One JSON value as a field of type ``tp`` (the inverse of :func:`_jsonable`); a value of
-    another type is a ``TypeError`` naming the field."""
-    if typing.get_origin(tp) is tuple:
-        args = typing.get_args(tp)
-        if not isinstance(v, list) or (args[-1] is not Ellipsis and len(v) != len(args)):
-            raise TypeError(f"{name}: expected a list for {tp}, got {v!r}")
-        return tuple(_from_jsonable(args[0], x, name) for x in v)
-    if tp is float:
-        if isinstance(v, str) and v in ("inf", "-inf", "nan"):
-            return float(v)
-        if isinstance(v, (int, float)) and not isinstance(v, bool):
-            return float(v)
-    elif tp is int and isinstance(v, int) and not isinstance(v, bool):
-        return v
-    elif tp is bool and isinstance(v, bool):
-        return v
-    elif tp is str and isinstance(v, str):
-        return v
-    raise TypeError(f"{name}: expected {tp.__name__}, got {v!r}")
-
-
-def dataclass_to_json(config: Any) -> dict[str, Any]:
-    """A config dataclass as JSON values (tuples as lists, non-finite floats as strings)."""
-    return {f.name: _jsonable(getattr(config, f.name)) for f in dataclasses.fields(config)}
-
-
-def dataclass_from_json(cls: type, data: dict[str, Any]) -> Any:
-    """The inverse of :func:`dataclass_to_json` for the config dataclass ``cls`` (extra keys,
-    e.g. checkpoint markers, are ignored; a value of the wrong type is a ``TypeError`` naming
-    the field)."""
-    if not isinstance(data, dict):
-        raise TypeError(f"expected a JSON object, got {type(data).__name__}")
-    hints = typing.get_type_hints(cls)
-    values = {
-        f.name: _from_jsonable(hints[f.name], data[f.name], f.name)
-        for f in dataclasses.fields(cls) if f.name in data
-    }
-    return cls(**values)
 
 
 def from_json(data: dict[str, Any]) -> TrainConfig:

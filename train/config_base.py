@@ -1,11 +1,11 @@
-"""What the configs of the fine-tuning trainers (``train.disparity``, ``train.posenet``) share:
-fields in sections, the flags generated from the fields, the JSON round trip, and the checks of
-the loop's own knobs (:mod:`train.finetune`). Each trainer's config module declares its frozen
-dataclass on :class:`SectionedConfig` and adds its own checks.
+"""What every trainer's config shares, below the configs themselves: :class:`ConfigError`, the
+field parser of the flags (:func:`field_parser`), the JSON round trip
+(:func:`dataclass_to_json`, :func:`dataclass_from_json`) and the seed bound; and for the
+fine-tuning trainers (``train.disparity``, ``train.posenet``) fields in sections, the flags
+generated from the fields, and the checks of the loop's own knobs (:mod:`train.finetune`).
 
-The helpers of ``train.main``'s config (:func:`train.config.field_parser`,
-:func:`train.config.dataclass_to_json`, :func:`train.config.dataclass_from_json`) are used, not
-repeated.
+``train.main``'s config (:mod:`train.config`) and each fine-tuning trainer's config module are
+built on this one; it imports none of them.
 """
 
 from __future__ import annotations
@@ -20,15 +20,93 @@ from collections.abc import Callable
 from typing import Any, TypeVar
 
 from sand_jax.models import ModelSpecError, absolute_spec, check_spec
-from train.config import SEED_LIMIT, ConfigError, dataclass_from_json, dataclass_to_json, field_parser
 
-__all__ = ["SECTIONS", "ConfigError", "SectionedConfig", "absolute_paths", "build_parser", "check_model_fields",
-           "checker", "command_line", "dumps", "field", "validate_loop"]
+__all__ = ["SECTIONS", "SEED_LIMIT", "ConfigError", "SectionedConfig", "absolute_paths", "build_parser",
+           "check_model_fields", "checker", "command_line", "dataclass_from_json", "dataclass_to_json", "dumps",
+           "field", "field_parser", "validate_loop"]
 
 SECTIONS = ("model", "optim", "data", "run")
 
 C = TypeVar("C")
 Need = Callable[[bool, str, str], None]
+
+
+class ConfigError(ValueError):
+    """An impossible or unknown setting; the message names it."""
+
+
+def _jsonable(v):
+    if isinstance(v, tuple):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return str(v)  # 'inf', '-inf', 'nan': JSON has no such numbers
+    return v
+
+
+SEED_LIMIT = 2**32  # jax.random.key(seed) wraps seeds at 2**32: larger ones would repeat runs
+
+
+def field_parser(tp) -> Any:
+    """The argparse ``type=`` of a config field of type ``tp``: tuples as comma-separated
+    lists, bools as true/false (also 1/0, yes/no, on/off). Shared by every trainer's flags."""
+    return _field_parser(tp)
+
+
+def _field_parser(tp) -> Any:
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        conv = _field_parser(typing.get_args(tp)[0])  # tuple[int, int] and tuple[str, ...]
+        return lambda s: tuple(conv(x) for x in s.split(",") if x != "")
+    if tp is bool:
+        def parse_bool(s: str) -> bool:
+            if s.lower() in ("1", "true", "yes", "on"):
+                return True
+            if s.lower() in ("0", "false", "no", "off"):
+                return False
+            raise argparse.ArgumentTypeError(f"expected true/false, got {s!r}")
+        return parse_bool
+    return tp
+
+
+def _from_jsonable(tp: Any, v: Any, name: str) -> Any:
+    """One JSON value as a field of type ``tp`` (the inverse of :func:`_jsonable`); a value of
+    another type is a ``TypeError`` naming the field."""
+    if typing.get_origin(tp) is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(v, list) or (args[-1] is not Ellipsis and len(v) != len(args)):
+            raise TypeError(f"{name}: expected a list for {tp}, got {v!r}")
+        return tuple(_from_jsonable(args[0], x, name) for x in v)
+    if tp is float:
+        if isinstance(v, str) and v in ("inf", "-inf", "nan"):
+            return float(v)
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            return float(v)
+    elif tp is int and isinstance(v, int) and not isinstance(v, bool):
+        return v
+    elif tp is bool and isinstance(v, bool):
+        return v
+    elif tp is str and isinstance(v, str):
+        return v
+    raise TypeError(f"{name}: expected {tp.__name__}, got {v!r}")
+
+
+def dataclass_to_json(config: Any) -> dict[str, Any]:
+    """A config dataclass as JSON values (tuples as lists, non-finite floats as strings)."""
+    return {f.name: _jsonable(getattr(config, f.name)) for f in dataclasses.fields(config)}
+
+
+def dataclass_from_json(cls: type, data: dict[str, Any]) -> Any:
+    """The inverse of :func:`dataclass_to_json` for the config dataclass ``cls`` (extra keys,
+    e.g. checkpoint markers, are ignored; a value of the wrong type is a ``TypeError`` naming
+    the field)."""
+    if not isinstance(data, dict):
+        raise TypeError(f"expected a JSON object, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    values = {
+        f.name: _from_jsonable(hints[f.name], data[f.name], f.name)
+        for f in dataclasses.fields(cls) if f.name in data
+    }
+    return cls(**values)
 
 
 def field(section: str, default: Any) -> Any:

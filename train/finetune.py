@@ -50,7 +50,7 @@ from sand_jax import checkpoint as ckpt
 from sand_jax import models
 from sand_jax.atomic import write_text_atomic
 from train import rundir
-from train.config import ConfigError
+from train.config_base import ConfigError
 from train.rundir import METRICS_FILE, TrainingError
 from train.trainer import check_workdir, restore_run, trim_metrics
 

@@ -17,7 +17,7 @@ from sand_jax.atomic import write_text_atomic
 from sand_jax.checkpoint import KIND_PROGRAMS, NonFiniteStateError
 from sand_jax.cli import run_main
 from sand_jax.models import absolute_spec
-from train.config import ConfigError, dataclass_from_json, dataclass_to_json
+from train.config_base import ConfigError, dataclass_from_json, dataclass_to_json
 
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
