@@ -35,7 +35,7 @@ from sand_jax.data.loader import usable_record
 from sand_jax.data.record import DataError, PairRecord
 from train import main as train_main
 from train.config import ConfigError, TrainConfig, dumps, from_json, resolve, validate
-from train.trainer import CORRUPT_SUBDIR, prepare_workdir, restore_latest_intact, trim_metrics
+from train.rundir import CORRUPT_SUBDIR, prepare_workdir, restore_latest_intact, trim_metrics
 
 from test_error_paths import snapshot, tiny_variables
 

@@ -300,7 +300,7 @@ def train_and_evaluate(config: DisparityConfig, workdir: str | os.PathLike | Non
     to train on instead of the one ``config.data`` names. The rest as :func:`train.finetune.train`
     (which returns ``{'workdir', 'step', 'metrics', 'evaluation'}``)."""
     workdir = Path(workdir) if workdir is not None else default_workdir(config)
-    finetune.check_workdir(workdir)  # first: a workdir that cannot be written is refused before any work
+    rundir.check_workdir(workdir)  # first: a workdir that cannot be written is refused before any work
     if source is None:
         source = build_source(config)  # data paths are checked before anything is written
     check_source(source, config)

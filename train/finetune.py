@@ -16,7 +16,7 @@ A trainer describes its task, the loop does the rest:
 :func:`train` checks the run directory before its first write and never adopts another
 trainer's run (:func:`train.rundir.prepare_workdir` with the task's kind), resumes from the
 newest intact checkpoint (a damaged newer one is moved to ``corrupt_checkpoints/``, as
-``train.main`` does: :func:`train.trainer.restore_run`), trims ``metrics.jsonl`` to the restored
+``train.main`` does: :func:`train.rundir.restore_run`), trims ``metrics.jsonl`` to the restored
 step, stops on a non-finite loss (nothing of that step saved) and on non-finite state at a
 checkpoint (:class:`sand_jax.checkpoint.NonFiniteStateError`), logs a progress line and a
 ``metrics.jsonl`` line every ``log_every`` steps, checkpoints every ``checkpoint_every`` steps
@@ -51,8 +51,7 @@ from sand_jax import models
 from sand_jax.atomic import write_text_atomic
 from train import rundir
 from train.config_base import ConfigError
-from train.rundir import METRICS_FILE, TrainingError
-from train.trainer import check_workdir, restore_run, trim_metrics
+from train.rundir import METRICS_FILE, TrainingError, check_workdir, restore_run, trim_metrics
 
 __all__ = ["Branch", "ConfigHead", "Head", "Task", "load_branch", "make_steps", "run_keys", "train"]
 

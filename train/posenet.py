@@ -317,7 +317,7 @@ def train_and_evaluate(config: PoseNetConfig, workdir: str | os.PathLike | None 
     'test'}`` :class:`sand_jax.data.cambridge.PoseSplit` to use instead of the scene ``config``
     names. The rest as :func:`train.finetune.train` (``evaluation`` None when stopped early)."""
     workdir = Path(workdir) if workdir is not None else default_workdir(config)
-    finetune.check_workdir(workdir)  # first: a workdir that cannot be written is refused before any work
+    rundir.check_workdir(workdir)  # first: a workdir that cannot be written is refused before any work
     branch = load_features(config, finetune.run_keys(config.seed)[0])  # ConfigError before writing
     scene = ""
     if data is None:  # DataError before the run directory is written

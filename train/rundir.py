@@ -1,7 +1,9 @@
 """What the three trainers (``train.main``, ``train.disparity``, ``train.posenet``) share about
-their run directory and their command line: the config file that makes a rerun a resume (and
-names the run's kind, so no trainer adopts another's run), and the exit codes (0 done, 2 bad
-settings, data or checkpoints, 3 a non-finite loss or state)."""
+their run directory and their command line: the workdir check before any work
+(:func:`check_workdir`), the config file that makes a rerun a resume (and names the run's kind,
+so no trainer adopts another's run), the resume from the newest intact checkpoint
+(:func:`restore_run`) with ``metrics.jsonl`` trimmed to it (:func:`trim_metrics`), and the exit
+codes (0 done, 2 bad settings, data or checkpoints, 3 a non-finite loss or state)."""
 
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from sand_jax.atomic import write_text_atomic
+from sand_jax import checkpoint as ckpt
 from sand_jax.checkpoint import KIND_PROGRAMS, NonFiniteStateError
 from sand_jax.cli import run_main
 from sand_jax.models import absolute_spec
@@ -78,6 +81,94 @@ def prepare_workdir(config: Any, workdir: Path, *, what: str = "a sand-jax train
     except OSError as e:
         raise ConfigError(f"workdir: cannot create {workdir} ({e.strerror or e})") from None
     return False
+
+
+def check_workdir(workdir: Path) -> None:
+    """Refuses a workdir that cannot be created or written (under a file, or in a read-only
+    folder), before anything of the run is built or written."""
+    if workdir.exists() and not workdir.is_dir():
+        raise ConfigError(f"workdir: {workdir} exists and is not a directory")
+    ancestor = workdir.absolute()
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise ConfigError(f"workdir: cannot create {workdir}: {ancestor} is a file, not a folder")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise ConfigError(f"workdir: cannot create or write {workdir}: {ancestor} is not writable")
+
+
+CORRUPT_SUBDIR = "corrupt_checkpoints"
+
+
+def restore_latest_intact(workdir: Path, abstract_state: Any, log: Callable[[str], None]) -> tuple[int, Any]:
+    """``(step, state)`` of the newest checkpoint of ``workdir`` that restores and verifies
+    (``(0, None)`` when the run saved none). Newer damaged steps are moved, never deleted, to
+    ``workdir/corrupt_checkpoints/`` (so that the resumed run can save those steps again), each
+    with a warning naming it; when no step is intact nothing is moved and the run is refused."""
+    step, state, _ = restore_run(workdir, abstract_state, log)
+    return step, state
+
+
+def restore_run(
+    workdir: Path, abstract_state: Any, log: Callable[[str], None], *, move_damaged: bool = True
+) -> tuple[int, Any, dict[str, Any] | None]:
+    """:func:`restore_latest_intact`, also returning this process's data iterator state of the
+    restored step (None for a step saved without one). A step whose iterator state cannot be
+    read is damaged like one whose arrays cannot. ``move_damaged=False`` (processes other than
+    0) only reads, and warns."""
+    mngr = ckpt.manager(workdir, read_only=True)
+    try:
+        steps = sorted(mngr.all_steps(), reverse=True)
+        bad: list[tuple[int, str]] = []
+        data_state = None
+        for step in steps:
+            try:
+                state = ckpt.read_step(mngr, step, abstract_state)
+                data_state = ckpt.read_data_state(mngr, step)
+                break
+            except ckpt.CheckpointError as e:
+                bad.append((step, str(e)))
+        else:
+            state = None
+    finally:
+        mngr.close()
+    if not steps:
+        return 0, None, None
+    if state is None:
+        raise ckpt.CheckpointError(
+            f"workdir: no intact checkpoint in {workdir} (newest: {bad[0][1]}); nothing was changed "
+            f"— move the damaged steps out of {workdir / ckpt.CHECKPOINT_SUBDIR} to start afresh"
+        )
+    for step, why in bad:
+        if not move_damaged:
+            log(f"warning: checkpoint step {step} is damaged ({why}); process 0 moves it")
+            continue
+        target = workdir / CORRUPT_SUBDIR / str(step)
+        n = 1
+        while target.exists():
+            n += 1
+            target = workdir / CORRUPT_SUBDIR / f"{step}.{n}"
+        target.parent.mkdir(exist_ok=True)
+        os.replace(workdir / ckpt.CHECKPOINT_SUBDIR / str(step), target)
+        log(f"warning: checkpoint step {step} is damaged ({why}); moved it to {target}")
+    return int(steps[len(bad)]), state, data_state
+
+
+def trim_metrics(path: Path, step: int) -> None:
+    """Keeps the lines of ``metrics.jsonl`` up to the restored ``step`` (none when no checkpoint
+    was restored): the resumed run writes the later ones again, identically, so a run killed
+    between logging and saving leaves no duplicate. A line cut short by a kill is dropped."""
+    if not path.is_file():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            logged = json.loads(line)["step"]
+        except (ValueError, KeyError, TypeError):
+            continue
+        if step > 0 and isinstance(logged, int) and logged <= step:
+            kept.append(line)
+    write_text_atomic(path, "".join(k + "\n" for k in kept))
 
 
 def _stored_paths_read_here(saved: Any) -> Any:
