@@ -9,7 +9,7 @@ take the same MODEL strings:
 * ``random:N``: the network with random weights and N descriptor channels (``random:N:SEED``
   for another seed), the "random-init" baseline;
 * ``init:RUN``: the step-0 network of the training run ``RUN``, rebuilt from its config and
-  seed exactly as ``train.main`` initialised it (:mod:`sand_jax.evaluation.protocol`);
+  seed exactly as ``train.main`` initialised it (:func:`run_keys`, :func:`initial_variables`);
 * ``pretrained:NAME``: a model shipped inside the package (:mod:`sand_jax.pretrained`, e.g.
   ``pretrained:32D-GL``), its SHA-256 checked on load.
 
@@ -25,17 +25,20 @@ import dataclasses
 import functools
 import os
 import re
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import jax
+import numpy as np
 
 from sand_jax import checkpoint, pretrained
-from sand_jax.evaluation import protocol
+from sand_jax import strategies as strategies_lib
 from sand_jax._api import init, n_dims_of
 
-__all__ = ["ModelInfo", "ModelSpecError", "absolute_spec", "check_spec", "load_model_spec", "random_variables",
-           "split_label", "MODEL_HELP", "MAX_RANDOM_DIMS", "SEED_LIMIT"]
+__all__ = ["ModelInfo", "ModelSpecError", "absolute_spec", "channel_groups", "check_spec", "initial_variables",
+           "load_model_spec", "random_variables", "run_keys", "split_label", "MODEL_HELP", "MAX_RANDOM_DIMS",
+           "SEED_LIMIT"]
 
 MAX_RANDOM_DIMS = 4096  # random:N's N: a 512 x 512 dense map of 4096 channels already holds 4 GiB
 SEED_LIMIT = 2**32  # random:N:SEED's SEED: jax.random.key wraps larger seeds (repeating another's)
@@ -75,6 +78,42 @@ class ModelInfo:
     @property
     def n_dims(self) -> int:
         return sum(self.group_sizes)
+
+
+# Run identity: what a training run is, rebuilt from its seed and config alone (the trainer
+# starts from it, init:RUN and the evaluation of a run read it back).
+
+
+def channel_groups(config: Mapping[str, Any], n_dims: int) -> tuple[tuple[int, ...], tuple[str, ...]]:
+    """``(group sizes, strategy names)`` of a saved run config (one unnamed group when the
+    config names no strategies, or more than there are channels)."""
+    names = tuple(str(s) for s in config.get("strategies") or ())
+    if not names or len(names) > n_dims:
+        return (n_dims,), ()
+    return strategies_lib.split_channels(n_dims, len(names)), names
+
+
+def run_keys(seed: int) -> tuple[jax.Array, jax.Array]:
+    """``(init_key, step_key)`` of a run with ``seed`` (the step key is folded with the step
+    number inside the update step). ``seed`` must be in ``[0, 2**32)``: ``jax.random.key``
+    wraps larger seeds, which would silently repeat another run's keys."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**32:
+        raise ValueError(f"seed: must be an integer in [0, 2**32), got {seed!r}")
+    init_key, step_key = jax.random.split(jax.random.key(seed))
+    return init_key, step_key
+
+
+def initial_variables(key: jax.Array, n_dims: int, *, descriptor_init_scale: float = 1.0) -> dict[str, Any]:
+    """The network a run starts from: :func:`sand_jax.init`, with the final 1x1 kernel scaled by
+    ``descriptor_init_scale`` (so that initial descriptor distances are near the margins)."""
+    variables = init(key, n_dims)
+    if descriptor_init_scale != 1.0:
+        final = variables["params"]["final"]
+        variables["params"] = {
+            **variables["params"],
+            "final": {"kernel": final["kernel"] * descriptor_init_scale},
+        }
+    return variables
 
 
 def random_variables(n_dims: int, seed: int = 0) -> dict[str, Any]:
@@ -183,7 +222,7 @@ def load_model_spec(spec: str) -> tuple[dict[str, Any], ModelInfo]:
         except pretrained.PretrainedError as e:
             raise ModelSpecError(f"{spec}: {e}") from None
         n_dims = n_dims_of(variables)
-        sizes, names = protocol.channel_groups(config, n_dims)
+        sizes, names = channel_groups(config, n_dims)
         return variables, ModelInfo("pretrained", spec, f"pretrained {name}", config, sizes, names)
     path = Path(spec)
     if not path.exists():
@@ -195,7 +234,7 @@ def load_model_spec(spec: str) -> tuple[dict[str, Any], ModelInfo]:
         return variables, ModelInfo("torch", spec, path.stem, config, (n_dims,), ())
     variables, config = checkpoint.load(path)
     n_dims = n_dims_of(variables)
-    sizes, names = protocol.channel_groups(config, n_dims)
+    sizes, names = channel_groups(config, n_dims)
     run = path.absolute()
     label = (
         f"{run.parent.parent.name}@{run.name}"
@@ -219,7 +258,7 @@ def _initial_model(spec: str) -> tuple[dict[str, Any], ModelInfo]:
     except (KeyError, ValueError, TypeError) as e:
         raise ModelSpecError(f"{spec}: the run's config cannot be rebuilt ({type(e).__name__}: {e})") from None
     try:
-        init_key, _ = protocol.run_keys(seed)
+        init_key, _ = run_keys(seed)
     except ValueError as e:
         raise ModelSpecError(f"{spec}: the run's config cannot be rebuilt ({e})") from None
     start = stored.get("init_from") or ""
@@ -233,8 +272,8 @@ def _initial_model(spec: str) -> tuple[dict[str, Any], ModelInfo]:
                                  "no particular folder; load the network it started from instead")
         variables, _ = load_model_spec(start)
     else:
-        variables = protocol.initial_variables(init_key, n_dims, descriptor_init_scale=scale)
-    sizes, names = protocol.channel_groups(stored, n_dims)
+        variables = initial_variables(init_key, n_dims, descriptor_init_scale=scale)
+    sizes, names = channel_groups(stored, n_dims)
     config_row = {**stored, "step": 0}  # the network before its first update
     label = f"init of {run.absolute().name}"
     return variables, ModelInfo("init", spec, label, config_row, sizes, names)

@@ -5,15 +5,16 @@ import pytest
 
 from eval import common
 from eval import distances as distances_script
-from sand_jax import checkpoint
+from sand_jax import checkpoint, models
 from sand_jax.evaluation import protocol
 from sand_jax.data.homography import HomographyPairs
 
 
 def test_channel_groups_of_saved_configs():
-    assert protocol.channel_groups({"strategies": ["G", "I", "L"]}, 32) == ((11, 11, 10), ("G", "I", "L"))
-    assert protocol.channel_groups({}, 8) == ((8,), ())
-    assert protocol.channel_groups({"strategies": ["G"] * 9}, 8) == ((8,), ())  # more groups than channels
+    # A run's identity lives in sand_jax.models; the protocol scores runs grouped by it.
+    assert models.channel_groups({"strategies": ["G", "I", "L"]}, 32) == ((11, 11, 10), ("G", "I", "L"))
+    assert models.channel_groups({}, 8) == ((8,), ())
+    assert models.channel_groups({"strategies": ["G"] * 9}, 8) == ((8,), ())  # more groups than channels
 
 
 def test_source_sets_use_the_evaluation_seed_not_the_training_one():

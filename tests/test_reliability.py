@@ -27,8 +27,7 @@ import pytest
 from hypothesis import given, settings
 
 import sand_jax
-from sand_jax import checkpoint, losses, mining
-from sand_jax.evaluation import protocol
+from sand_jax import checkpoint, losses, mining, models
 from sand_jax.checkpoint import CheckpointError
 from sand_jax.data import formats
 from sand_jax.data.loader import usable_record
@@ -314,7 +313,7 @@ def test_out_of_range_values_are_refused(overrides, field):
 def test_the_seed_range_is_that_of_jax_keys():
     validate(dataclasses.replace(resolve(TrainConfig()), seed=2**32 - 1))
     with pytest.raises(ValueError, match="seed"):
-        protocol.run_keys(2**32)
+        models.run_keys(2**32)
 
 
 # --------------------------------------------------------------------------------------------
@@ -529,8 +528,8 @@ def test_init_of_a_run_with_inf_grad_clip(tmp_path):
     variables["params"]["final"]["kernel"] = np.zeros((1, 1, 8, 8), np.float32)
     checkpoint.save(tmp_path / "run", variables, config, step=2)
     model = common.load_model(f"init:{tmp_path / 'run'}")
-    init_key, _ = protocol.run_keys(3)
-    want = protocol.initial_variables(init_key, 8, descriptor_init_scale=config["descriptor_init_scale"])
+    init_key, _ = models.run_keys(3)
+    want = models.initial_variables(init_key, 8, descriptor_init_scale=config["descriptor_init_scale"])
     np.testing.assert_array_equal(model.variables["params"]["final"]["kernel"],
                                   want["params"]["final"]["kernel"])
 

@@ -304,7 +304,7 @@ def train_and_evaluate(config: DisparityConfig, workdir: str | os.PathLike | Non
     if source is None:
         source = build_source(config)  # data paths are checked before anything is written
     check_source(source, config)
-    branch = load_features(config, finetune.run_keys(config.seed)[0])
+    branch = load_features(config, finetune.branch_and_head_keys(config.seed)[0])
     return finetune.train(DisparityTask(config, source, branch), workdir, log=log, stop_after=stop_after,
                           compiler_options=compiler_options)
 

@@ -53,7 +53,7 @@ from train import rundir
 from train.config_base import ConfigError
 from train.rundir import METRICS_FILE, TrainingError, check_workdir, restore_run, trim_metrics
 
-__all__ = ["Branch", "ConfigHead", "Head", "Task", "load_branch", "make_steps", "run_keys", "train"]
+__all__ = ["Branch", "ConfigHead", "Head", "Task", "branch_and_head_keys", "load_branch", "make_steps", "train"]
 
 PHASES = ("frozen", "finetune")
 
@@ -82,7 +82,7 @@ class Branch(NamedTuple):
         return sum(self.group_sizes) if self.variables is not None else 3
 
 
-def run_keys(seed: int) -> tuple[jax.Array, jax.Array]:
+def branch_and_head_keys(seed: int) -> tuple[jax.Array, jax.Array]:
     """``(branch_key, head_key)`` of a run: ``random:N`` draws the branch with the first, the
     head is initialised with the second."""
     branch_key, head_key = jax.random.split(jax.random.key(seed))
@@ -355,7 +355,7 @@ def train(
     resumed = rundir.prepare_workdir(config, workdir, what=task.what, kind=task.kind)
     init_state, frozen_step, finetune_step = make_steps(task.head, branch.group_sizes, branch.l2_normalize,
                                                         tuple(compiler_options))
-    _, head_key = run_keys(config.seed)
+    _, head_key = branch_and_head_keys(config.seed)
     # Committed to the device, as a restored state is: both then hit one compiled step.
     state = jax.device_put(init_state(head_key, branch.variables, task.extra_state), jax.devices()[0])
     start = 0

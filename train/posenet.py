@@ -318,7 +318,7 @@ def train_and_evaluate(config: PoseNetConfig, workdir: str | os.PathLike | None 
     names. The rest as :func:`train.finetune.train` (``evaluation`` None when stopped early)."""
     workdir = Path(workdir) if workdir is not None else default_workdir(config)
     rundir.check_workdir(workdir)  # first: a workdir that cannot be written is refused before any work
-    branch = load_features(config, finetune.run_keys(config.seed)[0])  # ConfigError before writing
+    branch = load_features(config, finetune.branch_and_head_keys(config.seed)[0])  # ConfigError before writing
     scene = ""
     if data is None:  # DataError before the run directory is written
         data, scene = load_data(config, log), str(scene_folder(config).absolute())

@@ -12,7 +12,6 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 import sand_jax
 from sand_jax import losses, mining, models
-from sand_jax.evaluation import protocol
 from sand_jax.hard_negatives import hardest_negatives
 from sand_jax.nn.network import DEFAULT_PADDING
 from sand_jax.nn.precision import compiler_options
@@ -65,18 +64,18 @@ def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
 
 
 def seed_keys(config: TrainConfig) -> tuple[jax.Array, jax.Array]:
-    """``(init_key, step_key)`` of a run, both from its seed (:func:`sand_jax.evaluation.protocol.run_keys`)."""
-    return protocol.run_keys(config.seed)
+    """``(init_key, step_key)`` of a run, both from its seed (:func:`sand_jax.models.run_keys`)."""
+    return models.run_keys(config.seed)
 
 
 def initial_variables(config: TrainConfig, key: jax.Array | None = None) -> dict[str, Any]:
     """The network a run starts from (``key``: the run's init key by default): random, or the
-    variables of the MODEL ``config.init_from`` names (:func:`sand_jax.evaluation.protocol.initial_variables`)."""
+    variables of the MODEL ``config.init_from`` names (:func:`sand_jax.models.initial_variables`)."""
     if config.init_from:
         return start_from_model(config.init_from, config.n_dims)
     if key is None:
         key, _ = seed_keys(config)
-    return protocol.initial_variables(key, config.n_dims, descriptor_init_scale=config.descriptor_init_scale)
+    return models.initial_variables(key, config.n_dims, descriptor_init_scale=config.descriptor_init_scale)
 
 
 def start_from_model(spec: str, n_dims: int) -> dict[str, Any]:

@@ -9,9 +9,11 @@ the same measurement; they are, by construction, because all of them take from h
   and homography pairs of the held-out photos (:func:`middlebury_set`, :func:`homography_set`,
   :func:`heldout_sets`);
 - the dense function of a run (:func:`dense_function`): what the loss saw, i.e. per-group unit
-  descriptors when the run trained with ``l2_normalize``;
-- a run's channel groups (:func:`channel_groups`) and its step-0 network
-  (:func:`run_keys`, :func:`initial_variables`), rebuilt from its seed and config alone.
+  descriptors when the run trained with ``l2_normalize``.
+
+A run's identity (its channel groups and its step-0 network, rebuilt from its seed and config
+alone) is :mod:`sand_jax.models`' (:func:`~sand_jax.models.channel_groups`,
+:func:`~sand_jax.models.run_keys`, :func:`~sand_jax.models.initial_variables`).
 """
 
 from __future__ import annotations
@@ -22,8 +24,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from sand_jax import strategies as strategies_lib
-from sand_jax._api import features, init, normalize_groups
+from sand_jax._api import features, normalize_groups
 from sand_jax.data.homography import HomographyPairs
 from sand_jax.data.middlebury import MiddleburySource, middlebury_pairs
 from sand_jax.data.photos import HELDOUT_PHOTOS
@@ -35,14 +36,11 @@ __all__ = [
     "EVAL_SEED",
     "HOMOGRAPHY_EVAL_HW",
     "MIDDLEBURY_SCALE",
-    "channel_groups",
     "dense_function",
     "heldout_sets",
     "homography_set",
-    "initial_variables",
     "middlebury_all_gt_set",
     "middlebury_set",
-    "run_keys",
     "score",
     "source_set",
 ]
@@ -109,38 +107,6 @@ def dense_function(
         return np.asarray(d, np.float32)
 
     return dense
-
-
-def channel_groups(config: Mapping[str, Any], n_dims: int) -> tuple[tuple[int, ...], tuple[str, ...]]:
-    """``(group sizes, strategy names)`` of a saved run config (one unnamed group when the
-    config names no strategies, or more than there are channels)."""
-    names = tuple(str(s) for s in config.get("strategies") or ())
-    if not names or len(names) > n_dims:
-        return (n_dims,), ()
-    return strategies_lib.split_channels(n_dims, len(names)), names
-
-
-def run_keys(seed: int) -> tuple[jax.Array, jax.Array]:
-    """``(init_key, step_key)`` of a run with ``seed`` (the step key is folded with the step
-    number inside the update step). ``seed`` must be in ``[0, 2**32)``: ``jax.random.key``
-    wraps larger seeds, which would silently repeat another run's keys."""
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**32:
-        raise ValueError(f"seed: must be an integer in [0, 2**32), got {seed!r}")
-    init_key, step_key = jax.random.split(jax.random.key(seed))
-    return init_key, step_key
-
-
-def initial_variables(key: jax.Array, n_dims: int, *, descriptor_init_scale: float = 1.0) -> dict[str, Any]:
-    """The network a run starts from: :func:`sand_jax.init`, with the final 1x1 kernel scaled by
-    ``descriptor_init_scale`` (so that initial descriptor distances are near the margins)."""
-    variables = init(key, n_dims)
-    if descriptor_init_scale != 1.0:
-        final = variables["params"]["final"]
-        variables["params"] = {
-            **variables["params"],
-            "final": {"kernel": final["kernel"] * descriptor_init_scale},
-        }
-    return variables
 
 
 def score(
