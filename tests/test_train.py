@@ -1,17 +1,11 @@
 """Training end to end on tiny crops: real steps, checkpoints, exact resume, refusals, errors.
 
 All runs here share one config of the update step (only bookkeeping differs), so the step is
-compiled once for the whole module. The two-device run needs two XLA host devices, which can only
-be asked for before JAX starts its CPU backend (``chex.set_n_cpu_devices``); this process has
-started it long before, so that test runs in a fresh Python process.
+compiled once for the whole module. The two-device run is in test_train_devices.py.
 """
 
 import json
-import os
 import shutil
-import subprocess
-import sys
-import textwrap
 from pathlib import Path
 
 import chex
@@ -28,7 +22,6 @@ from train.trainer import TrainingError, train_and_evaluate
 
 TINY = dict(preset="32D-GL", data="photos", crop_hw=(32, 32), positives=64, min_positives=8, negatives=4, steps=4,
             log_every=1, checkpoint_every=2, eval_points=0, warmup_steps=1)
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def tiny_config(**overrides) -> TrainConfig:
@@ -177,43 +170,6 @@ def test_every_preset_resolves():
         assert sum(config.group_sizes) == config.n_dims
     assert resolve(TrainConfig(preset="3D-GL")).n_dims == 6
     assert resolve(TrainConfig(preset="32D-GIL")).group_sizes == (11, 11, 10)
-
-
-def test_two_devices_give_the_same_trajectory_as_one():
-    # A fresh process: set_n_cpu_devices must run before JAX starts its CPU backend (here it
-    # raises RuntimeError once any JAX operation has run, as in this pytest process).
-    script = textwrap.dedent(
-        """
-        import chex
-        chex.set_n_cpu_devices(2)  # sets XLA_FLAGS before the first JAX operation
-        import json, sys, tempfile
-        from train.config import TrainConfig, resolve
-        from train.trainer import train_and_evaluate
-        import jax
-        assert jax.device_count() == 2, jax.devices()
-        out = {}
-        for devices in (1, 2):
-            cfg = resolve(TrainConfig(data="photos", crop_hw=(32, 32), positives=32, min_positives=8,
-                                      negatives=2, steps=2, batch_size=2, devices=devices,
-                                      log_every=1, checkpoint_every=2, eval_points=0))
-            with tempfile.TemporaryDirectory() as d:
-                train_and_evaluate(cfg, d + "/run", log=lambda s: None)
-                out[devices] = [json.loads(l)["loss"]
-                                for l in open(d + "/run/metrics.jsonl").read().splitlines()]
-        print(json.dumps(out))
-        """
-    )
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                          env=env, cwd=ROOT, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
-    # Same parameters, same global batch: the first step agrees to float rounding (the BN and
-    # loss reductions are summed in another order across devices).
-    chex.assert_trees_all_close(out["2"][0], out["1"][0], rtol=1e-5)
-    # Adam divides by sqrt(v) + 1e-8, which turns that rounding in near-zero gradients into
-    # lr-sized updates of different sign, so the next step agrees to a looser tolerance.
-    chex.assert_trees_all_close(out["2"][1], out["1"][1], rtol=5e-3)
 
 
 def test_the_command_line_trains_on_a_synthetic_kitti_sequence(tmp_path, capsys):
