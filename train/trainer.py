@@ -428,9 +428,11 @@ def train_and_evaluate(
     if final_step >= config.steps and config.eval_points > 0 and primary:
         variables = jax.tree.map(_local, state["variables"])
         evaluation = heldout.evaluate_heldout(variables, config, log=log)
-        # The same scores for this run's own random initialisation (step 0), the baseline a
-        # recipe has to beat: the random SAND network already separates matches well.
-        log("the initial (random) network of this run:")
+        # The same scores for this run's own step-0 network, the baseline a recipe has to beat:
+        # its random initialisation (which already separates matches well) or the network
+        # --init-from names.
+        start = f"--init-from {config.init_from}" if config.init_from else "random"
+        log(f"the initial network of this run ({start}):")
         evaluation["initial"] = heldout.evaluate_heldout(
             jax.device_get(step_lib.initial_variables(config, init_key)), config, log=log
         )
