@@ -37,7 +37,7 @@ from sand_jax import evaluation
 
 from sand_jax.evaluation import protocol
 from sand_jax import models as models_lib
-from sand_jax.atomic import atomic_path, write_text_atomic
+from sand_jax.atomic import atomic_path, folder_obstacle, write_text_atomic
 from sand_jax.cli import guard
 from sand_jax.data.formats import read_image
 from sand_jax.data.photos import HELDOUT_PHOTOS, TRAIN_PHOTOS
@@ -340,16 +340,14 @@ def check_out(out_dir: str | None) -> None:
     before any evaluation runs."""
     if not out_dir:
         return
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise EvalError(f"--out {out_dir}: exists and is not a folder")
-    ancestor = out.absolute()
-    while not ancestor.exists():
-        ancestor = ancestor.parent
-    if not ancestor.is_dir():
-        raise EvalError(f"--out {out_dir}: cannot be created: {ancestor} is a file")
-    if not os.access(ancestor, os.W_OK | os.X_OK):
-        raise EvalError(f"--out {out_dir}: cannot be created or written: {ancestor} is not writable")
+    obstacle = folder_obstacle(out_dir)
+    if obstacle:
+        kind, where = obstacle
+        raise EvalError({
+            "file": f"--out {out_dir}: exists and is not a folder",
+            "under_file": f"--out {out_dir}: cannot be created: {where} is a file",
+            "read_only": f"--out {out_dir}: cannot be created or written: {where} is not writable",
+        }[kind])
 
 
 def write_atomically(path: str | os.PathLike, write: Callable[[str], Any]) -> None:

@@ -15,7 +15,7 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-__all__ = ["atomic_path", "write_bytes_atomic", "write_text_atomic"]
+__all__ = ["atomic_path", "folder_obstacle", "write_bytes_atomic", "write_text_atomic"]
 
 TEMP_SUFFIX = ".partial"
 
@@ -67,3 +67,22 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
         raise TypeError(f"text must be a str; got {type(text).__name__}")
     with atomic_path(path) as tmp:
         Path(tmp).write_text(text)
+
+
+def folder_obstacle(path: str | os.PathLike) -> tuple[str, Path] | None:
+    """Why ``path`` cannot be (or become) a folder this process writes into, checked before
+    anything is written: ``("file", path)`` it exists and is not a folder, ``("under_file",
+    ancestor)`` its nearest existing ancestor is a file, ``("read_only", ancestor)`` that
+    ancestor is not writable; None where nothing stands in the way. The callers word the
+    refusal (their flag, their error type)."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        return "file", path
+    ancestor = path.absolute()
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        return "under_file", ancestor
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        return "read_only", ancestor
+    return None

@@ -5,7 +5,7 @@ import stat
 
 import pytest
 
-from sand_jax.atomic import atomic_path, write_bytes_atomic, write_text_atomic
+from sand_jax.atomic import atomic_path, folder_obstacle, write_bytes_atomic, write_text_atomic
 
 
 def test_new_content_arrives_whole_with_a_plain_files_mode(tmp_path):
@@ -48,3 +48,22 @@ def test_bad_arguments_are_refused_before_any_file_is_made(tmp_path):
     with pytest.raises(FileNotFoundError):  # the folder must exist
         write_text_atomic(tmp_path / "missing" / "a", "x")
     assert os.listdir(tmp_path) == []
+
+
+def test_folder_obstacle_names_what_stands_in_the_way(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("mine")
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    assert folder_obstacle(tmp_path / "new" / "deeper") is None  # creatable
+    assert folder_obstacle(tmp_path) is None  # an existing writable folder
+    assert folder_obstacle(blocker) == ("file", blocker)
+    assert folder_obstacle(blocker / "sub" / "x") == ("under_file", blocker)
+    locked.chmod(stat.S_IRUSR | stat.S_IXUSR)
+    try:
+        if os.access(locked, os.W_OK):  # root writes anywhere: no read-only case to see
+            pytest.skip("this user can write into read-only folders")
+        assert folder_obstacle(locked / "out") == ("read_only", locked)
+    finally:
+        locked.chmod(stat.S_IRWXU)
+    assert blocker.read_text() == "mine"

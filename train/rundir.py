@@ -15,7 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from sand_jax.atomic import write_text_atomic
+from sand_jax.atomic import folder_obstacle, write_text_atomic
 from sand_jax import checkpoint as ckpt
 from sand_jax.checkpoint import KIND_PROGRAMS, NonFiniteStateError
 from sand_jax.cli import run_main
@@ -86,15 +86,14 @@ def prepare_workdir(config: Any, workdir: Path, *, what: str = "a sand-jax train
 def check_workdir(workdir: Path) -> None:
     """Refuses a workdir that cannot be created or written (under a file, or in a read-only
     folder), before anything of the run is built or written."""
-    if workdir.exists() and not workdir.is_dir():
-        raise ConfigError(f"workdir: {workdir} exists and is not a directory")
-    ancestor = workdir.absolute()
-    while not ancestor.exists():
-        ancestor = ancestor.parent
-    if not ancestor.is_dir():
-        raise ConfigError(f"workdir: cannot create {workdir}: {ancestor} is a file, not a folder")
-    if not os.access(ancestor, os.W_OK | os.X_OK):
-        raise ConfigError(f"workdir: cannot create or write {workdir}: {ancestor} is not writable")
+    obstacle = folder_obstacle(workdir)
+    if obstacle:
+        kind, where = obstacle
+        raise ConfigError({
+            "file": f"workdir: {workdir} exists and is not a directory",
+            "under_file": f"workdir: cannot create {workdir}: {where} is a file, not a folder",
+            "read_only": f"workdir: cannot create or write {workdir}: {where} is not writable",
+        }[kind])
 
 
 CORRUPT_SUBDIR = "corrupt_checkpoints"

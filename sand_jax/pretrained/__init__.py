@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from sand_jax.atomic import write_bytes_atomic
+from sand_jax.atomic import folder_obstacle, write_bytes_atomic
 
 __all__ = ["PretrainedError", "WEIGHTS_DIR", "available", "card", "check_destination", "load", "pack"]
 
@@ -289,15 +289,14 @@ def check_destination(
     card (or shard) without ``overwrite``."""
     out = Path(out_dir)
     meta = _paths(name, out)
-    if out.exists() and not out.is_dir():
-        raise PretrainedError(f"{out}: exists and is not a folder: nothing written")
-    ancestor = out.absolute()
-    while not ancestor.exists():
-        ancestor = ancestor.parent
-    if not ancestor.is_dir():
-        raise PretrainedError(f"{out}: cannot be created: {ancestor} is a file: nothing written")
-    if not os.access(ancestor, os.W_OK | os.X_OK):
-        raise PretrainedError(f"{out}: cannot be written: {ancestor} is not writable: nothing written")
+    obstacle = folder_obstacle(out)
+    if obstacle:
+        kind, where = obstacle
+        raise PretrainedError({
+            "file": f"{out}: exists and is not a folder: nothing written",
+            "under_file": f"{out}: cannot be created: {where} is a file: nothing written",
+            "read_only": f"{out}: cannot be written: {where} is not writable: nothing written",
+        }[kind])
     paths = [meta, *(out / f for f in shards)]
     for path in paths:
         if path.is_dir() or (path.is_symlink() and not path.exists()):
