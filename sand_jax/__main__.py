@@ -197,12 +197,21 @@ def _export_batch(dims: str | None, batch: int | None) -> int | None:
     return 1 if batch is None else batch
 
 
+def _padding(args: argparse.Namespace, error: type[Exception]) -> int:
+    """``--padding`` (the default where not given), refused as ``error`` outside 0..MAX_PADDING."""
+    padding = DEFAULT_PADDING if args.padding is None else args.padding
+    if not 0 <= padding <= MAX_PADDING:
+        raise error(f"--padding must be 0..{MAX_PADDING}, got {padding}")
+    return padding
+
+
 def _export(args: argparse.Namespace) -> int:
     if not args.onnx and not args.stablehlo:
         return _fail("export", "nothing to write: pass --onnx OUT.onnx and/or --stablehlo OUT")
-    padding = DEFAULT_PADDING if args.padding is None else args.padding
-    if not 0 <= padding <= MAX_PADDING:
-        return _fail("export", f"--padding must be 0..{MAX_PADDING}, got {padding}")
+    try:
+        padding = _padding(args, ValueError)
+    except ValueError as e:
+        return _fail("export", str(e))
     targets = [p for p in (args.onnx, args.stablehlo) if p]
     try:
         batch = _export_batch(args.dims, args.batch)
@@ -230,10 +239,8 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _describe(args: argparse.Namespace) -> int:
-    padding = DEFAULT_PADDING if args.padding is None else args.padding
     try:
-        if not 0 <= padding <= MAX_PADDING:
-            raise describe.DescribeError(f"--padding must be 0..{MAX_PADDING}, got {padding}")
+        padding = _padding(args, describe.DescribeError)
         options = describe.Options(
             half=args.half, stride=args.stride, keypoints=args.keypoints, detector=args.detector,
             tile=args.tile, batch_size=args.batch_size, padding=padding,
@@ -269,10 +276,8 @@ def _describe(args: argparse.Namespace) -> int:
 
 def _match(args: argparse.Namespace) -> int:
     start = time.perf_counter()
-    padding = DEFAULT_PADDING if args.padding is None else args.padding
     try:
-        if not 0 <= padding <= MAX_PADDING:
-            raise match.MatchError(f"--padding must be 0..{MAX_PADDING}, got {padding}")
+        padding = _padding(args, match.MatchError)
         options = match.MatchOptions(
             detector=args.detector, keypoints=args.keypoints, stride=args.stride, matcher=args.matcher,
             ratio=args.ratio, model=args.fit, estimator=args.estimator, threshold=args.threshold,

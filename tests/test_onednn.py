@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import platform
-import stat
 import subprocess
 import sys
 import warnings
@@ -17,6 +16,7 @@ import pytest
 import sand_jax
 from sand_jax import _native
 from sand_jax.nn import conv, onednn
+from fake_compiler import copying_cxx
 
 # The oneDNN wheels exist for x86-64 Linux only; there (CI included) the custom
 # calls must build, so a broken build fails here instead of silently falling back.
@@ -282,24 +282,13 @@ def test_float32_gpu_lowering_keeps_xla_convolutions():
     assert "sand_onednn" not in text and "stablehlo.convolution" in text
 
 
-# Stands in for the C++ compiler in the cache tests below: "builds" by copying the library this
-# test process already built with the real compiler to the -o path, so that a rebuild takes no
-# compile time (the real compile is what every other test here loads).
-_COPYING_CXX = """#!/bin/sh
-while [ $# -gt 0 ]; do
-  if [ "$1" = -o ]; then cp "$SAND_TEST_GOOD_LIBRARY" "$2"; exit 0; fi
-  shift
-done
-exit 1
-"""
+# The cache tests below build with tests/fake_compiler.py's copying compiler (no compile time).
 
 
 def damaged_cache_env(tmp_path, good: str) -> dict[str, str]:
     """The environment of a process whose cache is ``tmp_path/cache`` and whose compiler copies
     ``good`` (a library built with the real compiler)."""
-    cxx = tmp_path / "copying-cxx"
-    cxx.write_text(_COPYING_CXX)
-    cxx.chmod(cxx.stat().st_mode | stat.S_IXUSR)
+    cxx = copying_cxx(tmp_path)
     return {**os.environ, "CXX": str(cxx), "SAND_JAX_CACHE": str(tmp_path / "cache"),
             "SAND_TEST_GOOD_LIBRARY": good, "JAX_PLATFORMS": "cpu"}
 

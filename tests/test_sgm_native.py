@@ -13,7 +13,6 @@ cached library rebuilt, not loaded (F4).
 from __future__ import annotations
 
 import os
-import stat
 import subprocess
 import sys
 import warnings
@@ -30,6 +29,7 @@ from test_sgm import (
 )
 
 from sand_jax import _native, sgm, sgm_cpu, stereo
+from fake_compiler import copying_cxx
 
 # On Linux (CI included) the kernels must build: a broken build fails here instead of silently
 # falling back to the scan path.
@@ -215,13 +215,6 @@ def test_bilateral_in_c_equals_numpy_bit_for_bit_and_the_loop_reference():
 # ------------------------------------------------------------- no compiler; a damaged cache
 
 
-_COPYING_CXX = """#!/bin/sh
-while [ $# -gt 0 ]; do
-  if [ "$1" = -o ]; then cp "$SAND_TEST_GOOD_LIBRARY" "$2"; exit 0; fi
-  shift
-done
-exit 1
-"""
 
 _SCRIPT = """
 import sys, numpy as np
@@ -255,9 +248,7 @@ def test_without_a_compiler_and_with_a_truncated_library(tmp_path):
     np.testing.assert_array_equal(got, want)
 
     good = sgm_cpu._build()
-    cxx = tmp_path / "copying-cxx"
-    cxx.write_text(_COPYING_CXX)
-    cxx.chmod(cxx.stat().st_mode | stat.S_IXUSR)
+    cxx = copying_cxx(tmp_path)
     env = {"CXX": str(cxx), "SAND_JAX_CACHE": str(tmp_path / "cache"), "SAND_TEST_GOOD_LIBRARY": str(good)}
     with pytest.MonkeyPatch.context() as mp:
         for k, v in env.items():
