@@ -18,6 +18,8 @@ from sand_jax._api import (
     normalize_groups,
     prepare_images,
     sample,
+    standardizes_input,
+    with_input_standardization,
 )
 from sand_jax.nn.network import SandBranch
 from sand_jax.strategies import PRESETS, STRATEGIES, Preset, Strategy, preset
@@ -57,11 +59,13 @@ __all__ = [
     "pretrained",
     "sample",
     "sgm",
+    "standardizes_input",
     "stereo",
     "strategies",
     "tiling",
     "torch_weights",
     "visualize",
+    "with_input_standardization",
 ]
 
 

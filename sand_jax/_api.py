@@ -10,8 +10,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from sand_jax.nn.conv import DEFAULT_CONV_IMPL, check_impl
-from sand_jax.nn.inputs import VALUE_TOLERANCE, check_values, n_dims_of, prepare_images  # noqa: F401 (re-exported)
-from sand_jax.nn.network import BN_MOMENTUM, DEFAULT_PADDING, SandBranch
+from sand_jax.nn.inputs import (  # noqa: F401 (re-exported)
+    VALUE_TOLERANCE, check_values, n_dims_of, prepare_images, standardizes_input,
+)
+from sand_jax.nn.network import BN_MOMENTUM, DEFAULT_PADDING, INPUT_MEAN, INPUT_STD, SandBranch
 from sand_jax.nn.precision import compute_dtype
 from sand_jax.tiling import features_tiled
 
@@ -28,14 +30,18 @@ def _module(
     conv_impl: str = DEFAULT_CONV_IMPL,
     dtype: str = "float32",
 ) -> SandBranch:
-    """The module that matches ``variables`` (n_dims is read off the final kernel)."""
+    """The module that matches ``variables`` (n_dims is read off the final kernel, input
+    standardisation from the presence of ``params['input_norm']``)."""
     return SandBranch(
         n_dims=n_dims_of(variables), padding=padding, bn_momentum=bn_momentum,
         conv_impl=check_impl(conv_impl), dtype=compute_dtype(dtype),
+        standardize_input=standardizes_input(variables),
     )
 
 
-def init(key: jax.Array, n_dims: int = 32, *, padding: int = DEFAULT_PADDING) -> Variables:
+def init(
+    key: jax.Array, n_dims: int = 32, *, padding: int = DEFAULT_PADDING, standardize_input: bool = False
+) -> Variables:
     """Random variables for one SAND branch.
 
     Args:
@@ -43,6 +49,9 @@ def init(key: jax.Array, n_dims: int = 32, *, padding: int = DEFAULT_PADDING) ->
       n_dims: descriptor channels.
       padding: the zero border of the network; the variables do not depend on it, so pass
         the same value to :func:`features` and :func:`apply_train`.
+      standardize_input: add the input standardisation layer (beyond the paper:
+        :class:`~sand_jax.nn.network.InputStandardization`, ``params['input_norm']``); every
+        other variable is the same draw either way.
 
     Returns:
       ``{'params': ..., 'batch_stats': ...}``, a plain pytree of float32 arrays
@@ -50,7 +59,18 @@ def init(key: jax.Array, n_dims: int = 32, *, padding: int = DEFAULT_PADDING) ->
     """
     if int(n_dims) < 1:
         raise ValueError(f"n_dims must be positive, got {n_dims}")
-    return dict(_jitted_init(int(n_dims), int(padding))(key))
+    variables = dict(_jitted_init(int(n_dims), int(padding))(key))
+    return with_input_standardization(variables) if standardize_input else variables
+
+
+def with_input_standardization(variables: Variables) -> Variables:
+    """``variables`` with the input standardisation layer at its initial values
+    (:data:`~sand_jax.nn.network.INPUT_STD`, :data:`~sand_jax.nn.network.INPUT_MEAN`), or
+    unchanged when they hold one already; every other array is shared, not copied."""
+    if standardizes_input(variables):
+        return variables
+    layer = {"scale": jnp.asarray(INPUT_STD, jnp.float32), "bias": jnp.asarray(INPUT_MEAN, jnp.float32)}
+    return {**variables, "params": {**variables["params"], "input_norm": layer}}
 
 
 @functools.lru_cache(maxsize=16)

@@ -34,7 +34,7 @@ import numpy as np
 
 from sand_jax import checkpoint, pretrained
 from sand_jax import strategies as strategies_lib
-from sand_jax._api import init, n_dims_of
+from sand_jax._api import init, n_dims_of, with_input_standardization
 
 __all__ = ["ModelInfo", "ModelSpecError", "absolute_spec", "channel_groups", "check_spec", "initial_variables",
            "load_model_spec", "random_variables", "run_keys", "split_label", "MODEL_HELP", "MAX_RANDOM_DIMS",
@@ -103,10 +103,13 @@ def run_keys(seed: int) -> tuple[jax.Array, jax.Array]:
     return init_key, step_key
 
 
-def initial_variables(key: jax.Array, n_dims: int, *, descriptor_init_scale: float = 1.0) -> dict[str, Any]:
-    """The network a run starts from: :func:`sand_jax.init`, with the final 1x1 kernel scaled by
+def initial_variables(
+    key: jax.Array, n_dims: int, *, descriptor_init_scale: float = 1.0, standardize_input: bool = False
+) -> dict[str, Any]:
+    """The network a run starts from: :func:`sand_jax.init` (with its input standardisation
+    layer when ``standardize_input``), with the final 1x1 kernel scaled by
     ``descriptor_init_scale`` (so that initial descriptor distances are near the margins)."""
-    variables = init(key, n_dims)
+    variables = init(key, n_dims, standardize_input=standardize_input)
     if descriptor_init_scale != 1.0:
         final = variables["params"]["final"]
         variables["params"] = {
@@ -271,8 +274,11 @@ def _initial_model(spec: str) -> tuple[dict[str, Any], ModelInfo]:
             raise ModelSpecError(f"{spec}: the run starts from the relative path {start!r}, which names "
                                  "no particular folder; load the network it started from instead")
         variables, _ = load_model_spec(start)
+        if stored.get("standardize_input"):
+            variables = with_input_standardization(variables)
     else:
-        variables = initial_variables(init_key, n_dims, descriptor_init_scale=scale)
+        variables = initial_variables(init_key, n_dims, descriptor_init_scale=scale,
+                                      standardize_input=bool(stored.get("standardize_input")))
     sizes, names = channel_groups(stored, n_dims)
     config_row = {**stored, "step": 0}  # the network before its first update
     label = f"init of {run.absolute().name}"

@@ -59,7 +59,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sand_jax.nn.conv import DEFAULT_CONV_IMPL, check_impl
-from sand_jax.nn.inputs import check_values, n_dims_of, prepare_images
+from sand_jax.nn.inputs import check_values, n_dims_of, prepare_images, standardizes_input
 from sand_jax.nn.network import DEFAULT_PADDING, STAGES, SandBranch
 # The gather-sum every resize of the network runs (resample.Banded); called here with traced
 # taps, so that one compiled decoder serves every tile of a size.
@@ -209,6 +209,12 @@ def _branch(variables) -> SandBranch:
     on the choice). ``padding`` is unused: the image is padded on the host and the final
     resize's window is a tile's (:class:`_TileResize`)."""
     return SandBranch(n_dims=n_dims_of(variables), conv_impl="xla")
+
+
+@jax.jit
+def _standardize(variables, images):
+    return SandBranch(n_dims=n_dims_of(variables), standardize_input=True).apply(
+        variables, images, method=SandBranch.standardize)
 
 
 def _stage(module: SandBranch, x: jax.Array, index: int):
@@ -387,6 +393,11 @@ def features_tiled(
     h2, w2 = (hp + 1) // 2, (wp + 1) // 2
     h4, w4 = (h2 + 1) // 2, (w2 + 1) // 2
 
+    # 0. input standardisation over each whole image (a tile's own statistics would differ)
+    if standardizes_input(variables):
+        batch = _standardize(variables, batch)
+        # the stages below never read the layer: the published tree shares their compilations
+        variables = {**variables, "params": {k: v for k, v in variables["params"].items() if k != "input_norm"}}
     # 1. the encoder, stage by stage, crop by crop, stitched on the host
     padded = np.pad(np.asarray(batch), ((0, 0), (p, p), (p, p), (0, 0)))
     del batch

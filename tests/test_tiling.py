@@ -19,6 +19,7 @@ import pytest
 
 import sand_jax
 from sand_jax import tiling
+from sand_jax.nn.network import INPUT_MEAN, INPUT_STD
 
 
 def _randomised(n_dims: int, seed: int):
@@ -111,6 +112,15 @@ def test_tiled_equals_untiled():
     ref = sand_jax.features(variables, image)
     assert got.shape == ref.shape == (*hw, 32) and got.dtype == jnp.float32
     assert _rel(got, ref) < 1e-5
+    # A standardising branch (params['input_norm']) standardises with the whole image's
+    # statistics, not a tile's (half the image darker makes the two differ): the same tiles
+    # as the published network on the image standardised in NumPy (no new compilation).
+    image[:, :130] //= 3
+    x = image / 255.0
+    x = (x - x.mean((0, 1))) / np.sqrt(x.var((0, 1)) + 1e-5) * INPUT_STD + INPUT_MEAN
+    assert 0 <= x.min() and x.max() <= 1
+    got = sand_jax.features(sand_jax.with_input_standardization(variables), image, tile=tile)
+    assert _rel(got, sand_jax.features(variables, x.astype(np.float32), tile=tile)) < 1e-5
     with pytest.raises(ValueError, match="float32 only"):
         sand_jax.features(variables, image, tile=tile, dtype=jnp.bfloat16)
 

@@ -151,6 +151,10 @@ class TrainConfig:
     # descriptor distances far above the margins; a smaller scale starts the loss with both of
     # its terms active (scaling all descriptors leaves AUC unchanged). docs/evaluation.md, Results: levers.
     descriptor_init_scale: float = _field("model", 0.03)
+    # Standardise each input image per channel before the network (beyond the paper:
+    # sand_jax.nn.network.InputStandardization; a gain or offset of the image then changes
+    # nothing). Added to a --init-from network that lacks it; one that has it keeps it.
+    standardize_input: bool = _field("model", False)
     # Start from a trained network instead of a random one: any MODEL string (a run, a .pth,
     # pretrained:NAME; sand_jax.models) with this config's n_dims. "": random (the paper's).
     init_from: str = _field("model", "")

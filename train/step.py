@@ -72,10 +72,12 @@ def initial_variables(config: TrainConfig, key: jax.Array | None = None) -> dict
     """The network a run starts from (``key``: the run's init key by default): random, or the
     variables of the MODEL ``config.init_from`` names (:func:`sand_jax.models.initial_variables`)."""
     if config.init_from:
-        return start_from_model(config.init_from, config.n_dims)
+        variables = start_from_model(config.init_from, config.n_dims)
+        return sand_jax.with_input_standardization(variables) if config.standardize_input else variables
     if key is None:
         key, _ = seed_keys(config)
-    return models.initial_variables(key, config.n_dims, descriptor_init_scale=config.descriptor_init_scale)
+    return models.initial_variables(key, config.n_dims, descriptor_init_scale=config.descriptor_init_scale,
+                                    standardize_input=config.standardize_input)
 
 
 def start_from_model(spec: str, n_dims: int) -> dict[str, Any]:

@@ -27,6 +27,12 @@ def n_dims_of(variables: Variables) -> int:
         ) from e
 
 
+def standardizes_input(variables: Variables) -> bool:
+    """Whether the branch of ``variables`` standardises its input: it holds
+    ``params['input_norm']`` (:class:`~sand_jax.nn.network.InputStandardization`)."""
+    return "input_norm" in variables["params"]
+
+
 def prepare_images(images: Any) -> tuple[jax.Array, bool]:
     """Checks and converts user images to a float32 ``(B, H, W, 3)`` batch in [0, 1].
 

@@ -36,8 +36,13 @@ scale is fused into ``lastconv_0`` (``sand_jax.nn.resample.upsample_conv3x3``), 
 conv runs before the last upsample when it shrinks the channels. Where a pooling window is
 longer than the 1/4-scale map, the port pools the whole axis (the published network fails).
 
-Inputs are NHWC float32 in [0, 1]; the module does not normalise or validate them (that is
-the job of :func:`sand_jax.features`).
+Inputs are NHWC float32 in [0, 1]; the module does not validate them (that is the job of
+:func:`sand_jax.features`). Beyond the paper, a branch may standardise its input
+(``standardize_input``, :class:`InputStandardization`): each image's channels to zero mean and
+unit variance over the image, then a learned per-channel affine map, before the zero border.
+A gain or offset of the whole image then leaves the descriptors unchanged. The published
+network has no such layer, and a branch has it exactly when its variables hold
+``params['input_norm']``.
 """
 
 from __future__ import annotations
@@ -69,6 +74,30 @@ POOL_BRANCHES: tuple[tuple[str, int], ...] = (
     ("branch4", 8),
 )
 DEFAULT_PADDING = 50
+# InputStandardization's initial affine map: the mean over scikit-image's eight training photos
+# of each image's per-channel mean and standard deviation (0-1 scale), so that a network
+# trained on raw images sees inputs of the same range when standardisation is switched on.
+INPUT_MEAN = (0.467, 0.446, 0.444)
+INPUT_STD = (0.189, 0.190, 0.197)
+# Added to the per-image variance: a flat image stays flat instead of dividing noise by ~0.
+INPUT_EPSILON = 1e-5
+
+
+class InputStandardization(nn.Module):
+    """``(B, H, W, C)`` -> ``(x - mean) / sqrt(var + INPUT_EPSILON) * scale + bias``, with ``mean``
+    and ``var`` of each image and channel over its ``H x W`` pixels (instance normalisation of
+    the input) and ``scale``, ``bias`` learned ``(C,)`` parameters (initially
+    :data:`INPUT_STD`, :data:`INPUT_MEAN`). float32 whatever the input dtype."""
+
+    @nn.compact
+    def __call__(self, images: jax.Array) -> jax.Array:
+        c = images.shape[-1]
+        scale = self.param("scale", lambda _: jnp.asarray(INPUT_STD[:c], jnp.float32))
+        bias = self.param("bias", lambda _: jnp.asarray(INPUT_MEAN[:c], jnp.float32))
+        x = images.astype(jnp.float32)
+        mean = jnp.mean(x, axis=(1, 2), keepdims=True)
+        var = jnp.mean(jnp.square(x - mean), axis=(1, 2), keepdims=True)
+        return (x - mean) * jax.lax.rsqrt(var + INPUT_EPSILON) * scale + bias
 
 
 class BatchNorm(nn.Module):
@@ -274,10 +303,12 @@ class SandBranch(nn.Module):
       dtype: the compute dtype, ``'float32'`` (the default, the published arithmetic) or
         ``'bfloat16'`` (mixed precision: what stays float32 is listed in
         :mod:`sand_jax.nn.precision`). The variables are float32 either way, and so is the output.
+      standardize_input: standardise each image first (:class:`InputStandardization`, its
+        parameters ``params['input_norm']``); False is the published network.
 
     ``__call__`` is the network. Its stages are methods too, for callers that run them apart
     (:mod:`sand_jax.tiling`, through ``module.apply(variables, ..., method=...)``):
-    :meth:`stem`, :meth:`residual_stage`, :meth:`pyramid` and :meth:`decode`.
+    :meth:`standardize`, :meth:`stem`, :meth:`residual_stage`, :meth:`pyramid` and :meth:`decode`.
     """
 
     n_dims: int = 32
@@ -285,6 +316,7 @@ class SandBranch(nn.Module):
     bn_momentum: float = BN_MOMENTUM
     conv_impl: str = DEFAULT_CONV_IMPL
     dtype: str = "float32"
+    standardize_input: bool = False
 
     def setup(self):
         # Submodules are named by their attributes: the published checkpoint's keys.
@@ -312,12 +344,14 @@ class SandBranch(nn.Module):
         self.lastconv_0 = ConvBN(128, 3, **kw)
         self.lastconv_1 = _conv(32, 1, conv_impl=self.conv_impl, dtype=cdt)
         self.final = _conv(self.n_dims, 1, conv_impl=self.conv_impl, dtype=cdt)
+        if self.standardize_input:
+            self.input_norm = InputStandardization()
 
     def __call__(self, images: jax.Array, train: bool = False) -> jax.Array:
         """``images (B, H, W, 3)`` -> ``(B, H, W, n_dims)`` float32."""
         p = self.padding
         _, h, w, _ = images.shape
-        x = jnp.pad(images, ((0, 0), (p, p), (p, p), (0, 0)))
+        x = jnp.pad(self.standardize(images), ((0, 0), (p, p), (p, p), (0, 0)))
         if jnp.dtype(self.dtype) != jnp.float32:
             x = x.astype(self.dtype)
         skip = self.stem(x, train)
@@ -329,6 +363,11 @@ class SandBranch(nn.Module):
         pooled = self.pyramid(x, train)
         x = self.decode(raw, x, pooled, skip, WholeMap((h, w), p), train)
         return x.astype(jnp.float32)
+
+    def standardize(self, images: jax.Array) -> jax.Array:
+        """The unpadded images ``(B, H, W, 3)`` as the stem sees them: standardised
+        (:class:`InputStandardization`) when ``standardize_input``, else unchanged."""
+        return self.input_norm(images) if self.standardize_input else images
 
     def stem(self, x: jax.Array, train: bool = False) -> jax.Array:
         """``firstconv_0..2``: the padded image ``(B, Hp, Wp, 3)`` -> the 1/2-scale skip

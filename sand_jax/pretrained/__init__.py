@@ -174,7 +174,8 @@ def _flatten(tree: Any, prefix: str = "") -> dict[str, np.ndarray]:
 
 def _expected_leaves(meta: dict[str, Any], flat: dict[str, np.ndarray]) -> dict[str, tuple[int, ...]]:
     """Every array path and shape the model must hold: the card's ``leaves``, or (a card of an
-    older packer) those of the SAND network with the descriptor size of the shards' final layer."""
+    older packer) those of the SAND network with the descriptor size of the shards' final layer
+    (and its input standardisation layer where the shards hold part of it)."""
     if meta.get("leaves") is not None:
         return {k: _parse_shape(v) for k, v in meta["leaves"].items()}
     final = flat.get("params/final/kernel")
@@ -186,7 +187,8 @@ def _expected_leaves(meta: dict[str, Any], flat: dict[str, np.ndarray]) -> dict[
 
     from sand_jax._api import init
 
-    shapes = jax.eval_shape(lambda: init(jax.random.key(0), n_dims))  # shapes only: nothing is computed
+    standardizes = "params/input_norm/scale" in flat  # the layer's arrays are expected together
+    shapes = jax.eval_shape(lambda: init(jax.random.key(0), n_dims, standardize_input=standardizes))  # shapes only
     return {"/".join(str(k.key) for k in path): tuple(leaf.shape)
             for path, leaf in jax.tree_util.tree_flatten_with_path(shapes)[0]}
 
