@@ -43,16 +43,18 @@ def test_the_layer_is_instance_norm_with_an_affine_map():
     np.testing.assert_allclose(np.asarray(got), ref, rtol=1e-4, atol=1e-4)
 
 
-def test_init_adds_only_the_layer_at_its_initial_values():
-    plain = sand_jax.init(jax.random.key(3), N_DIMS)
-    standardizing = sand_jax.init(jax.random.key(3), N_DIMS, standardize_input=True)
-    assert not sand_jax.standardizes_input(plain) and sand_jax.standardizes_input(standardizing)
+def test_init_and_with_input_standardization_add_only_the_layer_at_its_initial_values():
+    shapes = jax.eval_shape(lambda: sand_jax.init(jax.random.key(3), N_DIMS, standardize_input=True))
+    plain_shapes = jax.eval_shape(lambda: sand_jax.init(jax.random.key(3), N_DIMS))
+    assert shapes["params"]["input_norm"]["scale"].shape == shapes["params"]["input_norm"]["bias"].shape == (3,)
+    assert {k: v for k, v in shapes["params"].items() if k != "input_norm"} == plain_shapes["params"]
+    plain = {"params": {"final": {"kernel": jnp.ones((1, 1, 32, N_DIMS))}}, "batch_stats": {}}
+    assert not sand_jax.standardizes_input(plain)
+    standardizing = sand_jax.with_input_standardization(plain)
+    assert sand_jax.standardizes_input(standardizing) and standardizing["params"]["final"] is plain["params"]["final"]
     layer = standardizing["params"]["input_norm"]
     np.testing.assert_array_equal(np.asarray(layer["scale"]), np.float32(INPUT_STD))
     np.testing.assert_array_equal(np.asarray(layer["bias"]), np.float32(INPUT_MEAN))
-    rest = {k: v for k, v in standardizing["params"].items() if k != "input_norm"}
-    chex_equal = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), rest, plain["params"])
-    assert all(jax.tree.leaves(chex_equal))
     assert sand_jax.with_input_standardization(standardizing) is standardizing
 
 
@@ -66,9 +68,11 @@ def test_features_ignore_gain_and_offset_and_match_the_published_network(standar
     # Exact but for INPUT_EPSILON beside the variance (1e-5 against 0.083 and 0.021 here).
     assert _rel_l2(sand_jax.features(standardizing, image * 0.5 + 0.2), dense) < 1e-3  # in [0, 1]
     assert _rel_l2(sand_jax.features(standardizing, image * 0.5), dense) < 1e-3
-    # The published network on the image standardised in NumPy (float64; within [0, 1] here).
+    # The published network on the image standardised in NumPy (float64; within [0, 1] here)
+    # with the variables' own (trained, for the shipped model) scale and bias.
+    layer = {k: np.asarray(v, np.float64) for k, v in standardizing["params"]["input_norm"].items()}
     x = image.astype(np.float64)
-    x = (x - x.mean((0, 1))) / np.sqrt(x.var((0, 1)) + 1e-5) * INPUT_STD + INPUT_MEAN
+    x = (x - x.mean((0, 1))) / np.sqrt(x.var((0, 1)) + 1e-5) * layer["scale"] + layer["bias"]
     assert 0 <= x.min() and x.max() <= 1
     plain = {**standardizing, "params": {k: v for k, v in standardizing["params"].items() if k != "input_norm"}}
     assert _rel_l2(sand_jax.features(plain, x.astype(np.float32)), dense) < 1e-4
@@ -78,8 +82,9 @@ def test_the_trainer_flag_adds_the_layer_to_a_random_or_loaded_start():
     from train import step
     from train.config import TrainConfig
 
-    fresh = step.initial_variables(TrainConfig(n_dims=N_DIMS, standardize_input=True))
-    assert sand_jax.standardizes_input(fresh)
-    loaded = step.initial_variables(TrainConfig(n_dims=N_DIMS, init_from=f"random:{N_DIMS}", standardize_input=True))
-    assert sand_jax.standardizes_input(loaded)
-    assert not sand_jax.standardizes_input(step.initial_variables(TrainConfig(n_dims=N_DIMS, init_from=f"random:{N_DIMS}")))
+    def has_layer(**fields):  # shapes only: nothing is compiled
+        return sand_jax.standardizes_input(jax.eval_shape(lambda: step.initial_variables(TrainConfig(n_dims=N_DIMS, **fields))))
+
+    assert has_layer(standardize_input=True)
+    assert has_layer(init_from=f"random:{N_DIMS}", standardize_input=True)
+    assert not has_layer(init_from=f"random:{N_DIMS}") and not has_layer()
