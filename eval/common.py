@@ -37,7 +37,7 @@ from sand_jax import evaluation
 
 from sand_jax.evaluation import protocol
 from sand_jax import models as models_lib
-from sand_jax.atomic import atomic_path, folder_obstacle, write_text_atomic
+from sand_jax.atomic import atomic_path, check_folder, write_text_atomic
 from sand_jax.cli import guard
 from sand_jax.data.formats import read_image
 from sand_jax.data.photos import HELDOUT_PHOTOS, TRAIN_PHOTOS
@@ -340,14 +340,9 @@ def check_out(out_dir: str | None) -> None:
     before any evaluation runs."""
     if not out_dir:
         return
-    obstacle = folder_obstacle(out_dir)
-    if obstacle:
-        kind, where = obstacle
-        raise EvalError({
-            "file": f"--out {out_dir}: exists and is not a folder",
-            "under_file": f"--out {out_dir}: cannot be created: {where} is a file",
-            "read_only": f"--out {out_dir}: cannot be created or written: {where} is not writable",
-        }[kind])
+    check_folder(out_dir, EvalError, file="--out {path}: exists and is not a folder",
+                 under_file="--out {path}: cannot be created: {where} is a file",
+                 read_only="--out {path}: cannot be created or written: {where} is not writable")
 
 
 def write_atomically(path: str | os.PathLike, write: Callable[[str], Any]) -> None:

@@ -15,7 +15,7 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-__all__ = ["atomic_path", "folder_obstacle", "write_bytes_atomic", "write_text_atomic"]
+__all__ = ["atomic_path", "check_folder", "folder_obstacle", "write_bytes_atomic", "write_text_atomic"]
 
 TEMP_SUFFIX = ".partial"
 
@@ -86,3 +86,17 @@ def folder_obstacle(path: str | os.PathLike) -> tuple[str, Path] | None:
     if not os.access(ancestor, os.W_OK | os.X_OK):
         return "read_only", ancestor
     return None
+
+
+def check_folder(
+    path: str | os.PathLike, error: type[Exception], *, file: str, under_file: str, read_only: str
+) -> None:
+    """Raises ``error`` when ``path`` cannot be a folder this process writes into
+    (:func:`folder_obstacle`), with the caller's wording of that kind of obstacle: ``file``,
+    ``under_file`` or ``read_only``, each formatted with ``path`` (as given) and ``where`` (the
+    file or the unwritable ancestor in the way)."""
+    obstacle = folder_obstacle(path)
+    if obstacle:
+        kind, where = obstacle
+        template = {"file": file, "under_file": under_file, "read_only": read_only}[kind]
+        raise error(template.format(path=path, where=where))

@@ -1,11 +1,12 @@
 """sand_jax.atomic: a file appears whole or not at all, and a failed write leaves no trace."""
 
+import re
 import os
 import stat
 
 import pytest
 
-from sand_jax.atomic import atomic_path, folder_obstacle, write_bytes_atomic, write_text_atomic
+from sand_jax.atomic import atomic_path, check_folder, folder_obstacle, write_bytes_atomic, write_text_atomic
 
 
 def test_new_content_arrives_whole_with_a_plain_files_mode(tmp_path):
@@ -66,4 +67,16 @@ def test_folder_obstacle_names_what_stands_in_the_way(tmp_path):
         assert folder_obstacle(locked / "out") == ("read_only", locked)
     finally:
         locked.chmod(stat.S_IRWXU)
+    assert blocker.read_text() == "mine"
+
+
+def test_check_folder_raises_the_callers_error_worded_for_the_obstacle(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("mine")
+    words = dict(file="{path} is a file", under_file="{path}: {where} is in the way", read_only="{where} locked")
+    check_folder(tmp_path / "new", KeyError, **words)  # creatable: nothing raised
+    with pytest.raises(LookupError, match=rf"^{re.escape(str(blocker))} is a file$"):
+        check_folder(blocker, LookupError, **words)
+    with pytest.raises(LookupError, match=rf"^{re.escape(str(blocker / 'x'))}: {re.escape(str(blocker))} is in the way$"):
+        check_folder(str(blocker / "x"), LookupError, **words)  # the path as given
     assert blocker.read_text() == "mine"

@@ -15,7 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from sand_jax.atomic import folder_obstacle, write_text_atomic
+from sand_jax.atomic import check_folder, write_text_atomic
 from sand_jax import checkpoint as ckpt
 from sand_jax.checkpoint import KIND_PROGRAMS, NonFiniteStateError
 from sand_jax.cli import run_main
@@ -86,14 +86,9 @@ def prepare_workdir(config: Any, workdir: Path, *, what: str = "a sand-jax train
 def check_workdir(workdir: Path) -> None:
     """Refuses a workdir that cannot be created or written (under a file, or in a read-only
     folder), before anything of the run is built or written."""
-    obstacle = folder_obstacle(workdir)
-    if obstacle:
-        kind, where = obstacle
-        raise ConfigError({
-            "file": f"workdir: {workdir} exists and is not a directory",
-            "under_file": f"workdir: cannot create {workdir}: {where} is a file, not a folder",
-            "read_only": f"workdir: cannot create or write {workdir}: {where} is not writable",
-        }[kind])
+    check_folder(workdir, ConfigError, file="workdir: {path} exists and is not a directory",
+                 under_file="workdir: cannot create {path}: {where} is a file, not a folder",
+                 read_only="workdir: cannot create or write {path}: {where} is not writable")
 
 
 CORRUPT_SUBDIR = "corrupt_checkpoints"

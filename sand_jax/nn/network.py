@@ -84,16 +84,15 @@ INPUT_EPSILON = 1e-5
 
 
 class InputStandardization(nn.Module):
-    """``(B, H, W, C)`` -> ``(x - mean) / sqrt(var + INPUT_EPSILON) * scale + bias``, with ``mean``
+    """``(B, H, W, 3)`` -> ``(x - mean) / sqrt(var + INPUT_EPSILON) * scale + bias``, with ``mean``
     and ``var`` of each image and channel over its ``H x W`` pixels (instance normalisation of
-    the input) and ``scale``, ``bias`` learned ``(C,)`` parameters (initially
+    the input) and ``scale``, ``bias`` learned ``(3,)`` parameters (initially
     :data:`INPUT_STD`, :data:`INPUT_MEAN`). float32 whatever the input dtype."""
 
     @nn.compact
     def __call__(self, images: jax.Array) -> jax.Array:
-        c = images.shape[-1]
-        scale = self.param("scale", lambda _: jnp.asarray(INPUT_STD[:c], jnp.float32))
-        bias = self.param("bias", lambda _: jnp.asarray(INPUT_MEAN[:c], jnp.float32))
+        scale = self.param("scale", lambda _: jnp.asarray(INPUT_STD, jnp.float32))
+        bias = self.param("bias", lambda _: jnp.asarray(INPUT_MEAN, jnp.float32))
         x = images.astype(jnp.float32)
         mean = jnp.mean(x, axis=(1, 2), keepdims=True)
         var = jnp.mean(jnp.square(x - mean), axis=(1, 2), keepdims=True)

@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from sand_jax.atomic import folder_obstacle, write_bytes_atomic
+from sand_jax.atomic import check_folder, write_bytes_atomic
 
 __all__ = ["PretrainedError", "WEIGHTS_DIR", "available", "card", "check_destination", "load", "pack"]
 
@@ -291,14 +291,9 @@ def check_destination(
     card (or shard) without ``overwrite``."""
     out = Path(out_dir)
     meta = _paths(name, out)
-    obstacle = folder_obstacle(out)
-    if obstacle:
-        kind, where = obstacle
-        raise PretrainedError({
-            "file": f"{out}: exists and is not a folder: nothing written",
-            "under_file": f"{out}: cannot be created: {where} is a file: nothing written",
-            "read_only": f"{out}: cannot be written: {where} is not writable: nothing written",
-        }[kind])
+    check_folder(out, PretrainedError, file="{path}: exists and is not a folder: nothing written",
+                 under_file="{path}: cannot be created: {where} is a file: nothing written",
+                 read_only="{path}: cannot be written: {where} is not writable: nothing written")
     paths = [meta, *(out / f for f in shards)]
     for path in paths:
         if path.is_dir() or (path.is_symlink() and not path.exists()):
