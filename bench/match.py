@@ -61,11 +61,7 @@ def timing_pair() -> tuple[np.ndarray, np.ndarray]:
     return a.astype(np.float32) / 255, b.astype(np.float32) / 255
 
 
-def _run_kwargs(info) -> dict:
-    return {"group_sizes": info.group_sizes, "l2_normalize": bool(info.config.get("l2_normalize"))}
-
-
-def speed(variables, info, resolutions: list[float], runs: int, keypoints: int) -> None:
+def speed(model: models.Model, resolutions: list[float], runs: int, keypoints: int) -> None:
     a, b = timing_pair()
     variants = {f"sift, F={r:g}": match.MatchOptions(detector="sift", keypoints=keypoints, resolution=r)
                 for r in resolutions}
@@ -74,7 +70,7 @@ def speed(variables, info, resolutions: list[float], runs: int, keypoints: int) 
 
     def call(name: str, options: match.MatchOptions):
         def fn():
-            last[name] = match.match_pair(variables, a, b, options, **_run_kwargs(info))
+            last[name] = match.match_pair(model, a, b, options)
         return fn
 
     start = time.perf_counter()
@@ -110,7 +106,7 @@ def _cells(summary: dict) -> list[str]:
             f"{np.median(summary['corner_errors']):.2f}", f"{summary['mean_matches']:.0f}"]
 
 
-def accuracy(variables, info, resolutions: list[float], pairs_per_photo: int, keypoints: int) -> None:
+def accuracy(model: models.Model, resolutions: list[float], pairs_per_photo: int, keypoints: int) -> None:
     start = time.perf_counter()
     records = protocol.homography_set(16, pairs_per_photo=pairs_per_photo)
     hw = records[0].image1.shape[:2]
@@ -120,7 +116,7 @@ def accuracy(variables, info, resolutions: list[float], pairs_per_photo: int, ke
     for rec in records:
         h = fit_homography(rec)
         images = (rec.image1, rec.image2)
-        maps = {r: match.dense_maps(variables, images, match.MatchOptions(resolution=r), **_run_kwargs(info))
+        maps = {r: match.dense_maps(model, images, match.MatchOptions(resolution=r))
                 for r in sorted(set(resolutions) | {1.0})}
         for det in DETECTORS:
             options = match.MatchOptions(detector=det, keypoints=keypoints)
@@ -167,11 +163,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.runs < 1 or args.pairs_per_photo < 1 or not all(
             1 <= k <= match.MAX_KEYPOINTS for k in (args.keypoints, args.accuracy_keypoints)):
         ap.error("--runs and --pairs-per-photo must be >= 1, --keypoints and --accuracy-keypoints 1..1000000")
-    variables, info = models.load_model_spec(args.model)
+    model = models.load_model_spec(args.model)
     print(f"# bench.match: {args.model}; {machine_line()}")
-    speed(variables, info, resolutions, args.runs, args.keypoints)
+    speed(model, resolutions, args.runs, args.keypoints)
     if not args.no_accuracy:
-        accuracy(variables, info, resolutions, args.pairs_per_photo, args.accuracy_keypoints)
+        accuracy(model, resolutions, args.pairs_per_photo, args.accuracy_keypoints)
     return 0
 
 

@@ -159,7 +159,7 @@ def choose(args) -> None:
     for i in range(args.pairs):
         r = source.get(CHOICE_SEED, i)
         valid = np.isfinite(r.disparity) & (r.disparity < n_disp)
-        pairs.append((r, model.dense(r.left), model.dense(r.right), valid))
+        pairs.append((r, common.dense(model, r.left), common.dense(model, r.right), valid))
     print(machine_line())
     print(f"model {args.choose}; {args.pairs} rendered pairs {h}x{w} (seed {CHOICE_SEED}), data range "
           f"{args.data_disparity}, D = {n_disp}; pooled over the valid ground truth below D")

@@ -20,7 +20,6 @@ version, an unreadable image, an unknown photo or source) ends the script with a
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import logging
 import math
@@ -67,47 +66,18 @@ def cli(prog: str) -> Callable[[Callable[..., int]], Callable[[Sequence[str] | N
 # --------------------------------------------------------------------------------- models
 
 
-@dataclasses.dataclass
-class Model:
-    """A loaded network.
+def dense(model: models_lib.Model, image: np.ndarray) -> np.ndarray:
+    """``image (H, W, 3)`` -> float32 ``(H, W, n_dims)``: :meth:`sand_jax.models.Model.dense`,
+    refused (:class:`EvalError`) when non-finite: no table shows numbers computed from them."""
+    out = model.dense(image)
+    if not np.all(np.isfinite(out)):
+        raise EvalError(f"{model.label}: the network produced non-finite descriptors")
+    return out
 
-    Attributes:
-      label: row label.
-      spec: the command-line argument it came from.
-      variables: Flax variables.
-      config: the checkpoint's config (``{}``-like for PyTorch files and random weights).
-      group_sizes: channels per mining strategy (one group unless the config says otherwise).
-      group_names: the strategies' names, e.g. ``('G', 'L')``.
-    """
 
-    label: str
-    spec: str
-    variables: Any
-    config: dict[str, Any]
-    group_sizes: tuple[int, ...]
-    group_names: tuple[str, ...]
-
-    @property
-    def n_dims(self) -> int:
-        return sum(self.group_sizes)
-
-    @property
-    def mining(self) -> str:
-        return "+".join(self.group_names) if self.group_names else "-"
-
-    def dense(self, image: np.ndarray) -> np.ndarray:
-        """``image (H, W, 3)`` -> float32 ``(H, W, n_dims)`` (per-group unit length when the run
-        was trained with ``l2_normalize``)."""
-        dense = np.asarray(protocol.dense_function(
-            self.variables, group_sizes=self.group_sizes,
-            l2_normalize=bool(self.config.get("l2_normalize")),
-        )(image))
-        if not np.all(np.isfinite(dense)):  # no table shows numbers computed from them
-            raise EvalError(f"{self.label}: the network produced non-finite descriptors")
-        return dense
-
-    def method(self) -> evaluation.DenseModel:
-        return evaluation.DenseModel(self.dense, name=self.label)
+def method(model: models_lib.Model) -> evaluation.DenseModel:
+    """The model as a row of the evaluation tables (its descriptors checked: :func:`dense`)."""
+    return evaluation.DenseModel(lambda image: dense(model, image), name=model.label)
 
 
 # The MODEL strings are resolved by the library (sand_jax.models), shared with
@@ -115,8 +85,8 @@ class Model:
 random_variables = models_lib.random_variables
 
 
-def load_model(arg: str) -> Model:
-    """Loads one model argument (see the module docstring)."""
+def load_model(arg: str) -> models_lib.Model:
+    """Loads one model argument (see the module docstring), labelled by its LABEL if it has one."""
     try:
         label, spec = models_lib.split_label(arg)  # an empty LABEL is refused, not defaulted
     except models_lib.ModelSpecError as e:
@@ -125,10 +95,10 @@ def load_model(arg: str) -> Model:
         # An empty path would silently mean the current directory.
         raise EvalError(f"{arg!r}: empty MODEL (expected [LABEL=]RUN, a checkpoint, a .pth file, random:N, init:RUN or pretrained:NAME)")
     try:
-        variables, info = models_lib.load_model_spec(spec)
+        model = models_lib.load_model_spec(spec)
     except models_lib.ModelSpecError as e:
         raise EvalError(str(e)) from None
-    return Model(label or info.label, spec, variables, info.config, info.group_sizes, info.group_names)
+    return model.with_label(label) if label else model
 
 
 def check_model_args(args: Sequence[str]) -> None:
@@ -147,16 +117,16 @@ def check_model_args(args: Sequence[str]) -> None:
             raise EvalError(str(e) if spec == arg else f"{arg!r}: {e}") from None
 
 
-def load_models(args: Sequence[str]) -> list[Model]:
+def load_models(args: Sequence[str]) -> list[models_lib.Model]:
     """Loads every model argument (each checked first: :func:`check_model_args`); labels are
     made unique by a ``#k`` suffix."""
     check_model_args(args)
     models = [load_model(a) for a in args]
     seen: dict[str, int] = {}
-    for m in models:
+    for i, m in enumerate(models):
         if m.label in seen:
             seen[m.label] += 1
-            m.label = f"{m.label}#{seen[m.label]}"
+            models[i] = m.with_label(f"{m.label}#{seen[m.label]}")
         else:
             seen[m.label] = 1
     return models
@@ -187,7 +157,7 @@ def check_labels(labels: Sequence[str], *, reserved: Sequence[str] = (), files: 
         seen[key] = label
 
 
-def random_init_models(models: Sequence[Model]) -> list[Model]:
+def random_init_models(models: Sequence[models_lib.Model]) -> list[models_lib.Model]:
     """One random-weight network per distinct descriptor size among ``models``."""
     dims = sorted({m.n_dims for m in models})
     return [load_model(f"random:{n}") for n in dims]
@@ -374,7 +344,7 @@ def write_outputs(out_dir: str | None, stem: str, results: dict[str, Any], markd
     return [str(out / f"{stem}.json"), str(out / f"{stem}.md")]
 
 
-def model_info(models: Sequence[Model]) -> list[dict[str, Any]]:
+def model_info(models: Sequence[models_lib.Model]) -> list[dict[str, Any]]:
     return [
         {"label": m.label, "spec": m.spec, "n_dims": m.n_dims, "mining": m.mining,
          "step": m.config.get("step"), "preset": m.config.get("preset")}

@@ -46,14 +46,13 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from eval import common
 from eval import stereo as stereo_eval
 from eval.stereo import _panel, middlebury_ground_truth
 from sand_jax import heads, sgm, stereo, visualize
-from sand_jax.evaluation import baselines, protocol
+from sand_jax.evaluation import protocol
 from sand_jax.data.rendered_stereo import CLASSES, RenderedStereo
 from sand_jax.models import split_label
 
@@ -83,25 +82,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-class Run:
-    """A loaded run: its head, SAND dense function and config."""
-
-    def __init__(self, arg: str) -> None:
-        label, spec = split_label(arg)  # an empty LABEL is refused, not defaulted
-        if not Path(spec).exists():
-            raise common.EvalError(f"{spec}: no such run directory")
-        loaded = heads.load_run(spec)
-        self.config, self.head = loaded.config, loaded.head
-        self.label = label or Path(spec).absolute().name
-        self.task = self.config["task"]
-        self.skip = bool(self.config.get("skip", True))
-        sizes = tuple(int(x) for x in self.config.get("group_sizes") or (int(self.config["n_dims"]),))
-        self.group_sizes = sizes
-        self.dense = protocol.dense_function(loaded.variables, group_sizes=sizes,
-                                             l2_normalize=bool(self.config.get("l2_normalize")))
-
-    def net(self, max_disparity: int | None = None):
-        return heads.head_from_config(self.config, max_disparity=max_disparity)
+def load_run(arg: str) -> heads.HeadRun:
+    """``[LABEL=]RUN``: a ``train.disparity`` run (its model labelled LABEL, or the folder's name)."""
+    label, spec = split_label(arg)  # an empty LABEL is refused, not defaulted
+    if not Path(spec).exists():
+        raise common.EvalError(f"{spec}: no such run directory")
+    run = heads.load_run(spec)
+    return run._replace(model=run.model.with_label(label)) if label else run
 
 
 def _row(set_name: str, method: str, s: dict) -> list[str]:
@@ -123,15 +110,15 @@ def _label_colours() -> np.ndarray:
     return colours
 
 
-def _run_methods(run: Run, left: np.ndarray, right: np.ndarray, n_disp: int, args):
+def _run_methods(run: heads.HeadRun, left: np.ndarray, right: np.ndarray, n_disp: int, args):
     """``(row, disparity, valid or None, seconds)``: the hourglass, then ``--method``'s rows on
     the run's own features (the features' time counted in each)."""
     t0 = time.perf_counter()
-    f1, f2 = run.dense(left), run.dense(right)
+    f1, f2 = common.dense(run.model, left), common.dense(run.model, right)
     t_feat = time.perf_counter() - t0
     d = max(n_disp, int(run.config["max_disparity"]))
     t0 = time.perf_counter()
-    yield (f"{run.label}: hourglass", heads.predict(run.net(d), run.head, f1, f2, skip=run.skip), None,
+    yield (f"{run.model.label}: hourglass", heads.predict(run.net(d), run.head, f1, f2, skip=run.skip), None,
            t_feat + time.perf_counter() - t0)
     names = {"wta": "WTA", "sgm": "SGM", "sgm-raw": "SGM (no refinement)"}
     params = args.sgm_params
@@ -141,8 +128,8 @@ def _run_methods(run: Run, left: np.ndarray, right: np.ndarray, n_disp: int, arg
             pred = stereo.wta_disparity(f1, f2, max_disparity=n_disp).disparity
         else:
             p = params if method == "sgm" else stereo_eval.raw_params(params)
-            pred = sgm.match(f1, f2, left, right, max_disparity=n_disp, group_sizes=run.group_sizes, params=p).disparity
-        yield f"{run.label}: {names[method]}", pred, None, t_feat + time.perf_counter() - t0
+            pred = sgm.match(f1, f2, left, right, max_disparity=n_disp, group_sizes=run.model.group_sizes, params=p).disparity
+        yield f"{run.model.label}: {names[method]}", pred, None, t_feat + time.perf_counter() - t0
 
 
 def open_sources(args) -> list[stereo_eval.StereoSet]:
@@ -150,7 +137,7 @@ def open_sources(args) -> list[stereo_eval.StereoSet]:
     return [stereo_eval.open_set(spec, args.source_scale) for spec in args.source or ()]
 
 
-def evaluate_source(runs: list[Run], data: stereo_eval.StereoSet, spec: str, args, pngs: dict) -> dict:
+def evaluate_source(runs: list[heads.HeadRun], data: stereo_eval.StereoSet, spec: str, args, pngs: dict) -> dict:
     """The disparity runs' rows and OpenCV's on every pair of one ``--source`` set, pooled."""
     n_disp = args.max_disparity or 16 * int(math.ceil((data.d_max + 1) / 16))
     n_cv = 16 * int(math.ceil(n_disp / 16))
@@ -177,7 +164,7 @@ def evaluate_source(runs: list[Run], data: stereo_eval.StereoSet, spec: str, arg
             "methods": {m: {**acc.scores(), "seconds": seconds[m]} for m, acc in pooled.items()}}
 
 
-def evaluate_middlebury(runs: list[Run], args, pngs: dict) -> dict:
+def evaluate_middlebury(runs: list[heads.HeadRun], args, pngs: dict) -> dict:
     left, right, gt, nonocc = middlebury_ground_truth(args.scale)
     d_gt = float(np.nanmax(gt))
     n_disp = args.max_disparity or 16 * int(math.ceil((d_gt + 1) / 16))
@@ -205,7 +192,7 @@ def evaluate_middlebury(runs: list[Run], args, pngs: dict) -> dict:
     return out
 
 
-def evaluate_rendered(run: Run, args, pngs: dict) -> dict:
+def evaluate_rendered(run: heads.HeadRun, args, pngs: dict) -> dict:
     c = run.config
     hw, d_max = tuple(int(x) for x in c["crop_hw"]), int(c["max_disparity"])
     # The pairs are drawn for the run's data range (below D when it trained with headroom).
@@ -216,14 +203,14 @@ def evaluate_rendered(run: Run, args, pngs: dict) -> dict:
         confusion = np.zeros((len(CLASSES),) * 2, np.int64)
         for i in range(args.rendered_pairs):
             r = source.get(args.seed, i)
-            pred = np.argmax(heads.predict(net, run.head, run.dense(r.left), run.dense(r.right), skip=run.skip), -1)
+            pred = np.argmax(heads.predict(net, run.head, common.dense(run.model, r.left), common.dense(run.model, r.right), skip=run.skip), -1)
             confusion += heads.confusion_matrix(pred, r.labels, len(CLASSES))
             if i == 0:
                 colours = _label_colours()
-                pngs[f"rendered_{_safe(run.label)}.png"] = visualize.mosaic([
+                pngs[f"rendered_{_safe(run.model.label)}.png"] = visualize.mosaic([
                     visualize.labelled(visualize.to_uint8(r.left), "left image"),
                     visualize.labelled(colours[r.labels], "ground truth"),
-                    visualize.labelled(colours[pred], f"{run.label}: classes")], columns=3)
+                    visualize.labelled(colours[pred], f"{run.model.label}: classes")], columns=3)
         per_class, miou = heads.iou(confusion)
         return {"pairs": args.rendered_pairs, "miou": miou, "per_class_iou": dict(zip(CLASSES, per_class.tolist())),
                 "pixels_per_class": dict(zip(CLASSES, confusion.sum(1).tolist()))}
@@ -231,7 +218,7 @@ def evaluate_rendered(run: Run, args, pngs: dict) -> dict:
     scores: dict[str, list] = {"hourglass": [], **{names[m]: [] for m in args.methods}}
     for i in range(args.rendered_pairs):
         r = source.get(args.seed, i)
-        f1, f2 = run.dense(r.left), run.dense(r.right)
+        f1, f2 = common.dense(run.model, r.left), common.dense(run.model, r.right)
         valid = np.isfinite(r.disparity) & (r.disparity < d_max)
         pred = heads.predict(net, run.head, f1, f2, skip=run.skip)
         scores["hourglass"].append(heads.disparity_scores(pred, r.disparity, valid))
@@ -240,13 +227,13 @@ def evaluate_rendered(run: Run, args, pngs: dict) -> dict:
                 d = stereo.wta_disparity(f1, f2, max_disparity=d_max).disparity
             else:
                 p = args.sgm_params if method == "sgm" else stereo_eval.raw_params(args.sgm_params)
-                d = sgm.match(f1, f2, r.left, r.right, max_disparity=d_max, group_sizes=run.group_sizes,
+                d = sgm.match(f1, f2, r.left, r.right, max_disparity=d_max, group_sizes=run.model.group_sizes,
                               params=p).disparity
             scores[names[method]].append(heads.disparity_scores(d, r.disparity, valid))
         if i == 0:
             gt = np.where(valid, r.disparity, np.nan)
-            pngs[f"rendered_{_safe(run.label)}.png"] = _panel(r.left, gt, pred, np.ones_like(valid), float(d_max),
-                                                              args.max_error, f"{run.label}: hourglass")
+            pngs[f"rendered_{_safe(run.model.label)}.png"] = _panel(r.left, gt, pred, np.ones_like(valid), float(d_max),
+                                                              args.max_error, f"{run.model.label}: hourglass")
     return {"pairs": args.rendered_pairs, "image_hw": list(hw), "max_disparity": d_max,
             "methods": {k: _mean(v) for k, v in scores.items()}}
 
@@ -271,14 +258,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     args.methods = stereo_eval.parse_methods(args.method)
     args.sgm_params = stereo_eval.sgm_params(args)
     common.check_out(args.out)
-    runs = [Run(a) for a in args.runs]
-    labels = [r.label for r in runs]
+    runs = [load_run(a) for a in args.runs]
+    labels = [r.model.label for r in runs]
     twice = sorted({x for x in labels if labels.count(x) > 1})
     if twice:
         raise common.EvalError(f"two runs are labelled {twice[0]!r}; name them apart with LABEL=RUN")
     sets = open_sources(args)
     pngs: dict[str, np.ndarray] = {}
-    results: dict = {"runs": [{"label": r.label, "task": r.task, "step": r.config.get("step"),
+    results: dict = {"runs": [{"label": r.model.label, "task": r.task, "step": r.config.get("step"),
                                "features": r.config.get("features") or "random"} for r in runs]}
     rows, seg_rows = [], []
     if not args.no_middlebury and any(r.task == "disparity" for r in runs):
@@ -294,12 +281,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.rendered_pairs:
         results["rendered"] = {}
         for run in runs:
-            results["rendered"][run.label] = r = evaluate_rendered(run, args, pngs)
+            results["rendered"][run.model.label] = r = evaluate_rendered(run, args, pngs)
             if run.task == "disparity":
                 for method, s in r["methods"].items():
-                    rows.append(_row("rendered", f"{run.label}: {method}", s))
+                    rows.append(_row("rendered", f"{run.model.label}: {method}", s))
             else:
-                seg_rows.append([run.label, common.fmt(r["miou"], 1)] + [common.fmt(v, 1) for v in r["per_class_iou"].values()])
+                seg_rows.append([run.model.label, common.fmt(r["miou"], 1)] + [common.fmt(v, 1) for v in r["per_class_iou"].values()])
     md = ["# Cost-volume heads", ""]
     if rows:
         title = "disparity (EPE px; bad-pixel rates, D1 and density %)"

@@ -76,7 +76,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     methods: dict[str, object] = {}
     info: dict[str, tuple[str, str]] = {}
     for m in models + extra:
-        methods[m.label] = m.method()
+        methods[m.label] = common.method(m)
         info[m.label] = (str(m.n_dims), m.mining)
     for b in base:
         methods[b.name] = b

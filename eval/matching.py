@@ -72,6 +72,7 @@ from sand_jax.data.formats import read_image
 from sand_jax.data.photos import HELDOUT_PHOTOS, load_photo
 from sand_jax.data.record import DataError, PairRecord
 from sand_jax.evaluation.eval_points import Method
+from sand_jax.models import Model
 from sand_jax.evaluation import baselines, sweeps
 from sand_jax.evaluation.keypoint_matching import (
     DETECTORS,
@@ -313,11 +314,11 @@ def baseline_rows(args: argparse.Namespace, sift_sizes: list[float] | None, *, r
     return [orb, *sift_baselines(sift_sizes or [args.sift_size], rootsift=True), patches]
 
 
-def _model_rows(models: Sequence[common.Model], *, remember: int = 0) -> list:
+def _model_rows(models: Sequence[Model], *, remember: int = 0) -> list:
     """The networks as methods; with ``remember``, each keeps its last maps (:class:`LastImages`)."""
     if not remember:
-        return [m.method() for m in models]
-    return [evaluation.DenseModel(LastImages(m.dense, remember), name=m.label) for m in models]
+        return [common.method(m) for m in models]
+    return [evaluation.DenseModel(LastImages(functools.partial(common.dense, m), remember), name=m.label) for m in models]
 
 
 # ------------------------------------------------------------------------------- curves
@@ -573,7 +574,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise common.EvalError("no held-out data selected (all sets were switched off)")
     models = common.load_models(args.models)
     extra = common.random_init_models(models) if args.random_init else []
-    methods = [m.method() for m in models + extra] + (baseline_rows(args, sift_sizes, rootsift=False) if args.baselines else [])
+    methods = [common.method(m) for m in models + extra] + (baseline_rows(args, sift_sizes, rootsift=False) if args.baselines else [])
     # The HPatches, pairs and sweep tables: RootSIFT beside SIFT. A sweep step's views are
     # described by dense and keypoint matching: each network remembers the step's maps.
     more_baselines = baseline_rows(args, sift_sizes, rootsift=True) if args.baselines else []

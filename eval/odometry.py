@@ -46,6 +46,7 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
+import functools
 import importlib.util
 import math
 import os
@@ -328,7 +329,7 @@ def _top_view(path: str, title: str, gt: np.ndarray | None, trajectories: dict[s
 def _describers(args, models) -> list[odometry.Describer]:
     out: list[odometry.Describer] = []
     for m in models:
-        out.append(odometry.DenseDescriber(m.dense, name=m.label))
+        out.append(odometry.DenseDescriber(functools.partial(common.dense, m), name=m.label))
     if args.baselines:
         out += [baselines.ORB(), baselines.SIFT()]
     return out

@@ -24,7 +24,6 @@ from typing import Any
 
 import numpy as np
 
-import sand_jax
 from eval import common
 from sand_jax.data import cambridge
 from sand_jax.heads import posenet
@@ -62,14 +61,9 @@ def scene_of(run: posenet.PoseRun, data_root: str | None) -> Path:
 
 def _inputs(run: posenet.PoseRun, images: np.ndarray) -> np.ndarray:
     x = images.astype(np.float32) / 255.0
-    if run.variables is None:
+    if run.model is None:
         return x
-    sizes = tuple(int(s) for s in run.config.get("group_sizes") or ())
-    out = []
-    for i in range(0, len(x), 8):
-        d = sand_jax.features(run.variables, x[i:i + 8])
-        out.append(np.asarray(sand_jax.normalize_groups(d, sizes) if run.config.get("l2_normalize") else d))
-    dense = np.concatenate(out)
+    dense = np.concatenate([run.model.dense(x[i:i + 8]) for i in range(0, len(x), 8)])
     if not np.all(np.isfinite(dense)):
         raise common.EvalError("the SAND branch produced non-finite features")
     return dense

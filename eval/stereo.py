@@ -336,7 +336,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         rows = []
         for m in models + extra:
             t0 = time.perf_counter()
-            f1, f2 = m.dense(pair.left), m.dense(pair.right)
+            f1, f2 = common.dense(m, pair.left), common.dense(m, pair.right)
             t_feat = time.perf_counter() - t0
             rows += [(label, d, v, s + t_feat) for label, d, v, s in feature_methods(
                 methods, m.label, f1, f2, pair.left, pair.right, n_disp=n_disp, group_sizes=m.group_sizes,

@@ -41,7 +41,7 @@ from sand_jax.evaluation import metrics
 from sand_jax.data.formats import read_image
 from sand_jax.data.middlebury import middlebury_pairs
 from sand_jax.data.photos import load_photo
-from sand_jax.models import split_label
+from sand_jax.models import Model, split_label
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -95,8 +95,8 @@ def source_images(args: argparse.Namespace) -> list[tuple[str, np.ndarray]]:
     return out
 
 
-def feature_figure(model: common.Model, images: list[tuple[str, np.ndarray]]) -> np.ndarray:
-    dense = [model.dense(im) for _, im in images]
+def feature_figure(model: Model, images: list[tuple[str, np.ndarray]]) -> np.ndarray:
+    dense = [common.dense(model, im) for _, im in images]
     pca = None if model.n_dims <= 3 else visualize.fit_pca(dense)
     grouped = len(model.group_sizes) > 1
     if grouped:
@@ -217,14 +217,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         save(f"features_{_safe(m.label)}.png", feature_figure(m, images))
         plots = []
         for name, recs in sets.items():
-            d = evaluation.collect_distances(m.method(), recs, points[name])
+            d = evaluation.collect_distances(common.method(m), recs, points[name])
             samples = {"positive": d.positive[d.positive_valid]}
             for s in d.negative:
                 samples[f"{s} neg."] = d.negative[s][d.negative_valid[s]]
             plots.append(visualize.histogram_plot(samples, title=f"{m.label} on {name}: distances"))
         save(f"distances_{_safe(m.label)}.png", visualize.mosaic(plots))
 
-    methods = [m.method() for m in models] + (baseline_methods(args) if args.baselines else [])
+    methods = [common.method(m) for m in models] + (baseline_methods(args) if args.baselines else [])
     plots = []
     t = list(metrics.PCK_THRESHOLDS)
     for name, recs in sets.items():

@@ -219,20 +219,20 @@ def _export(args: argparse.Namespace) -> int:
         # Every destination is checked before the (slow) conversions, not between them; one
         # file under two spellings (out/s.bin, out/./s.bin, a symlink) is refused even with --force.
         export.check_output_paths(targets, args.force)
-        variables, info = models.load_model_spec(args.model)
+        model = models.load_model_spec(args.model)
         written = []
         if args.onnx:
-            written.append(export.export_onnx(variables, args.onnx, hw=hw, batch=batch,
+            written.append(export.export_onnx(model.variables, args.onnx, hw=hw, batch=batch,
                                               padding=padding, overwrite=args.force))
         if args.stablehlo:
-            written.append(export.export_stablehlo(variables, args.stablehlo, hw=hw, batch=batch,
+            written.append(export.export_stablehlo(model.variables, args.stablehlo, hw=hw, batch=batch,
                                                    padding=padding, overwrite=args.force))
     except (export.ExportError, models.ModelSpecError, CheckpointError) as e:
         return _fail("export", str(e))
     except OSError as e:  # e.g. the disk filled up while writing (never a half-written file)
         return _fail("export", f"{e.filename or 'output'}: cannot be written ({e.strerror or e})")
     batch = "B" if batch is None else str(batch)
-    shape = f"images ({batch}, {hw[0]}, {hw[1]}, 3) -> features ({batch}, {hw[0]}, {hw[1]}, {info.n_dims})"
+    shape = f"images ({batch}, {hw[0]}, {hw[1]}, 3) -> features ({batch}, {hw[0]}, {hw[1]}, {model.n_dims})"
     for path in written:
         print(f"wrote {path}: {shape}")
     return 0
@@ -248,7 +248,7 @@ def _describe(args: argparse.Namespace) -> int:
         options.check()
         items = describe.collect_inputs(args.inputs)
         outputs = describe.plan_outputs(items, args.out, overwrite=args.force)
-        variables, info = models.load_model_spec(args.model)
+        model = models.load_model_spec(args.model)
     except (describe.DescribeError, models.ModelSpecError, CheckpointError) as e:
         return _fail("describe", str(e))
     progress = None if args.quiet else describe.ProgressBar(len(items), stream=sys.stderr)
@@ -260,8 +260,7 @@ def _describe(args: argparse.Namespace) -> int:
 
     try:
         summary = describe.describe_files(
-            variables, items, outputs, options,
-            group_sizes=info.group_sizes, l2_normalize=bool(info.config.get("l2_normalize")),
+            model, items, outputs, options,
             on_done=None if progress is None else progress.advance, on_error=on_error,
         )
     except describe.DescribeError as e:
@@ -287,11 +286,8 @@ def _match(args: argparse.Namespace) -> int:
         options.check()
         match.check_output_dir(args.out, force=args.force)
         image1, image2 = match.read_pair(args.image1, args.image2)
-        variables, info = models.load_model_spec(args.model)
-        result = match.match_pair(
-            variables, image1, image2, options, group_sizes=info.group_sizes,
-            l2_normalize=bool(info.config.get("l2_normalize")), memory_limit=match.available_memory(),
-        )
+        model = models.load_model_spec(args.model)
+        result = match.match_pair(model, image1, image2, options, memory_limit=match.available_memory())
     except (match.MatchError, models.ModelSpecError, CheckpointError) as e:
         return _fail("match", str(e))
     try:

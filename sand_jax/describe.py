@@ -12,8 +12,8 @@ Each image ``INPUT/<relative path>.<ext>`` becomes ``OUT/<relative path>.npz`` h
   the detector's responses (:func:`sand_jax.matching.detect_orb` or ``detect_gftt``);
 
 and in both modes ``image_hw`` ``(2,)`` int64 and ``stride`` (int64). The descriptors are those
-the model's own evaluation uses (:func:`sand_jax.evaluation.protocol.dense_function`: per-group unit
-length when its run trained with ``l2_normalize``).
+the model's own evaluation uses (:meth:`sand_jax.models.Model.dense`: per-group unit length
+when its run trained with ``l2_normalize``).
 
 The relative path of a file named on its own is its name; of a file found in a folder, its
 path under the folder; of a glob match, its path under the glob's first folder without
@@ -40,17 +40,19 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, TextIO
 
 import numpy as np
 
 from sand_jax import matching
-from sand_jax._api import features, n_dims_of, normalize_groups
 from sand_jax.atomic import atomic_path
 from sand_jax.data import formats
 from sand_jax.data.record import as_rgb_float
 from sand_jax.nn.network import DEFAULT_PADDING
-from sand_jax.tiling import check_tile, features_tiled
+from sand_jax.tiling import check_tile
+
+if TYPE_CHECKING:  # the type only: describing needs no Orbax until a MODEL string is loaded
+    from sand_jax.models import Model
 
 __all__ = [
     "DescribeError",
@@ -307,18 +309,6 @@ def describe_arrays(dense: np.ndarray, image: np.ndarray, options: Options) -> d
     return {"keypoints": points, "descriptors": descriptors.astype(dtype), "scores": scores, **meta}
 
 
-def _dense_batch(variables: Any, images: np.ndarray, options: Options, group_sizes, l2_normalize: bool) -> np.ndarray:
-    """``(B, H, W, 3)`` -> ``(B, H, W, D)`` float32, tiled or not, normalised as the model's
-    evaluation does."""
-    if options.tile is None:
-        dense = features(variables, images, padding=options.padding)
-    else:
-        dense = features_tiled(variables, images, options.tile, padding=options.padding)
-    if l2_normalize:
-        dense = normalize_groups(dense, tuple(group_sizes))
-    return np.asarray(dense, np.float32)
-
-
 @dataclasses.dataclass
 class Summary:
     """The outcome of :func:`describe_files`."""
@@ -346,17 +336,16 @@ def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
 
 
 def describe_files(
-    variables: Any,
+    model: Model,
     items: Sequence[Item],
     outputs: Sequence[Path],
     options: Options,
     *,
-    group_sizes: Sequence[int] | None = None,
-    l2_normalize: bool = False,
     on_done: Callable[[int], None] | None = None,
     on_error: Callable[[str, str], None] | None = None,
 ) -> Summary:
-    """Reads, describes and writes every item (``outputs`` from :func:`plan_outputs`).
+    """Reads, describes (with ``model``, :meth:`sand_jax.models.Model.dense`) and writes every
+    item (``outputs`` from :func:`plan_outputs`).
 
     Images are read one by one and held back until ``options.batch_size`` of one size are
     waiting, or as many as make :data:`MAX_BATCH_PIXELS` (then they go through the network
@@ -371,7 +360,6 @@ def describe_files(
         (naming it, with how many were written before it).
     """
     options.check()
-    sizes = tuple(group_sizes) if group_sizes else (n_dims_of(variables),)
     summary = Summary()
     waiting: dict[tuple[int, int], list[tuple[np.ndarray, Path, Path]]] = {}
     t0 = time.perf_counter()
@@ -381,7 +369,7 @@ def describe_files(
         nonlocal first_batch
         batch = waiting.pop(hw)
         try:
-            dense = _dense_batch(variables, np.stack([im for im, _, _ in batch]), options, sizes, l2_normalize)
+            dense = model.dense(np.stack([im for im, _, _ in batch]), padding=options.padding, tile=options.tile)
         except ValueError as e:  # the inputs are checked on reading; anything left is the batch's
             for _, _, path in batch:
                 fail(path, str(e))

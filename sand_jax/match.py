@@ -41,7 +41,7 @@ import os
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import cv2
 import jax
@@ -49,7 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sand_jax import matching
-from sand_jax._api import features, n_dims_of, normalize_groups, sample
+from sand_jax._api import sample
 from sand_jax.atomic import write_bytes_atomic
 from sand_jax.data import formats
 from sand_jax.data.record import DataError
@@ -60,6 +60,9 @@ from sand_jax.keypoints import detect_sand
 from sand_jax.nn.network import DEFAULT_PADDING
 from sand_jax.tiling import MIN_TILE, check_tile, encoder_reach
 from sand_jax.visualize import labelled, match_picture, mosaic
+
+if TYPE_CHECKING:  # the type only: matching needs no Orbax until a MODEL string is loaded
+    from sand_jax.models import Model
 
 __all__ = [
     "COMPARE",
@@ -381,29 +384,15 @@ def _resize(image: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     return cv2.resize(image, (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
 
 
-def dense_maps(
-    variables: Any,
-    images: Sequence[np.ndarray],
-    options: MatchOptions,
-    *,
-    group_sizes: Sequence[int] | None = None,
-    l2_normalize: bool = False,
-    batch: bool = True,
-) -> list[np.ndarray]:
+def dense_maps(model: Model, images: Sequence[np.ndarray], options: MatchOptions, *, batch: bool = True) -> list[np.ndarray]:
     """The dense maps ``(Hm, Wm, D)`` float32 of ``images`` ``(H, W, 3)`` at the options'
-    resolution (and tile), normalised per group when ``l2_normalize``. Images of one size go
-    through the network in one call when ``batch`` (one compiled program, one dispatch)."""
+    resolution (and tile), as the model's run trained them (:meth:`sand_jax.models.Model.dense`).
+    Images of one size go through the network in one call when ``batch`` (one compiled
+    program, one dispatch)."""
     resized = [_resize(np.asarray(im, np.float32), map_hw(im.shape[:2], options.resolution)) for im in images]
-    if options.tile is not None:
-        maps = [features(variables, im, padding=options.padding, tile=options.tile) for im in resized]
-    elif batch and len(resized) > 1 and all(im.shape == resized[0].shape for im in resized):
-        maps = list(features(variables, np.stack(resized), padding=options.padding))
-    else:
-        maps = [features(variables, im, padding=options.padding) for im in resized]
-    if l2_normalize:
-        sizes = tuple(group_sizes) if group_sizes else (n_dims_of(variables),)
-        maps = [normalize_groups(m, sizes) for m in maps]
-    return [np.asarray(m, np.float32) for m in maps]
+    if options.tile is None and batch and len(resized) > 1 and all(im.shape == resized[0].shape for im in resized):
+        return list(model.dense(np.stack(resized), padding=options.padding))
+    return [model.dense(im, padding=options.padding, tile=options.tile) for im in resized]
 
 
 # ---------------------------------------------------------------------------- keypoints
@@ -539,23 +528,20 @@ def _matches(
 
 
 def match_pair(
-    variables: Any,
+    model: Model,
     image1: np.ndarray,
     image2: np.ndarray,
     options: MatchOptions = MatchOptions(),
     *,
-    group_sizes: Sequence[int] | None = None,
-    l2_normalize: bool = False,
     memory_limit: int | None = None,
 ) -> PairMatches:
     """Keypoints, SAND descriptors, matches and a robust model of two images (module docstring).
 
     Args:
-      variables: the network's (:func:`sand_jax.models.load_model_spec`).
+      model: the network (:func:`sand_jax.models.load_model_spec`, or
+        :meth:`sand_jax.models.Model.from_variables`), its descriptors as its run trained them.
       image1, image2: ``(H, W, 3)`` float32 in [0, 1] (sizes may differ).
       options: :class:`MatchOptions`.
-      group_sizes, l2_normalize: the model's channel groups and whether its evaluation
-        normalises them (``ModelInfo.group_sizes``, ``config['l2_normalize']``).
       memory_limit: bytes the maps may use (:func:`check_memory`); None: not checked.
 
     Returns:
@@ -576,7 +562,7 @@ def match_pair(
         if min(mhw) < MIN_MAP_SIDE:
             raise MatchError(f"{name}: its {mhw[1]}x{mhw[0]} map at --resolution {options.resolution:g} is "
                              f"smaller than {MIN_MAP_SIDE} px on a side")
-    n_dims = n_dims_of(variables)
+    n_dims = model.n_dims
     if memory_limit is not None:
         check_memory([im.shape[:2] for im in images], n_dims, options, memory_limit)
         both = 2 * max(memory_estimate(map_hw(im.shape[:2], options.resolution), n_dims, padding=options.padding)
@@ -596,7 +582,7 @@ def match_pair(
                              f"({options.detector}) give at most {min(k1.shape[0], k2.shape[0])} matches, "
                              f"a {options.model} needs at least {need}")
     t = time.perf_counter()
-    maps = dense_maps(variables, images, options, group_sizes=group_sizes, l2_normalize=l2_normalize, batch=batch)
+    maps = dense_maps(model, images, options, batch=batch)
     seconds["features"] = time.perf_counter() - t
     if options.detector == "sand":
         t = time.perf_counter()

@@ -13,8 +13,10 @@ take the same MODEL strings:
 * ``pretrained:NAME``: a model shipped inside the package (:mod:`sand_jax.pretrained`, e.g.
   ``pretrained:32D-GL``), its SHA-256 checked on load.
 
-:func:`load_model_spec` returns the variables and a :class:`ModelInfo` (config, channel groups,
-a default label). Problems with the string itself raise :class:`ModelSpecError`; problems
+:func:`load_model_spec` returns a :class:`Model`: the variables with what their run trained
+them as (config, channel groups, normalisation, a default label), and the one dense function
+every consumer computes descriptors with (:meth:`Model.dense`, :func:`dense`,
+:func:`jitted_dense`). Problems with the string itself raise :class:`ModelSpecError`; problems
 with the files it names raise :class:`sand_jax.checkpoint.CheckpointError`. Both carry a
 one-line message naming the argument.
 """
@@ -25,8 +27,8 @@ import dataclasses
 import functools
 import os
 import re
-from collections.abc import Mapping
 from pathlib import Path
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import jax
@@ -34,11 +36,12 @@ import numpy as np
 
 from sand_jax import checkpoint, pretrained
 from sand_jax import strategies as strategies_lib
-from sand_jax._api import init, n_dims_of, with_input_standardization
+from sand_jax._api import features, init, n_dims_of, normalize_groups, with_input_standardization
+from sand_jax.nn.network import DEFAULT_PADDING
 
-__all__ = ["ModelInfo", "ModelSpecError", "absolute_spec", "channel_groups", "check_spec", "initial_variables",
-           "load_model_spec", "random_variables", "run_keys", "split_label", "MODEL_HELP", "MAX_RANDOM_DIMS",
-           "SEED_LIMIT"]
+__all__ = ["Model", "ModelSpecError", "absolute_spec", "channel_groups", "check_spec", "dense", "initial_variables",
+           "jitted_dense", "load_model_spec", "random_variables", "run_keys", "split_label", "MODEL_HELP",
+           "MAX_RANDOM_DIMS", "SEED_LIMIT"]
 
 MAX_RANDOM_DIMS = 4096  # random:N's N: a 512 x 512 dense map of 4096 channels already holds 4 GiB
 SEED_LIMIT = 2**32  # random:N:SEED's SEED: jax.random.key wraps larger seeds (repeating another's)
@@ -53,31 +56,135 @@ class ModelSpecError(ValueError):
     """A MODEL string that names no network (the message is one line and names it)."""
 
 
-@dataclasses.dataclass(frozen=True)
-class ModelInfo:
-    """What a MODEL string resolved to.
+def dense(
+    variables: Any,
+    images: Any,
+    *,
+    group_sizes: Sequence[int],
+    l2_normalize: bool,
+    padding: int = DEFAULT_PADDING,
+    tile: tuple[int, int] | None = None,
+) -> jax.Array:
+    """Descriptors as a run's loss saw them: :func:`sand_jax.features` (with ``tile``, tile by
+    tile in bounded memory), each channel group then
+    normalised to unit length when the run trained with ``l2_normalize``.
+
+    Args:
+      variables: the network's variables.
+      images: float ``(H, W, 3)`` or ``(N, H, W, 3)`` in [0, 1].
+      group_sizes: channels per descriptor group (summing to the network's channels).
+      l2_normalize: whether each group is normalised.
+      padding, tile: as :func:`sand_jax.features`.
+
+    Returns:
+      ``(H, W, C)`` or ``(N, H, W, C)``. Traceable (inside ``jax.jit``) when ``tile`` is None.
+    """
+    d = features(variables, images, padding=padding, tile=tile)
+    return normalize_groups(d, tuple(int(n) for n in group_sizes)) if l2_normalize else d
+
+
+def jitted_dense(
+    group_sizes: Sequence[int], l2_normalize: bool, compiler_options: tuple[tuple[str, Any], ...] = ()
+) -> Callable[[Any, jax.Array], jax.Array]:
+    """:func:`dense` compiled as ``(variables, images (N, H, W, 3)) -> (N, H, W, C)``, one
+    function per ``(group_sizes, l2_normalize, compiler_options)`` (shared by every caller), for
+    loops that call it with changing variables (a branch being fine-tuned)."""
+    return _jitted_dense(tuple(int(n) for n in group_sizes), bool(l2_normalize), tuple(compiler_options))
+
+
+@functools.lru_cache(maxsize=8)
+def _jitted_dense(group_sizes: tuple[int, ...], l2_normalize: bool, compiler_options: tuple[tuple[str, Any], ...]):
+    return jax.jit(functools.partial(dense, group_sizes=group_sizes, l2_normalize=l2_normalize),
+                   compiler_options=dict(compiler_options) or None)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Model:
+    """A loaded network: its variables with what its run trained it as.
 
     Attributes:
+      variables: Flax variables ``{'params', 'batch_stats'}``.
       kind: ``'run'`` (an Orbax checkpoint), ``'torch'`` (a published file), ``'random'``,
-        ``'init'`` or ``'pretrained'`` (shipped in the package).
-      spec: the string.
-      label: a default row label (the run and step, the file's stem, ``random-init ND``, ...).
+        ``'init'``, ``'pretrained'`` (shipped in the package) or ``'variables'``
+        (:meth:`from_variables`).
+      spec: the MODEL string it came from (``''`` for :meth:`from_variables`).
+      label: a row label (the run and step, the file's stem, ``random-init ND``, ...).
       config: the checkpoint's config (for random weights and PyTorch files only ``n_dims``
         and, for a file, ``source``; for ``init:RUN`` the run's config with ``step`` 0).
       group_sizes: channels per mining strategy (one group unless the config says otherwise).
       group_names: the strategies' names, e.g. ``('G', 'L')``; empty for one unnamed group.
     """
 
+    variables: Any
     kind: str
     spec: str
     label: str
-    config: dict[str, Any]
+    config: Mapping[str, Any]
     group_sizes: tuple[int, ...]
-    group_names: tuple[str, ...]
+    group_names: tuple[str, ...] = ()
+
+    @classmethod
+    def from_variables(
+        cls, variables: Any, *, group_sizes: Sequence[int] | None = None, l2_normalize: bool = False,
+        label: str = "", config: Mapping[str, Any] | None = None,
+    ) -> "Model":
+        """A :class:`Model` of variables in hand (one group of every channel unless
+        ``group_sizes`` says otherwise; ``config`` adds to ``{'n_dims', 'l2_normalize'}``).
+
+        Raises:
+          ValueError: ``group_sizes`` that are not positive or do not sum to the channels.
+        """
+        n_dims = n_dims_of(variables)
+        sizes = (n_dims,) if not group_sizes else tuple(int(n) for n in group_sizes)
+        if sum(sizes) != n_dims or min(sizes) < 1:
+            raise ValueError(f"group_sizes {sizes} must be positive and sum to the network's {n_dims} channels")
+        stored = {**(config or {}), "n_dims": n_dims, "l2_normalize": bool(l2_normalize)}
+        return cls(variables, "variables", "", label or f"{n_dims}D network", stored, sizes)
+
+    @classmethod
+    def of_head_run(cls, variables: Any, config: Mapping[str, Any], path: str | os.PathLike) -> "Model":
+        """The SAND branch stored in a fine-tuning run's checkpoint (``train.disparity``,
+        ``train.posenet``): ``config`` is the run's, whose ``group_sizes`` and ``l2_normalize``
+        say how the head saw the branch's features; labelled by the folder's name."""
+        sizes = tuple(int(n) for n in config.get("group_sizes") or (n_dims_of(variables),))
+        return cls(variables, "run", str(path), Path(path).absolute().name, config, sizes)
 
     @property
     def n_dims(self) -> int:
         return sum(self.group_sizes)
+
+    @property
+    def l2_normalize(self) -> bool:
+        """Whether each group is normalised to unit length (as the run trained it)."""
+        return bool(self.config.get("l2_normalize"))
+
+    @property
+    def mining(self) -> str:
+        """The strategies joined (``'G+L'``), ``'-'`` for one unnamed group."""
+        return "+".join(self.group_names) if self.group_names else "-"
+
+    @property
+    def description(self) -> str:
+        """One line for a log: what the network is and where it came from."""
+        groups = "+".join(self.group_names) or str(self.n_dims)
+        if self.kind == "run":
+            return f"run {self.spec} step {self.config.get('step')} ({groups})"
+        if self.kind == "random":
+            return f"random {self.n_dims}D SAND network"
+        return f"{self.kind} model {self.spec or self.label} ({self.label})"
+
+    def with_label(self, label: str) -> "Model":
+        return dataclasses.replace(self, label=label)
+
+    def dense(self, images: Any, *, padding: int = DEFAULT_PADDING, tile: tuple[int, int] | None = None) -> np.ndarray:
+        """``images`` float ``(H, W, 3)`` or ``(N, H, W, 3)`` in [0, 1] -> float32 ``(..., C)``
+        descriptors as the run trained them (:func:`dense`)."""
+        return np.asarray(dense(self.variables, images, group_sizes=self.group_sizes,
+                                l2_normalize=self.l2_normalize, padding=padding, tile=tile), np.float32)
+
+    def jitted(self, compiler_options: tuple[tuple[str, Any], ...] = ()) -> Callable[[Any, jax.Array], jax.Array]:
+        """The compiled batched form ``(variables, images) -> descriptors`` (:func:`jitted_dense`)."""
+        return jitted_dense(self.group_sizes, self.l2_normalize, compiler_options)
 
 
 # Run identity: what a training run is, rebuilt from its seed and config alone (the trainer
@@ -203,8 +310,13 @@ def check_spec(spec: str) -> None:
             raise ModelSpecError(f"{spec!r}: NAME must be a plain model name, e.g. pretrained:32D-GL")
 
 
-def load_model_spec(spec: str) -> tuple[dict[str, Any], ModelInfo]:
-    """Resolves one MODEL string (module docstring) to ``(variables, info)``.
+def load_model_spec(spec: str, *, random_key: jax.Array | None = None) -> Model:
+    """Resolves one MODEL string (module docstring) to a :class:`Model`.
+
+    Args:
+      spec: the MODEL string.
+      random_key: draws ``random:N`` (without a SEED) from this key instead of seed 0, so that
+        a run's random branch follows the run's own seed (``random:N:SEED`` keeps its seed).
 
     Raises:
       ModelSpecError: an empty string, a malformed ``random:`` spec, a path that does not
@@ -214,8 +326,11 @@ def load_model_spec(spec: str) -> tuple[dict[str, Any], ModelInfo]:
     check_spec(spec)
     if spec.startswith("random:"):
         n_dims, seed = _random_spec(spec)
-        variables = random_variables(n_dims, seed)
-        return variables, ModelInfo("random", spec, f"random-init {n_dims}D", {"n_dims": n_dims}, (n_dims,), ())
+        if random_key is not None and spec.count(":") == 1:
+            variables = init(random_key, n_dims)
+        else:
+            variables = random_variables(n_dims, seed)
+        return Model(variables, "random", spec, f"random-init {n_dims}D", {"n_dims": n_dims}, (n_dims,))
     if spec.startswith("init:"):
         return _initial_model(spec)
     if spec.startswith("pretrained:"):
@@ -224,9 +339,8 @@ def load_model_spec(spec: str) -> tuple[dict[str, Any], ModelInfo]:
             variables, config = pretrained.load(name)
         except pretrained.PretrainedError as e:
             raise ModelSpecError(f"{spec}: {e}") from None
-        n_dims = n_dims_of(variables)
-        sizes, names = channel_groups(config, n_dims)
-        return variables, ModelInfo("pretrained", spec, f"pretrained {name}", config, sizes, names)
+        sizes, names = channel_groups(config, n_dims_of(variables))
+        return Model(variables, "pretrained", spec, f"pretrained {name}", config, sizes, names)
     path = Path(spec)
     if not path.exists():
         raise ModelSpecError(f"{spec}: no such run directory, checkpoint or file")
@@ -234,20 +348,19 @@ def load_model_spec(spec: str) -> tuple[dict[str, Any], ModelInfo]:
         variables = checkpoint.load_torch(path)
         n_dims = n_dims_of(variables)
         config = {"n_dims": n_dims, "source": str(path)}
-        return variables, ModelInfo("torch", spec, path.stem, config, (n_dims,), ())
+        return Model(variables, "torch", spec, path.stem, config, (n_dims,))
     variables, config = checkpoint.load(path)
-    n_dims = n_dims_of(variables)
-    sizes, names = channel_groups(config, n_dims)
+    sizes, names = channel_groups(config, n_dims_of(variables))
     run = path.absolute()
     label = (
         f"{run.parent.parent.name}@{run.name}"
         if run.parent.name == checkpoint.CHECKPOINT_SUBDIR
         else run.name
     )
-    return variables, ModelInfo("run", spec, label, config, sizes, names)
+    return Model(variables, "run", spec, label, config, sizes, names)
 
 
-def _initial_model(spec: str) -> tuple[dict[str, Any], ModelInfo]:
+def _initial_model(spec: str) -> Model:
     """``init:RUN``: the run's step-0 variables, from the config of its latest checkpoint."""
     run = Path(spec[len("init:"):])
     if not run.exists():
@@ -273,7 +386,7 @@ def _initial_model(spec: str) -> tuple[dict[str, Any], ModelInfo]:
             # recorded, so here it could name another run (or none).
             raise ModelSpecError(f"{spec}: the run starts from the relative path {start!r}, which names "
                                  "no particular folder; load the network it started from instead")
-        variables, _ = load_model_spec(start)
+        variables = load_model_spec(start).variables
         if stored.get("standardize_input"):
             variables = with_input_standardization(variables)
     else:
@@ -282,4 +395,4 @@ def _initial_model(spec: str) -> tuple[dict[str, Any], ModelInfo]:
     sizes, names = channel_groups(stored, n_dims)
     config_row = {**stored, "step": 0}  # the network before its first update
     label = f"init of {run.absolute().name}"
-    return variables, ModelInfo("init", spec, label, config_row, sizes, names)
+    return Model(variables, "init", spec, label, config_row, sizes, names)

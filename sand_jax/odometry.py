@@ -91,7 +91,7 @@ class DenseDescriber:
 
     Attributes:
       dense: e.g. ``functools.partial(sand_jax.features, variables)`` or
-        ``eval.common.Model.dense``.
+        :meth:`sand_jax.models.Model.dense` of a loaded model.
       name: the method's label.
     """
 

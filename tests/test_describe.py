@@ -38,7 +38,7 @@ def folder(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def variables():
-    return models.load_model_spec(f"random:{N_DIMS}")[0]
+    return models.load_model_spec(f"random:{N_DIMS}").variables
 
 
 def _reference(variables, paths):

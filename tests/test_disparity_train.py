@@ -53,7 +53,8 @@ def test_interrupted_run_resumes_exactly(tiny, tmp_path):
     # The uninterrupted reference: the run's own compiled step twice from its initial state,
     # on the run's batches (no checkpoint in between).
     init_key, head_key = jax.random.split(jax.random.key(tiny.seed))
-    sand_variables, sizes, l2, _ = disparity.load_features(tiny, init_key)
+    branch = disparity.load_features(tiny, init_key)
+    sand_variables, sizes, l2 = branch.variables, branch.group_sizes, branch.l2_normalize
     init_state, frozen_step, _ = disparity.make_steps(tiny, sizes, l2, FAST_COMPILE)
     state = jax.device_put(init_state(head_key, sand_variables), jax.devices()[0])
     for step in range(2):
@@ -77,7 +78,7 @@ def test_interrupted_run_resumes_exactly(tiny, tmp_path):
     # The run's SAND branch reads like any training run's (frozen: unchanged from its start).
     start, _ = checkpoint.load(tiny.features)
     assert b.config["task"] == "disparity" and b.config["n_dims"] == 4
-    for x, y in zip(jax.tree.leaves(b.variables), jax.tree.leaves(start), strict=True):
+    for x, y in zip(jax.tree.leaves(b.model.variables), jax.tree.leaves(start), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
@@ -214,10 +215,10 @@ def test_the_finetuning_step_trains_the_sand_branch(finetuned):
     run = heads.load_run(workdir)
     start, _ = checkpoint.load(config.features)
     moved = [not np.array_equal(np.asarray(x), np.asarray(y))
-             for x, y in zip(jax.tree.leaves(run.variables["params"]), jax.tree.leaves(start["params"]), strict=True)]
+             for x, y in zip(jax.tree.leaves(run.model.variables["params"]), jax.tree.leaves(start["params"]), strict=True)]
     # One fine-tuning step moves the branch's weights (only those that got a gradient), all finite.
     assert sum(moved) > len(moved) // 2
-    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(run.variables))
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(run.model.variables))
 
 
 def test_eval_disparity_end_to_end_writes_scores_and_pictures(finetuned, tmp_path):

@@ -42,9 +42,9 @@ def published(tmp_path_factory):
     root = tmp_path_factory.mktemp("export")
     path = root / "sand8.pt"
     torch_twin.save_published(torch_twin.make(N_DIMS, seed=5, pool_fallback=True), path)
-    variables, info = models.load_model_spec(str(path))
-    assert info.kind == "torch" and info.n_dims == N_DIMS
-    return root, path, variables
+    model = models.load_model_spec(str(path))
+    assert model.kind == "torch" and model.n_dims == N_DIMS
+    return root, path, model.variables
 
 
 @pytest.fixture(scope="module")

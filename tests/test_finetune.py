@@ -63,7 +63,7 @@ class ToyTask(finetune.Task):
 
     def __init__(self, config: ToyConfig) -> None:
         super().__init__(config, ToyHead(dataclasses.replace(config, nan_at=-1, blow_up_at=-1)),
-                         finetune.Branch(None, (), False, "raw images"), finetune_from=config.steps,
+                         None, finetune_from=config.steps,
                          stored={"toy": True})
         self.calls = []
 

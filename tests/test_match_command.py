@@ -42,7 +42,7 @@ def pair(tmp_path_factory):
 @pytest.fixture(scope="module")
 def maps(pair):
     """The dense maps of both images, batched as the command batches them (one program)."""
-    variables = models.load_model_spec(MODEL)[0]
+    variables = models.load_model_spec(MODEL).variables
     dense = np.asarray(sand_jax.features(variables, np.stack([pair[2], pair[3]])), np.float64)
     return dense[0], dense[1]
 

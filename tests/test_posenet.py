@@ -251,7 +251,7 @@ def test_one_step_trains_and_scores(raw_run):
     summary = json.loads((path / "evaluation.json").read_text())["summary"]
     assert summary["test_images"] == 3 and summary["median_position_m"] > 0 and 0 <= summary["median_rotation_deg"] <= 180
     run = posenet.load_run(path)
-    assert run.variables is None and run.config["kind"] == "posenet" and run.config["step"] == 2
+    assert run.model is None and run.config["kind"] == "posenet" and run.config["step"] == 2
     # The stored reference pose is the training split's mean position.
     np.testing.assert_allclose(np.asarray(run.reference["position"]), synthetic_splits()["train"].positions.mean(0), rtol=1e-6)
 
@@ -366,7 +366,7 @@ def test_frozen_sand_features_train_the_regressor_only(tiny_sand, frozen_sand_ru
     run = posenet.load_run(path)
     assert run.config["n_dims"] == 4 and run.config["features"] == str(tiny_sand)
     start, _ = checkpoint.load(tiny_sand)
-    for x, y in zip(jax.tree.leaves(run.variables), jax.tree.leaves(start)):  # frozen: the branch as it started
+    for x, y in zip(jax.tree.leaves(run.model.variables), jax.tree.leaves(start)):  # frozen: the branch as it started
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     # The regressor's stem reads the 4 SAND channels, not the 3 of the image.
     assert run.head["params"]["Conv_0"]["kernel"].shape[2] == 4
@@ -416,13 +416,13 @@ def test_finetuning_step_trains_the_sand_branch(tiny_sand, frozen_sand_run, tmp_
     start, _ = checkpoint.load(tiny_sand)
     run = posenet.load_run(tmp_path / "tuned")
     moved = [not np.array_equal(np.asarray(a), np.asarray(b)) for a, b in
-             zip(jax.tree.leaves(run.variables["params"]), jax.tree.leaves(start["params"]))]
+             zip(jax.tree.leaves(run.model.variables["params"]), jax.tree.leaves(start["params"]))]
     assert sum(moved) > len(moved) // 2  # trained...
-    for a, b in zip(jax.tree.leaves(run.variables["batch_stats"]), jax.tree.leaves(start["batch_stats"])):
+    for a, b in zip(jax.tree.leaves(run.model.variables["batch_stats"]), jax.tree.leaves(start["batch_stats"])):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))  # ...with inference-mode batch norm
     # The stored regressor's first batch norm holds the moments of the final branch's features
     # over the training split (--recompute-bn), not the running averages of the frozen ones.
-    final = train_posenet.inputs_of(run.variables, data["train"].images, (4,), False, FAST_COMPILE)
+    final = train_posenet.inputs_of(run.model.variables, data["train"].images, (4,), False, FAST_COMPILE)
     mean, var = _stem_moments(run.head, final)
     np.testing.assert_allclose(np.asarray(run.head["batch_stats"]["BatchNorm_0"]["mean"]), mean, rtol=1e-4, atol=1e-6)
     np.testing.assert_allclose(np.asarray(run.head["batch_stats"]["BatchNorm_0"]["var"]), var, rtol=1e-4, atol=1e-6)

@@ -80,7 +80,7 @@ def test_model_spec_pretrained(tmp_path, monkeypatch):
     pretrained.pack(fake_variables(), CONFIG, "tiny", tmp_path)
     monkeypatch.setattr(pretrained, "WEIGHTS_DIR", tmp_path)
     assert pretrained.available() == ("tiny",)
-    variables, info = models.load_model_spec("pretrained:tiny")
+    info = models.load_model_spec("pretrained:tiny")
     assert info.kind == "pretrained" and info.label == "pretrained tiny"
     assert info.group_sizes == (3, 2) and info.group_names == ("G", "L")
     with pytest.raises(models.ModelSpecError, match="pretrained:nope"):
@@ -133,7 +133,7 @@ def test_the_shipped_model_loads_and_names_its_groups():
     card = pretrained.card("32D-GL")
     assert card["dtype"] == {"params": "float16", "batch_stats": "float32"}
     assert card["command"].startswith("python -m train.main") and config["seed"] == 0
-    _, info = models.load_model_spec("pretrained:32D-GL")
+    info = models.load_model_spec("pretrained:32D-GL")
     assert info.n_dims == 32 and info.group_names == ("G", "L") and info.group_sizes == (16, 16)
     files = [pretrained.WEIGHTS_DIR / f for f in (*card["sha256"], "32D-GL.json")]
     assert sum(f.stat().st_size for f in files) <= 16 * 2**20  # the bound on the shipped files

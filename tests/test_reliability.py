@@ -545,11 +545,12 @@ def test_sample_refuses_non_finite_points_outside_transformations():
 def test_eval_refuses_to_tabulate_non_finite_descriptors(monkeypatch):
     from eval import common
 
-    model = common.Model("overflowing", "x", {}, {}, (4,), ())
-    monkeypatch.setattr(common.protocol, "dense_function",
-                        lambda *a, **k: lambda image: np.full((*image.shape[:2], 4), np.inf, np.float32))
+    from sand_jax import models
+
+    model = models.Model(None, "run", "x", "overflowing", {}, (4,))
+    monkeypatch.setattr(models.Model, "dense", lambda self, image, **k: np.full((*image.shape[:2], 4), np.inf, np.float32))
     with pytest.raises(common.EvalError, match="overflowing: the network produced non-finite"):
-        model.dense(np.zeros((8, 8, 3), np.float32))
+        common.dense(model, np.zeros((8, 8, 3), np.float32))
 
 
 def test_a_failed_distributed_initialisation_is_refused_before_writing(tmp_path, capsys, monkeypatch):

@@ -138,7 +138,8 @@ def test_init_of_a_run_names_the_network_it_started_from_in_any_folder(tmp_path,
     variables, _ = checkpoint.load(tmp_path / "a" / "base")
     checkpoint.save(tmp_path / "tuned", variables, {**stored, "n_dims": 4}, 0)
     monkeypatch.chdir(tmp_path / "b")
-    got, info = models.load_model_spec(f"init:{tmp_path / 'tuned'}")
+    info = models.load_model_spec(f"init:{tmp_path / 'tuned'}")
+    got = info.variables
     want, _ = checkpoint.load(tmp_path / "a" / "base")
     other, _ = checkpoint.load(tmp_path / "b" / "base")
     kernel = lambda v: np.asarray(v["params"]["branch1"]["conv"]["kernel"])  # noqa: E731

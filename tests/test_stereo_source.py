@@ -2,7 +2,7 @@
 the CLIs' one-line errors, pooled scores against the metrics, and eval.disparity's input checks."""
 
 import json
-import types
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -195,11 +195,15 @@ def _fake_runs(monkeypatch, task="segmentation"):
     """Runs without a checkpoint: heads.load_run stubbed, the "features" ``(I, 1 - I)`` (six
     channels whose direction varies with the intensity, as a cosine cost needs), the hourglass a
     constant 0 (the plumbing under test is the same for a real head)."""
-    loaded = types.SimpleNamespace(config={"task": task, "n_dims": 6, "max_disparity": 16}, head=None, variables=None)
-    monkeypatch.setattr(eval_disparity.heads, "load_run", lambda spec: loaded)
-    monkeypatch.setattr(eval_disparity.heads, "head_from_config", lambda *a, **k: None)
+    from sand_jax import heads, models
+    from sand_jax.heads import inference
+
+    config = {"task": task, "n_dims": 6, "max_disparity": 16}
+    monkeypatch.setattr(eval_disparity.heads, "load_run", lambda spec: heads.HeadRun(
+        models.Model(None, "run", str(spec), Path(spec).absolute().name, config, (6,)), None))
+    monkeypatch.setattr(inference, "head_from_config", lambda *a, **k: None)
     monkeypatch.setattr(eval_disparity.heads, "predict", lambda net, head, f1, f2, skip: np.zeros(f1.shape[:2], np.float32))
-    monkeypatch.setattr(eval_disparity.protocol, "dense_function", lambda *a, **k: (lambda image: np.concatenate([image, 1 - image], -1).astype(np.float32)))
+    monkeypatch.setattr(models.Model, "dense", lambda self, image, **k: np.concatenate([image, 1 - image], -1).astype(np.float32))
 
 
 @pytest.mark.parametrize("argv,message", [

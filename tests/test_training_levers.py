@@ -146,7 +146,8 @@ def test_learning_curve_is_logged_at_step_zero_and_every_n_steps(tmp_path, monke
     assert set(curves[4]) == {"middlebury", "photos", "train"}
     # Independent: the step-4 checkpoint scored by the protocol directly gives the same figures.
     variables, _ = sand_jax.checkpoint.load(run)
-    dense = protocol.dense_function(variables, group_sizes=config.group_sizes, l2_normalize=False)
+    # Independent of the trainer's Model: the features themselves (the run has no l2_normalize).
+    dense = lambda image: np.asarray(sand_jax.features(variables, image), np.float32)  # noqa: E731
     sets = {"middlebury": [tiny.get(1, 0)], "photos": [tiny.get(1, 1)],
             "train": protocol.source_set(build_training_source(config), 4)}
     direct = protocol.score(dense, sets, n_negatives=4)

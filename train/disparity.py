@@ -43,7 +43,7 @@ from typing import Any, Callable
 import jax.numpy as jnp
 import numpy as np
 
-from sand_jax import heads, stereo
+from sand_jax import heads, models, stereo
 
 from sand_jax.evaluation import protocol
 from sand_jax.data import formats
@@ -167,9 +167,9 @@ def check_source(source, config: DisparityConfig) -> None:
 # ------------------------------------------------------------------------------- the head
 
 
-def load_features(config: DisparityConfig, key) -> finetune.Branch:
-    """The SAND branch ``(variables, group_sizes, l2_normalize, description)`` to start from:
-    ``--features`` (``""``: ``random:--n-dims``, drawn with ``key``)."""
+def load_features(config: DisparityConfig, key) -> models.Model:
+    """The SAND branch to start from: ``--features`` (``""``: ``random:--n-dims``, drawn with
+    ``key``)."""
     return finetune.load_branch(config.features or f"random:{config.n_dims}", key)
 
 
@@ -260,7 +260,7 @@ class DisparityTask(finetune.Task):
     what = "a train.disparity config"
     shown = ("loss", "epe", "bad_3", "pixel_accuracy")
 
-    def __init__(self, config: DisparityConfig, source, branch: finetune.Branch) -> None:
+    def __init__(self, config: DisparityConfig, source, branch: models.Model) -> None:
         super().__init__(config, CostVolumeHead(step_key(config)), branch, finetune_from=config.finetune_after,
                          stored=head_config(config))
         self.source = source
@@ -314,11 +314,11 @@ def evaluate_rendered(state: dict, config: DisparityConfig, group_sizes, l2: boo
     rendered pairs of the training size (drawn with ``seed``, which training never uses)."""
     source = RenderedPairs(config, strength=config.augment)
     net = heads.head_from_config(head_config(config))
-    dense = protocol.dense_function(state["variables"], group_sizes=group_sizes, l2_normalize=l2)
+    model = models.Model.from_variables(state["variables"], group_sizes=group_sizes, l2_normalize=l2)
     per_pair, confusion = [], np.zeros((len(CLASSES),) * 2, np.int64)
     for i in range(config.eval_pairs):
         r = source.get(seed, i)
-        f1, f2 = dense(r["left"]), dense(r["right"])
+        f1, f2 = model.dense(r["left"]), model.dense(r["right"])
         out = heads.predict(net, state["head"], f1, f2, skip=config.skip)
         if config.task == "disparity":
             gt = r["disparity"]

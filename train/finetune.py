@@ -36,16 +36,14 @@ import functools
 import json
 import math
 import os
-import re
 import time
 from pathlib import Path
-from typing import Any, Callable, NamedTuple, Protocol
+from typing import Any, Callable, Protocol
 
 import jax
 import jax.numpy as jnp
 import optax
 
-import sand_jax
 from sand_jax import checkpoint as ckpt
 from sand_jax import models
 from sand_jax.atomic import write_text_atomic
@@ -53,7 +51,8 @@ from train import rundir
 from train.config_base import ConfigError
 from train.rundir import METRICS_FILE, TrainingError, check_workdir, restore_run, trim_metrics
 
-__all__ = ["Branch", "ConfigHead", "Head", "Task", "branch_and_head_keys", "load_branch", "make_steps", "train"]
+__all__ = ["ConfigHead", "Head", "Task", "branch_and_head_keys", "branch_groups", "describe_branch", "load_branch",
+           "make_steps", "train"]
 
 PHASES = ("frozen", "finetune")
 
@@ -61,25 +60,14 @@ PHASES = ("frozen", "finetune")
 # ------------------------------------------------------------------------------ the branch
 
 
-class Branch(NamedTuple):
-    """The SAND branch a head trains on.
+def branch_groups(branch: models.Model | None) -> tuple[tuple[int, ...], bool]:
+    """``(group_sizes, l2_normalize)`` of a head's branch (``((), False)`` for raw images)."""
+    return (branch.group_sizes, branch.l2_normalize) if branch is not None else ((), False)
 
-    Attributes:
-      variables: ``{'params', 'batch_stats'}``, or None (the task's input is the raw image).
-      group_sizes: channels per descriptor group (``()`` without a branch).
-      l2_normalize: whether each group is normalised to unit length (as the run trained it).
-      description: for the log.
-    """
 
-    variables: dict | None
-    group_sizes: tuple[int, ...]
-    l2_normalize: bool
-    description: str
-
-    @property
-    def n_channels(self) -> int:
-        """The head's input channels: the descriptor's, or 3 for raw images."""
-        return sum(self.group_sizes) if self.variables is not None else 3
+def describe_branch(branch: models.Model | None) -> str:
+    """The branch for the log (``'raw images'`` without one)."""
+    return branch.description if branch is not None else "raw images"
 
 
 def branch_and_head_keys(seed: int) -> tuple[jax.Array, jax.Array]:
@@ -89,39 +77,21 @@ def branch_and_head_keys(seed: int) -> tuple[jax.Array, jax.Array]:
     return branch_key, head_key
 
 
-def load_branch(spec: str, key: jax.Array, *, allow_none: bool = False) -> Branch:
-    """The branch of the MODEL string ``spec`` (module docstring); ``'none'`` is no branch
-    (only with ``allow_none``). ``random:N`` is drawn with ``key`` (the run's seed), so runs of
-    different seeds start from different random branches, as they always have.
+def load_branch(spec: str, key: jax.Array, *, allow_none: bool = False) -> models.Model | None:
+    """The branch of the MODEL string ``spec`` (module docstring, :func:`sand_jax.models.load_model_spec`);
+    ``'none'`` is no branch, None (only with ``allow_none``). ``random:N`` is drawn with ``key``
+    (the run's seed), so runs of different seeds start from different random branches.
 
     Raises :class:`ConfigError` ``'features: ...'`` (one line) for anything unusable.
     """
     if spec == "none":
         if not allow_none:
             raise ConfigError("features: 'none' (raw images) is not an input of this head; give a MODEL")
-        return Branch(None, (), False, "raw images")
-    m = re.fullmatch(r"random:(\d+)", spec)
-    if m and int(m.group(1)) >= 1:
-        n = int(m.group(1))
-        return Branch(sand_jax.init(key, n), (n,), False, f"random {n}D SAND network")
+        return None
     try:
-        variables, info = models.load_model_spec(spec)
+        return models.load_model_spec(spec, random_key=key)
     except (models.ModelSpecError, ckpt.CheckpointError) as e:
         raise ConfigError(f"features: {' '.join(str(e).split())}") from None
-    l2 = bool(info.config.get("l2_normalize"))
-    groups = "+".join(info.group_names) or str(info.n_dims)
-    if info.kind == "run":
-        described = f"run {spec} step {info.config['step']} ({groups})"
-    else:
-        described = f"{info.kind} model {spec} ({info.label})"
-    return Branch(variables, tuple(int(n) for n in info.group_sizes), l2, described)
-
-
-def dense(variables: dict, images: jax.Array, group_sizes: tuple[int, ...], l2_normalize: bool) -> jax.Array:
-    """The branch's features ``(N, H, W, C)`` of float images ``(N, H, W, 3)`` in [0, 1]
-    (inference-mode batch norm), per-group normalised when the branch was trained so."""
-    d = sand_jax.features(variables, images)
-    return sand_jax.normalize_groups(d, group_sizes) if l2_normalize else d
 
 
 # ------------------------------------------------------------------------------- the steps
@@ -214,7 +184,8 @@ def make_steps(head: Head, group_sizes: tuple[int, ...], l2_normalize: bool,
         images = head.images(batch)
         if "variables" not in state:
             return images
-        return jax.lax.stop_gradient(dense(state["variables"], images, group_sizes, l2_normalize))
+        return jax.lax.stop_gradient(models.dense(state["variables"], images, group_sizes=group_sizes,
+                                                       l2_normalize=l2_normalize))
 
     def frozen_step(state, batch):
         h = state["head"]
@@ -229,8 +200,8 @@ def make_steps(head: Head, group_sizes: tuple[int, ...], l2_normalize: bool,
         h, sand = state["head"], state["variables"]
 
         def full_loss(head_params, sand_params):
-            d = dense({"params": sand_params, "batch_stats": sand["batch_stats"]}, head.images(batch),
-                      group_sizes, l2_normalize)
+            d = models.dense({"params": sand_params, "batch_stats": sand["batch_stats"]}, head.images(batch),
+                             group_sizes=group_sizes, l2_normalize=l2_normalize)
             return head.loss(head_params, h["batch_stats"], d, batch, state)
 
         (loss, (metrics, stats)), (g_head, g_sand) = jax.value_and_grad(full_loss, argnums=(0, 1), has_aux=True)(
@@ -260,7 +231,7 @@ class Task(abc.ABC):
       config: the trainer's frozen config dataclass (the loop reads ``steps``, ``seed``,
         ``log_every``, ``checkpoint_every``, ``keep_checkpoints`` and ``to_json()``).
       head: the :class:`Head` of the steps.
-      branch: the :class:`Branch`.
+      branch: the SAND branch (:func:`load_branch`; None: raw images).
       finetune_from: the first fine-tuning step (``config.steps``: never).
       stored: keys added to every checkpoint's config (what a reader needs to rebuild the head).
       extra_state: arrays added to the initial state (e.g. a reference pose).
@@ -272,7 +243,7 @@ class Task(abc.ABC):
     what: str = ""
     shown: tuple[str, ...] = ("loss",)
 
-    def __init__(self, config: Any, head: Head, branch: Branch, *, finetune_from: int,
+    def __init__(self, config: Any, head: Head, branch: models.Model | None, *, finetune_from: int,
                  stored: dict[str, Any] | None = None, extra_state: dict[str, Any] | None = None) -> None:
         if self.kind not in ckpt.RUN_KINDS or self.kind == "sand":
             raise ValueError(f"a fine-tuning task's kind is one of {ckpt.RUN_KINDS[1:]}; got {self.kind!r}")
@@ -290,7 +261,7 @@ class Task(abc.ABC):
 
     def describe(self) -> str:
         """What is trained, for the opening log line."""
-        return f"a {self.kind} head on {self.branch.description}"
+        return f"a {self.kind} head on {describe_branch(self.branch)}"
 
     @abc.abstractmethod
     def batch(self, step: int, phase: str) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -353,11 +324,12 @@ def train(
     workdir = Path(workdir)
     check_workdir(workdir)
     resumed = rundir.prepare_workdir(config, workdir, what=task.what, kind=task.kind)
-    init_state, frozen_step, finetune_step = make_steps(task.head, branch.group_sizes, branch.l2_normalize,
-                                                        tuple(compiler_options))
+    group_sizes, l2_normalize = branch_groups(branch)
+    sand_variables = branch.variables if branch is not None else None
+    init_state, frozen_step, finetune_step = make_steps(task.head, group_sizes, l2_normalize, tuple(compiler_options))
     _, head_key = branch_and_head_keys(config.seed)
     # Committed to the device, as a restored state is: both then hit one compiled step.
-    state = jax.device_put(init_state(head_key, branch.variables, task.extra_state), jax.devices()[0])
+    state = jax.device_put(init_state(head_key, sand_variables, task.extra_state), jax.devices()[0])
     start = 0
     if resumed:
         # The initial state's shardings and weak types: the restored state hits the steps' cache.
@@ -369,8 +341,8 @@ def train(
             log(f"resumed {workdir} from step {start}")
         trim_metrics(workdir / METRICS_FILE, start)
     task.prepare(start)
-    stored = ckpt.checkpoint_config({**config.to_json(), **task.stored, "group_sizes": list(branch.group_sizes),
-                                     "l2_normalize": branch.l2_normalize}, branch.variables, kind=task.kind)
+    stored = ckpt.checkpoint_config({**config.to_json(), **task.stored, "group_sizes": list(group_sizes),
+                                     "l2_normalize": l2_normalize}, sand_variables, kind=task.kind)
     end = config.steps if stop_after is None else min(config.steps, stop_after)
     frozen_until = min(task.finetune_from, config.steps)
     log(f"training {task.describe()}, steps {start}..{config.steps}"

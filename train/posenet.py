@@ -45,6 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sand_jax import models
 from sand_jax.data import cambridge
 from sand_jax.data.record import DataError
 from sand_jax.heads import posenet
@@ -106,16 +107,9 @@ def batch_indices(config: PoseNetConfig, step: int, n: int) -> np.ndarray:
 # ------------------------------------------------------------------------------- features
 
 
-def load_features(config: PoseNetConfig, key) -> finetune.Branch:
-    """The SAND branch ``(variables (None for --features none), group_sizes, l2_normalize,
-    description)``."""
+def load_features(config: PoseNetConfig, key) -> models.Model | None:
+    """The SAND branch of ``--features`` (None for ``none``: the raw-image regressor)."""
     return finetune.load_branch(config.features, key, allow_none=True)
-
-
-@functools.lru_cache(maxsize=4)
-def _dense_fn(group_sizes: tuple[int, ...], l2: bool, compiler_options: tuple[tuple[str, Any], ...]):
-    return jax.jit(functools.partial(finetune.dense, group_sizes=group_sizes, l2_normalize=l2),
-                   compiler_options=dict(compiler_options) or None)
 
 
 def inputs_of(variables: dict | None, images: np.ndarray, group_sizes: tuple[int, ...], l2: bool,
@@ -125,7 +119,7 @@ def inputs_of(variables: dict | None, images: np.ndarray, group_sizes: tuple[int
     x = images.astype(np.float32) / 255.0
     if variables is None:
         return x
-    dense = _dense_fn(tuple(group_sizes), bool(l2), tuple(compiler_options))
+    dense = models.jitted_dense(tuple(group_sizes), bool(l2), tuple(compiler_options))
     out, chunk = [], min(FEATURE_CHUNK, len(x))
     for i in range(0, len(x), chunk):
         part = x[i:i + chunk]
@@ -243,7 +237,7 @@ class PoseNetTask(finetune.Task):
     what = "a train.posenet config"
     shown = ("loss", "position", "orientation")
 
-    def __init__(self, config: PoseNetConfig, data: dict[str, Any], branch: finetune.Branch, scene: str,
+    def __init__(self, config: PoseNetConfig, data: dict[str, Any], branch: models.Model | None, scene: str,
                  compiler_options: tuple[tuple[str, Any], ...] = ()) -> None:
         train = data["train"]
         reference = reference_pose(train.positions, train.quaternions)
@@ -260,15 +254,16 @@ class PoseNetTask(finetune.Task):
 
     def describe(self) -> str:
         c = self.config
-        return (f"PoseNet (blocks {','.join(map(str, c.blocks))}, width {c.width}) on {self.branch.description}, "
+        return (f"PoseNet (blocks {','.join(map(str, c.blocks))}, width {c.width}) on {finetune.describe_branch(self.branch)}, "
                 f"{len(self.train.names)} training images {c.image_hw[0]}x{c.image_hw[1]}, beta {c.beta}")
 
     def prepare(self, start: int) -> None:
         if start < self.finetune_from:
             # Frozen steps remain: the features of the run's starting SAND branch, computed once.
             t = time.perf_counter()
-            self.inputs = inputs_of(self.branch.variables, self.train.images, self.branch.group_sizes,
-                                    self.branch.l2_normalize, self.compiler_options)
+            variables = self.branch.variables if self.branch is not None else None
+            self.inputs = inputs_of(variables, self.train.images, *finetune.branch_groups(self.branch),
+                                    self.compiler_options)
             self.seconds_features = time.perf_counter() - t
 
     def batch(self, step: int, phase: str):
@@ -284,12 +279,11 @@ class PoseNetTask(finetune.Task):
         # Part of the last step: the stored final state carries the recomputed statistics.
         state, self.bn_gap = recompute_head_stats(state, self.config, self.train,
                                                   None if phase == "finetune" else self.inputs,
-                                                  self.branch.group_sizes, self.branch.l2_normalize,
-                                                  self.compiler_options)
+                                                  *finetune.branch_groups(self.branch), self.compiler_options)
         return state
 
     def evaluate(self, state: dict, seconds: dict[str, float]) -> dict[str, Any]:
-        evaluation = evaluate(state, self.config, self.branch.group_sizes, self.branch.l2_normalize,
+        evaluation = evaluate(state, self.config, *finetune.branch_groups(self.branch),
                               self.data["test"], self.compiler_options)
         evaluation["seconds"] = {"features": self.seconds_features, **seconds}
         if self.bn_gap is not None:  # None on a resumed finished run: its stored state already has them

@@ -84,12 +84,12 @@ def start_from_model(spec: str, n_dims: int) -> dict[str, Any]:
     """The variables of the MODEL ``spec`` (``--init-from``) as a run's step-0 network; its
     descriptor size must be the run's ``n_dims`` (a :class:`ConfigError` otherwise)."""
     try:
-        variables, info = models.load_model_spec(spec)
+        model = models.load_model_spec(spec)
     except ValueError as e:  # ModelSpecError, CheckpointError, PretrainedError: one line each
         raise ConfigError(f"init-from: {e}") from None
-    if info.n_dims != n_dims:
-        raise ConfigError(f"init-from: {spec} has {info.n_dims} descriptor channels, the run {n_dims}")
-    return jax.tree.map(lambda x: jnp.array(x, jnp.float32), variables)
+    if model.n_dims != n_dims:
+        raise ConfigError(f"init-from: {spec} has {model.n_dims} descriptor channels, the run {n_dims}")
+    return jax.tree.map(lambda x: jnp.array(x, jnp.float32), model.variables)
 
 
 def initial_state(config: TrainConfig, key: jax.Array) -> State:

@@ -29,6 +29,7 @@ import jax
 import numpy as np
 
 from sand_jax import checkpoint as ckpt
+from sand_jax import models
 from sand_jax.evaluation import protocol
 from sand_jax.data.loader import usable_record
 from sand_jax.data.pipeline import Pipeline
@@ -214,10 +215,9 @@ class LearningCurve:
 
     def __call__(self, state) -> dict[str, dict[str, float]]:
         variables = jax.tree.map(_local, state["variables"])
-        dense_fn = protocol.dense_function(
-            variables, group_sizes=self.config.group_sizes, l2_normalize=self.config.l2_normalize
-        )
-        stats = protocol.score(dense_fn, self.sets, n_negatives=self.config.negatives)
+        model = models.Model.from_variables(variables, group_sizes=self.config.group_sizes,
+                                            l2_normalize=self.config.l2_normalize)
+        stats = protocol.score(model.dense, self.sets, n_negatives=self.config.negatives)
         return {name: {k: float(s[k]) for k in CURVE_KEYS} for name, s in stats.items()}
 
 

@@ -8,8 +8,9 @@ the same measurement; they are, by construction, because all of them take from h
 - the held-out sets: the bundled Middlebury motorcycle pair (both directions, half resolution)
   and homography pairs of the held-out photos (:func:`middlebury_set`, :func:`homography_set`,
   :func:`heldout_sets`);
-- the dense function of a run (:func:`dense_function`): what the loss saw, i.e. per-group unit
-  descriptors when the run trained with ``l2_normalize``.
+- the dense function of a run is its :class:`sand_jax.models.Model`'s
+  (:meth:`~sand_jax.models.Model.dense`): what the loss saw, i.e. per-group unit descriptors
+  when the run trained with ``l2_normalize``.
 
 A run's identity (its channel groups and its step-0 network, rebuilt from its seed and config
 alone) is :mod:`sand_jax.models`' (:func:`~sand_jax.models.channel_groups`,
@@ -24,7 +25,6 @@ from typing import Any
 import jax
 import numpy as np
 
-from sand_jax._api import features, normalize_groups
 from sand_jax.data.homography import HomographyPairs
 from sand_jax.data.middlebury import MiddleburySource, middlebury_pairs
 from sand_jax.data.photos import HELDOUT_PHOTOS
@@ -36,7 +36,6 @@ __all__ = [
     "EVAL_SEED",
     "HOMOGRAPHY_EVAL_HW",
     "MIDDLEBURY_SCALE",
-    "dense_function",
     "heldout_sets",
     "homography_set",
     "middlebury_all_gt_set",
@@ -91,22 +90,6 @@ def source_set(source: PairSource, count: int, *, seed: int = EVAL_SEED) -> list
 def heldout_sets(n_points: int) -> dict[str, list[PairRecord]]:
     """``{'middlebury': [...], 'photos': [...]}``: the sets a training run is scored on."""
     return {"middlebury": middlebury_set(n_points), "photos": homography_set(n_points)}
-
-
-def dense_function(
-    variables: Any, *, group_sizes: Sequence[int], l2_normalize: bool
-) -> Callable[[np.ndarray], np.ndarray]:
-    """``image (H, W, 3) -> (H, W, C)`` float32 descriptors of a run's network, as its loss saw
-    them (per-group unit length when it trained with ``l2_normalize``)."""
-    sizes = tuple(group_sizes)
-
-    def dense(image: np.ndarray) -> np.ndarray:
-        d = features(variables, image)
-        if l2_normalize:
-            d = normalize_groups(d, sizes)
-        return np.asarray(d, np.float32)
-
-    return dense
 
 
 def score(

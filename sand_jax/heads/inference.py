@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sand_jax import checkpoint
+from sand_jax.models import Model
 from sand_jax.evaluation import metrics
 from sand_jax.heads.cost_volume import downsample_features
 from sand_jax.heads.hourglass import DisparityNet
@@ -107,12 +108,30 @@ def disparity_scores(pred: np.ndarray, gt: np.ndarray, gt_valid: np.ndarray, pre
 
 
 class HeadRun(NamedTuple):
-    """A loaded ``train.disparity`` checkpoint: the SAND ``variables``, the ``head`` variables,
-    the stored ``config`` (with ``step``)."""
+    """A loaded ``train.disparity`` checkpoint: its SAND branch as a
+    :class:`sand_jax.models.Model` (whose ``config`` is the run's stored config, with ``step``)
+    and the ``head`` variables."""
 
-    variables: Any
+    model: Model
     head: Any
-    config: dict[str, Any]
+
+    @property
+    def config(self) -> Mapping[str, Any]:
+        return self.model.config
+
+    @property
+    def task(self) -> str:
+        """``'disparity'`` or ``'segmentation'``."""
+        return str(self.config["task"])
+
+    @property
+    def skip(self) -> bool:
+        """Whether the head adds the cost volume's skip connection (as it was trained)."""
+        return bool(self.config.get("skip", True))
+
+    def net(self, max_disparity: int | None = None) -> nn.Module:
+        """The head (:func:`head_from_config`, ``max_disparity`` overriding the trained range)."""
+        return head_from_config(self.config, max_disparity=max_disparity)
 
 
 def load_run(path: str | os.PathLike, step: int | None = None) -> HeadRun:
@@ -125,4 +144,5 @@ def load_run(path: str | os.PathLike, step: int | None = None) -> HeadRun:
     if not isinstance(head, dict) or "params" not in head or "variables" not in state:
         raise checkpoint.CheckpointError(f"{config['run_dir']}: step {config['step']} holds no SAND and head variables")
     variables = {k: state["variables"][k] for k in ("params", "batch_stats")}
-    return HeadRun(variables, head, {k: v for k, v in config.items() if k != "run_dir"})
+    stored = {k: v for k, v in config.items() if k != "run_dir"}
+    return HeadRun(Model.of_head_run(variables, stored, path), head)

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sand_jax import checkpoint as ckpt
+from sand_jax.models import Model
 
 RESNET34 = (3, 4, 6, 3)  # BasicBlocks per stage (He et al. 2016), the paper's regressor
 SMALL = (1, 1, 1, 1)  # the CPU default
@@ -252,11 +253,11 @@ def _population(batches: list[Any]) -> Any:
 
 
 class PoseRun(NamedTuple):
-    """A loaded ``train.posenet`` checkpoint: the SAND ``variables`` (None for the raw-image
-    regressor), the ``head`` variables, the scene's ``reference`` pose, the stored ``config``
-    (with ``step``)."""
+    """A loaded ``train.posenet`` checkpoint: its SAND branch as a :class:`sand_jax.models.Model`
+    (None for the raw-image regressor), the ``head`` variables, the scene's ``reference`` pose,
+    the stored ``config`` (with ``step``; also the model's ``config``)."""
 
-    variables: Any
+    model: Model | None
     head: Any
     reference: Any
     config: dict[str, Any]
@@ -270,5 +271,6 @@ def load_run(path: str | os.PathLike, step: int | None = None) -> PoseRun:
     state, config = ckpt.load_state(path, step, kind="posenet", keys=("variables", "head", "reference"))
     if "head" not in state or "reference" not in state:
         raise ckpt.CheckpointError(f"{config['run_dir']}: step {config['step']} holds no regressor and reference pose")
-    return PoseRun(state.get("variables"), state["head"], state["reference"],
-                   {k: v for k, v in config.items() if k != "run_dir"})
+    stored = {k: v for k, v in config.items() if k != "run_dir"}
+    model = Model.of_head_run(state["variables"], stored, path) if state.get("variables") is not None else None
+    return PoseRun(model, state["head"], state["reference"], stored)
