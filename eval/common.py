@@ -166,15 +166,30 @@ def random_init_models(models: Sequence[models_lib.Model]) -> list[models_lib.Mo
 # ----------------------------------------------------------------------------------- data
 
 
-def add_model_arguments(parser: argparse.ArgumentParser, *, rows: bool = True) -> None:
-    """The positional MODEL arguments, and (``rows``) the random-init and baseline switches."""
+def add_model_arguments(parser: argparse.ArgumentParser, *, random_init: bool = True,
+                        baselines: str | None = "ORB, SIFT and raw-patch rows") -> None:
+    """The positional MODEL arguments, ``--random-init`` (where ``random_init``) and
+    ``--baselines`` (where ``baselines`` names what it adds)."""
     parser.add_argument("models", nargs="+", metavar="MODEL",
                         help="[LABEL=]" + models_lib.MODEL_HELP)
-    if rows:
+    if random_init:
         parser.add_argument("--random-init", action=argparse.BooleanOptionalAction, default=True,
                             help="add the network with random weights (default on)")
+    if baselines is not None:
         parser.add_argument("--baselines", action=argparse.BooleanOptionalAction, default=True,
-                            help="add ORB, SIFT and raw-patch rows (default on)")
+                            help=f"add {baselines} (default on)")
+
+
+def add_descriptor_baseline_arguments(parser: argparse.ArgumentParser) -> None:
+    """The SIFT and raw-patch baselines' sizes, alike in every program that scores them."""
+    parser.add_argument("--sift-size", type=float, default=5.0, help="SIFT keypoint diameter (px)")
+    parser.add_argument("--patch-size", type=int, default=7, help="raw patch side (odd, px)")
+
+
+def report_written(paths: Sequence[str]) -> None:
+    """Print one ``wrote PATH`` line per file a program wrote."""
+    for path in paths:
+        print(f"wrote {path}")
 
 
 def add_data_arguments(parser: argparse.ArgumentParser, *, homography_only: bool = False) -> None:

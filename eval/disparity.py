@@ -305,8 +305,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             path = os.path.join(args.out, name)
             visualize.save_png(path, image)
             written.append(path)
-    for path in written:
-        print(f"wrote {path}")
+    common.report_written(written)
     return 0
 
 

@@ -32,15 +32,12 @@ HEADERS = ["method", "D", "mining", "mu+", "global AUC", "global mu-", "local AU
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m eval.distances",
-        description="Table 1 of the SAND paper (distance distributions) on held-out pairs.",
-    )
+    p = argparse.ArgumentParser(prog="python -m eval.distances",
+                                description="Table 1 of the SAND paper (distance distributions) on held-out pairs.")
     common.add_model_arguments(p)
+    common.add_descriptor_baseline_arguments(p)
     p.add_argument("--negatives", type=int, default=10, help="negatives per positive and strategy")
     p.add_argument("--local-radius", type=float, default=25.0, help="local strategy radius (px)")
-    p.add_argument("--sift-size", type=float, default=5.0, help="SIFT keypoint diameter (px)")
-    p.add_argument("--patch-size", type=int, default=7, help="raw patch side (odd, px)")
     p.add_argument("--out", default=None, help="write distances.json and distances.md here")
     common.add_data_arguments(p)
     return p
@@ -104,8 +101,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"({time.perf_counter() - start:.1f} s)\n")
         results["sets"][name] = {"pairs": len(records), "image_hw": [h, w], "rows": table}
         md += [f"## {title}", "", common.markdown_table(HEADERS, rows), ""]
-    for path in common.write_outputs(args.out, "distances", results, "\n".join(md)):
-        print(f"wrote {path}")
+    common.report_written(common.write_outputs(args.out, "distances", results, "\n".join(md)))
     return 0
 
 

@@ -99,7 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-queries", type=int, default=1000,
                    help="ground-truth points matched per pair (default 1000)")
     p.add_argument("--keypoints", type=int, default=500, help="corners per image (default 500)")
-    p.add_argument("--sift-size", type=float, default=5.0, help="SIFT keypoint diameter (px)")
+    common.add_descriptor_baseline_arguments(p)
     p.add_argument("--sift-sizes", default=None, metavar="S,S,...",
                    help="SIFT and RootSIFT rows at each of these keypoint diameters (e.g. 3,5,8,12) "
                         "instead of SIFT at --sift-size, and a table of the best size per set")
@@ -109,7 +109,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sweep", action="append", default=None, metavar="NAME[,NAME...]",
                    help="robustness curves on the held-out photos: "
                         f"{', '.join(sweeps.SWEEPS)} (comma-separated or repeated)")
-    p.add_argument("--patch-size", type=int, default=7, help="raw patch side (odd, px)")
     p.add_argument("--orb-keypoints", type=int, default=1000,
                    help="ORB keypoints per image for homography estimation (default 1000)")
     p.add_argument("--matcher", choices=MATCHERS, default="mnn",
@@ -735,8 +734,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             except OSError as e:
                 raise common.EvalError(f"cannot write {path}: {e}") from None
             written.append(path)
-    for path in written:
-        print(f"wrote {path}")
+    common.report_written(written)
     return 0
 
 

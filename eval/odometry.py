@@ -549,8 +549,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     written.append(path)
         except OSError as e:
             raise common.EvalError(f"cannot write to --out {args.out}: {e}") from None
-    for path in written:
-        print(f"wrote {path}")
+    common.report_written(written)
     return 0
 
 

@@ -72,7 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m eval.stereo",
         description="Stereo (WTA, SGM) with dense descriptors on rectified pairs vs OpenCV.",
     )
-    common.add_model_arguments(p, rows=False)
+    common.add_model_arguments(p, baselines="StereoBM and StereoSGBM, as they come and filled")
     p.add_argument("--source", default=None, metavar="KIND:DIR",
                    help="kitti:DIR or middlebury:DIR (default: the bundled Middlebury motorcycle pair)")
     p.add_argument("--scale", type=float, default=None,
@@ -85,10 +85,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--subpixel", action="store_true", help="WTA: parabola sub-pixel refinement")
     p.add_argument("--lr-check", type=float, default=None, metavar="PX",
                    help="WTA: left-right consistency tolerance in px (default: no check)")
-    p.add_argument("--random-init", action=argparse.BooleanOptionalAction, default=True,
-                   help="add the network with random weights (default on)")
-    p.add_argument("--baselines", action=argparse.BooleanOptionalAction, default=True,
-                   help="add StereoBM and StereoSGBM, as they come and filled (default on)")
     p.add_argument("--bm-block", type=int, default=9, help="StereoBM block size (odd)")
     p.add_argument("--sgbm-block", type=int, default=5, help="StereoSGBM block size (odd)")
     p.add_argument("--max-error", type=float, default=8.0, help="error map colour range (px)")
@@ -389,8 +385,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             visualize.save_png(path, _panel(first_pair.left, first_pair.disparity, pred, valid, float(n_disp),
                                             args.max_error, label))
             written.append(path)
-    for path in written:
-        print(f"wrote {path}")
+    common.report_written(written)
     return 0
 
 

@@ -49,19 +49,16 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m eval.visualize",
         description="Feature images (PCA / per-group), distance histograms and PCK curves as PNGs.",
     )
-    common.add_model_arguments(p, rows=False)
+    common.add_model_arguments(p, random_init=False, baselines="ORB, SIFT and raw patches to the PCK curves")
     p.add_argument("--out", required=True, help="folder for the PNGs (created)")
     p.add_argument("--image", action="append", default=None, metavar="PATH",
                    help="source image for the feature figure (repeatable)")
     p.add_argument("--max-side", type=int, default=384,
                    help="source images are shrunk to at most this many px on a side")
-    p.add_argument("--baselines", action=argparse.BooleanOptionalAction, default=True,
-                   help="add ORB, SIFT and raw patches to the PCK curves (default on)")
     p.add_argument("--negatives", type=int, default=10, help="negatives per positive and strategy")
     p.add_argument("--max-queries", type=int, default=300, help="points per pair for the PCK curves")
     p.add_argument("--radius", type=float, default=25.0, help="local radius (negatives and PCK)")
-    p.add_argument("--sift-size", type=float, default=5.0, help="SIFT keypoint diameter (px)")
-    p.add_argument("--patch-size", type=int, default=7, help="raw patch side (odd, px)")
+    common.add_descriptor_baseline_arguments(p)
     p.add_argument("--curves-only", action="store_true",
                    help="write only curves.png, the learning curves read from the runs' metrics.jsonl")
     common.add_data_arguments(p)
@@ -238,8 +235,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 ylim=(0, 100),
             ))
     save("pck.png", visualize.mosaic(plots, columns=2))
-    for path in written:
-        print(f"wrote {path}")
+    common.report_written(written)
     return _write_curves(args.out, curves) if curves else 0
 
 

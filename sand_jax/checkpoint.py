@@ -14,9 +14,9 @@ Run directory layout (written by ``python -m train.main`` or :func:`save`)::
                                process (grain's checkpoint handler; training only)
 
 Every checkpoint's config names the trainer that wrote it under ``kind`` (:data:`RUN_KINDS`:
-``sand`` for ``train.main``, ``disparity``, ``posenet``); a config without one is read as
-:func:`run_kind` says (older runs stay loadable). :func:`load` and :func:`load_state` check it
-when asked, and :func:`write_step` refuses non-finite state (:class:`NonFiniteStateError`).
+``sand`` for ``train.main``, ``disparity``, ``posenet``) and carries the ``checksummed`` mark;
+a config without either is refused. :func:`load` and :func:`load_state` check the kind when
+asked, and :func:`write_step` refuses non-finite state (:class:`NonFiniteStateError`).
 
 Orbax writes each step into a temporary folder and renames it when complete, so a run killed
 mid-save leaves the previous checkpoints intact. The digests are of the arrays' values, not of
@@ -80,12 +80,10 @@ KIND_PROGRAMS = {"sand": "train.main", "disparity": "train.disparity", "posenet"
 
 
 def run_kind(config: dict[str, Any]) -> str:
-    """The kind of the run whose stored config is ``config``: its ``kind``, or for a config
-    written before kinds were stamped, ``'disparity'`` when it names a head (``task`` and
-    ``width``) and ``'sand'`` otherwise (PoseNet runs always carried theirs)."""
+    """The kind of the run whose stored config is ``config`` (its ``kind``)."""
     kind = config.get("kind")
     if kind is None:
-        return "disparity" if "task" in config and "width" in config else "sand"
+        raise CheckpointError(f"the config names no run kind (known: {', '.join(RUN_KINDS)})")
     if kind not in RUN_KINDS:
         raise CheckpointError(f"unknown run kind {kind!r} (known: {', '.join(RUN_KINDS)})")
     return kind
@@ -95,7 +93,10 @@ def check_kind(config: dict[str, Any], kind: str, where: str) -> None:
     """Raises :class:`CheckpointError` unless the run of ``config`` is of ``kind``."""
     if kind not in RUN_KINDS:
         raise ValueError(f"kind must be one of {RUN_KINDS}; got {kind!r}")
-    actual = run_kind(config)
+    try:
+        actual = run_kind(config)
+    except CheckpointError as e:
+        raise CheckpointError(f"{where}: {e}") from None
     if actual != kind:
         raise WrongKindError(f"{where}: a {KIND_PROGRAMS[actual]} run, not a {KIND_PROGRAMS[kind]} run")
 
@@ -185,8 +186,8 @@ def first_non_finite(tree: Any) -> str | None:
 
 def verify_tree(tree: Any, checksums: dict[str, str] | None, where: str, *, prefix: str = "") -> None:
     """Raises :class:`CheckpointError` unless every array of ``tree`` (found under ``prefix/``
-    in the saved tree) is finite (floats) and matches its saved digest (``checksums`` None:
-    a checkpoint written before digests existed, checked for finiteness only)."""
+    in the saved tree) is finite (floats) and matches its saved digest (``checksums`` None: a
+    tree about to be saved, checked for finiteness only)."""
     for path, leaf in _leaves(tree):
         full = f"{prefix}/{path}" if prefix else path
         value = _host_array(leaf)
@@ -220,7 +221,7 @@ def checkpoint_config(
                 "variables: not SAND network variables (no params['final']['kernel'] to read "
                 "n_dims from)"
             ) from None
-    # "checksummed" tells a reader that a step without checksums/ is incomplete, not older.
+    # "checksummed" tells a reader that a step without checksums/ is incomplete.
     return {**config, "kind": kind, "format_version": FORMAT_VERSION, "n_dims": n_dims, "checksummed": True}
 
 
@@ -327,13 +328,13 @@ def _read_config(mngr: ocp.CheckpointManager, step: int, where: str) -> dict[str
 
 def _read_checksums(
     mngr: ocp.CheckpointManager, step: int, where: str, config: dict[str, Any]
-) -> dict[str, str] | None:
-    """The step's digests; None for a step written before they existed (no checksums/ and no
-    ``checksummed`` mark in its config)."""
+) -> dict[str, str]:
+    """The step's digests (every step has them: its config carries the ``checksummed`` mark)."""
+    if not config.get("checksummed"):
+        raise CheckpointError(f"{where}: its config has no checksummed mark (not a checkpoint this "
+                              "sand-jax writes)")
     if not (Path(mngr.directory) / str(step) / "checksums").is_dir():
-        if config.get("checksummed"):
-            raise CheckpointError(f"{where}: its checksums are missing; the checkpoint is incomplete")
-        return None
+        raise CheckpointError(f"{where}: its checksums are missing; the checkpoint is incomplete")
     try:
         sums = mngr.restore(step, args=ocp.args.Composite(checksums=ocp.args.JsonRestore()))["checksums"]
     except Exception as e:
@@ -454,6 +455,8 @@ def _restore(
         )
     if kind is not None:
         check_kind(config, kind, str(run_dir))
+    elif "kind" not in config:
+        raise CheckpointError(f"{run_dir}: its config names no run kind (not a checkpoint this sand-jax writes)")
     state_dir = Path(mngr.directory) / str(step) / "state"
     try:
         handler = ocp.PyTreeCheckpointHandler()

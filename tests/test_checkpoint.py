@@ -1,9 +1,10 @@
 """sand_jax.checkpoint: write_step refuses non-finite state for every trainer (naming the leaf,
-nothing written), every checkpoint's config names its run's kind (runs without one read as
-before), and the one reader checks the kind when asked."""
+nothing written), every checkpoint's config names its run's kind and carries the checksummed mark (a config
+without either is refused), and the one reader checks the kind when asked."""
 
 import jax
 import numpy as np
+import orbax.checkpoint as ocp
 import pytest
 
 import sand_jax
@@ -57,9 +58,11 @@ def test_every_run_names_its_kind_and_the_reader_checks_it(tmp_path):
     assert checkpoint.load(tmp_path / "head", kind="disparity")[1]["kind"] == "disparity"
     with pytest.raises(checkpoint.CheckpointError, match="a train.disparity run, not a train.posenet run"):
         checkpoint.load_state(tmp_path / "head", kind="posenet", keys=("head",))
-    # Configs written before kinds: a disparity run names a head, anything else is a SAND run.
-    assert checkpoint.run_kind({"task": "disparity", "width": 16}) == "disparity"
-    assert checkpoint.run_kind({"preset": "32D-GL"}) == "sand"
+    # A config without a kind is refused, whatever else it names.
+    with pytest.raises(checkpoint.CheckpointError, match="names no run kind"):
+        checkpoint.run_kind({"task": "disparity", "width": 16})
+    with pytest.raises(checkpoint.CheckpointError, match="head: the config names no run kind"):
+        checkpoint.check_kind({"preset": "32D-GL"}, "sand", "head")
     with pytest.raises(checkpoint.CheckpointError, match="unknown run kind"):
         checkpoint.run_kind({"kind": "other"})
     assert rundir.KIND_PROGRAMS == checkpoint.KIND_PROGRAMS and tuple(rundir.KIND_PROGRAMS) == checkpoint.RUN_KINDS
@@ -74,3 +77,22 @@ def test_every_trainer_exits_3_on_refused_non_finite_state(capsys):
     assert rundir.exit_status(run) == 3
     err = capsys.readouterr().err
     assert err == "error: non-finite values (NaN or inf) in variables/params/x at step 5; refusing to save the state\n"
+
+
+@pytest.mark.parametrize("drop, reason", [("kind", "names no run kind"), ("checksummed", "no checksummed mark")])
+def test_a_config_without_its_kind_or_checksummed_mark_is_refused(drop, reason, tmp_path):
+    """Written by Orbax directly with everything else intact: the state and its digests are
+    there, only the config lacks the mark every checkpoint this sand-jax writes carries."""
+    state = _state()
+    config = checkpoint.checkpoint_config({}, None, kind="posenet")
+    del config[drop]
+    mngr = checkpoint.manager(tmp_path / "run", keep=None)
+    try:
+        mngr.save(3, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+                                             config=ocp.args.JsonSave(config),
+                                             checksums=ocp.args.JsonSave(checkpoint.tree_checksums(state))))
+        mngr.wait_until_finished()
+    finally:
+        mngr.close()
+    with pytest.raises(checkpoint.CheckpointError, match=reason):
+        checkpoint.load_state(tmp_path / "run", keys=("head",))

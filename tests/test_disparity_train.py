@@ -114,7 +114,7 @@ def test_bad_settings_exit_2_before_writing(tmp_path, capsys, flags, match):
 
 def test_the_workdir_of_a_posenet_run_is_never_adopted(tiny, tmp_path, capsys):
     """Issue 29 X1: a PoseNet run stopped before its first checkpoint (only config.json), in
-    today's format (with its kind) or an older one (without): refused, left as it was."""
+    today's format (with its kind) or a config.json without a kind: refused, left as it was."""
     from train import posenet
     from train.posenet_config import PoseNetConfig
 
@@ -123,7 +123,7 @@ def test_the_workdir_of_a_posenet_run_is_never_adopted(tiny, tmp_path, capsys):
     (tmp_path / "old").mkdir()
     (tmp_path / "old" / "config.json").write_text(json.dumps(PoseNetConfig().to_json()))
     for name, match in [("new", "holds a train.posenet run, not a train.disparity run"),
-                        ("old", "is not a train.disparity config")]:
+                        ("old", "names no run kind")]:
         before = sorted((tmp_path / name).iterdir())
         assert disparity.main([*flags, "--workdir", str(tmp_path / name)]) == 2
         err = capsys.readouterr().err

@@ -190,8 +190,8 @@ def test_the_workdir_is_refused_in_one_line_before_any_write(tmp_path):
 
 
 def test_a_trainer_never_adopts_another_trainers_run(tmp_path):
-    """X1: the run of another trainer (its config.json names its kind) or, for a config.json
-    written before kinds, one with keys this config lacks, is refused and left as it was."""
+    """X1: the run of another trainer (its config.json names its kind) or a config.json without
+    a kind, even of this trainer's own fields, is refused and left as it was."""
     from train.disparity_config import DisparityConfig
 
     other = tmp_path / "disparity-run"
@@ -202,7 +202,7 @@ def test_a_trainer_never_adopts_another_trainers_run(tmp_path):
     legacy = tmp_path / "legacy"
     legacy.mkdir()
     (legacy / rundir.CONFIG_FILE).write_text(json.dumps(DisparityConfig().to_json()))
-    with pytest.raises(ConfigError, match="is not a toy config .*keys"):
+    with pytest.raises(ConfigError, match="names no run kind"):
         _train(ToyConfig(), legacy)
     assert (other / rundir.CONFIG_FILE).read_text() == before and _saved_none(other, legacy)
     # train.main's runs are of kind 'sand' (its trainer passes none), refused here too.
@@ -214,11 +214,11 @@ def test_a_trainer_never_adopts_another_trainers_run(tmp_path):
     assert rundir.prepare_workdir(resolve(TrainConfig()), sand) is True
     with pytest.raises(ConfigError, match="holds a train.main run, not a train.posenet run"):
         _train(ToyConfig(), sand)
-    # A config.json of this trainer's own fields, written before kinds, is still resumed.
     own = tmp_path / "own"
     own.mkdir()
     (own / rundir.CONFIG_FILE).write_text(json.dumps(ToyConfig().to_json()))
-    assert rundir.prepare_workdir(ToyConfig(), own, kind="posenet") is True
+    with pytest.raises(ConfigError, match="names no run kind"):
+        rundir.prepare_workdir(ToyConfig(), own, kind="posenet")
 
 
 def _saved_none(*workdirs):

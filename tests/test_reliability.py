@@ -287,7 +287,7 @@ def test_nan_round_trips_too():
 
 def test_a_config_json_with_a_wrong_type_is_a_config_error(tmp_path):
     config = resolve(TrainConfig())
-    (tmp_path / "config.json").write_text(json.dumps({**config.to_json(), "steps": "200"}))
+    (tmp_path / "config.json").write_text(json.dumps({"kind": "sand", **config.to_json(), "steps": "200"}))
     with pytest.raises(ConfigError, match="not a sand-jax training config.*steps: expected int"):
         prepare_workdir(config, tmp_path)
 

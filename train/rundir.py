@@ -37,9 +37,8 @@ def prepare_workdir(config: Any, workdir: Path, *, what: str = "a sand-jax train
     ``config.json`` holds the config and the run's ``kind`` (:data:`sand_jax.checkpoint.RUN_KINDS`:
     ``'sand'`` for ``train.main``). A non-empty directory is only reused when its ``config.json``
     is of this kind and holds exactly this config (``what`` names the kind of config in the
-    refusal). A ``config.json`` without a kind (written before kinds) is of this kind when it
-    has no key this config lacks (another trainer's config has). Anything else is refused,
-    never overwritten; a directory that cannot be created is a :class:`ConfigError` too.
+    refusal). A ``config.json`` without a kind is not a run this sand-jax wrote. Anything else
+    is refused, never overwritten; a directory that cannot be created is a :class:`ConfigError` too.
     """
     if kind not in KIND_PROGRAMS:
         raise ValueError(f"kind must be one of {tuple(KIND_PROGRAMS)}; got {kind!r}")
@@ -53,19 +52,21 @@ def prepare_workdir(config: Any, workdir: Path, *, what: str = "a sand-jax train
             )
         try:
             data = json.loads(config_path.read_text())
-            saved = dataclass_from_json(type(config), data)
-        except (ValueError, TypeError) as e:
+        except ValueError as e:
             raise ConfigError(f"workdir: {config_path} is not {what} ({e})") from None
-        saved_kind = data.get("kind")
-        fields = {f.name for f in dataclasses.fields(config)}
-        foreign = sorted(set(data) - fields - {"kind"})
-        if saved_kind is None and foreign:
-            raise ConfigError(f"workdir: {config_path} is not {what} (it has the keys {', '.join(foreign[:4])}"
-                              f"{' ...' if len(foreign) > 4 else ''}); refusing to write into another run")
-        if saved_kind is not None and saved_kind != kind:
+        # The kind first: another trainer's run is named as such, not as a config that fails to parse.
+        saved_kind = data.get("kind") if isinstance(data, dict) else None
+        if saved_kind is None:
+            raise ConfigError(f"workdir: {config_path} names no run kind (not a run this sand-jax "
+                              "wrote); refusing to write into it — use another --workdir")
+        if saved_kind != kind:
             program = KIND_PROGRAMS.get(saved_kind, repr(saved_kind))
             raise ConfigError(f"workdir: {workdir} holds a {program} run, not a {KIND_PROGRAMS[kind]} run; "
                               f"refusing to write into it — use another --workdir")
+        try:
+            saved = dataclass_from_json(type(config), data)
+        except (ValueError, TypeError) as e:
+            raise ConfigError(f"workdir: {config_path} is not {what} ({e})") from None
         saved = _stored_paths_read_here(saved)
         if saved != config:
             differ = [f.name for f in dataclasses.fields(config) if getattr(saved, f.name) != getattr(config, f.name)]
