@@ -266,10 +266,14 @@ def sand_cost(
     if f1.ndim != 3 or f1.shape != f2.shape:
         raise ValueError(f"sand_cost: features must be two (H, W, C) maps of one shape, got {f1.shape} and {f2.shape}")
     sizes = tuple(int(s) for s in (group_sizes or (f1.shape[-1],)))
+    if sum(sizes) != f1.shape[-1] or min(sizes) < 1:
+        raise ValueError(f"sand_cost: group_sizes {sizes} must be positive and add up to the "
+                         f"{f1.shape[-1]} channels of the features")
+    if sgm_cpu.build_problem() is None:
+        n1, n2 = sgm_cpu.normalize_groups(f1, sizes), sgm_cpu.normalize_groups(f2, sizes)
+        return sgm_cpu.dot_cost(n1, n2, n_disp, len(sizes))
     n1 = np.asarray(normalize_groups(f1, sizes), np.float32)
     n2 = np.asarray(normalize_groups(f2, sizes), np.float32)
-    if sgm_cpu.build_problem() is None:
-        return sgm_cpu.dot_cost(n1, n2, n_disp, len(sizes))
     h, w, _ = n1.shape
     cost = np.full((h, w, n_disp), np.inf, np.float32)
     g = np.float32(len(sizes))
@@ -293,14 +297,16 @@ def cost_contrast(cost: np.ndarray, *, stride: int = 4) -> float:
     c = np.asarray(cost)[::stride, ::stride]
     if c.ndim != 3:
         raise ValueError(f"cost_contrast: cost must be (H, W, D), got shape {np.shape(cost)}")
-    c = c.astype(np.float64).reshape(-1, c.shape[-1])
+    # Sorted in the volume's own type (float32: half the time of float64), the order statistics
+    # then taken to float64: the same values as sorting float64 copies.
+    c = c.reshape(-1, c.shape[-1])
     finite = np.isfinite(c)
     count = finite.sum(axis=1)
     keep = count >= 2
     if not keep.any():
         return 1.0
     # Sorting with every non-finite value last (+inf) gives the finite values' order statistics.
-    srt = np.sort(np.where(finite, c, np.inf)[keep], axis=1)
+    srt = np.sort(np.where(finite, c, np.inf)[keep], axis=1).astype(np.float64, copy=False)
     k = count[keep]
     rows = np.arange(len(k))
     med = (srt[rows, (k - 1) // 2] + srt[rows, k // 2]) / 2

@@ -43,6 +43,7 @@ __all__ = [
     "dot_cost",
     "integer_big",
     "integer_plan",
+    "normalize_groups",
     "paths",
 ]
 
@@ -91,6 +92,7 @@ def _library() -> ctypes.CDLL:
     lib.sand_sgm_check_cost.argtypes = [_PTR, _I64, _I64, ctypes.c_double, _PTR, _I64]
     lib.sand_sgm_bilateral.argtypes = [_PTR, _I64, _I64, _PTR, _I64, ctypes.c_double, _PTR, _I64]
     lib.sand_sgm_dot_cost.argtypes = [_PTR, _PTR, _I64, _I64, _I64, _I64, ctypes.c_double, _PTR, _I64]
+    lib.sand_sgm_normalize_groups.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _PTR, _I64]
     return lib
 
 
@@ -227,6 +229,19 @@ def bilateral(disparity: np.ndarray, kernel: np.ndarray, threshold: float) -> np
     out = np.empty((h, w), np.float32)
     _library().sand_sgm_bilateral(_ptr(d), h, w, _ptr(k), k.shape[0] // 2, float(threshold), _ptr(out),
                                   default_threads())
+    return out
+
+
+def normalize_groups(f: np.ndarray, group_sizes: tuple[int, ...]) -> np.ndarray:
+    """``(..., C)`` float32 with every channel group scaled to unit length, as
+    :func:`sand_jax.normalize_groups` (to float32 rounding: the sums run in another order),
+    in C: the eager JAX function takes 0.1 s on a KITTI-size map, this a few ms."""
+    a = np.ascontiguousarray(f, np.float32)
+    sizes = np.ascontiguousarray(group_sizes, np.int64)
+    out = np.empty_like(a)
+    c = a.shape[-1]
+    _library().sand_sgm_normalize_groups(_ptr(a), a.size // max(c, 1), c, _ptr(sizes), len(sizes), _ptr(out),
+                                         default_threads())
     return out
 
 

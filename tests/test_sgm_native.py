@@ -179,6 +179,21 @@ def test_the_default_pipeline_runs_both_views_in_the_kernel(monkeypatch):
 # ------------------------------------------------------------------------ host-side helpers
 
 
+def test_normalize_groups_in_c_is_the_library_function():
+    """sgm_cpu.normalize_groups (sand_cost's normalisation) against sand_jax.normalize_groups,
+    with a zero group (it stays zero) and groups of unequal sizes."""
+    from sand_jax import normalize_groups
+
+    rng = np.random.default_rng(15)
+    f = (rng.normal(size=(4, 9, 7)) * rng.uniform(0.01, 100, size=(4, 9, 1))).astype(np.float32)
+    f[1, 2, :3] = 0
+    for sizes in ((7,), (3, 4), (1, 2, 4)):
+        got = sgm_cpu.normalize_groups(f, sizes)
+        np.testing.assert_allclose(got, np.asarray(normalize_groups(f, sizes)), rtol=0, atol=3e-7)
+    assert not sgm_cpu.normalize_groups(f, (3, 4))[1, 2, :3].any()
+    np.testing.assert_allclose(np.linalg.norm(got[..., 3:], axis=-1), 1.0, atol=1e-6)
+
+
 def test_dot_cost_and_check_cost_against_numpy():
     rng = np.random.default_rng(14)
     f1, f2 = rng.normal(size=(2, 5, 21, 6)).astype(np.float32)

@@ -670,6 +670,29 @@ extern "C" int sand_sgm_check_cost(const float* c, int64_t pixels, int64_t nd, d
   return 0;
 }
 
+// Every channel group of every descriptor scaled to unit length, as sand_jax.normalize_groups
+// computes it per group (the sum of squares in float32, then g / sqrt(sum + 1e-12)); the sum's
+// order differs from XLA's reduction, so results agree to float32 rounding, not bit for bit.
+// f, out: (pixels, c) float32; sizes: the groups' channel counts (adding up to c). Returns 0.
+extern "C" int sand_sgm_normalize_groups(const float* f, int64_t pixels, int64_t c, const int64_t* sizes,
+                                         int64_t groups, float* out, int64_t threads) {
+  ParallelRows(pixels, threads, [&](int64_t p0, int64_t p1) {
+    for (int64_t i = p0; i < p1; ++i) {
+      const float* v = f + i * c;
+      float* o = out + i * c;
+      int64_t start = 0;
+      for (int64_t g = 0; g < groups; ++g) {
+        float sum = 0.0f;
+        for (int64_t k = start; k < start + sizes[g]; ++k) sum += v[k] * v[k];
+        const float norm = std::sqrt(sum + 1e-12f);
+        for (int64_t k = start; k < start + sizes[g]; ++k) o[k] = v[k] / norm;
+        start += sizes[g];
+      }
+    }
+  });
+  return 0;
+}
+
 // MC-CNN's "bilateral" filter exactly as sgm.bilateral_filter's NumPy loop computes it: per
 // pixel, in float64 and in the same order (window rows, then columns), total += (ok ? q : 0) * k
 // and weight += (ok ? 1 : 0) * k over the (2r + 1)^2 offsets inside the image, ok meaning
