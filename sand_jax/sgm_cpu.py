@@ -82,6 +82,7 @@ def _build() -> Path:
 
 _I64 = ctypes.c_int64
 _PTR = ctypes.c_void_p
+_HUGE_PAGE_MIN_BYTES = 4 << 20  # volumes this large are backed by huge pages where Linux allows
 
 
 @functools.cache
@@ -93,6 +94,7 @@ def _library() -> ctypes.CDLL:
     lib.sand_sgm_bilateral.argtypes = [_PTR, _I64, _I64, _PTR, _I64, ctypes.c_double, _PTR, _I64]
     lib.sand_sgm_dot_cost.argtypes = [_PTR, _PTR, _I64, _I64, _I64, _I64, ctypes.c_double, _PTR, _I64]
     lib.sand_sgm_normalize_groups.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _PTR, _I64]
+    lib.sand_sgm_advise_huge_pages.argtypes = [_PTR, _I64]
     return lib
 
 
@@ -191,6 +193,8 @@ def aligned_empty(shape, dtype) -> np.ndarray:
     n = int(np.prod(shape)) * dtype.itemsize
     raw = np.empty(n + ALIGN, np.uint8)
     offset = (-raw.ctypes.data) % ALIGN
+    if n >= _HUGE_PAGE_MIN_BYTES and build_problem() is None:  # before the first write
+        _library().sand_sgm_advise_huge_pages(raw.ctypes.data, raw.nbytes)
     return raw[offset: offset + n].view(dtype).reshape(shape)
 
 

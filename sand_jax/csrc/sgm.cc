@@ -35,11 +35,26 @@
 #include <type_traits>
 #include <vector>
 
+#include <sys/mman.h>
+
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
 
 namespace {
+
+// Asks Linux to back the 2 MiB-aligned interior of a large buffer with transparent huge pages
+// before its first write (where THP is in "madvise" mode): a fresh 229 MiB volume otherwise
+// takes about 58,000 page faults, a third of an SGM call's time at KITTI size. Advice only:
+// where the kernel refuses it nothing changes.
+void AdviseHugePages(void* data, size_t bytes) {
+#ifdef MADV_HUGEPAGE
+  constexpr uintptr_t kHuge = uintptr_t{1} << 21;
+  const uintptr_t begin = (reinterpret_cast<uintptr_t>(data) + kHuge - 1) & ~(kHuge - 1);
+  const uintptr_t end = (reinterpret_cast<uintptr_t>(data) + bytes) & ~(kHuge - 1);
+  if (end > begin) madvise(reinterpret_cast<void*>(begin), end - begin, MADV_HUGEPAGE);
+#endif
+}
 
 constexpr int kVecBytes = 32;  // one AVX2 register; GCC splits it where the target is narrower
 constexpr float kEdgeGradient = 10.0f;  // sgm.EDGE_GRADIENT
@@ -576,6 +591,7 @@ ffi::Error Paths(ffi::AnyBuffer cost, ffi::Buffer<ffi::F32> gl, ffi::Buffer<ffi:
   const float* pp = p.typed_data();
   float* o = out->typed_data();
   int32_t* a = argmin->typed_data();
+  AdviseHugePages(o, out->size_bytes());
   switch (cost.element_type()) {
     case ffi::DataType::F32:
       g.dp = (g.nd + Vec<float>::kLanes - 1) / Vec<float>::kLanes * Vec<float>::kLanes;
@@ -641,6 +657,12 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(SandSgmPaths, Paths,
 // One pass over a float32 cost volume for sgm's input check: out[0] = 1 where a value is NaN or
 // -inf, out[1] = the number of pixels (rows of nd values) without a finite value, out[2] = 1
 // where a finite value's magnitude exceeds ``bound``. Returns 0.
+// AdviseHugePages for a buffer allocated in Python (sgm_cpu.aligned_empty). Returns 0.
+extern "C" int sand_sgm_advise_huge_pages(void* data, int64_t bytes) {
+  AdviseHugePages(data, static_cast<size_t>(bytes));
+  return 0;
+}
+
 extern "C" int sand_sgm_check_cost(const float* c, int64_t pixels, int64_t nd, double bound, int64_t* out,
                                    int64_t threads) {
   std::mutex mu;
