@@ -107,6 +107,8 @@ def _methods(args):
                                                              directions=8),
         "SGM alone, 4 paths (lax.scan)": lambda: jax.block_until_ready(scan(cost_dev, gl, gr, p)),
         "SAND pipeline (sgm.match, defaults)": lambda: sgm.match(f1, f2, left, right, max_disparity=n),
+        "SAND pipeline, right view from the left volume": lambda: sgm.match(
+            f1, f2, left, right, max_disparity=n, params=dataclasses.replace(d, right_view="left")),
     }
     if args.no_scan:
         del fns["SGM alone, 4 paths (lax.scan)"]
@@ -193,7 +195,9 @@ def choose(args) -> None:
         p = dataclasses.replace(best, p2=best.p1 * ratio)
         grid.append((add(f"P1 {p.p1:.4g}, P2 {p.p2:.4g}", p)["bad_2"], p))
     best = min(grid, key=lambda t: t[0])[1]
-    for name, change in (("no LR check", dict(lr_check=False)), ("8 paths", dict(directions=8)),
+    for name, change in (("no LR check", dict(lr_check=False)), ("right view from the left volume",
+                                                                 dict(right_view="left")),
+                         ("8 paths", dict(directions=8)),
                          ("CBCA x2 before SGM", dict(cbca_before=2)), ("no bilateral", dict(blur_sigma=0.0)),
                          ("no slant (V = 1)", dict(slant=1.0)), ("raw cosine cost", dict(normalize_cost=False)),
                          ("SGM alone (no refinement)", dict(lr_check=False, subpixel=False, median=0, blur_sigma=0.0))):

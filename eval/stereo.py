@@ -106,6 +106,9 @@ def add_sgm_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"cross-based aggregation iterations before SGM (default {d.cbca_before})")
     g.add_argument("--sgm-lr-check", action=argparse.BooleanOptionalAction, default=d.lr_check,
                    help="left-right check with MC-CNN's interpolation (default on)")
+    g.add_argument("--sgm-right-view", choices=sgm.RIGHT_VIEWS, default=d.right_view,
+                   help="the check's right view: sgm (its own SGM, MC-CNN) or left (read from the left "
+                        f"aggregated volume, StereoSGBM's check: faster, less accurate; default {d.right_view})")
 
 
 def parse_methods(text: str) -> list[str]:
@@ -120,7 +123,7 @@ def sgm_params(args: argparse.Namespace) -> sgm.SGMParams:
     try:
         return dataclasses.replace(sgm.DEFAULT_PARAMS, p1=args.sgm_p1, p2=args.sgm_p2,
                                    directions=args.sgm_directions, cbca_before=args.sgm_cbca,
-                                   lr_check=args.sgm_lr_check)
+                                   lr_check=args.sgm_lr_check, right_view=args.sgm_right_view)
     except ValueError as e:
         raise common.EvalError(str(e)) from None
 

@@ -100,6 +100,7 @@ __all__ = [
     "DIRECTIONS",
     "PENALTY_BOUND",
     "EDGE_GRADIENT",
+    "RIGHT_VIEWS",
     "SGMParams",
     "SGMResult",
     "aggregate",
@@ -113,6 +114,7 @@ __all__ = [
     "median_filter",
     "path_gradient",
     "penalty_problem",
+    "right_disparity_from_left",
     "sand_cost",
     "standardized_gray",
     "subpixel",
@@ -154,6 +156,9 @@ def _levels(name: str, max_disparity) -> int:
     return int(max_disparity)
 
 
+RIGHT_VIEWS = ("sgm", "left")  # SGMParams.right_view
+
+
 @dataclasses.dataclass(frozen=True)
 class SGMParams:
     """The stereo pipeline's parameters (module docstring); defaults: MC-CNN-fst, Middlebury.
@@ -171,7 +176,11 @@ class SGMParams:
       cbca_before, cbca_after: iterations of cross-based aggregation before / after SGM.
       cbca_distance, cbca_intensity: the cross arms' length limit ``L1`` and intensity
         threshold ``tau1`` (MC-CNN-acrt's Middlebury values).
-      lr_check: the left-right check with MC-CNN's interpolation (needs the right view's SGM).
+      lr_check: the left-right check with MC-CNN's interpolation.
+      right_view: where the check's right-view disparities come from: ``'sgm'`` (MC-CNN: the
+        right view's own SGM, a second aggregation) or ``'left'`` (StereoSGBM's check: the
+        argmin along the left aggregated volume's diagonals, ``argmin_d S_L(x' + d, d)``,
+        :func:`right_disparity_from_left`; no second aggregation).
       subpixel: parabola subpixel enhancement.
       median: median filter size (odd; 0 or 1: off).
       blur_sigma, blur_threshold: the bilateral filter (``blur_sigma = 0``: off).
@@ -190,6 +199,7 @@ class SGMParams:
     cbca_distance: int = 14
     cbca_intensity: float = 0.02
     lr_check: bool = True
+    right_view: str = "sgm"
     subpixel: bool = True
     median: int = 5
     blur_sigma: float = 6.0
@@ -210,6 +220,8 @@ class SGMParams:
             raise ValueError(f"SGMParams: tau must be > 0 (inf: constant penalties), got {self.tau}")
         if min(self.cbca_before, self.cbca_after) < 0 or self.cbca_distance < 1 or not self.cbca_intensity > 0:
             raise ValueError("SGMParams: cbca iterations must be >= 0, cbca_distance >= 1 and cbca_intensity > 0")
+        if self.right_view not in RIGHT_VIEWS:
+            raise ValueError(f"SGMParams: right_view must be one of {', '.join(RIGHT_VIEWS)}, got {self.right_view!r}")
         if self.median < 0 or (self.median > 1 and self.median % 2 == 0):
             raise ValueError(f"SGMParams: median must be 0, 1 or an odd size, got {self.median}")
         if not (self.blur_sigma >= 0 and math.isfinite(self.blur_sigma) and self.blur_threshold > 0):
@@ -708,6 +720,26 @@ def cbca(
 # ------------------------------------------------------------------------ left-right check
 
 
+def right_disparity_from_left(volume: np.ndarray) -> np.ndarray:
+    """The right view's integer disparities read from a left aggregated volume, as StereoSGBM's
+    left-right check reads them: ``d_R(y, x') = argmin_d S_L(y, x' + d, d)`` over ``x' + d < W``
+    (the first of equal minima), i.e. ``np.argmin`` of :func:`sand_jax.stereo.right_view_cost`
+    of ``volume``; in C where the kernels build (no second volume).
+
+    Args:
+      volume: ``(H, W, D)`` left (aggregated) costs.
+
+    Returns:
+      ``(H, W)`` int32 in ``[0, D)``.
+    """
+    volume = np.asarray(volume, np.float32)
+    if volume.ndim != 3 or min(volume.shape) < 1:
+        raise ValueError(f"right_disparity_from_left: volume must be a non-empty (H, W, D), got shape {volume.shape}")
+    if sgm_cpu.build_problem() is None:
+        return sgm_cpu.right_argmin(volume)
+    return np.argmin(stereo.right_view_cost(volume), axis=-1).astype(np.int32)
+
+
 def lr_outliers(disp_left: np.ndarray, disp_right: np.ndarray, max_disparity: int) -> np.ndarray:
     """MC-CNN's outlier labels (``adcensus.cu: outlier_detection``) of integer disparities.
 
@@ -975,11 +1007,11 @@ def match(
         dirs = DIRECTIONS[params.directions]
         p = np.array([params.p1, params.p2, params.tau, params.q1, params.q2, params.slant], np.float32)
         results["left"] = _match_view(cost_l, p, dirs, left, right, sign=-1, shear=False)
-        if params.lr_check:
+        if params.lr_check and params.right_view == "sgm":
             results["right"] = _match_view(cost_l, p, dirs, right, left, sign=1, shear=True)
     else:  # cross-based aggregation needs each view's own volume
         views = [("left", cost_l, left, right, gray_l, gray_r)]
-        if params.lr_check:
+        if params.lr_check and params.right_view == "sgm":
             views.append(("right", stereo.right_view_cost(cost_l), right, left, gray_r, gray_l))
     for view, cost, ref, other, g_ref, g_other in views if use_cbca else ():
         arms_ref = cross_arms(g_ref, distance=params.cbca_distance, intensity=params.cbca_intensity)
@@ -993,6 +1025,8 @@ def match(
             cost = cbca(cost, arms_ref, arms_other, view=view)
         results[view] = (cost, np.argmin(cost, axis=-1).astype(np.int32))
     cost, raw = results["left"]
+    if params.lr_check and params.right_view == "left":
+        results["right"] = (None, right_disparity_from_left(cost))
     disparity = raw.astype(np.float32)
     outliers = np.zeros((h, w), np.uint8)
     if params.lr_check:

@@ -45,6 +45,7 @@ __all__ = [
     "integer_plan",
     "normalize_groups",
     "paths",
+    "right_argmin",
 ]
 
 _SOURCE = Path(__file__).with_name("csrc") / "sgm.cc"
@@ -95,6 +96,7 @@ def _library() -> ctypes.CDLL:
     lib.sand_sgm_dot_cost.argtypes = [_PTR, _PTR, _I64, _I64, _I64, _I64, ctypes.c_double, _PTR, _I64]
     lib.sand_sgm_normalize_groups.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _PTR, _I64]
     lib.sand_sgm_advise_huge_pages.argtypes = [_PTR, _I64]
+    lib.sand_sgm_right_argmin.argtypes = [_PTR, _I64, _I64, _I64, _PTR, _I64]
     return lib
 
 
@@ -233,6 +235,17 @@ def bilateral(disparity: np.ndarray, kernel: np.ndarray, threshold: float) -> np
     out = np.empty((h, w), np.float32)
     _library().sand_sgm_bilateral(_ptr(d), h, w, _ptr(k), k.shape[0] // 2, float(threshold), _ptr(out),
                                   default_threads())
+    return out
+
+
+def right_argmin(vol: np.ndarray) -> np.ndarray:
+    """``(H, W)`` int32: the right view's disparities of a left ``(H, W, D)`` float32 volume,
+    ``argmin_d vol[y, x' + d, d]`` over ``x' + d < W`` (first minimum), as ``np.argmin`` of
+    :func:`sand_jax.stereo.right_view_cost` without building that volume."""
+    v = np.ascontiguousarray(vol, np.float32)
+    h, w, nd = v.shape
+    out = np.empty((h, w), np.int32)
+    _library().sand_sgm_right_argmin(_ptr(v), h, w, nd, _ptr(out), default_threads())
     return out
 
 

@@ -179,6 +179,32 @@ def test_the_default_pipeline_runs_both_views_in_the_kernel(monkeypatch):
 # ------------------------------------------------------------------------ host-side helpers
 
 
+def test_the_right_view_from_the_left_volume_is_the_argmin_of_its_diagonals():
+    """right_disparity_from_left (C) against np.argmin of stereo.right_view_cost, on integer
+    costs full of ties and with impossible (+inf) levels; match(right_view='left') runs one
+    aggregation, and its outliers are lr_outliers of that right view."""
+    from sand_jax import stereo
+
+    rng = np.random.default_rng(16)
+    for shape in ((3, 7, 4), (2, 5, 9), (4, 30, 16)):
+        v = rng.integers(0, 4, shape).astype(np.float32)
+        v[0, :3, 1:] = np.inf
+        got = sgm.right_disparity_from_left(v)
+        assert got.dtype == np.int32 and got.shape == shape[:2]
+        np.testing.assert_array_equal(got, np.argmin(stereo.right_view_cost(v), axis=-1))
+    f1, f2 = rng.normal(size=(2, 6, 23, 4)).astype(np.float32)
+    left, right = rng.uniform(size=(2, 6, 23))
+    params = sgm.SGMParams(right_view="left", subpixel=False, median=0, blur_sigma=0.0)
+    result = sgm.match(f1, f2, left, right, max_disparity=5, params=params)
+    cost = sgm.sand_cost(f1, f2, max_disparity=5)
+    cost /= np.float32(sgm.cost_contrast(cost))
+    vol = sgm.aggregate(cost, reference_image=left, matched_image=right, slant=params.slant)
+    want = sgm.lr_outliers(np.argmin(vol, axis=-1), np.argmin(stereo.right_view_cost(vol), axis=-1), 5)
+    np.testing.assert_array_equal(result.outliers, want)
+    with pytest.raises(ValueError, match="right_view must be one of sgm, left"):
+        sgm.SGMParams(right_view="both")
+
+
 def test_normalize_groups_in_c_is_the_library_function():
     """sgm_cpu.normalize_groups (sand_cost's normalisation) against sand_jax.normalize_groups,
     with a zero group (it stays zero) and groups of unequal sizes."""

@@ -657,6 +657,39 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(SandSgmPaths, Paths,
 // One pass over a float32 cost volume for sgm's input check: out[0] = 1 where a value is NaN or
 // -inf, out[1] = the number of pixels (rows of nd values) without a finite value, out[2] = 1
 // where a finite value's magnitude exceeds ``bound``. Returns 0.
+// The right view's disparities read from a left aggregated volume (StereoSGBM's left-right
+// check): out[y, x'] = the first d with the smallest vol[y, x' + d, d] over x' + d < w, as
+// np.argmin over sand_jax.stereo.right_view_cost(vol) (its +inf past the edge never wins,
+// and d = 0 is always inside). vol: (h, w, nd) float32; out: (h, w) int32. Returns 0.
+extern "C" int sand_sgm_right_argmin(const float* vol, int64_t h, int64_t w, int64_t nd, int32_t* out,
+                                     int64_t threads) {
+  ParallelRows(h, threads, [&](int64_t y0, int64_t y1) {
+    std::vector<float> best(static_cast<size_t>(w));
+    for (int64_t y = y0; y < y1; ++y) {
+      const float* row = vol + y * w * nd;
+      int32_t* o = out + y * w;
+      // Walking the left pixels in order reads the volume once, front to back; each left pixel
+      // x offers d to the right pixel x - d.
+      std::fill(best.begin(), best.end(), std::numeric_limits<float>::infinity());
+      std::fill(o, o + w, 0);
+      for (int64_t x = 0; x < w; ++x) {
+        const float* v = row + x * nd;
+        const int64_t top = std::min<int64_t>(nd, x + 1);
+        for (int64_t d = 0; d < top; ++d) {
+          const int64_t xr = x - d;
+          // Candidates of xr arrive in increasing d, so a strict < keeps the first minimum;
+          // the first candidate (d = 0) is always taken, even if it is +inf or NaN.
+          if (v[d] < best[xr] || d == 0) {
+            best[xr] = v[d];
+            o[xr] = static_cast<int32_t>(d);
+          }
+        }
+      }
+    }
+  });
+  return 0;
+}
+
 // AdviseHugePages for a buffer allocated in Python (sgm_cpu.aligned_empty). Returns 0.
 extern "C" int sand_sgm_advise_huge_pages(void* data, int64_t bytes) {
   AdviseHugePages(data, static_cast<size_t>(bytes));
