@@ -10,7 +10,8 @@ For each crop, on the training source ``--data`` names (built as ``train.main`` 
    of ``--pairs`` pairs after one warm-up pair);
 2. **pairs/s, data only**: the grain ``Pipeline`` with each ``--workers`` count, nothing else
    running (the first batch, which pays for starting the workers, is left out and reported
-   as ``start s``); ``loader`` is the thread ``Loader`` this pipeline replaced;
+   as ``start s``); ``serial`` is the baseline: the pipeline without prefetch, each batch
+   built in the consumer's thread when it is asked for;
 3. **in front of the real jitted step**: the same pipelines feeding ``--steps`` training steps;
    per setting the mean time the step loop waited for its batch, the step time, and the wait
    as a share of the step (the first step, which compiles, is left out);
@@ -34,7 +35,6 @@ import time
 import jax
 import numpy as np
 
-from sand_jax.data.loader import Loader
 from sand_jax.data.pipeline import PairDataSource, Pipeline
 from train import step as step_lib
 from train.config import TrainConfig, resolve
@@ -48,8 +48,8 @@ def _load() -> str:
 
 def _make(kind, source, config, steps):
     common = dict(seed=config.seed, batch_size=config.batch_size, min_positives=config.min_positives)
-    if kind == "loader":
-        return Loader(source, **common, num_steps=steps)
+    if kind == "serial":
+        return Pipeline(source, **common, stop=steps, workers=0, prefetch=0)
     return Pipeline(source, **common, stop=steps, workers=int(kind))
 
 
@@ -130,7 +130,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     try:
         crops = [tuple(int(v) for v in c.lower().split("x")) for c in args.crops.split(",")]
-        kinds = ["loader", *[str(int(w)) for w in args.workers.split(",")]]
+        kinds = ["serial", *[str(int(w)) for w in args.workers.split(",")]]
     except ValueError:
         p.error(f"--crops must be HxW,HxW and --workers integers; got {args.crops!r}, {args.workers!r}")
     if args.steps < 2 or args.data_steps < 2 or args.pairs < 1:
@@ -153,7 +153,7 @@ def main(argv=None) -> int:
         print(f"{'pipeline':>10} | {'pairs/s':>8} | {'x one pair':>10} | {'start s':>7}")
         for kind in kinds:
             rate, first = data_only(kind, source, config, args.data_steps)
-            name = "loader" if kind == "loader" else f"{kind} workers"
+            name = "serial" if kind == "serial" else f"{kind} workers"
             print(f"{name:>10} | {rate:8.2f} | {rate * pair_s:10.2f} | {first:7.2f}")
         step_s = None
         if not args.no_training:
@@ -165,7 +165,7 @@ def main(argv=None) -> int:
             print(f"{'pipeline':>10} | {'waited s':>8} | {'step s':>7} | {'wait/step':>9} | {'prep s':>6}")
             for kind in kinds:
                 wait, step_s_kind, prep = with_training(kind, source, config, train_step, make_state, key, args.steps)
-                name = "loader" if kind == "loader" else f"{kind} workers"
+                name = "serial" if kind == "serial" else f"{kind} workers"
                 print(f"{name:>10} | {wait:8.4f} | {step_s_kind:7.3f} | {100 * wait / step_s_kind:8.2f}% | {prep:6.3f}")
                 step_s = step_s_kind if step_s is None else min(step_s, step_s_kind)
         need = lambda t: math.ceil(pair_s * args.batch_size / t)  # noqa: E731

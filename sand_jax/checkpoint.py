@@ -74,9 +74,10 @@ class WrongKindError(CheckpointError):
     """A run of another trainer than the one asked for (:func:`check_kind`)."""
 
 
-# The trainer that wrote a run, as its checkpoints' config names it under "kind".
+# What a run trained, as its checkpoints' config names it under "kind" (the trainers that write
+# each kind are train/'s business: train.rundir.KIND_PROGRAMS).
 RUN_KINDS = ("sand", "disparity", "posenet")
-KIND_PROGRAMS = {"sand": "train.main", "disparity": "train.disparity", "posenet": "train.posenet"}
+KIND_NAMES = {"sand": "SAND network", "disparity": "disparity or segmentation head", "posenet": "PoseNet"}
 
 
 def run_kind(config: dict[str, Any]) -> str:
@@ -98,7 +99,8 @@ def check_kind(config: dict[str, Any], kind: str, where: str) -> None:
     except CheckpointError as e:
         raise CheckpointError(f"{where}: {e}") from None
     if actual != kind:
-        raise WrongKindError(f"{where}: a {KIND_PROGRAMS[actual]} run, not a {KIND_PROGRAMS[kind]} run")
+        raise WrongKindError(f"{where}: a {KIND_NAMES[actual]} run (kind {actual!r}), not a "
+                             f"{KIND_NAMES[kind]} run (kind {kind!r})")
 
 
 # --------------------------------------------------------------------------------------------
@@ -417,7 +419,8 @@ def load_state(
     Args:
       path, step: as for :func:`load`.
       kind: when given, the run must be of this kind (else :class:`CheckpointError`
-        ``'... a train.main run, not a train.disparity run'``).
+        ``'... a SAND network run (kind 'sand'), not a disparity or segmentation head run (kind
+        'disparity')'``).
       keys: the state's top-level entries to read (only these are read from disk: a damaged
         optimiser state does not stop evaluation).
     """

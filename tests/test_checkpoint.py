@@ -52,11 +52,11 @@ def test_every_run_names_its_kind_and_the_reader_checks_it(tmp_path):
     checkpoint.save(tmp_path / "sand", variables, {"seed": 0}, 1)  # as train.main's checkpoints: kind 'sand'
     _, config = checkpoint.load(tmp_path / "sand", kind="sand")
     assert config["kind"] == "sand"
-    with pytest.raises(checkpoint.CheckpointError, match="a train.main run, not a train.disparity run"):
+    with pytest.raises(checkpoint.CheckpointError, match="a SAND network run \\(kind 'sand'\\), not a disparity or segmentation head run \\(kind 'disparity'\\)"):
         checkpoint.load(tmp_path / "sand", kind="disparity")
     checkpoint.save(tmp_path / "head", variables, {"kind": "disparity", "task": "disparity"}, 1)
     assert checkpoint.load(tmp_path / "head", kind="disparity")[1]["kind"] == "disparity"
-    with pytest.raises(checkpoint.CheckpointError, match="a train.disparity run, not a train.posenet run"):
+    with pytest.raises(checkpoint.CheckpointError, match="a disparity or segmentation head run \\(kind 'disparity'\\), not a PoseNet run"):
         checkpoint.load_state(tmp_path / "head", kind="posenet", keys=("head",))
     # A config without a kind is refused, whatever else it names.
     with pytest.raises(checkpoint.CheckpointError, match="names no run kind"):
@@ -65,7 +65,7 @@ def test_every_run_names_its_kind_and_the_reader_checks_it(tmp_path):
         checkpoint.check_kind({"preset": "32D-GL"}, "sand", "head")
     with pytest.raises(checkpoint.CheckpointError, match="unknown run kind"):
         checkpoint.run_kind({"kind": "other"})
-    assert rundir.KIND_PROGRAMS == checkpoint.KIND_PROGRAMS and tuple(rundir.KIND_PROGRAMS) == checkpoint.RUN_KINDS
+    assert tuple(rundir.KIND_PROGRAMS) == checkpoint.RUN_KINDS == tuple(checkpoint.KIND_NAMES)
 
 
 def test_every_trainer_exits_3_on_refused_non_finite_state(capsys):

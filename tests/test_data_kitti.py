@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from sand_jax.data.kitti import KittiOdometry
-from sand_jax.data.loader import Loader
+from sand_jax.data.pipeline import Pipeline
 from sand_jax.data.record import DataError
 from sand_jax.data.synthetic import write_synthetic_kitti
 
@@ -142,7 +142,7 @@ def test_missing_times_and_root(broken, tmp_path):
         KittiOdometry(broken, sequences=("07",))
 
 
-def test_corrupt_files_mid_run_are_named_and_skipped_by_the_loader(broken):
+def test_corrupt_files_mid_run_are_named_and_skipped_by_the_pipeline(broken):
     source = KittiOdometry(broken, frame_gap=(1, 1), n_positives=128)
     scan = seq(broken, "velodyne", "000000.bin")
     with open(scan, "r+b") as f:
@@ -153,7 +153,7 @@ def test_corrupt_files_mid_run_are_named_and_skipped_by_the_loader(broken):
         f.write(b"not a png")
     with pytest.raises(DataError, match=r"000004.png"):
         source.get(0, 3)
-    with Loader(source, seed=0, batch_size=4, prefetch=0) as loader:
+    with Pipeline(source, seed=0, batch_size=4, prefetch=0, stop=1) as loader:
         _, batch, stats = next(loader)
     # Pairs 0 (0->1) and 3 (3->4) read a broken file and are replaced; 1 and 2 are fine.
     assert stats["skipped_corrupt"] >= 2 and batch["image1"].shape == (4, 96, 320, 3)

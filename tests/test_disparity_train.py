@@ -187,9 +187,9 @@ def test_eval_disparity_refuses_bad_runs(tiny, tmp_path, capsys):
 
     assert eval_disparity.main([str(tmp_path / "none")]) == 2
     assert "no such run" in capsys.readouterr().err
-    assert eval_disparity.main([tiny.features]) == 2  # a SAND run, not a train.disparity run
+    assert eval_disparity.main([tiny.features]) == 2  # a SAND network run, not a head run
     err = capsys.readouterr().err
-    assert "not a train.disparity run" in err and len(err.strip().splitlines()) == 1
+    assert "not a disparity or segmentation head run" in err and len(err.strip().splitlines()) == 1
 
 
 @pytest.fixture(scope="module")

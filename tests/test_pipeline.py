@@ -1,4 +1,4 @@
-"""The grain input pipeline: the Loader's pairs bit for bit (in this process and in worker
+"""The grain input pipeline: the batches of sand_jax.data.sampling's rule bit for bit (in this process and in worker
 processes, for any shard of the batch), an iterator state that resumes exactly, the state in
 the checkpoint, and a training run killed with SIGKILL after a checkpoint that resumes with its
 data workers to the uninterrupted losses."""
@@ -16,10 +16,9 @@ import numpy as np
 import pytest
 
 from sand_jax import checkpoint
-from sand_jax.data.loader import Loader
 from sand_jax.data.pipeline import IteratorState, PairDataSource, Pipeline
 from sand_jax.data.record import DataError
-from tests.test_data_loader import FakeSource
+from tests.test_sampling import FakeSource, reference_batch
 from tests.test_train import TINY  # its compiled step is this module's too
 from train.config import TrainConfig, resolve
 from train.trainer import train_and_evaluate
@@ -46,28 +45,31 @@ def assert_same(got, want):
 
 
 @pytest.fixture(scope="module")
-def loader_batches():
-    return batches(Loader(FakeSource(**BAD), **KW, num_steps=6))
+def reference_batches():
+    """The six first batches by the sampling rule (no pipeline involved)."""
+    src = FakeSource(**BAD)
+    return [(step, *reference_batch(src, KW["seed"], step, KW["batch_size"], KW["min_positives"]))
+            for step in range(6)]
 
 
 @pytest.mark.parametrize("prefetch", [0, 2])
-def test_in_process_pipeline_gives_the_loaders_batches_and_skips(loader_batches, prefetch):
+def test_in_process_pipeline_gives_the_reference_batches_and_skips(reference_batches, prefetch):
     got = batches(Pipeline(FakeSource(**BAD), **KW, stop=6, prefetch=prefetch))
-    assert_same(got, loader_batches)
+    assert_same(got, reference_batches)
     assert sum(s["skipped_corrupt"] for _, _, s in got) == 2
     assert sum(s["skipped_few_positives"] for _, _, s in got) == 1
     assert all(s["wait_seconds"] >= 0 and s["data_seconds"] >= 0 for _, _, s in got)
 
 
-def test_a_process_shard_is_its_rows_of_the_global_batch(loader_batches):
+def test_a_process_shard_is_its_rows_of_the_global_batch(reference_batches):
     for rows in ((0, 1), (1, 3)):
         got = batches(Pipeline(FakeSource(**BAD), **KW, stop=6, rows=rows))
-        for (_, part, _), (_, whole, _) in zip(got, loader_batches):
+        for (_, part, _), (_, whole, _) in zip(got, reference_batches):
             for k in whole:
                 np.testing.assert_array_equal(part[k], whole[k][slice(*rows)], err_msg=k)
 
 
-def test_the_random_access_source_is_the_loaders_sample():
+def test_the_random_access_source_is_the_sampling_rule():
     records = PairDataSource(FakeSource(**BAD), seed=3, min_positives=2)
     used, record, stats = records[7]  # corrupt: replaced by its first candidate
     assert used != 7 and stats["skipped_corrupt"] == 1 and "corrupt image for index 7" in stats["errors"][0]
@@ -75,13 +77,13 @@ def test_the_random_access_source_is_the_loaders_sample():
     assert len(records) >= 2**62
 
 
-def test_the_iterator_state_resumes_exactly_and_is_json(loader_batches):
+def test_the_iterator_state_resumes_exactly_and_is_json(reference_batches):
     first = Pipeline(FakeSource(**BAD), **KW, stop=2, end=6)
     head = batches(first)
     state = json.loads(json.dumps(first.get_state()))
     assert state["next_step"] == 2
     rest = batches(Pipeline(FakeSource(**BAD), **KW, stop=6, end=6, state=state))
-    assert_same(head + rest, loader_batches)
+    assert_same(head + rest, reference_batches)
 
 
 def test_a_state_of_another_layout_is_refused():
@@ -101,13 +103,13 @@ def test_no_usable_record_is_a_data_error_naming_the_sample():
     p.close()
 
 
-def test_two_worker_processes_give_the_same_batches_and_resume_from_their_state(loader_batches):
+def test_two_worker_processes_give_the_same_batches_and_resume_from_their_state(reference_batches):
     first = Pipeline(FakeSource(**BAD), **KW, stop=3, end=6, workers=2)
     head = batches(first)
     state = json.loads(json.dumps(first.get_state()))
     resumed = Pipeline(FakeSource(**BAD), **KW, stop=6, end=6, workers=2, state=state)
     rest = batches(resumed)
-    assert_same(head + rest, loader_batches)
+    assert_same(head + rest, reference_batches)
     # Prepared in two worker processes, neither of them this one.
     for part in (head, rest):
         pids = {s["worker_pid"] for _, _, s in part}
@@ -217,7 +219,7 @@ def test_workers_exit_when_the_training_process_is_killed(tmp_path):
         """
         import os, signal, sys
         from sand_jax.data.pipeline import Pipeline
-        from tests.test_data_loader import FakeSource
+        from tests.test_sampling import FakeSource, reference_batch
 
         if __name__ == "__main__":
             p = Pipeline(FakeSource(), seed=0, batch_size=1, workers=1)

@@ -327,14 +327,14 @@ def test_pack_cli_refuses_a_run_of_another_trainer(tiny_run, tmp_path, capsys):
     shutil.copytree(tiny_run, other)
     (other / "config.json").write_text(json.dumps({"kind": "disparity", "task": "disparity"}))
     code, err = _pack_cli([other, "--name", "x", "--out", tmp_path / "out"], capsys)
-    assert code == 2 and "a train.disparity run, not a train.main run" in err, err
+    assert code == 2 and "a disparity or segmentation head run (kind 'disparity'), not a SAND network run" in err, err
     # No config.json: the checkpoint's own kind.
     variables, _ = checkpoint.load(tiny_run)
     bare = tmp_path / "bare"
     checkpoint.save(bare, variables, {"n_dims": 4, "kind": "posenet"}, 0)
     (bare / "metrics.jsonl").write_text((tiny_run / "metrics.jsonl").read_text())
     code, err = _pack_cli([bare, "--name", "x", "--out", tmp_path / "out"], capsys)
-    assert code == 2 and "a train.posenet run, not a train.main run" in err, err
+    assert code == 2 and "a PoseNet run (kind 'posenet'), not a SAND network run" in err, err
     assert not (tmp_path / "out").exists()
 
 

@@ -30,7 +30,7 @@ import sand_jax
 from sand_jax import checkpoint, losses, mining, models
 from sand_jax.checkpoint import CheckpointError
 from sand_jax.data import formats
-from sand_jax.data.loader import usable_record
+from sand_jax.data.sampling import usable_record
 from sand_jax.data.record import DataError, PairRecord
 from train import main as train_main
 from train.config import ConfigError, TrainConfig, dumps, from_json, resolve, validate

@@ -22,7 +22,7 @@ Data and keys depend only on ``(seed, step)``: the pairs of step ``s`` are recor
 ``s * batch_size + b``, so a resumed run (the same command and ``--workdir``) continues exactly.
 A record that cannot be read (a corrupt or mismatched pair) or whose crop has no valid disparity
 pixel is replaced by the next candidate of a deterministic sequence (as ``train.main`` does,
-:func:`sand_jax.data.loader.candidate_index`) and counted in ``metrics.jsonl``; the first
+:func:`sand_jax.data.sampling.candidate_index`) and counted in ``metrics.jsonl``; the first
 record is checked before anything is written, so data that yields none is refused (exit 2).
 
 Exit codes: 0 done, 2 bad settings or data (nothing written), 3 the run stopped on a non-finite
@@ -48,7 +48,7 @@ from sand_jax import heads, models, stereo
 from sand_jax.evaluation import protocol
 from sand_jax.data import formats
 from sand_jax.data.dense_maps import DisparityPairs, read_disparity
-from sand_jax.data.loader import candidate_index
+from sand_jax.data.sampling import candidate_index
 from sand_jax.data.record import DataError
 from sand_jax.data.rendered_stereo import CLASSES, RenderedStereo
 from train import finetune, rundir
@@ -108,7 +108,7 @@ def build_source(config: DisparityConfig):
 
 def usable_record(source, config: DisparityConfig, index: int, stats: dict[str, Any]) -> dict[str, np.ndarray]:
     """The record used for batch slot ``index``: the first candidate
-    (:func:`sand_jax.data.loader.candidate_index`) that reads and, for ``--task disparity``,
+    (:func:`sand_jax.data.sampling.candidate_index`) that reads and, for ``--task disparity``,
     has a valid pixel ``0 < d < max_disparity``. Skips are counted in ``stats``
     (``skipped_corrupt``, ``skipped_no_valid``, ``errors``). Raises :class:`DataError` (one
     line) when none of :data:`MAX_CANDIDATES` is usable."""

@@ -17,7 +17,7 @@ from typing import Any
 
 from sand_jax.atomic import check_folder, write_text_atomic
 from sand_jax import checkpoint as ckpt
-from sand_jax.checkpoint import KIND_PROGRAMS, NonFiniteStateError
+from sand_jax.checkpoint import NonFiniteStateError
 from sand_jax.cli import run_main
 from sand_jax.models import absolute_spec
 from train.config_base import ConfigError, dataclass_from_json, dataclass_to_json
@@ -29,6 +29,9 @@ METRICS_FILE = "metrics.jsonl"
 class TrainingError(RuntimeError):
     """The run cannot go on (for instance a non-finite loss); the message names the step."""
 
+
+# The program that writes each run kind, for the refusals that tell a user which one to use.
+KIND_PROGRAMS = {"sand": "train.main", "disparity": "train.disparity", "posenet": "train.posenet"}
 
 def prepare_workdir(config: Any, workdir: Path, *, what: str = "a sand-jax training config", kind: str = "sand") -> bool:
     """Creates or checks the run directory of the config dataclass ``config``; returns True when

@@ -31,7 +31,7 @@ import numpy as np
 from sand_jax import checkpoint as ckpt
 from sand_jax import models
 from sand_jax.evaluation import protocol
-from sand_jax.data.loader import usable_record
+from sand_jax.data.sampling import usable_record
 from sand_jax.data.pipeline import Pipeline
 from sand_jax.data.record import DataError
 from train import heldout
@@ -260,6 +260,11 @@ def train_and_evaluate(
 ) -> dict[str, Any]:
     """Trains (or resumes) a run and closes with a short held-out evaluation.
 
+    The stages, each its own function: :func:`_check_before_writing` (everything that can be
+    refused, before the first write), the workdir, :func:`_start_state` (restored or new),
+    :func:`_train_steps` (the loop: batches, steps, metrics, checkpoints) and
+    :func:`_final_evaluation`.
+
     Args:
       config: a resolved config (:func:`train.config.resolve`).
       workdir: the run directory (default ``runs/<preset>-<time>``).
@@ -280,24 +285,66 @@ def train_and_evaluate(
         user_log, index = log, jax.process_index()
         log = lambda s: user_log(f"[process {index}] {s}")  # noqa: E731
     workdir = Path(workdir) if workdir is not None else default_workdir(config)
-    # Everything that can be refused is checked before the first write.
+    source, n_devices, curve = _check_before_writing(config, workdir, source, data_cache, primary=primary)
+    resumed = _on_process_0(lambda: prepare_workdir(config, workdir), "workdir")
+    mesh = step_lib.make_mesh(n_devices)
+    train_step = step_lib.jitted_train_step(config, mesh)
+    init_key, start, state, data_state, step_key = _start_state(
+        config, workdir, step_lib.state_sharding(mesh), resumed=resumed, log=log, primary=primary)
+    mngr = ckpt.manager(workdir, keep=config.keep_checkpoints)
+    metrics_log = _MetricsLog(workdir, tensorboard=config.tensorboard and primary, enabled=primary)
+    if curve is not None and start == 0:
+        metrics_log.write({"step": 0, "heldout": curve(state)})
+    end = config.steps if stop_after is None else min(config.steps, stop_after)
+    log(
+        f"training {config.preset} ({config.n_dims}D, strategies {','.join(config.strategies)}) "
+        f"on '{config.data}' for steps {start}..{config.steps} on {n_devices} device(s)"
+        + (f" of {jax.process_count()} processes" if jax.process_count() > 1 else "")
+        + (f", {config.data_workers} data worker(s)" if config.data_workers else "")
+        + f"; run: {workdir}"
+    )
+    last: dict[str, Any] = {}
+    try:
+        if start < end:
+            state, last = _train_steps(
+                config, workdir, source, train_step, state, step_key, step_lib.batch_sharding(mesh),
+                start=start, end=end, data_state=data_state, mngr=mngr, metrics_log=metrics_log,
+                curve=curve, log=log, primary=primary)
+    finally:
+        metrics_log.close()
+    mngr.close()
+    final_step = int(_local(state["step"]))
+    log(f"saved step {final_step} to {workdir / ckpt.CHECKPOINT_SUBDIR}")
+    evaluation = None
+    if final_step >= config.steps and config.eval_points > 0 and primary:
+        evaluation = _final_evaluation(config, workdir, state, init_key, log)
+    log(f"run directory: {workdir}")
+    return {"workdir": str(workdir), "step": final_step, "metrics": last, "evaluation": evaluation}
+
+
+def _check_before_writing(config: TrainConfig, workdir: Path, source: Any, data_cache: str | None, *,
+                          primary: bool) -> tuple[Any, int, LearningCurve | None]:
+    """Everything that can be refused, before the first write: the workdir, the optional
+    packages, the source (built from ``config.data`` unless given), the devices and the
+    ``--init-from`` network. Returns ``(source, devices, learning curve or None)``; the curve's
+    held-out and training-source pairs are drawn here too."""
     check_workdir(workdir)
     require_optional_dependencies(config)
     if source is None:
         source = build_training_source(config, cache=data_cache)  # validates data paths and options
     check_source(source, config)
     n_devices = choose_devices(config)
-    # The learning curve's held-out and training-source pairs are drawn here, before any write.
     curve = LearningCurve(config, source) if primary and config.eval_every and config.eval_points else None
     if config.init_from:  # a network that cannot be read is refused before any write
         step_lib.start_from_model(config.init_from, config.n_dims)
-    resumed = _on_process_0(lambda: prepare_workdir(config, workdir), "workdir")
-    mesh = step_lib.make_mesh(n_devices)
-    train_step = step_lib.jitted_train_step(config, mesh)
-    replicated = step_lib.state_sharding(mesh)
-    batch_sharding = step_lib.batch_sharding(mesh)
-    rows = process_rows(batch_sharding, config.batch_size)
+    return source, n_devices, curve
 
+
+def _start_state(config: TrainConfig, workdir: Path, replicated, *, resumed: bool, log: Callable[[str], None],
+                 primary: bool) -> tuple[jax.Array, int, Any, dict[str, Any] | None, jax.Array]:
+    """``(init key, start step, state, data pipeline state or None, step key)``: the newest
+    intact checkpoint of a resumed run (its metrics trimmed to it), else the initial state;
+    state and step key replicated on the mesh."""
     init_key, step_key = step_lib.seed_keys(config)
     make_state = lambda: step_lib.initial_state(config, init_key)  # noqa: E731
     start, state, data_state = 0, None, None
@@ -323,122 +370,122 @@ def train_and_evaluate(
         if state is None:
             state = jax.jit(make_state, out_shardings=replicated)()
         step_key = jax.jit(lambda: step_lib.seed_keys(config)[1], out_shardings=replicated)()
-    mngr = ckpt.manager(workdir, keep=config.keep_checkpoints)
+    return init_key, start, state, data_state, step_key
 
-    checkpoint_config = ckpt.checkpoint_config(config.to_json(), state["variables"])
 
-    def save(state_to_save, at_step: int, pipeline_state: dict[str, Any]) -> None:
-        if at_step not in mngr.all_steps():
-            ckpt.write_step(mngr, at_step, state_to_save, checkpoint_config, pipeline_state)
+class _MetricsLog:
+    """``metrics.jsonl`` (and TensorBoard, where asked) of process 0; the other processes write
+    nothing."""
 
-    writer = _tensorboard_writer(workdir) if config.tensorboard and primary else None
-    metrics_path = workdir / METRICS_FILE
+    def __init__(self, workdir: Path, *, tensorboard: bool, enabled: bool):
+        self.path = workdir / METRICS_FILE
+        self.enabled = enabled
+        self.writer = _tensorboard_writer(workdir) if tensorboard else None
 
-    def write_metrics(line: dict[str, Any]) -> None:
-        if not primary:
+    def write(self, line: dict[str, Any]) -> None:
+        if not self.enabled:
             return
-        with metrics_path.open("a") as f:
+        with self.path.open("a") as f:
             f.write(json.dumps(line) + "\n")
-        if writer is not None:
-            _tensorboard_log(writer, line["step"], line)
+        if self.writer is not None:
+            _tensorboard_log(self.writer, line["step"], line)
 
-    if curve is not None and start == 0:
-        write_metrics({"step": 0, "heldout": curve(state)})
-    end = config.steps if stop_after is None else min(config.steps, stop_after)
-    log(
-        f"training {config.preset} ({config.n_dims}D, strategies {','.join(config.strategies)}) "
-        f"on '{config.data}' for steps {start}..{config.steps} on {n_devices} device(s)"
-        + (f" of {jax.process_count()} processes" if jax.process_count() > 1 else "")
-        + (f", {config.data_workers} data worker(s)" if config.data_workers else "")
-        + f"; run: {workdir}"
-    )
-    last: dict[str, Any] = {}
-    if start < end:
-        try:
-            loader = Pipeline(
-                source, seed=config.seed, batch_size=config.batch_size, start_step=start,
-                stop=end, end=config.steps, rows=rows, workers=config.data_workers,
-                min_positives=config.min_positives, state=data_state,
-            )
-        except ValueError as e:  # a saved iterator state of another pipeline layout
-            raise ckpt.CheckpointError(f"workdir: step {start} of {workdir}: {e}") from None
-        progress = Progress(config.steps, start)
-        window_t0, window_steps = time.perf_counter(), 0
-        skipped = {"skipped_corrupt": 0, "skipped_few_positives": 0}
-        data_time = {"data_seconds": 0.0, "wait_seconds": 0.0}
-        global_shape = lambda a: (config.batch_size, *a.shape[1:])  # noqa: E731
-        try:
-            for step, batch, stats in loader:
-                for k in skipped:
-                    skipped[k] += int(stats.get(k, 0))
-                for k in data_time:
-                    data_time[k] += float(stats.get(k, 0.0))
-                for message in stats.get("errors", ()):
-                    log(f"step {step}: skipped a pair: {message}")
-                arrays = {
-                    k: jax.make_array_from_process_local_data(
-                        batch_sharding, np.asarray(batch[k]), global_shape(batch[k]))
-                    for k in ("image1", "image2", "matches", "valid")
-                }
-                new_state, metrics = train_step(state, arrays, step_key)
-                host = _host_metrics(metrics)
-                if not math.isfinite(host["loss"]):
-                    latest = mngr.latest_step()
-                    kept = (f"the last good checkpoint is step {latest} in {workdir}" if latest is not None
-                            else f"no checkpoint of {workdir} was saved yet")
-                    raise TrainingError(
-                        f"non-finite loss ({host['loss']}) at step {step}; stopped without saving "
-                        f"it; {kept}"
-                    )
-                state = new_state
-                done = step + 1
-                window_steps += 1
-                is_log = done % config.log_every == 0 or done == end
-                if config.eval_every and config.eval_points and done % config.eval_every == 0:
-                    if curve is not None:
-                        host["heldout"] = curve(state)
-                    is_log = True
-                if is_log:
-                    now = time.perf_counter()
-                    host["steps_per_second"] = window_steps / max(now - window_t0, 1e-9)
-                    # Per-step data preparation (in the background thread or the workers) and
-                    # the time the step actually waited for it, averaged over the logging
-                    # window (process 0's: each process prepares its own rows).
-                    host.update({k: v / window_steps for k, v in data_time.items()})
-                    host.update(_summed_over_processes(skipped))  # totals since the processes started
-                    host["available_positives"] = float(np.mean(batch["num_available"]))
-                    host["step"] = done
-                    window_t0, window_steps = now, 0
-                    data_time = dict.fromkeys(data_time, 0.0)
-                    write_metrics(host)
-                    last = host
-                if primary:
-                    progress.update(done, host, force_line=is_log)
-                if done % config.checkpoint_every == 0 or done == end:
-                    save(state, done, loader.get_state())
-        finally:
-            loader.close()
-            if writer is not None:
-                writer.close()
-    mngr.close()
-    final_step = int(_local(state["step"]))
-    log(f"saved step {final_step} to {workdir / ckpt.CHECKPOINT_SUBDIR}")
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
 
-    evaluation = None
-    if final_step >= config.steps and config.eval_points > 0 and primary:
-        variables = jax.tree.map(_local, state["variables"])
-        evaluation = heldout.evaluate_heldout(variables, config, log=log)
-        # The same scores for this run's own step-0 network, the baseline a recipe has to beat:
-        # its random initialisation (which already separates matches well) or the network
-        # --init-from names.
-        start = f"--init-from {config.init_from}" if config.init_from else "random"
-        log(f"the initial network of this run ({start}):")
-        evaluation["initial"] = heldout.evaluate_heldout(
-            jax.device_get(step_lib.initial_variables(config, init_key)), config, log=log
+
+def _train_steps(config: TrainConfig, workdir: Path, source: Any, train_step, state, step_key, batch_sharding, *,
+                 start: int, end: int, data_state: dict[str, Any] | None, mngr, metrics_log: _MetricsLog,
+                 curve: LearningCurve | None, log: Callable[[str], None], primary: bool) -> tuple[Any, dict[str, Any]]:
+    """Steps ``start .. end - 1``: each batch from the pipeline (this process's rows), the
+    step, a refusal on a non-finite loss (nothing of it saved), the metrics every
+    ``log_every`` steps (with the learning curve every ``eval_every``), a checkpoint every
+    ``checkpoint_every`` steps and at ``end``. Returns ``(state, last logged metrics)``."""
+    checkpoint_config = ckpt.checkpoint_config(config.to_json(), state["variables"])
+    try:
+        loader = Pipeline(
+            source, seed=config.seed, batch_size=config.batch_size, start_step=start,
+            stop=end, end=config.steps, rows=process_rows(batch_sharding, config.batch_size),
+            workers=config.data_workers, min_positives=config.min_positives, state=data_state,
         )
-        (workdir / "evaluation.json").write_text(json.dumps(evaluation, indent=2))
-    log(f"run directory: {workdir}")
-    return {"workdir": str(workdir), "step": final_step, "metrics": last, "evaluation": evaluation}
+    except ValueError as e:  # a saved iterator state of another pipeline layout
+        raise ckpt.CheckpointError(f"workdir: step {start} of {workdir}: {e}") from None
+    last: dict[str, Any] = {}
+    progress = Progress(config.steps, start)
+    window_t0, window_steps = time.perf_counter(), 0
+    skipped = {"skipped_corrupt": 0, "skipped_few_positives": 0}
+    data_time = {"data_seconds": 0.0, "wait_seconds": 0.0}
+    global_shape = lambda a: (config.batch_size, *a.shape[1:])  # noqa: E731
+    try:
+        for step, batch, stats in loader:
+            for k in skipped:
+                skipped[k] += int(stats.get(k, 0))
+            for k in data_time:
+                data_time[k] += float(stats.get(k, 0.0))
+            for message in stats.get("errors", ()):
+                log(f"step {step}: skipped a pair: {message}")
+            arrays = {
+                k: jax.make_array_from_process_local_data(
+                    batch_sharding, np.asarray(batch[k]), global_shape(batch[k]))
+                for k in ("image1", "image2", "matches", "valid")
+            }
+            new_state, metrics = train_step(state, arrays, step_key)
+            host = _host_metrics(metrics)
+            if not math.isfinite(host["loss"]):
+                latest = mngr.latest_step()
+                kept = (f"the last good checkpoint is step {latest} in {workdir}" if latest is not None
+                        else f"no checkpoint of {workdir} was saved yet")
+                raise TrainingError(
+                    f"non-finite loss ({host['loss']}) at step {step}; stopped without saving "
+                    f"it; {kept}"
+                )
+            state = new_state
+            done = step + 1
+            window_steps += 1
+            is_log = done % config.log_every == 0 or done == end
+            if config.eval_every and config.eval_points and done % config.eval_every == 0:
+                if curve is not None:
+                    host["heldout"] = curve(state)
+                is_log = True
+            if is_log:
+                now = time.perf_counter()
+                host["steps_per_second"] = window_steps / max(now - window_t0, 1e-9)
+                # Per-step data preparation (in the background thread or the workers) and
+                # the time the step actually waited for it, averaged over the logging
+                # window (process 0's: each process prepares its own rows).
+                host.update({k: v / window_steps for k, v in data_time.items()})
+                host.update(_summed_over_processes(skipped))  # totals since the processes started
+                host["available_positives"] = float(np.mean(batch["num_available"]))
+                host["step"] = done
+                window_t0, window_steps = now, 0
+                data_time = dict.fromkeys(data_time, 0.0)
+                metrics_log.write(host)
+                last = host
+            if primary:
+                progress.update(done, host, force_line=is_log)
+            if (done % config.checkpoint_every == 0 or done == end) and done not in mngr.all_steps():
+                ckpt.write_step(mngr, done, state, checkpoint_config, loader.get_state())
+    finally:
+        loader.close()
+    return state, last
+
+
+def _final_evaluation(config: TrainConfig, workdir: Path, state, init_key: jax.Array,
+                      log: Callable[[str], None]) -> dict[str, Any]:
+    """The held-out scores of the trained network and, under ``'initial'``, of the run's step-0
+    network (the baseline a recipe has to beat: its random initialisation, which already
+    separates matches well, or the network ``--init-from`` names); written to
+    ``evaluation.json``."""
+    variables = jax.tree.map(_local, state["variables"])
+    evaluation = heldout.evaluate_heldout(variables, config, log=log)
+    start = f"--init-from {config.init_from}" if config.init_from else "random"
+    log(f"the initial network of this run ({start}):")
+    evaluation["initial"] = heldout.evaluate_heldout(
+        jax.device_get(step_lib.initial_variables(config, init_key)), config, log=log
+    )
+    (workdir / "evaluation.json").write_text(json.dumps(evaluation, indent=2))
+    return evaluation
 
 
 def _tensorboard_writer(workdir: Path):

@@ -4,14 +4,14 @@ Training sources (build them by name with :func:`build_source`): :class:`Rendere
 (default, rendered 3D scenes), :class:`HomographyPairs` (bundled photos),
 :class:`KittiOdometry`, :class:`DisparityPairs`, :class:`FlowPairs`, :class:`DepthPoseSource`;
 :class:`Mixture` mixes any of them. Evaluation only: :class:`MiddleburySource` /
-:func:`middlebury_pairs` and the ``HELDOUT_PHOTOS``. :class:`Loader` batches any source.
+:func:`middlebury_pairs` and the ``HELDOUT_PHOTOS``. :mod:`sand_jax.data.pipeline` batches
+any source for training, with the candidate rule of :mod:`sand_jax.data.sampling`.
 """
 
 from sand_jax.data.dense_maps import DisparityPairs, FlowPairs
 from sand_jax.data.depth_pose import DepthPoseSource
 from sand_jax.data.homography import HomographyPairs
 from sand_jax.data.kitti import KittiOdometry
-from sand_jax.data.loader import Loader
 from sand_jax.data.middlebury import MiddleburySource, middlebury_pairs
 from sand_jax.data.mixture import Mixture
 from sand_jax.data.photos import HELDOUT_PHOTOS, TRAIN_PHOTOS, load_photo
@@ -30,7 +30,6 @@ __all__ = [
     "HELDOUT_PHOTOS",
     "HomographyPairs",
     "KittiOdometry",
-    "Loader",
     "MiddleburySource",
     "Mixture",
     "PairRecord",

@@ -18,7 +18,7 @@ Only the chosen camera's image folder, ``velodyne``, ``calib.txt``, ``times.txt`
 pose file are needed. The layout is checked when the source is built (missing files, a
 sequence without poses, image / scan / pose / time counts that differ), with a
 :class:`DataError` naming the path; files that turn out corrupt later raise it from ``get``
-(which the :class:`~sand_jax.data.loader.Loader` skips).
+(which training skips: :func:`sand_jax.data.sampling.sample_record`).
 
 Correspondences for a pair (i, j): every lidar point q of scan i goes to cam0 of frame i
 (``Tr q``), to cam0 of frame j (``pose_j^-1 pose_i Tr q``), and into camera k's image at both

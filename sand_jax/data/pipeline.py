@@ -1,18 +1,18 @@
 """The training input pipeline on ``grain``: worker processes, per-process shards, and an
 iterator state that goes into every checkpoint.
 
-The pairs are those of :class:`sand_jax.data.loader.Loader`, bit for bit: the batch of step
-``s`` is made of the usable records of global sample indices ``s * batch_size + b``, each found
-by the same deterministic candidate sequence (``loader.candidate_index``), so a pair depends
-only on ``(seed, index)`` — whether it is prepared in this process or in a worker, and however
-many workers there are.
+The batch of step ``s`` is made of the usable records of global sample indices
+``s * batch_size + b``, each found by the deterministic candidate sequence of
+:mod:`sand_jax.data.sampling` (:func:`~sand_jax.data.sampling.sample_record`), so a pair
+depends only on ``(seed, index)`` — whether it is prepared in this process or in a worker, and
+however many workers there are.
 
 - :class:`PairDataSource` is any ``PairSource`` as a grain random-access source: item ``i`` is
   ``(index used, record, skip stats)`` of global sample ``i``.
-- :class:`Pipeline` iterates ``(step, batch, stats)`` like ``Loader``, from the rows
+- :class:`Pipeline` iterates ``(step, batch, stats)``, from the rows
   ``rows = (lo, hi)`` of the global batch only (a process's shard: each host prepares just
   the pairs its devices hold), prepared by ``workers`` grain worker processes (0: a
-  background thread of this process, as ``Loader``). :meth:`Pipeline.get_state` is the
+  background thread of this process). :meth:`Pipeline.get_state` is the
   iterator state (grain's, plus the first step of the range it was built on), and a Pipeline
   built with ``state=`` continues exactly where that state was taken.
 - :class:`IteratorState` carries such a state through grain's Orbax checkpoint handler
@@ -36,7 +36,7 @@ from typing import Any
 import grain
 import numpy as np
 
-from sand_jax.data.loader import _sample, stack_records
+from sand_jax.data.sampling import new_stats, sample_record, stack_records
 from sand_jax.data.record import PairSource
 
 __all__ = ["INDEX_LIMIT", "IteratorState", "PairDataSource", "Pipeline"]
@@ -49,7 +49,7 @@ _NO_SHARED_MEMORY = 2**62  # min_shm_size: no array is that large
 class PairDataSource:
     """A ``PairSource`` as a grain ``RandomAccessDataSource``.
 
-    ``self[i]`` is ``(used, record, stats)``: the record the loader uses for global sample
+    ``self[i]`` is ``(used, record, stats)``: the record training uses for global sample
     ``i`` (``used`` is the source index it came from: ``i``, or a replacement candidate when
     ``i`` was unreadable or had fewer than ``min_positives`` valid matches) and the skip
     counts of that search (``skipped_corrupt``, ``skipped_few_positives``, ``errors``).
@@ -70,10 +70,9 @@ class PairDataSource:
         return INDEX_LIMIT
 
     def __getitem__(self, index: int):
-        stats: dict[str, Any] = {"skipped_corrupt": 0, "skipped_few_positives": 0, "errors": []}
-        used, record = _sample(
-            self.source, self.seed, self.min_positives, self.max_attempts, int(index), stats
-        )
+        stats = new_stats()
+        used, record = sample_record(self.source, self.seed, int(index), stats,
+                                     min_positives=self.min_positives, max_attempts=self.max_attempts)
         return used, record, stats
 
     def __repr__(self) -> str:
@@ -89,7 +88,7 @@ class _StepBatch:
     def __call__(self, step: int):
         step = int(step)
         start = time.perf_counter()
-        stats: dict[str, Any] = {"skipped_corrupt": 0, "skipped_few_positives": 0, "errors": []}
+        stats = new_stats()
         indices, records = [], []
         for b in range(*self.rows):
             used, record, found = self.records[step * self.batch_size + b]
@@ -155,14 +154,19 @@ class Pipeline:
       workers: grain worker processes (0: prepare in this process, in a background thread
         when ``prefetch`` > 0).
       prefetch: batches prepared ahead (per worker when ``workers`` > 0).
-      min_positives, max_attempts: as for ``Loader``.
+      min_positives: records with fewer valid matches are skipped (:mod:`sand_jax.data.sampling`).
+      max_attempts: candidates tried per slot before giving up with a ``DataError``.
       state: a :meth:`get_state` value to continue from (a checkpoint's).
       end: the last step + 1 of the range the pipeline is built on; a ``state`` is only
         valid for a pipeline of the same range, workers and rows (the trainer passes
         ``config.steps``).
 
-    ``batch`` and ``stats`` are those of ``Loader`` (``stats['data_seconds']`` is measured
-    where the batch was prepared, in its worker), for rows ``lo..hi-1`` only.
+    ``batch`` is a dict of stacked numpy arrays (rows ``lo..hi-1`` only): ``image1``,
+    ``image2`` ``(B, H, W, 3)`` float32, ``matches (B, N, 4)`` float32, ``valid (B, N)``
+    bool, ``num_available (B,)`` int64 and ``index (B,)`` int64 (the source index each row
+    came from). ``stats``: ``skipped_corrupt``, ``skipped_few_positives`` (this batch's
+    counts), ``errors`` (their messages), ``data_seconds`` (measured where the batch was
+    prepared, in its worker), ``worker_pid`` and ``wait_seconds`` (how long the caller waited).
     """
 
     def __init__(

@@ -1,15 +1,15 @@
-"""Loader: deterministic resumable batches, deterministic skipping, prefetch overlap."""
+"""sand_jax.data.sampling: the batch of a step from its global indices, deterministic skipping
+with the documented candidate rule, and the refusals (no usable candidate, mixed sizes)."""
 
-import itertools
 import time
 
 import numpy as np
 import pytest
 
 from sand_jax.data.homography import HomographyPairs
-from sand_jax.data.loader import Loader
 from sand_jax.data.photos import TRAIN_PHOTOS
 from sand_jax.data.record import DataError, PairRecord
+from sand_jax.data.sampling import candidate_index, new_stats, sample_record, stack_records, usable_record
 
 
 class FakeSource:
@@ -40,84 +40,61 @@ def replacement(seed, index, attempt):
     return int(np.random.default_rng([seed, index, attempt]).integers(0, 2**62))
 
 
-def take(loader, n):
-    with loader:
-        return list(itertools.islice(loader, n))
+def reference_batch(source, seed, step, batch_size, min_positives=1, max_attempts=16):
+    """The batch of ``step`` as the module docstring defines it: slot b takes the usable record
+    of global sample ``step * batch_size + b``. The reference the grain pipeline is held to."""
+    stats, indices, records = new_stats(), [], []
+    for b in range(batch_size):
+        used, record = sample_record(source, seed, step * batch_size + b, stats,
+                                     min_positives=min_positives, max_attempts=max_attempts)
+        indices.append(used)
+        records.append(record)
+    return stack_records(step, indices, records), stats
+
+
+def test_the_candidate_rule_is_the_documented_one():
+    assert candidate_index(3, 17, 0) == 17
+    assert [candidate_index(3, 17, k) for k in (1, 2, 5)] == [replacement(3, 17, k) for k in (1, 2, 5)]
 
 
 def test_batches_come_from_their_global_indices():
-    out = take(Loader(FakeSource(), seed=7, batch_size=3, prefetch=2), 4)
-    for step, (s, batch, stats) in enumerate(out):
-        assert s == step
+    for step in range(3):
+        batch, stats = reference_batch(FakeSource(), 7, step, 3)
         np.testing.assert_array_equal(batch["index"], [3 * step, 3 * step + 1, 3 * step + 2])
         np.testing.assert_array_equal(batch["image1"][:, 0, 0, 0], 7000 + batch["index"])
         assert batch["image1"].shape == (3, 4, 5, 3) and batch["matches"].shape == (3, 8, 4)
         assert batch["valid"].dtype == bool and batch["num_available"].tolist() == [6, 6, 6]
         assert stats["skipped_corrupt"] == stats["skipped_few_positives"] == 0
-        assert stats["data_seconds"] >= 0 and stats["wait_seconds"] >= 0
-
-
-def test_resume_and_prefetch_do_not_change_batches():
-    full = take(Loader(FakeSource(corrupt={5}), seed=1, batch_size=2, prefetch=2), 6)
-    resumed = take(Loader(FakeSource(corrupt={5}), seed=1, batch_size=2, prefetch=0, start_step=3), 3)
-    for (s1, b1, _), (s2, b2, _) in zip(full[3:], resumed):
-        assert s1 == s2
-        for k in b1:
-            np.testing.assert_array_equal(b1[k], b2[k])
 
 
 def test_bad_records_are_skipped_deterministically_and_counted():
     r5 = replacement(0, 5, 1)
     src = FakeSource(corrupt={5, r5}, few={2})
-    batches = take(Loader(src, seed=0, batch_size=3, prefetch=0, min_positives=3), 2)
-    _, b0, s0 = batches[0]
+    b0, s0 = reference_batch(src, 0, 0, 3, min_positives=3)
     assert b0["index"].tolist() == [0, 1, replacement(0, 2, 1)]
     assert s0["skipped_few_positives"] == 1 and s0["skipped_corrupt"] == 0
-    _, b1, s1 = batches[1]
+    b1, s1 = reference_batch(src, 0, 1, 3, min_positives=3)
     # 5 is corrupt and so is its first replacement: the second one is used.
     assert b1["index"].tolist() == [3, 4, replacement(0, 5, 2)]
     assert s1["skipped_corrupt"] == 2 and "corrupt image for index 5" in s1["errors"][0]
+    assert usable_record(src, 0, 5, min_positives=3).image1[0, 0, 0] == replacement(0, 5, 2)
 
 
-def test_exhausted_candidates_raise_through_the_thread():
-    class AllBad(FakeSource):
-        def get(self, seed, index):
-            raise DataError(f"bad {index}")
-
-    loader = Loader(AllBad(), seed=0, batch_size=1, prefetch=1, max_attempts=3)
-    with pytest.raises(DataError, match="no usable record for sample 0 after 3 candidates"):
-        next(loader)
-    loader.close()
+def test_exhausted_candidates_say_how_many_failed_and_why():
+    src = FakeSource(corrupt={0, replacement(0, 0, 1)}, few={replacement(0, 0, 2)})
+    with pytest.raises(DataError, match=r"no usable record for sample 0 after 3 candidates: 2 could not be read "
+                                        r"\(last: index \d+: corrupt image.*; 1 had fewer than min_positives=3"):
+        usable_record(src, 0, 0, min_positives=3, max_attempts=3)
 
 
 def test_mixed_image_sizes_are_refused():
     src = FakeSource(sizes={1: (6, 5)})
-    with pytest.raises(DataError, match="differ in image1 shape.*fixed crop"):
-        take(Loader(src, seed=0, batch_size=2, prefetch=0), 1)
+    with pytest.raises(DataError, match="step 0: records of indices .* differ in image1 shape.*fixed crop"):
+        reference_batch(src, 0, 0, 2)
 
 
-def test_num_steps_and_bad_arguments():
-    assert [s for s, _, _ in Loader(FakeSource(), seed=0, batch_size=1, start_step=2, num_steps=3)] == [2, 3, 4]
-    with pytest.raises(ValueError, match="batch_size"):
-        Loader(FakeSource(), seed=0, batch_size=0)
-
-
-def test_prefetch_overlaps_preparation_with_the_consumer():
-    delay, steps = 0.03, 6  # 2 records per batch: 0.06 s to prepare, 0.06 s to "train".
-    start = time.perf_counter()
-    with Loader(FakeSource(delay=delay), seed=0, batch_size=2, prefetch=2, num_steps=steps) as loader:
-        waits = []
-        for _, _, stats in loader:
-            waits.append(stats["wait_seconds"])
-            time.sleep(2 * delay)
-    elapsed = time.perf_counter() - start
-    serial = steps * 4 * delay
-    assert elapsed < 0.8 * serial, (elapsed, serial)
-    assert np.median(waits[1:]) < delay
-
-
-def test_loader_on_homography_pairs():
+def test_homography_pairs_are_sampled_as_the_source_gives_them():
     src = HomographyPairs(TRAIN_PHOTOS, crop_hw=(32, 48), n_positives=64, min_positives=16)
-    (step, batch, stats), = take(Loader(src, seed=3, batch_size=4, min_positives=16), 1)
+    batch, _ = reference_batch(src, 3, 0, 4, min_positives=16)
     assert batch["image1"].shape == (4, 32, 48, 3) and batch["valid"].sum(axis=1).min() >= 16
     np.testing.assert_array_equal(batch["image2"][2], src.get(3, 2).image2)
