@@ -82,9 +82,6 @@ def method(model: models_lib.Model) -> evaluation.DenseModel:
 
 # The MODEL strings are resolved by the library (sand_jax.models), shared with
 # ``python -m sand_jax export`` and ``describe``; the cache is shared with it too.
-random_variables = models_lib.random_variables
-
-
 def load_model(arg: str) -> models_lib.Model:
     """Loads one model argument (see the module docstring), labelled by its LABEL if it has one."""
     try:

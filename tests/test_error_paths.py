@@ -64,11 +64,14 @@ def assert_same_tree(a, b):
     assert jax.tree.structure(a) == jax.tree.structure(b)
 
 
-def write_raw(run: Path, state, config, step: int = 1) -> None:
-    """A checkpoint written straight through Orbax (as a foreign or older writer would)."""
+def write_raw(run: Path, state, config, step: int = 1, *, checksums: bool = False) -> None:
+    """A checkpoint written straight through Orbax (as a foreign writer would; ``checksums``:
+    with the state's digests, as this sand-jax writes them)."""
     mngr = checkpoint.manager(run, keep=None)
-    mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
-                                            config=ocp.args.JsonSave(config)))
+    items = dict(state=ocp.args.StandardSave(state), config=ocp.args.JsonSave(config))
+    if checksums:
+        items["checksums"] = ocp.args.JsonSave(checkpoint.tree_checksums(state))
+    mngr.save(step, args=ocp.args.Composite(**items))
     mngr.wait_until_finished()
     mngr.close()
 
@@ -197,7 +200,8 @@ def test_load_refuses_another_format_version(tmp_path, monkeypatch):
 def test_load_of_a_checkpoint_without_network_variables_names_what_is_missing(
         state, message, tmp_path):
     run = tmp_path / "run"
-    write_raw(run, state, {"format_version": checkpoint.FORMAT_VERSION})
+    write_raw(run, state, {"format_version": checkpoint.FORMAT_VERSION, "kind": "sand", "checksummed": True},
+              checksums=True)
     with pytest.raises(CheckpointError, match=re.escape(f"{run}: {message}")):
         checkpoint.load(run)
 

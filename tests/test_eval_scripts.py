@@ -14,7 +14,7 @@ from eval import distances as distances_script
 from eval import matching as matching_script
 from eval import stereo as stereo_script
 from eval import visualize as visualize_script
-from sand_jax import checkpoint
+from sand_jax import checkpoint, models
 
 # Every image is 50 x 74 (Middlebury at scale 0.1, homography crops of the same size), and the
 # negatives are the default 10 as in test_evaluation: one compiled network and miner in all.
@@ -26,7 +26,7 @@ N_DIMS = 8
 def run_dir(tmp_path_factory):
     # The very variables of the random:8 pseudo-model (cached), saved as a two-group G+L run:
     # the random-init row must then reproduce the checkpoint's row exactly.
-    variables = common.random_variables(N_DIMS, 0)
+    variables = models.random_variables(N_DIMS, 0)
     path = tmp_path_factory.mktemp("runs") / "tiny_gl"
     checkpoint.save(path, variables, {"strategies": ["G", "L"], "preset": "32D-GL"}, step=3)
     return path
@@ -126,7 +126,7 @@ def test_bad_inputs_exit_with_status_2(run_dir, tmp_path, capsys, monkeypatch):
     # a checkpoint written by another format version
     old = tmp_path / "old_run"
     monkeypatch.setattr(checkpoint, "FORMAT_VERSION", 999)
-    checkpoint.save(old, common.random_variables(N_DIMS, 0), {}, step=1)
+    checkpoint.save(old, models.random_variables(N_DIMS, 0), {}, step=1)
     monkeypatch.undo()
     assert distances_script.main([str(old)]) == 2
     assert "version" in capsys.readouterr().err
@@ -144,7 +144,7 @@ def test_command_line_entry_point_reports_bad_paths(tmp_path):
 
 def test_pytorch_checkpoint_loads_as_the_same_network(run_dir, tmp_path):
     torch = pytest.importorskip("torch")
-    variables = common.random_variables(N_DIMS, 0)
+    variables = models.random_variables(N_DIMS, 0)
     state = {}
     for key, collection, path, kind in checkpoint.torch_key_map():
         value = variables[collection]
@@ -170,7 +170,7 @@ def test_init_spec_rebuilds_the_runs_own_step0_network(tmp_path, capsys):
     from train.config import TrainConfig, resolve
 
     config = resolve(TrainConfig(n_dims=N_DIMS, strategies=("G", "L"), seed=3))
-    trained = common.random_variables(N_DIMS, 0)  # stands in for trained weights
+    trained = models.random_variables(N_DIMS, 0)  # stands in for trained weights
     run = tmp_path / "run"
     checkpoint.save(run, trained, config.to_json(), step=5)
     model = common.load_model(f"init:{run}")

@@ -25,7 +25,7 @@ def test_source_sets_use_the_evaluation_seed_not_the_training_one():
 
 
 def test_init_of_a_run_whose_config_lacks_its_seed_is_a_one_line_error(tmp_path, capsys):
-    variables = common.random_variables(8, 0)  # the n_dims test_eval_scripts compiles too
+    variables = models.random_variables(8, 0)  # the n_dims test_eval_scripts compiles too
     run = tmp_path / "run"
     checkpoint.save(run, variables, {"n_dims": 8, "strategies": ["G"]}, step=1)  # no "seed"
     with pytest.raises(common.EvalError, match=r"the run's config cannot be rebuilt \(KeyError: 'seed'\)"):
