@@ -109,6 +109,8 @@ def _methods(args):
         "SAND pipeline (sgm.match, defaults)": lambda: sgm.match(f1, f2, left, right, max_disparity=n),
         "SAND pipeline, right view from the left volume": lambda: sgm.match(
             f1, f2, left, right, max_disparity=n, params=dataclasses.replace(d, right_view="left")),
+        "SAND pipeline, sand+census cost": lambda: sgm.match(
+            f1, f2, left, right, max_disparity=n, params=dataclasses.replace(d, cost="sand+census")),
     }
     if args.no_scan:
         del fns["SGM alone, 4 paths (lax.scan)"]
@@ -197,7 +199,8 @@ def choose(args) -> None:
     best = min(grid, key=lambda t: t[0])[1]
     for name, change in (("no LR check", dict(lr_check=False)), ("right view from the left volume",
                                                                  dict(right_view="left")),
-                         ("8 paths", dict(directions=8)),
+                         ("8 paths", dict(directions=8)), ("sand+census cost", dict(cost="sand+census")),
+                         ("census cost alone", dict(cost="census")),
                          ("CBCA x2 before SGM", dict(cbca_before=2)), ("no bilateral", dict(blur_sigma=0.0)),
                          ("no slant (V = 1)", dict(slant=1.0)), ("raw cosine cost", dict(normalize_cost=False)),
                          ("SGM alone (no refinement)", dict(lr_check=False, subpixel=False, median=0, blur_sigma=0.0))):

@@ -106,6 +106,12 @@ def add_sgm_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"cross-based aggregation iterations before SGM (default {d.cbca_before})")
     g.add_argument("--sgm-lr-check", action=argparse.BooleanOptionalAction, default=d.lr_check,
                    help="left-right check with MC-CNN's interpolation (default on)")
+    g.add_argument("--sgm-cost", choices=sgm.COSTS, default=d.cost,
+                   help="the matching cost: sand (the model's descriptors), sand+census (the images' "
+                        "census transform as one more group beside them) or census (no descriptors); "
+                        f"default {d.cost}")
+    g.add_argument("--sgm-census-radius", type=int, default=d.census_radius,
+                   help=f"census window radius r, a (2r+1)^2 - 1 bit transform (default {d.census_radius})")
     g.add_argument("--sgm-right-view", choices=sgm.RIGHT_VIEWS, default=d.right_view,
                    help="the check's right view: sgm (its own SGM, MC-CNN) or left (read from the left "
                         f"aggregated volume, StereoSGBM's check: faster, less accurate; default {d.right_view})")
@@ -123,7 +129,8 @@ def sgm_params(args: argparse.Namespace) -> sgm.SGMParams:
     try:
         return dataclasses.replace(sgm.DEFAULT_PARAMS, p1=args.sgm_p1, p2=args.sgm_p2,
                                    directions=args.sgm_directions, cbca_before=args.sgm_cbca,
-                                   lr_check=args.sgm_lr_check, right_view=args.sgm_right_view)
+                                   lr_check=args.sgm_lr_check, right_view=args.sgm_right_view,
+                                   cost=args.sgm_cost, census_radius=args.sgm_census_radius)
     except ValueError as e:
         raise common.EvalError(str(e)) from None
 
@@ -274,7 +281,8 @@ def feature_methods(methods: Sequence[str], label: str, f1, f2, left, right, *, 
                     group_sizes, params: sgm.SGMParams, subpixel: bool = False,
                     lr_check: float | None = None) -> Iterator[tuple[str, np.ndarray, np.ndarray, float]]:
     """``(row label, disparity, valid, seconds)`` of each method on one pair's features. The WTA
-    row keeps the model's label (as before SGM existed); SGM rows add ``: SGM``."""
+    row is the model's label; SGM rows add ``: SGM`` (and the cost where it is not the
+    descriptors' alone, e.g. ``: SGM (sand+census)``)."""
     for method in methods:
         t0 = time.perf_counter()
         if method == "wta":
@@ -283,7 +291,8 @@ def feature_methods(methods: Sequence[str], label: str, f1, f2, left, right, *, 
         else:
             p = params if method == "sgm" else raw_params(params)
             r = sgm.match(f1, f2, left, right, max_disparity=n_disp, group_sizes=group_sizes, params=p)
-            name = f"{label}: SGM" if method == "sgm" else f"{label}: SGM (no refinement)"
+            notes = ([] if params.cost == "sand" else [params.cost]) + ([] if method == "sgm" else ["no refinement"])
+            name = f"{label}: SGM" + (f" ({', '.join(notes)})" if notes else "")
             yield name, r.disparity, r.valid, time.perf_counter() - t0
 
 

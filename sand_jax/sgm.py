@@ -96,6 +96,7 @@ from sand_jax._api import normalize_groups
 
 __all__ = [
     "COST_BOUND",
+    "COSTS",
     "DEFAULT_PARAMS",
     "DIRECTIONS",
     "PENALTY_BOUND",
@@ -106,6 +107,7 @@ __all__ = [
     "aggregate",
     "bilateral_filter",
     "cbca",
+    "census_features",
     "cost_contrast",
     "cross_arms",
     "interpolate_outliers",
@@ -157,6 +159,7 @@ def _levels(name: str, max_disparity) -> int:
 
 
 RIGHT_VIEWS = ("sgm", "left")  # SGMParams.right_view
+COSTS = ("sand", "sand+census", "census")  # SGMParams.cost
 
 
 @dataclasses.dataclass(frozen=True)
@@ -165,6 +168,11 @@ class SGMParams:
 
     Attributes:
       directions: 4 or 8 SGM paths.
+      cost: the matching cost: ``'sand'`` (the descriptors' groups), ``'census'`` (the census
+        transform of the images, :func:`census_features`, no descriptors) or ``'sand+census'``
+        (the census as one more group beside the descriptors': the mean of the groups' and
+        the census' cosines, MC-CNN's and AD-census' fusion of a learned and a local cost).
+      census_radius: the census window's radius ``r`` (a ``(2r + 1)^2 - 1``-bit transform).
       normalize_cost: divide the cost by its contrast (:func:`cost_contrast`), so that the
         penalties are in units of the typical gap between a pixel's best and median cost.
       p1, p2: the penalties ``pi1``, ``pi2`` (on the cost's scale, ``[-1, 1]`` for
@@ -187,6 +195,8 @@ class SGMParams:
     """
 
     directions: int = 4
+    cost: str = "sand"
+    census_radius: int = 2
     normalize_cost: bool = True
     p1: float = 2.3
     p2: float = 24.3
@@ -220,6 +230,10 @@ class SGMParams:
             raise ValueError(f"SGMParams: tau must be > 0 (inf: constant penalties), got {self.tau}")
         if min(self.cbca_before, self.cbca_after) < 0 or self.cbca_distance < 1 or not self.cbca_intensity > 0:
             raise ValueError("SGMParams: cbca iterations must be >= 0, cbca_distance >= 1 and cbca_intensity > 0")
+        if self.cost not in COSTS:
+            raise ValueError(f"SGMParams: cost must be one of {', '.join(COSTS)}, got {self.cost!r}")
+        if isinstance(self.census_radius, bool) or not isinstance(self.census_radius, int) or self.census_radius < 1:
+            raise ValueError(f"SGMParams: census_radius must be an integer >= 1, got {self.census_radius!r}")
         if self.right_view not in RIGHT_VIEWS:
             raise ValueError(f"SGMParams: right_view must be one of {', '.join(RIGHT_VIEWS)}, got {self.right_view!r}")
         if self.median < 0 or (self.median > 1 and self.median % 2 == 0):
@@ -292,6 +306,38 @@ def sand_cost(
     for d in range(min(n_disp, w)):
         cost[:, d:, d] = -(np.einsum("hwc,hwc->hw", n1[:, d:], n2[:, : w - d]) / g)
     return cost
+
+
+def census_features(image: np.ndarray, *, radius: int = 2) -> np.ndarray:
+    """The census transform of an image as ``+-1`` channels: for each of the ``(2r + 1)^2 - 1``
+    neighbours ``q`` of pixel ``p`` (in row-major window order), ``+1`` where
+    ``I(q) < I(p)``, else ``-1``, on :func:`standardized_gray` with the border replicated.
+
+    Two such vectors of ``n`` bits at Hamming distance ``h`` have the cosine ``1 - 2 h / n``, so
+    as a group of :func:`sand_cost` the census is the Hamming cost (scaled to ``[-1, 1]``) and,
+    beside descriptor groups, fuses with them as one more group.
+
+    Args:
+      image: ``(H, W[, 3])`` image.
+      radius: ``r >= 1``.
+
+    Returns:
+      ``(H, W, (2r + 1)^2 - 1)`` float32 of ``+-1``.
+    """
+    if isinstance(radius, bool) or not isinstance(radius, (int, np.integer)) or radius < 1:
+        raise ValueError(f"census_features: radius must be an integer >= 1, got {radius!r}")
+    g = standardized_gray(image)
+    h, w = g.shape
+    r = int(radius)
+    padded = np.pad(g, r, mode="edge")
+    out = np.empty((h, w, (2 * r + 1) ** 2 - 1), np.float32)
+    k = 0
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            if dy or dx:
+                out[..., k] = np.where(padded[r + dy: r + dy + h, r + dx: r + dx + w] < g, 1.0, -1.0)
+                k += 1
+    return out
 
 
 def cost_contrast(cost: np.ndarray, *, stride: int = 4) -> float:
@@ -967,6 +1013,23 @@ def _bilateral_numpy(d: np.ndarray, kernel: np.ndarray, threshold: float) -> np.
 # -------------------------------------------------------------------------------- pipeline
 
 
+def _cost_features(f1, f2, left, right, group_sizes, params: SGMParams):
+    """The features and groups of :func:`match`'s cost (``params.cost``): the descriptors, the
+    images' census transforms, or both side by side (the census one more group)."""
+    if params.cost == "sand":
+        return f1, f2, group_sizes
+    c1 = census_features(left, radius=params.census_radius)
+    c2 = census_features(right, radius=params.census_radius)
+    if c1.shape[:2] != np.shape(f1)[:2] or c2.shape[:2] != np.shape(f2)[:2]:
+        raise ValueError(f"match: images {c1.shape[:2]} and {c2.shape[:2]} do not match the features' "
+                         f"{np.shape(f1)[:2]}")
+    if params.cost == "census":
+        return c1, c2, None
+    f1, f2 = np.asarray(f1, np.float32), np.asarray(f2, np.float32)
+    sizes = tuple(int(s) for s in (group_sizes or (f1.shape[-1],)))
+    return (np.concatenate([f1, c1], axis=-1), np.concatenate([f2, c2], axis=-1), (*sizes, c1.shape[-1]))
+
+
 def match(
     f1: np.ndarray,
     f2: np.ndarray,
@@ -993,6 +1056,7 @@ def match(
     """
     if not isinstance(params, SGMParams):
         raise ValueError(f"match: params must be an SGMParams, got {type(params).__name__}")
+    f1, f2, group_sizes = _cost_features(f1, f2, left, right, group_sizes, params)
     cost_l = sand_cost(f1, f2, max_disparity=max_disparity, group_sizes=group_sizes)
     if params.normalize_cost:
         cost_l /= np.float32(cost_contrast(cost_l))

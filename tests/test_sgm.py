@@ -579,3 +579,57 @@ def test_pipeline_recovers_a_shifted_pair_and_beats_wta_on_noise():
     sgm_err = np.abs(result.disparity[interior] - shift).mean()
     wta_err = np.abs(wta[interior] - shift).mean()
     assert sgm_err < 0.1 and wta_err > 3 * sgm_err, (sgm_err, wta_err)
+
+
+# ------------------------------------------------------------------------------- census
+
+
+def test_census_features_by_hand_and_against_a_loop():
+    """A 3x3 image by hand (radius 1: 8 bits, the border replicated), then a loop transcription
+    of the definition on a random image at radius 2."""
+    img = np.array([[0.0, 1.0, 2.0], [3.0, 4.0, 5.0], [6.0, 7.0, 8.0]])
+    got = sgm.census_features(img, radius=1)
+    chex.assert_shape(got, (3, 3, 8))
+    # The centre (4) is above its four upper / left neighbours, below the four others.
+    np.testing.assert_array_equal(got[1, 1], [1, 1, 1, 1, -1, -1, -1, -1])
+    # Corner (0, 0): neighbours replicated from the border; none is below 0.
+    np.testing.assert_array_equal(got[0, 0], -np.ones(8))
+    rng = np.random.default_rng(21)
+    image = rng.uniform(size=(6, 7, 3))
+    g = sgm.standardized_gray(image)
+    want = np.empty((6, 7, 24))
+    for y in range(6):
+        for x in range(7):
+            k = 0
+            for dy in range(-2, 3):
+                for dx in range(-2, 3):
+                    if dy or dx:
+                        q = g[min(max(y + dy, 0), 5), min(max(x + dx, 0), 6)]
+                        want[y, x, k] = 1.0 if q < g[y, x] else -1.0
+                        k += 1
+    np.testing.assert_array_equal(sgm.census_features(image, radius=2), want)
+    # Two census vectors' cosine is 1 - 2 Hamming / n: the cost sand_cost gives the group.
+    a, b = want[2, 3], want[4, 1]
+    assert np.dot(a, b) / 24 == pytest.approx(1 - 2 * np.sum(a != b) / 24)
+    with pytest.raises(ValueError, match="radius must be an integer >= 1"):
+        sgm.census_features(image, radius=0)
+
+
+def test_match_with_a_census_cost_is_match_on_the_census_groups():
+    rng = np.random.default_rng(22)
+    f1, f2 = rng.normal(size=(2, 6, 21, 4)).astype(np.float32)
+    left, right = rng.uniform(size=(2, 6, 21))
+    quick = dict(subpixel=False, median=0, blur_sigma=0.0)
+    c1, c2 = sgm.census_features(left), sgm.census_features(right)
+    census = sgm.match(f1, f2, left, right, max_disparity=5, params=sgm.SGMParams(cost="census", **quick))
+    np.testing.assert_array_equal(
+        census.raw, sgm.match(c1, c2, left, right, max_disparity=5, params=sgm.SGMParams(**quick)).raw)
+    fused = sgm.match(f1, f2, left, right, max_disparity=5, group_sizes=(1, 3),
+                      params=sgm.SGMParams(cost="sand+census", **quick))
+    want = sgm.match(np.concatenate([f1, c1], -1), np.concatenate([f2, c2], -1), left, right, max_disparity=5,
+                     group_sizes=(1, 3, 24), params=sgm.SGMParams(**quick))
+    np.testing.assert_array_equal(fused.disparity, want.disparity)
+    with pytest.raises(ValueError, match="cost must be one of sand, sand\\+census, census"):
+        sgm.SGMParams(cost="ad")
+    with pytest.raises(ValueError, match="census_radius must be an integer >= 1"):
+        sgm.SGMParams(census_radius=0)
