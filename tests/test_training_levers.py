@@ -67,6 +67,20 @@ def test_config_builds_a_mixture_of_photos_and_scenes():
     assert {r.image1.shape for r in records} == {(48, 64, 3)}
 
 
+def test_data_stereo_is_the_scenes_seen_by_the_rectified_stereo_camera():
+    """Every match of a --data stereo pair is on the same row (rectified views), the second
+    point to the left of the first (positive disparity), unlike the other scene cameras."""
+    config, _ = parse_args(["--data", "stereo", "--crop-hw", "48,64", "--positives", "64", "--min-positives", "8"])
+    source = build_training_source(config)
+    assert source.cameras == ("stereo",)
+    for i in range(2):
+        r = source.get(0, i)
+        m = r.matches[r.valid]
+        assert len(m) >= 8 and r.image1.shape == (48, 64, 3)
+        np.testing.assert_allclose(m[:, 1], m[:, 3], atol=1e-3)
+        assert np.all(m[:, 0] - m[:, 2] >= -1e-3)
+
+
 @pytest.mark.parametrize(
     "flags, message",
     [

@@ -27,7 +27,9 @@ from train.config_base import SEED_LIMIT, ConfigError, dataclass_from_json, data
 DEFAULT_PRESET = "32D-GL"  # the best of G, L and GL on rendered scenes (docs/evaluation.md, Results)
 
 
-DATA_SOURCES = ("photos", "scenes", "kitti", "disparity", "flow", "depth")
+# "stereo": the rendered scenes seen by their rectified stereo camera only (every pair a
+# horizontal match), the data a stereo cost is trained on.
+DATA_SOURCES = ("photos", "scenes", "stereo", "kitti", "disparity", "flow", "depth")
 VALIDATION_DOMAINS = ("scenes", "stereo", "photos")  # --validation names
 
 

@@ -53,9 +53,11 @@ def _source_options(config: TrainConfig, name: str) -> dict[str, Any]:
         "n_positives": config.positives,
         "min_positives": config.min_positives,
     }
-    if name in ("photos", "scenes"):
+    if name in ("photos", "scenes", "stereo"):
         options["strength"] = config.augment
         options["photos"] = training_photos(config)
+        if name == "stereo":
+            options["cameras"] = ("stereo",)
         if name == "photos":
             _check_crop_fits_photos(config.crop_hw, options["photos"])
             options.update(homography_options(config))
@@ -81,7 +83,7 @@ def build_training_source(config: TrainConfig, *, cache: str | None = None) -> P
     for name in config.data_sources:
         options = _source_options(config, name)  # its own ConfigErrors name the flag
         try:
-            source = build_source(name, **options)
+            source = build_source("scenes" if name == "stereo" else name, **options)
         except ValueError as e:  # DataError included: the sources name the file or setting
             raise ConfigError(f"data ({name}): {e}") from None
         if cache:
