@@ -120,7 +120,7 @@ def _run_methods(run: heads.HeadRun, left: np.ndarray, right: np.ndarray, n_disp
     t0 = time.perf_counter()
     yield (f"{run.model.label}: hourglass", heads.predict(run.net(d), run.head, f1, f2, skip=run.skip), None,
            t_feat + time.perf_counter() - t0)
-    names = {"wta": "WTA", "sgm": "SGM", "sgm-raw": "SGM (no refinement)"}
+    names = {m: stereo_eval.method_name(m, args.sgm_params) for m in args.methods}
     params = args.sgm_params
     for method in args.methods:
         t0 = time.perf_counter()
@@ -214,7 +214,7 @@ def evaluate_rendered(run: heads.HeadRun, args, pngs: dict) -> dict:
         per_class, miou = heads.iou(confusion)
         return {"pairs": args.rendered_pairs, "miou": miou, "per_class_iou": dict(zip(CLASSES, per_class.tolist())),
                 "pixels_per_class": dict(zip(CLASSES, confusion.sum(1).tolist()))}
-    names = {"wta": "WTA", "sgm": "SGM", "sgm-raw": "SGM (no refinement)"}
+    names = {m: stereo_eval.method_name(m, args.sgm_params) for m in args.methods}
     scores: dict[str, list] = {"hourglass": [], **{names[m]: [] for m in args.methods}}
     for i in range(args.rendered_pairs):
         r = source.get(args.seed, i)

@@ -135,6 +135,15 @@ def sgm_params(args: argparse.Namespace) -> sgm.SGMParams:
         raise common.EvalError(str(e)) from None
 
 
+def method_name(method: str, params: sgm.SGMParams) -> str:
+    """A row's method: ``WTA``, ``SGM``, ``SGM (no refinement)``, with the cost where it is not
+    the descriptors' alone (``SGM (sand+census)``)."""
+    if method == "wta":
+        return "WTA"
+    notes = ([] if params.cost == "sand" else [params.cost]) + ([] if method == "sgm" else ["no refinement"])
+    return "SGM" + (f" ({', '.join(notes)})" if notes else "")
+
+
 def raw_params(params: sgm.SGMParams) -> sgm.SGMParams:
     """SGM alone: no left-right check, subpixel, median or bilateral filter."""
     return dataclasses.replace(params, lr_check=False, subpixel=False, median=0, blur_sigma=0.0)
@@ -291,9 +300,7 @@ def feature_methods(methods: Sequence[str], label: str, f1, f2, left, right, *, 
         else:
             p = params if method == "sgm" else raw_params(params)
             r = sgm.match(f1, f2, left, right, max_disparity=n_disp, group_sizes=group_sizes, params=p)
-            notes = ([] if params.cost == "sand" else [params.cost]) + ([] if method == "sgm" else ["no refinement"])
-            name = f"{label}: SGM" + (f" ({', '.join(notes)})" if notes else "")
-            yield name, r.disparity, r.valid, time.perf_counter() - t0
+            yield f"{label}: {method_name(method, params)}", r.disparity, r.valid, time.perf_counter() - t0
 
 
 def opencv_methods(left, right, *, n_cv: int, bm_block: int, sgbm_block: int) -> Iterator[tuple[str, np.ndarray, np.ndarray, float]]:

@@ -264,3 +264,14 @@ def test_eval_disparity_sgm_rows_beside_the_hourglass(tmp_path, monkeypatch):
     # intensity "features" on a 4 px shift of a block texture: SGM finds it better than WTA
     assert src["R: SGM"]["nonocc"]["bad_2"] < src["R: WTA"]["nonocc"]["bad_2"]
     assert src["R: hourglass"]["all"]["epe"] == pytest.approx(SHIFT)  # the stub's constant 0
+
+
+def test_row_names_say_the_cost_where_it_is_not_the_descriptors():
+    from eval import stereo as stereo_eval
+    from sand_jax import sgm
+
+    census = sgm.SGMParams(cost="census")
+    assert [stereo_eval.method_name(m, sgm.DEFAULT_PARAMS) for m in ("wta", "sgm", "sgm-raw")] == [
+        "WTA", "SGM", "SGM (no refinement)"]
+    assert [stereo_eval.method_name(m, census) for m in ("sgm", "sgm-raw")] == [
+        "SGM (census)", "SGM (census, no refinement)"]
