@@ -336,3 +336,116 @@ def batched_whole_image_nce(
         return jnp.sum(x * has_pos.reshape((-1,) + (1,) * (x.ndim - 1)), axis=0) / pairs
 
     return mean_over_pairs(losses), {k: mean_over_pairs(v) for k, v in metrics.items()}
+
+
+def row_disparity_nce(
+    f1: jax.Array,
+    f2: jax.Array,
+    matches: jax.Array,
+    valid: jax.Array,
+    *,
+    max_disparity: int,
+    temperature: jax.Array | float,
+    min_offset: float = 1.0,
+    group_sizes: Sequence[int] | None = None,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """The objective semi-global matching consumes, for one rectified pair: per positive, a
+    softmax over the disparities of its row (the 1-D form of :func:`whole_image_nce`, MC-CNN's
+    and stereo networks' objective). Beyond the paper.
+
+    With ``a = f1(c1)`` and ``p = f2(c2)`` (bilinear), ``s(u, v) = (1/G) sum_g cos_g(u, v)`` the
+    similarity :func:`sand_jax.sgm.sand_cost` negates (the mean over the ``G`` channel groups of
+    their cosines) and ``t`` the temperature, the term of one positive is
+
+        ``-log( exp(s(a, p) / t) / (exp(s(a, p) / t) + sum_k exp(s(a, f2(x1 - k, y2)) / t)) )``
+
+    over the integer disparities ``k = 0 .. max_disparity - 1`` whose pixel ``x1 - k`` lies in
+    image 2 and at least ``min_offset`` from the true match ``x2`` (those within it are not
+    wrong disparities). Positives without any candidate contribute 0. The loss is the mean over
+    valid positives (padding rows may hold anything, NaN included).
+
+    Args:
+      f1: ``(H1, W1, C)``; f2: ``(H2, W2, C)``.
+      matches: ``(N, 4)`` rows ``(x1, y1, x2, y2)`` of a rectified pair (``y2`` is the row
+        searched); valid: ``(N,)`` bool.
+      max_disparity: ``D`` (static, >= 2).
+      temperature: positive (traced).
+      min_offset: px (static, >= 0).
+      group_sizes: channel counts of the groups (static); default one group.
+
+    Returns:
+      ``(loss, metrics)``: ``row_loss`` (the scalar) and ``row_top1`` (the fraction of the
+      valid positives with a candidate whose true match is more similar than every candidate).
+    """
+    if f1.ndim != 3 or f2.ndim != 3 or f1.shape[-1] != f2.shape[-1]:
+        raise ValueError(f"f1 and f2 must be (H, W, C) with the same C; got {f1.shape} and {f2.shape}")
+    if matches.ndim != 2 or matches.shape[1] != 4:
+        raise ValueError(f"matches must be (N, 4) (x1, y1, x2, y2); got shape {matches.shape}")
+    if valid.shape != matches.shape[:1]:
+        raise ValueError(f"valid must be ({matches.shape[0]},) to match matches; got shape {valid.shape}")
+    if int(max_disparity) != max_disparity or max_disparity < 2:
+        raise ValueError(f"max_disparity must be an integer >= 2; got {max_disparity!r}")
+    if not (min_offset >= 0 and np.isfinite(min_offset)):
+        raise ValueError(f"min_offset must be finite and non-negative; got {min_offset!r}")
+    sizes = tuple(int(s) for s in (group_sizes or (f1.shape[-1],)))
+    if sum(sizes) != f1.shape[-1] or min(sizes) < 1:
+        raise ValueError(f"group_sizes {sizes} must be positive and add up to the {f1.shape[-1]} channels")
+    t = jnp.asarray(temperature, jnp.float32)
+    n_disp = int(max_disparity)
+
+    matches = jnp.where(valid[:, None], matches, 0.0)
+    w = valid.astype(jnp.float32)
+    k = jnp.arange(n_disp, dtype=jnp.float32)
+    cx = matches[:, 0:1] - k[None, :]  # (N, D): the candidates' columns in image 2
+    cy = jnp.broadcast_to(matches[:, 3:4], cx.shape)
+    inside = (cx >= 0) & (cx <= f2.shape[1] - 1) & (jnp.abs(cx - matches[:, 2:3]) >= min_offset)
+    n = matches.shape[0]
+    a = sample(f1, matches[:, :2])  # (N, C)
+    p = sample(f2, matches[:, 2:])  # (N, C)
+    c = sample(f2, jnp.stack([jnp.clip(cx, 0, f2.shape[1] - 1), cy], -1).reshape(-1, 2)).reshape(n, n_disp, -1)
+
+    def unit(x):  # every group at unit length, as sgm.sand_cost reads the features
+        parts, start = [], 0
+        for s in sizes:
+            g = x[..., start:start + s]
+            parts.append(g / jnp.sqrt(jnp.sum(g * g, axis=-1, keepdims=True) + 1e-12))
+            start += s
+        return jnp.concatenate(parts, axis=-1)
+
+    a, p, c = unit(a), unit(p), unit(c)
+    s_pos = jnp.sum(a * p, axis=-1) / len(sizes)  # (N,)
+    s_neg = jnp.einsum("nc,ndc->nd", a, c) / len(sizes)  # (N, D)
+    logit_pos = s_pos / t
+    logits = jnp.where(inside, s_neg / t, -jnp.inf)
+    lse = jax.nn.logsumexp(jnp.concatenate([logit_pos[:, None], logits], axis=-1), axis=-1)
+    nll = lse - logit_pos
+    denom = jnp.maximum(jnp.sum(w), 1.0)
+    loss = jnp.sum(nll * w) / denom
+    competes = w * jnp.any(inside, axis=-1).astype(jnp.float32)
+    best = jnp.max(jnp.where(inside, s_neg, -jnp.inf), axis=-1)
+    top1 = jnp.sum((s_pos > best).astype(jnp.float32) * competes) / jnp.maximum(jnp.sum(competes), 1.0)
+    return loss, {"row_loss": loss, "row_top1": top1}
+
+
+def batched_row_disparity_nce(
+    f1: jax.Array,
+    f2: jax.Array,
+    matches: jax.Array,
+    valid: jax.Array,
+    *,
+    max_disparity: int,
+    temperature: jax.Array | float,
+    min_offset: float = 1.0,
+    group_sizes: Sequence[int] | None = None,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """:func:`row_disparity_nce` vmapped over a batch of pairs, averaged over the pairs with at
+    least one valid positive."""
+    if f1.ndim != 4:
+        raise ValueError(f"batched f1 must be (B, H, W, C); got shape {f1.shape}")
+    per_pair = jax.vmap(lambda a, b, m, v: row_disparity_nce(
+        a, b, m, v, max_disparity=max_disparity, temperature=temperature, min_offset=min_offset,
+        group_sizes=group_sizes))
+    losses, metrics = per_pair(f1, f2, matches, valid)
+    has_pos = jnp.any(valid, axis=-1).astype(jnp.float32)
+    pairs = jnp.maximum(jnp.sum(has_pos), 1.0)
+    return jnp.sum(losses * has_pos) / pairs, {k: jnp.sum(v * has_pos) / pairs for k, v in metrics.items()}

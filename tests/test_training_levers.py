@@ -85,6 +85,9 @@ def test_data_stereo_is_the_scenes_seen_by_the_rectified_stereo_camera():
     "flags, message",
     [
         (["--data", "photos,lidar"], "data: must be one or more distinct names"),
+        (["--row-weight", "1"], "row-weight: needs --data stereo alone"),
+        (["--data", "stereo", "--row-weight", "1", "--row-disparities", "1"], "row-disparities: must be in 2..256"),
+        (["--data", "stereo", "--row-weight", "1", "--row-temperature", "0"], "row-temperature: must be in"),
         (["--data", "photos,photos"], "data: must be one or more distinct names"),
         (["--data", "photos,scenes", "--data-weights", "1"], "data-weights: needs one weight per"),
         (["--data", "photos,scenes", "--data-weights", "0,0"], "data-weights: must be finite"),

@@ -192,6 +192,12 @@ class TrainConfig:
     whole_image_temperatures: tuple[float, ...] = _field("mining", ())
     # Candidates nearer than this (px) to the true match are not negatives (PCK's tolerance).
     whole_image_min_radius: float = _field("mining", 3.0)
+    # The row objective of a stereo cost (beyond the paper; sand_jax.losses.row_disparity_nce):
+    # this weight times a softmax of the true match over the --row-disparities disparities of its
+    # row, on the similarity SGM's cost negates; rectified pairs only (--data stereo). 0: off.
+    row_weight: float = _field("mining", 0.0)
+    row_disparities: int = _field("mining", 64)
+    row_temperature: float = _field("mining", 0.1)
     # Strength of the photometric change between views (and, for photos, of the homography).
     augment: float = _field("data", 0.5)
     # --data photos: the homography's ranges at strength 1 (each times --augment; see
@@ -410,6 +416,12 @@ def validate(c: TrainConfig) -> None:
          f"distances are of order 1: below, logits of 1e3 times the distance and gradients growing as 1/t; "
          "above, a near-uniform softmax, an inert objective)")
     need(c.whole_image_min_radius >= 0, "whole_image_min_radius", "must be non-negative")
+    need(c.row_weight >= 0 and math.isfinite(c.row_weight), "row_weight", "must be 0 (off) or positive")
+    need(c.row_weight == 0 or names == ("stereo",), "row_weight",
+         "needs --data stereo alone (the row objective searches the match's row: rectified pairs)")
+    need(2 <= c.row_disparities <= 256, "row_disparities", "must be in 2..256")
+    need(MIN_WHOLE_IMAGE_TEMPERATURE <= c.row_temperature <= MAX_WHOLE_IMAGE_TEMPERATURE, "row_temperature",
+         f"must be in [{MIN_WHOLE_IMAGE_TEMPERATURE:g}, {MAX_WHOLE_IMAGE_TEMPERATURE:g}] (similarities are in [-1, 1])")
     if c.whole_image_weight > 0:
         _check_whole_image_annuli(c, strategies, need)
     need(0 <= c.augment < math.inf, "augment", "must be finite and non-negative")
