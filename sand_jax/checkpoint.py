@@ -90,15 +90,16 @@ def run_kind(config: dict[str, Any]) -> str:
     return kind
 
 
-def check_kind(config: dict[str, Any], kind: str, where: str) -> None:
-    """Raises :class:`CheckpointError` unless the run of ``config`` is of ``kind``."""
-    if kind not in RUN_KINDS:
+def check_kind(config: dict[str, Any], kind: str | None, where: str) -> None:
+    """Raises :class:`CheckpointError` unless the run of ``config`` is of ``kind`` (None: of any
+    known kind), the message led by ``where``."""
+    if kind is not None and kind not in RUN_KINDS:
         raise ValueError(f"kind must be one of {RUN_KINDS}; got {kind!r}")
     try:
         actual = run_kind(config)
     except CheckpointError as e:
         raise CheckpointError(f"{where}: {e}") from None
-    if actual != kind:
+    if kind is not None and actual != kind:
         raise WrongKindError(f"{where}: a {KIND_NAMES[actual]} run (kind {actual!r}), not a "
                              f"{KIND_NAMES[kind]} run (kind {kind!r})")
 
@@ -456,10 +457,7 @@ def _restore(
             f"{run_dir}: checkpoint format version {version!r}, this sand-jax reads version "
             f"{FORMAT_VERSION}"
         )
-    if kind is not None:
-        check_kind(config, kind, str(run_dir))
-    elif "kind" not in config:
-        raise CheckpointError(f"{run_dir}: its config names no run kind (not a checkpoint this sand-jax writes)")
+    check_kind(config, kind, str(run_dir))
     state_dir = Path(mngr.directory) / str(step) / "state"
     try:
         handler = ocp.PyTreeCheckpointHandler()

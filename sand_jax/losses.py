@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sand_jax._api import sample
+from sand_jax._api import normalize_groups, sample
 from sand_jax.strategies import split_channels
 
 
@@ -36,6 +36,19 @@ def safe_norm(x: jax.Array, axis: int = -1) -> jax.Array:
     sq = jnp.sum(jnp.square(x), axis=axis)
     nonzero = sq > 0
     return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 0.0)
+
+
+def _check_pair(f1: jax.Array, f2: jax.Array, matches: jax.Array, valid: jax.Array) -> None:
+    """The shapes every pair objective takes: two ``(H, W, C)`` maps, ``(N, 4)`` matches and
+    ``(N,)`` validity."""
+    if f1.ndim != 3 or f2.ndim != 3 or f1.shape[-1] != f2.shape[-1]:
+        raise ValueError(
+            f"f1 and f2 must be (H, W, C) with the same C; got {f1.shape} and {f2.shape}"
+        )
+    if matches.ndim != 2 or matches.shape[1] != 4:
+        raise ValueError(f"matches must be (N, 4) (x1, y1, x2, y2); got shape {matches.shape}")
+    if valid.shape != matches.shape[:1]:
+        raise ValueError(f"valid must be ({matches.shape[0]},) to match matches; got shape {valid.shape}")
 
 
 def _group_bounds(n_channels: int, n_groups: int, group_sizes: Sequence[int] | None):
@@ -227,14 +240,7 @@ def whole_image_nce(
       accuracy inside the annulus; 0 where no positive has a candidate, never 1 from an empty
       annulus).
     """
-    if f1.ndim != 3 or f2.ndim != 3 or f1.shape[-1] != f2.shape[-1]:
-        raise ValueError(
-            f"f1 and f2 must be (H, W, C) with the same C; got {f1.shape} and {f2.shape}"
-        )
-    if matches.ndim != 2 or matches.shape[1] != 4:
-        raise ValueError(f"matches must be (N, 4) (x1, y1, x2, y2); got shape {matches.shape}")
-    if valid.shape != matches.shape[:1]:
-        raise ValueError(f"valid must be ({matches.shape[0]},) to match matches; got shape {valid.shape}")
+    _check_pair(f1, f2, matches, valid)
     annuli = tuple((float(a), float(b)) for a, b in annuli)
     n_groups = len(annuli)
     if n_groups < 1 or not all(0 <= a < b for a, b in annuli):
@@ -377,12 +383,7 @@ def row_disparity_nce(
       ``(loss, metrics)``: ``row_loss`` (the scalar) and ``row_top1`` (the fraction of the
       valid positives with a candidate whose true match is more similar than every candidate).
     """
-    if f1.ndim != 3 or f2.ndim != 3 or f1.shape[-1] != f2.shape[-1]:
-        raise ValueError(f"f1 and f2 must be (H, W, C) with the same C; got {f1.shape} and {f2.shape}")
-    if matches.ndim != 2 or matches.shape[1] != 4:
-        raise ValueError(f"matches must be (N, 4) (x1, y1, x2, y2); got shape {matches.shape}")
-    if valid.shape != matches.shape[:1]:
-        raise ValueError(f"valid must be ({matches.shape[0]},) to match matches; got shape {valid.shape}")
+    _check_pair(f1, f2, matches, valid)
     if int(max_disparity) != max_disparity or max_disparity < 2:
         raise ValueError(f"max_disparity must be an integer >= 2; got {max_disparity!r}")
     if not (min_offset >= 0 and np.isfinite(min_offset)):
@@ -404,15 +405,8 @@ def row_disparity_nce(
     p = sample(f2, matches[:, 2:])  # (N, C)
     c = sample(f2, jnp.stack([jnp.clip(cx, 0, f2.shape[1] - 1), cy], -1).reshape(-1, 2)).reshape(n, n_disp, -1)
 
-    def unit(x):  # every group at unit length, as sgm.sand_cost reads the features
-        parts, start = [], 0
-        for s in sizes:
-            g = x[..., start:start + s]
-            parts.append(g / jnp.sqrt(jnp.sum(g * g, axis=-1, keepdims=True) + 1e-12))
-            start += s
-        return jnp.concatenate(parts, axis=-1)
-
-    a, p, c = unit(a), unit(p), unit(c)
+    # Every group at unit length, as sgm.sand_cost reads the features.
+    a, p, c = (normalize_groups(x, sizes) for x in (a, p, c))
     s_pos = jnp.sum(a * p, axis=-1) / len(sizes)  # (N,)
     s_neg = jnp.einsum("nc,ndc->nd", a, c) / len(sizes)  # (N, D)
     logit_pos = s_pos / t

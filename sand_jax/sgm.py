@@ -326,9 +326,12 @@ def census_features(image: np.ndarray, *, radius: int = 2) -> np.ndarray:
     """
     if isinstance(radius, bool) or not isinstance(radius, (int, np.integer)) or radius < 1:
         raise ValueError(f"census_features: radius must be an integer >= 1, got {radius!r}")
-    g = standardized_gray(image)
+    return _census_of_gray(standardized_gray(image), int(radius))
+
+
+def _census_of_gray(g: np.ndarray, r: int) -> np.ndarray:
+    """:func:`census_features` of an already standardised grey ``(H, W)`` image."""
     h, w = g.shape
-    r = int(radius)
     padded = np.pad(g, r, mode="edge")
     out = np.empty((h, w, (2 * r + 1) ** 2 - 1), np.float32)
     k = 0
@@ -1013,16 +1016,13 @@ def _bilateral_numpy(d: np.ndarray, kernel: np.ndarray, threshold: float) -> np.
 # -------------------------------------------------------------------------------- pipeline
 
 
-def _cost_features(f1, f2, left, right, group_sizes, params: SGMParams):
+def _cost_features(f1, f2, gray_l, gray_r, group_sizes, params: SGMParams):
     """The features and groups of :func:`match`'s cost (``params.cost``): the descriptors, the
-    images' census transforms, or both side by side (the census one more group)."""
+    census transforms of the images' standardised grey (``gray_l``, ``gray_r``, of the
+    features' size), or both side by side (the census one more group)."""
     if params.cost == "sand":
         return f1, f2, group_sizes
-    c1 = census_features(left, radius=params.census_radius)
-    c2 = census_features(right, radius=params.census_radius)
-    if c1.shape[:2] != np.shape(f1)[:2] or c2.shape[:2] != np.shape(f2)[:2]:
-        raise ValueError(f"match: images {c1.shape[:2]} and {c2.shape[:2]} do not match the features' "
-                         f"{np.shape(f1)[:2]}")
+    c1, c2 = _census_of_gray(gray_l, params.census_radius), _census_of_gray(gray_r, params.census_radius)
     if params.cost == "census":
         return c1, c2, None
     f1, f2 = np.asarray(f1, np.float32), np.asarray(f2, np.float32)
@@ -1056,14 +1056,16 @@ def match(
     """
     if not isinstance(params, SGMParams):
         raise ValueError(f"match: params must be an SGMParams, got {type(params).__name__}")
-    f1, f2, group_sizes = _cost_features(f1, f2, left, right, group_sizes, params)
+    # The images first: the census cost is computed from them at the features' size.
+    gray_l, gray_r = standardized_gray(left), standardized_gray(right)
+    hw = tuple(np.shape(f1)[:2])
+    if gray_l.shape != hw or gray_r.shape != hw:
+        raise ValueError(f"match: images {gray_l.shape} and {gray_r.shape} do not match the features' {hw}")
+    f1, f2, group_sizes = _cost_features(f1, f2, gray_l, gray_r, group_sizes, params)
     cost_l = sand_cost(f1, f2, max_disparity=max_disparity, group_sizes=group_sizes)
     if params.normalize_cost:
         cost_l /= np.float32(cost_contrast(cost_l))
     h, w, n_disp = cost_l.shape
-    gray_l, gray_r = standardized_gray(left), standardized_gray(right)
-    if gray_l.shape != (h, w) or gray_r.shape != (h, w):
-        raise ValueError(f"match: images {gray_l.shape} and {gray_r.shape} do not match the features' {(h, w)}")
     use_cbca = params.cbca_before or params.cbca_after
     results = {}
     if not use_cbca:  # SGM straight on the cost: the right view's volume is read from the left one

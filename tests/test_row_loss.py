@@ -74,3 +74,10 @@ def test_identical_rows_give_the_uniform_softmax_and_a_batch_averages_its_pairs(
     assert float(batch_loss) == pytest.approx(float(loss))
     with pytest.raises(ValueError, match="max_disparity must be an integer >= 2"):
         losses.row_disparity_nce(f, f, matches, np.array([True]), max_disparity=1, temperature=0.5)
+    with pytest.raises(ValueError, match="min_offset must be finite and non-negative"):
+        losses.row_disparity_nce(f, f, matches, np.array([True]), max_disparity=6, temperature=0.5, min_offset=-1)
+    with pytest.raises(ValueError, match=r"group_sizes \(1, 1\) must be positive and add up to the 3 channels"):
+        losses.row_disparity_nce(f, f, matches, np.array([True]), max_disparity=6, temperature=0.5,
+                                 group_sizes=(1, 1))
+    with pytest.raises(ValueError, match=r"matches must be \(N, 4\)"):
+        losses.row_disparity_nce(f, f, matches[:, :3], np.array([True]), max_disparity=6, temperature=0.5)

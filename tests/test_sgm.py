@@ -629,6 +629,8 @@ def test_match_with_a_census_cost_is_match_on_the_census_groups():
     want = sgm.match(np.concatenate([f1, c1], -1), np.concatenate([f2, c2], -1), left, right, max_disparity=5,
                      group_sizes=(1, 3, 24), params=sgm.SGMParams(**quick))
     np.testing.assert_array_equal(fused.disparity, want.disparity)
+    with pytest.raises(ValueError, match=r"match: images \(6, 20\) and \(6, 21\) do not match the features' \(6, 21\)"):
+        sgm.match(f1, f2, left[:, :20], right, max_disparity=5, params=sgm.SGMParams(cost="census", **quick))
     with pytest.raises(ValueError, match="cost must be one of sand, sand\\+census, census"):
         sgm.SGMParams(cost="ad")
     with pytest.raises(ValueError, match="census_radius must be an integer >= 1"):

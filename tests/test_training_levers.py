@@ -86,6 +86,7 @@ def test_data_stereo_is_the_scenes_seen_by_the_rectified_stereo_camera():
     [
         (["--data", "photos,lidar"], "data: must be one or more distinct names"),
         (["--row-weight", "1"], "row-weight: needs --data stereo alone"),
+        (["--data", "stereo", "--row-weight", "-1"], "row-weight: must be 0 \\(off\\) or positive"),
         (["--data", "stereo", "--row-weight", "1", "--row-disparities", "1"], "row-disparities: must be in 2..256"),
         (["--data", "stereo", "--row-weight", "1", "--row-temperature", "0"], "row-temperature: must be in"),
         (["--data", "photos,photos"], "data: must be one or more distinct names"),

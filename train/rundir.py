@@ -33,6 +33,7 @@ class TrainingError(RuntimeError):
 # The program that writes each run kind, for the refusals that tell a user which one to use.
 KIND_PROGRAMS = {"sand": "train.main", "disparity": "train.disparity", "posenet": "train.posenet"}
 
+
 def prepare_workdir(config: Any, workdir: Path, *, what: str = "a sand-jax training config", kind: str = "sand") -> bool:
     """Creates or checks the run directory of the config dataclass ``config``; returns True when
     it resumes an existing run.

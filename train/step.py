@@ -139,15 +139,16 @@ def pair_loss(
             group_sizes=group_sizes,
         )
         loss = loss + config.whole_image_weight * whole
-        metrics = dict(metrics, **whole_metrics, contrastive_loss=metrics["loss"], loss=loss)
+        metrics = dict(metrics, **whole_metrics)
     if config.row_weight > 0:
         row, row_metrics = losses.batched_row_disparity_nce(
             dense[:b], dense[b:], batch["matches"], batch["valid"], max_disparity=config.row_disparities,
             temperature=jnp.float32(config.row_temperature), group_sizes=group_sizes,
         )
         loss = loss + config.row_weight * row
-        metrics = dict(metrics, **row_metrics, contrastive_loss=metrics.get("contrastive_loss", metrics["loss"]),
-                       loss=loss)
+        metrics = dict(metrics, **row_metrics)
+    if config.whole_image_weight > 0 or config.row_weight > 0:  # the paper's loss kept beside the total
+        metrics = dict(metrics, contrastive_loss=metrics["loss"], loss=loss)
     return loss, metrics
 
 
