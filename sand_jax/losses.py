@@ -443,3 +443,42 @@ def batched_row_disparity_nce(
     has_pos = jnp.any(valid, axis=-1).astype(jnp.float32)
     pairs = jnp.maximum(jnp.sum(has_pos), 1.0)
     return jnp.sum(losses * has_pos) / pairs, {k: jnp.sum(v * has_pos) / pairs for k, v in metrics.items()}
+
+
+GRAY_WEIGHTS = (0.299, 0.587, 0.114)  # as sand_jax.sgm.standardized_gray
+
+
+def census_transform(images: jax.Array, *, radius: int = 2) -> jax.Array:
+    """The census transform as ``+-1`` channels, the JAX twin of
+    :func:`sand_jax.sgm.census_features` (which SGM's ``sand+census`` cost adds as one more
+    group): for each of the ``(2r + 1)^2 - 1`` neighbours ``q`` of a pixel ``p`` (row-major
+    window order), ``+1`` where ``I(q) < I(p)``, else ``-1``, on the grey image
+    (``0.299 R + 0.587 G + 0.114 B``) with the border replicated. Standardising the grey image,
+    as the NumPy function does first, keeps every comparison, so it is left out.
+
+    It lets the row objective train descriptors for the fused cost: concatenated to the
+    features as a fixed (gradient-free) group, the objective's similarity is then exactly the
+    mean of the groups' and the census' cosines that ``sand+census`` negates.
+
+    Args:
+      images: ``(..., H, W, 3)`` colour or ``(..., H, W, 1)`` grey images.
+      radius: ``r >= 1`` (static).
+
+    Returns:
+      ``(..., H, W, (2r + 1)^2 - 1)`` float32 of ``+-1``, without gradient.
+    """
+    if isinstance(radius, bool) or int(radius) != radius or radius < 1:
+        raise ValueError(f"census_transform: radius must be an integer >= 1, got {radius!r}")
+    if images.ndim < 3 or images.shape[-1] not in (1, 3):
+        raise ValueError(f"census_transform: images must be (..., H, W, 1|3), got shape {images.shape}")
+    x = jax.lax.stop_gradient(jnp.asarray(images, jnp.float32))
+    gray = x[..., 0] if x.shape[-1] == 1 else x @ jnp.asarray(GRAY_WEIGHTS, jnp.float32)
+    r = int(radius)
+    h, w = gray.shape[-2:]
+    pad = [(0, 0)] * (gray.ndim - 2) + [(r, r), (r, r)]
+    padded = jnp.pad(gray, pad, mode="edge")
+    bits = [
+        jnp.where(padded[..., r + dy: r + dy + h, r + dx: r + dx + w] < gray, 1.0, -1.0)
+        for dy in range(-r, r + 1) for dx in range(-r, r + 1) if dy or dx
+    ]
+    return jnp.stack(bits, axis=-1).astype(jnp.float32)

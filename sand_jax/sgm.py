@@ -296,8 +296,7 @@ def sand_cost(
         raise ValueError(f"sand_cost: group_sizes {sizes} must be positive and add up to the "
                          f"{f1.shape[-1]} channels of the features")
     if sgm_cpu.build_problem() is None:
-        n1, n2 = sgm_cpu.normalize_groups(f1, sizes), sgm_cpu.normalize_groups(f2, sizes)
-        return sgm_cpu.dot_cost(n1, n2, n_disp, len(sizes))
+        return sgm_cpu.dot_cost(f1, f2, n_disp, len(sizes), group_sizes=sizes)  # normalised inside
     n1 = np.asarray(normalize_groups(f1, sizes), np.float32)
     n2 = np.asarray(normalize_groups(f2, sizes), np.float32)
     h, w, _ = n1.shape
@@ -355,9 +354,16 @@ def cost_contrast(cost: np.ndarray, *, stride: int = 4) -> float:
     Returns:
       A positive float.
     """
-    c = np.asarray(cost)[::stride, ::stride]
-    if c.ndim != 3:
+    if np.ndim(cost) != 3:
         raise ValueError(f"cost_contrast: cost must be (H, W, D), got shape {np.shape(cost)}")
+    if isinstance(cost, np.ndarray) and cost.dtype == np.float32 and sgm_cpu.build_problem() is None:
+        gaps = sgm_cpu.contrast_gaps(cost, stride).ravel()  # in C: a partial sort per pixel
+        gaps = gaps[~np.isnan(gaps)]
+        if not gaps.size:
+            return 1.0
+        gap = float(np.median(gaps))
+        return gap if gap > 0 else 1.0
+    c = np.asarray(cost)[::stride, ::stride]
     # Sorted in the volume's own type (float32: half the time of float64), the order statistics
     # then taken to float64: the same values as sorting float64 copies.
     c = c.reshape(-1, c.shape[-1])
@@ -530,10 +536,18 @@ _aggregate = jax.jit(_aggregate_impl, static_argnames=("directions", "sign"))
 _aggregate_argmin = jax.jit(_aggregate_argmin_impl, static_argnames=("directions", "sign", "shear", "threads"))
 
 
-def _check_cost(name: str, cost: np.ndarray) -> np.ndarray:
+def _check_cost(name: str, cost: np.ndarray, divide_by: float = 1.0) -> np.ndarray:
     """The volume as the recursion takes it: float32 (from any float type; integers as they
     are), with its one-line errors: not ``(H, W, D)``, NaN or ``-inf``, a pixel without a finite
-    (integers: non-maximal) cost, a finite cost beyond :data:`COST_BOUND`."""
+    (integers: non-maximal) cost, a finite cost beyond :data:`COST_BOUND`. ``divide_by``: a
+    float32 volume of the caller's own, divided by it in place first (in the checking pass
+    where the kernels build)."""
+    if divide_by != 1.0:
+        if sgm_cpu.build_problem() is None and isinstance(cost, np.ndarray) and cost.dtype == np.float32 \
+                and cost.ndim == 3 and cost.flags.c_contiguous and cost.flags.writeable and min(cost.shape) >= 1:
+            _raise_cost_problems(name, *sgm_cpu.check_cost(cost, COST_BOUND, divide_by))
+            return cost
+        cost /= np.float32(divide_by)
     cost = np.asarray(cost)
     if cost.ndim != 3 or min(cost.shape) < 1:
         raise ValueError(f"{name}: cost must be a non-empty (H, W, D) volume, got shape {cost.shape}")
@@ -558,6 +572,11 @@ def _check_cost(name: str, cost: np.ndarray) -> np.ndarray:
         empty = int((lo == np.inf).sum())
         with np.errstate(invalid="ignore"):
             beyond = bool((np.abs(np.where(np.isfinite(cost), cost, 0)) > COST_BOUND).any())
+    _raise_cost_problems(name, bad, empty, beyond)
+    return cost
+
+
+def _raise_cost_problems(name: str, bad: bool, empty: int, beyond: bool) -> None:
     if bad:
         raise ValueError(f"{name}: cost holds NaN or -inf (use +inf for impossible disparities)")
     if empty:
@@ -565,7 +584,6 @@ def _check_cost(name: str, cost: np.ndarray) -> np.ndarray:
     if beyond:
         raise ValueError(f"{name}: finite costs must lie within +-{COST_BOUND:g} (larger ones overflow float32 "
                          "path costs); rescale the volume")
-    return cost
 
 
 def _gradients(h: int, w: int, dirs, reference_image, matched_image, name: str):
@@ -576,6 +594,11 @@ def _gradients(h: int, w: int, dirs, reference_image, matched_image, name: str):
     a, b = standardized_gray(reference_image), standardized_gray(matched_image)
     if a.shape != (h, w) or b.shape != (h, w):
         raise ValueError(f"{name}: images {a.shape} and {b.shape} do not match the cost's {(h, w)}")
+    return _gradients_of_gray(dirs, a, b)
+
+
+def _gradients_of_gray(dirs, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_gradients` of two standardised grey images of the cost's size."""
     return (np.stack([path_gradient(a, dy, dx) for dy, dx in dirs]),
             np.stack([path_gradient(b, dy, dx) for dy, dx in dirs]))
 
@@ -663,10 +686,10 @@ def aggregate(
     return np.asarray(out)
 
 
-def _match_view(cost, p, dirs, reference, other, *, sign: int, shear: bool):
-    """The aggregated volume and its argmin of one view of :func:`match` (``cost`` checked)."""
-    h, w, _ = cost.shape
-    gl, gr = _gradients(h, w, dirs, reference, other, "match")
+def _match_view(cost, p, dirs, gradients, *, sign: int, shear: bool):
+    """The aggregated volume and its argmin of one view of :func:`match` (``cost`` checked;
+    ``gradients``: the view's :func:`_gradients_of_gray`)."""
+    gl, gr = gradients
     vol, raw = _aggregate_argmin(sgm_cpu.to_device(cost), jnp.asarray(gl), jnp.asarray(gr), jnp.asarray(p),
                                  directions=dirs, sign=sign, shear=shear, threads=sgm_cpu.default_threads())
     return np.asarray(vol), np.asarray(raw)
@@ -809,6 +832,10 @@ def lr_outliers(disp_left: np.ndarray, disp_right: np.ndarray, max_disparity: in
     if dl.ndim != 2 or dl.shape != dr.shape:
         raise ValueError(f"lr_outliers: need two (H, W) maps of one shape, got {dl.shape} and {dr.shape}")
     h, w = dl.shape
+    n_disp = int(max_disparity)
+    if (sgm_cpu.build_problem() is None and dl.size and np.all(dl == np.rint(dl)) and np.all(dr == np.rint(dr))
+            and min(dl.min(), dr.min()) >= 0 and max(dl.max(), dr.max()) < n_disp):
+        return sgm_cpu.lr_outliers(dl, dr, n_disp)  # integer levels of [0, D): in C, one pass per row
     di = dl.astype(np.int64)
     xs = np.arange(w)[None, :]
     rows = np.arange(h)[:, None]
@@ -816,7 +843,6 @@ def lr_outliers(disp_left: np.ndarray, disp_right: np.ndarray, max_disparity: in
     inside = src >= 0
     back = dr[rows, np.clip(src, 0, w - 1)]
     match = inside & (np.abs(dl - back) < 1.1)
-    n_disp = int(max_disparity)
     consistent_any = np.zeros((h, w), bool)
     if np.all(np.isfinite(dr)) and np.all(dr == np.rint(dr)):
         # Integer d_R: |d - d_R(x - d)| < 1.1 holds exactly for d = d_R(x') + (-1, 0, 1) at
@@ -866,6 +892,8 @@ def interpolate_outliers(disparity: np.ndarray, outliers: np.ndarray) -> np.ndar
     if d.ndim != 2 or o.shape != d.shape:
         raise ValueError(f"interpolate_outliers: need (H, W) disparity and labels, got {d.shape} and {o.shape}")
     h, w = d.shape
+    if sgm_cpu.build_problem() is None and np.isfinite(d).all():
+        return sgm_cpu.interpolate(d, o, _MISMATCH_DIRECTIONS)  # the same walks in C
     filled = d.copy()
     for y in range(h):
         occ = np.flatnonzero(o[y] == OUTLIER_OCCLUSION)
@@ -927,6 +955,8 @@ def subpixel(disparity: np.ndarray, cost: np.ndarray) -> np.ndarray:
     n = cost.shape[-1]
     if di.min(initial=0) < 0 or di.max(initial=0) >= n:
         raise ValueError(f"subpixel: disparities must lie in [0, {n})")
+    if sgm_cpu.build_problem() is None:
+        return sgm_cpu.subpixel(di, cost)  # the same float64 arithmetic in C, one pass
     take = lambda i: np.take_along_axis(cost, np.clip(i, 0, n - 1)[..., None], axis=-1)[..., 0].astype(np.float64)  # noqa: E731
     cn, cz, cp = take(di - 1), take(di), take(di + 1)
     with np.errstate(invalid="ignore", over="ignore"):
@@ -981,9 +1011,9 @@ def bilateral_filter(disparity: np.ndarray, *, sigma: float, threshold: float) -
     the pixels inside the image whose disparity differs from the centre's by less than
     ``threshold``. ``(H, W)`` -> float32 ``(H, W)``.
 
-    Summed in float64, offset by offset (window rows, then columns); in C
-    (:func:`sand_jax.sgm_cpu.bilateral`, the same sums in the same order, equal bit for bit)
-    where the kernels build, else with NumPy."""
+    Summed offset by offset (window rows, then columns): in C in float32 where the kernels
+    build (:func:`sand_jax.sgm_cpu.bilateral`, 8 pixels per vector, within float32 rounding of
+    the float64 sums), else with NumPy in float64."""
     d = np.asarray(disparity, np.float64)
     if d.ndim != 2 or not sigma > 0 or not threshold > 0 or not math.isfinite(sigma):
         raise ValueError(f"bilateral_filter: need an (H, W) map, finite sigma > 0 and threshold > 0, "
@@ -1063,18 +1093,21 @@ def match(
         raise ValueError(f"match: images {gray_l.shape} and {gray_r.shape} do not match the features' {hw}")
     f1, f2, group_sizes = _cost_features(f1, f2, gray_l, gray_r, group_sizes, params)
     cost_l = sand_cost(f1, f2, max_disparity=max_disparity, group_sizes=group_sizes)
-    if params.normalize_cost:
-        cost_l /= np.float32(cost_contrast(cost_l))
+    contrast = cost_contrast(cost_l) if params.normalize_cost else 1.0
     h, w, n_disp = cost_l.shape
     use_cbca = params.cbca_before or params.cbca_after
     results = {}
     if not use_cbca:  # SGM straight on the cost: the right view's volume is read from the left one
-        cost_l = _check_cost("match", cost_l)
+        cost_l = _check_cost("match", cost_l, divide_by=contrast)  # rescaled in the checking pass
         dirs = DIRECTIONS[params.directions]
         p = np.array([params.p1, params.p2, params.tau, params.q1, params.q2, params.slant], np.float32)
-        results["left"] = _match_view(cost_l, p, dirs, left, right, sign=-1, shear=False)
+        grads_l = _gradients_of_gray(dirs, gray_l, gray_r)
+        results["left"] = _match_view(cost_l, p, dirs, grads_l, sign=-1, shear=False)
         if params.lr_check and params.right_view == "sgm":
-            results["right"] = _match_view(cost_l, p, dirs, right, left, sign=1, shear=True)
+            grads_r = _gradients_of_gray(dirs, gray_r, gray_l)
+            results["right"] = _match_view(cost_l, p, dirs, grads_r, sign=1, shear=True)
+    elif params.normalize_cost:
+        cost_l /= np.float32(contrast)
     else:  # cross-based aggregation needs each view's own volume
         views = [("left", cost_l, left, right, gray_l, gray_r)]
         if params.lr_check and params.right_view == "sgm":

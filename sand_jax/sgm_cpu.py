@@ -91,12 +91,16 @@ def _library() -> ctypes.CDLL:
     """The loaded kernels, the custom call registered with XLA for the CPU (once per process)."""
     lib = ctypes.CDLL(str(_build()))
     jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.SandSgmPaths), platform="cpu")
-    lib.sand_sgm_check_cost.argtypes = [_PTR, _I64, _I64, ctypes.c_double, _PTR, _I64]
+    lib.sand_sgm_check_cost.argtypes = [_PTR, _I64, _I64, ctypes.c_double, ctypes.c_double, _PTR, _I64]
     lib.sand_sgm_bilateral.argtypes = [_PTR, _I64, _I64, _PTR, _I64, ctypes.c_double, _PTR, _I64]
-    lib.sand_sgm_dot_cost.argtypes = [_PTR, _PTR, _I64, _I64, _I64, _I64, ctypes.c_double, _PTR, _I64]
+    lib.sand_sgm_dot_cost.argtypes = [_PTR, _PTR, _I64, _I64, _I64, _I64, ctypes.c_double, _PTR, _I64, _PTR, _I64]
     lib.sand_sgm_normalize_groups.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _PTR, _I64]
     lib.sand_sgm_advise_huge_pages.argtypes = [_PTR, _I64]
     lib.sand_sgm_right_argmin.argtypes = [_PTR, _I64, _I64, _I64, _PTR, _I64]
+    lib.sand_sgm_lr_outliers.argtypes = [_PTR, _PTR, _I64, _I64, _I64, _PTR, _I64]
+    lib.sand_sgm_interpolate.argtypes = [_PTR, _PTR, _I64, _I64, _PTR, _PTR, _I64]
+    lib.sand_sgm_subpixel.argtypes = [_PTR, _PTR, _I64, _I64, _PTR, _I64]
+    lib.sand_sgm_contrast_gaps.argtypes = [_PTR, _I64, _I64, _I64, _I64, _PTR, _I64]
     return lib
 
 
@@ -216,25 +220,76 @@ def to_device(a: np.ndarray) -> jax.Array:
     return jax.device_put(as_aligned(a))
 
 
-def check_cost(cost: np.ndarray, bound: float) -> tuple[bool, int, bool]:
+def check_cost(cost: np.ndarray, bound: float, divide_by: float = 1.0) -> tuple[bool, int, bool]:
     """One pass over a C-contiguous float32 ``(H, W, D)`` volume: (whether a value is NaN or
     -inf, the number of pixels without a finite cost, whether a finite ``|C|`` exceeds
-    ``bound``)."""
+    ``bound``). With ``divide_by != 1`` the volume is first divided by it in place (float32, as
+    ``cost /= np.float32(divide_by)``), in the same pass."""
     out = np.zeros(3, np.int64)
     h, w, n = cost.shape
-    _library().sand_sgm_check_cost(_ptr(cost), h * w, n, float(bound), _ptr(out), default_threads())
+    if divide_by != 1.0 and not (cost.flags.c_contiguous and cost.flags.writeable and cost.dtype == np.float32):
+        raise ValueError("check_cost: divide_by needs a writeable C-contiguous float32 volume")
+    _library().sand_sgm_check_cost(_ptr(cost), h * w, n, float(bound), float(np.float32(divide_by)), _ptr(out),
+                                   default_threads())
     return bool(out[0]), int(out[1]), bool(out[2])
 
 
 def bilateral(disparity: np.ndarray, kernel: np.ndarray, threshold: float) -> np.ndarray:
-    """``sgm.bilateral_filter``'s sums in C, equal to its NumPy loop bit for bit: ``disparity``
-    ``(H, W)`` float64, ``kernel`` ``(2r + 1, 2r + 1)`` float64 spatial weights -> float32."""
-    d = np.ascontiguousarray(disparity, np.float64)
-    k = np.ascontiguousarray(kernel, np.float64)
+    """``sgm.bilateral_filter``'s sums in C, in float32 (its NumPy loop's order, within float32
+    rounding of its float64 sums): ``disparity`` ``(H, W)``, ``kernel`` ``(2r + 1, 2r + 1)``
+    spatial weights -> float32."""
+    d = np.ascontiguousarray(disparity, np.float32)
+    k = np.ascontiguousarray(kernel, np.float32)
     h, w = d.shape
     out = np.empty((h, w), np.float32)
     _library().sand_sgm_bilateral(_ptr(d), h, w, _ptr(k), k.shape[0] // 2, float(threshold), _ptr(out),
                                   default_threads())
+    return out
+
+
+def lr_outliers(disp_left: np.ndarray, disp_right: np.ndarray, n_disp: int) -> np.ndarray:
+    """``sgm.lr_outliers`` of integer disparities in ``[0, n_disp)`` (the caller checks the
+    range): two ``(H, W)`` maps -> ``(H, W)`` uint8 labels."""
+    dl = np.ascontiguousarray(disp_left, np.int32)
+    dr = np.ascontiguousarray(disp_right, np.int32)
+    h, w = dl.shape
+    out = np.empty((h, w), np.uint8)
+    _library().sand_sgm_lr_outliers(_ptr(dl), _ptr(dr), h, w, int(n_disp), _ptr(out), default_threads())
+    return out
+
+
+def interpolate(disparity: np.ndarray, labels: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """``sgm.interpolate_outliers`` of a finite ``(H, W)`` map with its labels and the 16
+    ``(dx, dy)`` walk directions -> float32 ``(H, W)``."""
+    d = np.ascontiguousarray(disparity, np.float32)
+    o = np.ascontiguousarray(labels, np.uint8)
+    dirs = np.ascontiguousarray(directions, np.float64)
+    h, w = d.shape
+    out = np.empty((h, w), np.float32)
+    _library().sand_sgm_interpolate(_ptr(d), _ptr(o), h, w, _ptr(dirs), _ptr(out), default_threads())
+    return out
+
+
+def subpixel(disparity: np.ndarray, cost: np.ndarray) -> np.ndarray:
+    """``sgm.subpixel`` of integer disparities in ``[0, D)`` (the caller checks the range) on a
+    ``(H, W, D)`` cost, in float64 as the NumPy function computes it -> float32 ``(H, W)``."""
+    di = np.ascontiguousarray(disparity, np.int32)
+    c = np.ascontiguousarray(cost, np.float32)
+    h, w, nd = c.shape
+    out = np.empty((h, w), np.float32)
+    _library().sand_sgm_subpixel(_ptr(di), _ptr(c), h * w, nd, _ptr(out), default_threads())
+    return out
+
+
+def contrast_gaps(cost: np.ndarray, stride: int) -> np.ndarray:
+    """Per pixel of every ``stride``-th row and column of a float32 ``(H, W, D)`` cost, the
+    gap ``sgm.cost_contrast`` takes the median of (the finite costs' median minus their
+    minimum, float64), NaN where fewer than two costs are finite: ``(ceil(H / s), ceil(W / s))``."""
+    c = np.ascontiguousarray(cost, np.float32)
+    h, w, nd = c.shape
+    s = int(stride)
+    out = np.empty((-(-h // s), -(-w // s)), np.float64)
+    _library().sand_sgm_contrast_gaps(_ptr(c), h, w, nd, s, _ptr(out), default_threads())
     return out
 
 
@@ -255,19 +310,25 @@ def normalize_groups(f: np.ndarray, group_sizes: tuple[int, ...]) -> np.ndarray:
     in C: the eager JAX function takes 0.1 s on a KITTI-size map, this a few ms."""
     a = np.ascontiguousarray(f, np.float32)
     sizes = np.ascontiguousarray(group_sizes, np.int64)
-    out = np.empty_like(a)
+    out = aligned_empty(a.shape, np.float32)  # huge pages: a fresh 60 MiB map faults less
     c = a.shape[-1]
     _library().sand_sgm_normalize_groups(_ptr(a), a.size // max(c, 1), c, _ptr(sizes), len(sizes), _ptr(out),
                                          default_threads())
     return out
 
 
-def dot_cost(f1: np.ndarray, f2: np.ndarray, n_disp: int, groups: int) -> np.ndarray:
+def dot_cost(f1: np.ndarray, f2: np.ndarray, n_disp: int, groups: int,
+             group_sizes: tuple[int, ...] | None = None) -> np.ndarray:
     """``-(f1(y, x) . f2(y, x - d)) / groups`` ``(H, W, D)`` float32 (+inf where ``x - d < 0``)
-    of two ``(H, W, C)`` float32 feature maps, summed channel by channel in float32."""
+    of two ``(H, W, C)`` float32 feature maps, summed channel by channel in float32. With
+    ``group_sizes`` the maps are raw and every descriptor is first group-normalised as
+    :func:`normalize_groups` does it (the same values, without normalised copies of the maps)."""
     a = np.ascontiguousarray(f1, np.float32)
     b = np.ascontiguousarray(f2, np.float32)
     h, w, c = a.shape
+    sizes = None if group_sizes is None else np.ascontiguousarray(group_sizes, np.int64)
     out = aligned_empty((h, w, n_disp), np.float32)
-    _library().sand_sgm_dot_cost(_ptr(a), _ptr(b), h, w, c, n_disp, float(groups), _ptr(out), default_threads())
+    _library().sand_sgm_dot_cost(_ptr(a), _ptr(b), h, w, c, n_disp, float(groups), out.ctypes.data,
+                                 default_threads(), None if sizes is None else _ptr(sizes),
+                                 0 if sizes is None else len(sizes))
     return out

@@ -81,3 +81,24 @@ def test_identical_rows_give_the_uniform_softmax_and_a_batch_averages_its_pairs(
                                  group_sizes=(1, 1))
     with pytest.raises(ValueError, match=r"matches must be \(N, 4\)"):
         losses.row_disparity_nce(f, f, matches[:, :3], np.array([True]), max_disparity=6, temperature=0.5)
+
+
+def test_census_transform_equals_sgms_numpy_census():
+    """The JAX census (the row objective's fused group) against the NumPy one SGM's
+    ``sand+census`` cost uses, colour and grey, batched, radius 1 and 2; no gradient flows."""
+    from sand_jax import sgm
+
+    rng = np.random.default_rng(3)
+    images = rng.uniform(size=(2, 7, 9, 3)).astype(np.float32)
+    for r in (1, 2):
+        got = np.asarray(losses.census_transform(images, radius=r))
+        for i in range(2):
+            np.testing.assert_array_equal(got[i], sgm.census_features(images[i], radius=r))
+    grey = images[0, ..., :1]
+    np.testing.assert_array_equal(np.asarray(losses.census_transform(grey)), sgm.census_features(grey))
+    grads = jax.grad(lambda x: jnp.sum(losses.census_transform(x) * x[..., :1]))(jnp.asarray(images[0]))
+    assert np.all(np.asarray(grads)[..., 1:] == 0)
+    with pytest.raises(ValueError, match="radius must be an integer >= 1"):
+        losses.census_transform(images, radius=0)
+    with pytest.raises(ValueError, match=r"images must be \(..., H, W, 1\|3\)"):
+        losses.census_transform(images[..., :2])

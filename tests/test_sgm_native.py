@@ -231,6 +231,11 @@ def test_dot_cost_and_check_cost_against_numpy():
         np.testing.assert_array_equal(np.isinf(got), np.isinf(want))
         np.testing.assert_allclose(got[np.isfinite(got)], want[np.isfinite(want)], rtol=0, atol=1e-5)
         assert got.ctypes.data % sgm_cpu.ALIGN == 0
+        # Raw maps normalised inside: the same values as normalising first.
+        for sizes in ((6,), (2, 4), (5, 1)):
+            n1, n2 = sgm_cpu.normalize_groups(f1, sizes), sgm_cpu.normalize_groups(f2, sizes)
+            np.testing.assert_array_equal(sgm_cpu.dot_cost(f1, f2, n, len(sizes), group_sizes=sizes),
+                                          sgm_cpu.dot_cost(n1, n2, n, len(sizes)))
     c = rng.normal(size=(3, 4, 5)).astype(np.float32)
     assert sgm_cpu.check_cost(c, 1e38) == (False, 0, False)
     c[0, 0] = np.inf
@@ -239,18 +244,69 @@ def test_dot_cost_and_check_cost_against_numpy():
     assert sgm_cpu.check_cost(c, 1e38) == (True, 1, True)
 
 
-def test_bilateral_in_c_equals_numpy_bit_for_bit_and_the_loop_reference():
+def test_bilateral_in_c_within_float32_of_numpy_and_the_loop_reference():
     rng = np.random.default_rng(15)
-    d = rng.uniform(0, 4, size=(13, 17))
+    d = rng.uniform(0, 4, size=(13, 21))  # 21: a whole vector and a partial one per row
     d[3, 4] = np.nan  # counts nowhere; its own output is NaN, as in NumPy
     for sigma, t in ((1.0, 1.5), (2.0, 0.7)):
         kernel = sgm._bilateral_kernel(sigma)
         got = sgm_cpu.bilateral(d, kernel, t)
-        np.testing.assert_array_equal(got, sgm._bilateral_numpy(d, kernel, t))
+        np.testing.assert_allclose(got, sgm._bilateral_numpy(d.astype(np.float32).astype(np.float64), kernel, t),
+                                   rtol=2e-6)
         ok = np.isfinite(d)
         want = _bilateral_reference(np.where(ok, d, 1e9), sigma, t)  # far from every value: never counted
-        np.testing.assert_allclose(got[ok], want[ok], rtol=1e-6)
+        np.testing.assert_allclose(got[ok], want[ok], rtol=2e-6)
         assert np.isnan(got[3, 4])
+
+
+def _numpy_only(monkeypatch):
+    monkeypatch.setattr(sgm_cpu, "build_problem", lambda: "test: NumPy path")
+
+
+def test_refinement_steps_in_c_equal_their_numpy_paths(monkeypatch):
+    """lr_outliers, interpolate_outliers, subpixel and cost_contrast through the kernels against
+    the same functions' NumPy code (itself held to loop transcriptions in tests/test_sgm.py),
+    on a map large enough for both threads, with every label and border case present."""
+    rng = np.random.default_rng(16)
+    h, w, n = 23, 41, 9
+    dl = rng.integers(0, n, size=(h, w)).astype(np.int32)
+    dr = np.clip(dl + rng.integers(-2, 3, size=(h, w)), 0, n - 1).astype(np.int32)
+    cost = rng.normal(size=(h, w, n)).astype(np.float32)
+    cost[2, 3, :] = np.inf  # no finite cost: left out of the contrast
+    cost[4, 5, 2] = np.inf  # a neighbour of the chosen level may be infinite
+    cost[0, :, ::2] = np.nan
+    cost[3, :, 1] = cost[3, :, 0] + 1e-7  # a nearly flat parabola
+    fast = (sgm.lr_outliers(dl, dr, n), None, sgm.subpixel(dl, cost), sgm.cost_contrast(cost, stride=2))
+    labels = fast[0]
+    assert set(np.unique(labels)) == {0, 1, 2}
+    d = dl.astype(np.float32)
+    interp = sgm.interpolate_outliers(d, labels)
+    _numpy_only(monkeypatch)
+    np.testing.assert_array_equal(labels, sgm.lr_outliers(dl, dr, n))
+    np.testing.assert_array_equal(interp, sgm.interpolate_outliers(d, labels))
+    np.testing.assert_array_equal(fast[2], sgm.subpixel(dl, cost))
+    assert fast[3] == sgm.cost_contrast(cost, stride=2)
+
+
+def test_contrast_gaps_select_exact_order_statistics():
+    """The bucketed selection of the contrast's medians against np.sort, with ties, constant
+    pixels, a single outlier stretching the range and more than 256 levels."""
+    rng = np.random.default_rng(17)
+    for n in (2, 3, 9, 128, 300):
+        cost = rng.integers(0, 5, size=(6, 7, n)).astype(np.float32)  # many ties
+        cost[1] = rng.normal(size=(7, n))
+        cost[2, :, 0] = 1e30  # every other value in the lowest bucket
+        cost[3] = 2.5  # constant
+        cost[4, :, : n // 2] = np.inf
+        got = sgm_cpu.contrast_gaps(cost, 1)
+        for y in range(6):
+            for x in range(7):
+                v = np.sort(cost[y, x][np.isfinite(cost[y, x])]).astype(np.float64)
+                if len(v) < 2:
+                    assert np.isnan(got[y, x])
+                    continue
+                k = len(v)
+                assert got[y, x] == (v[(k - 1) // 2] + v[k // 2]) / 2 - v[0], (n, y, x)
 
 
 # ------------------------------------------------------------- no compiler; a damaged cache

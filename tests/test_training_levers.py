@@ -89,6 +89,8 @@ def test_data_stereo_is_the_scenes_seen_by_the_rectified_stereo_camera():
         (["--data", "stereo", "--row-weight", "-1"], "row-weight: must be 0 \\(off\\) or positive"),
         (["--data", "stereo", "--row-weight", "1", "--row-disparities", "1"], "row-disparities: must be in 2..256"),
         (["--data", "stereo", "--row-weight", "1", "--row-temperature", "0"], "row-temperature: must be in"),
+        (["--data", "stereo", "--row-census-radius", "2"], "row-census-radius: needs --row-weight above 0"),
+        (["--data", "stereo", "--row-weight", "1", "--row-census-radius", "4"], "row-census-radius: must be 0"),
         (["--data", "photos,photos"], "data: must be one or more distinct names"),
         (["--data", "photos,scenes", "--data-weights", "1"], "data-weights: needs one weight per"),
         (["--data", "photos,scenes", "--data-weights", "0,0"], "data-weights: must be finite"),

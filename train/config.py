@@ -198,6 +198,10 @@ class TrainConfig:
     row_weight: float = _field("mining", 0.0)
     row_disparities: int = _field("mining", 64)
     row_temperature: float = _field("mining", 0.1)
+    # > 0: the row objective's similarity fuses a census of this radius as one more group
+    # (sand_jax.losses.census_transform), the cost SGM's "sand+census" negates, so the
+    # descriptors learn what the census misses. 0: the descriptors' groups alone.
+    row_census_radius: int = _field("mining", 0)
     # Strength of the photometric change between views (and, for photos, of the homography).
     augment: float = _field("data", 0.5)
     # --data photos: the homography's ranges at strength 1 (each times --augment; see
@@ -420,6 +424,8 @@ def validate(c: TrainConfig) -> None:
     need(c.row_weight == 0 or names == ("stereo",), "row_weight",
          "needs --data stereo alone (the row objective searches the match's row: rectified pairs)")
     need(2 <= c.row_disparities <= 256, "row_disparities", "must be in 2..256")
+    need(0 <= c.row_census_radius <= 3, "row_census_radius", "must be 0 (off) or 1..3")
+    need(c.row_census_radius == 0 or c.row_weight > 0, "row_census_radius", "needs --row-weight above 0")
     need(MIN_WHOLE_IMAGE_TEMPERATURE <= c.row_temperature <= MAX_WHOLE_IMAGE_TEMPERATURE, "row_temperature",
          f"must be in [{MIN_WHOLE_IMAGE_TEMPERATURE:g}, {MAX_WHOLE_IMAGE_TEMPERATURE:g}] (similarities are in [-1, 1])")
     if c.whole_image_weight > 0:

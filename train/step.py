@@ -141,9 +141,15 @@ def pair_loss(
         loss = loss + config.whole_image_weight * whole
         metrics = dict(metrics, **whole_metrics)
     if config.row_weight > 0:
+        f1, f2, row_groups = dense[:b], dense[b:], tuple(group_sizes)
+        if config.row_census_radius:  # the fused cost: the census as a fixed last group
+            c1 = losses.census_transform(batch["image1"], radius=config.row_census_radius)
+            c2 = losses.census_transform(batch["image2"], radius=config.row_census_radius)
+            f1, f2 = jnp.concatenate([f1, c1], -1), jnp.concatenate([f2, c2], -1)
+            row_groups += (c1.shape[-1],)
         row, row_metrics = losses.batched_row_disparity_nce(
-            dense[:b], dense[b:], batch["matches"], batch["valid"], max_disparity=config.row_disparities,
-            temperature=jnp.float32(config.row_temperature), group_sizes=group_sizes,
+            f1, f2, batch["matches"], batch["valid"], max_disparity=config.row_disparities,
+            temperature=jnp.float32(config.row_temperature), group_sizes=row_groups,
         )
         loss = loss + config.row_weight * row
         metrics = dict(metrics, **row_metrics)

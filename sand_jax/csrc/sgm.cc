@@ -1,6 +1,9 @@
 // Semi-global matching on the CPU (sand_jax/sgm.py, sand_jax/sgm_cpu.py): the path recursion as
-// an XLA FFI custom call, and two plain C functions the refinement calls through ctypes (the
-// "bilateral" filter) and the cost (the negative descriptor dot product).
+// an XLA FFI custom call, and plain C functions called through ctypes for the rest of the
+// pipeline: the cost (the negative descriptor dot product, the groups' normalisation, the
+// contrast it is divided by and its check) and MC-CNN's refinement (the left-right labels and
+// interpolation, subpixel enhancement, the "bilateral" filter), each the operations of the
+// NumPy code in sgm.py that the tests hold it to.
 //
 // The recursion is the one of sand_jax/sgm.py's docstring (Hirschmueller's, with MC-CNN's
 // image-adaptive penalties), computed with the same operations in the same order per path as
@@ -639,6 +642,34 @@ void ParallelRows(int64_t h, int64_t threads, F&& body) {
   for (auto& t : pool) t.join();
 }
 
+// One descriptor's channel groups, each scaled to unit length (sand_jax.normalize_groups: the
+// sum of squares in float32, then g / sqrt(sum + 1e-12)); v, o: c floats.
+inline void NormalizeGroups(const float* v, float* o, const int64_t* sizes, int64_t groups) {
+  int64_t start = 0;
+  for (int64_t g = 0; g < groups; ++g) {
+    // Whole vectors first (lane sums, then the lanes in order), then the rest one by one:
+    // GCC leaves the scalar loops unvectorised (a chain of adds, a division per channel).
+    using V = Vec<float>::type;
+    constexpr int n = Vec<float>::kLanes;
+    const int64_t end = start + sizes[g];
+    int64_t k = start;
+    V lanes = {};
+    for (; k + n <= end; k += n) {
+      const V x = Load(v + k);
+      lanes = lanes + x * x;
+    }
+    float sum = 0.0f;
+    for (int i = 0; i < n; ++i) sum += lanes[i];
+    for (; k < end; ++k) sum += v[k] * v[k];
+    const float norm = std::sqrt(sum + 1e-12f);
+    const V nv = V{} + norm;
+    k = start;
+    for (; k + n <= end; k += n) Store(o + k, Load(v + k) / nv);
+    for (; k < end; ++k) o[k] = v[k] / norm;
+    start = end;
+  }
+}
+
 }  // namespace
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(SandSgmPaths, Paths,
@@ -696,8 +727,11 @@ extern "C" int sand_sgm_advise_huge_pages(void* data, int64_t bytes) {
   return 0;
 }
 
-extern "C" int sand_sgm_check_cost(const float* c, int64_t pixels, int64_t nd, double bound, int64_t* out,
-                                   int64_t threads) {
+// With divisor != 1 every value is first divided by it in place (float32, as NumPy's c /= s),
+// so a rescaled volume is checked in the same pass.
+extern "C" int sand_sgm_check_cost(float* c, int64_t pixels, int64_t nd, double bound, double divisor,
+                                   int64_t* out, int64_t threads) {
+  const float div = static_cast<float>(divisor);
   std::mutex mu;
   out[0] = out[1] = out[2] = 0;
   const float b = static_cast<float>(bound), top = std::numeric_limits<float>::max();
@@ -705,7 +739,15 @@ extern "C" int sand_sgm_check_cost(const float* c, int64_t pixels, int64_t nd, d
   ParallelRows(pixels, threads, [&](int64_t p0, int64_t p1) {
     int64_t bad = 0, empty = 0, beyond = 0;
     for (int64_t i = p0; i < p1; ++i) {
-      const float* v = c + i * nd;
+      float* v = c + i * nd;
+      if (div != 1.0f) {  // whole vectors explicitly (GCC leaves the loop scalar)
+        using V = Vec<float>::type;
+        constexpr int n = Vec<float>::kLanes;
+        const V dv = V{} + div;
+        int64_t d = 0;
+        for (; d + n <= nd; d += n) Store(v + d, Load(v + d) / dv);
+        for (; d < nd; ++d) v[d] = v[d] / div;
+      }
       int finite = 0, odd = 0, big = 0;
       for (int64_t d = 0; d < nd; ++d) {
         const float a = std::fabs(v[d]);
@@ -735,59 +777,61 @@ extern "C" int sand_sgm_normalize_groups(const float* f, int64_t pixels, int64_t
     for (int64_t i = p0; i < p1; ++i) {
       const float* v = f + i * c;
       float* o = out + i * c;
-      int64_t start = 0;
-      for (int64_t g = 0; g < groups; ++g) {
-        float sum = 0.0f;
-        for (int64_t k = start; k < start + sizes[g]; ++k) sum += v[k] * v[k];
-        const float norm = std::sqrt(sum + 1e-12f);
-        for (int64_t k = start; k < start + sizes[g]; ++k) o[k] = v[k] / norm;
-        start += sizes[g];
-      }
+      NormalizeGroups(v, o, sizes, groups);
     }
   });
   return 0;
 }
 
-// MC-CNN's "bilateral" filter exactly as sgm.bilateral_filter's NumPy loop computes it: per
-// pixel, in float64 and in the same order (window rows, then columns), total += (ok ? q : 0) * k
-// and weight += (ok ? 1 : 0) * k over the (2r + 1)^2 offsets inside the image, ok meaning
-// |q - d| < threshold; out = float32(total / weight). kernel: the (2r + 1)^2 spatial weights,
-// row-major, as Python's math.exp gave them. Returns 0.
-extern "C" int sand_sgm_bilateral(const double* d, int64_t h, int64_t w, const double* kernel, int64_t r,
+// MC-CNN's "bilateral" filter (sgm.bilateral_filter) in float32: per pixel, in the NumPy loop's
+// order (window rows, then columns), total += (ok ? q : 0) * k and weight += (ok ? k : 0) over
+// the (2r + 1)^2 offsets, ok meaning |q - d| < threshold; out = total / weight. The sums stay in
+// registers for 8 pixels at a time across the whole window (no accumulator traffic per
+// offset), and the image is read through a copy padded with NaN, which is never within the
+// threshold: offsets outside the image add 0, as in the NumPy loop, without a bounds test.
+// Float32 sums of float32 values: within float32 rounding of the float64 NumPy loop.
+// d: (h, w) float32; kernel: the (2r + 1)^2 spatial weights, row-major. Returns 0.
+extern "C" int sand_sgm_bilateral(const float* d, int64_t h, int64_t w, const float* kernel, int64_t r,
                                   double threshold, float* out, int64_t threads) {
+  using V = Vec<float>::type;
+  constexpr int n = Vec<float>::kLanes;
+  const int64_t wv = (w + n - 1) / n * n;      // columns computed (whole vectors)
+  const int64_t wp = wv + 2 * r;               // padded row length
+  const float nan = std::numeric_limits<float>::quiet_NaN();
+  std::vector<float> padded(static_cast<size_t>((h + 2 * r) * wp), nan);
+  for (int64_t y = 0; y < h; ++y) std::memcpy(&padded[(y + r) * wp + r], d + y * w, sizeof(float) * w);
+  const V t = V{} + static_cast<float>(threshold);
+  const V zero = {};
+  const int64_t side = 2 * r + 1;
   ParallelRows(h, threads, [&](int64_t y0, int64_t y1) {
-    std::vector<double> total(w), weight(w);
+    float tail[n];
     for (int64_t y = y0; y < y1; ++y) {
-      std::fill(total.begin(), total.end(), 0.0);
-      std::fill(weight.begin(), weight.end(), 0.0);
-      const double* centre = d + y * w;
-      for (int64_t dy = -r; dy <= r; ++dy) {
-        const int64_t yy = y + dy;
-        if (yy < 0 || yy >= h) continue;  // outside the image: NumPy adds 0.0, which changes nothing
-        const double* row = d + yy * w;
-        for (int64_t dx = -r; dx <= r; ++dx) {
-          const double k = kernel[(dy + r) * (2 * r + 1) + (dx + r)];
-          const int64_t x0 = std::max<int64_t>(0, -dx), x1 = std::min<int64_t>(w, w - dx);
-          double* __restrict t = total.data();
-          double* __restrict wt = weight.data();
-          const double* q = row + dx;
-          // Four pixels at a time with explicit vectors (GCC does not if-convert the selects
-          // of the scalar loop, which is kept for the tail); the same operations per pixel.
-          int64_t x = x0;
-          for (; x + 4 <= x1; x += 4) {
-            const D4 qv = Load4(q + x), diff = qv - Load4(centre + x);
-            const I4 ok = Abs4(diff) < (D4{} + threshold);
-            Store4(t + x, Load4(t + x) + (ok ? qv : D4{}) * k);
-            Store4(wt + x, Load4(wt + x) + (ok ? D4{} + 1.0 : D4{}) * k);
-          }
-          for (; x < x1; ++x) {
-            const bool ok = std::fabs(q[x] - centre[x]) < threshold;
-            t[x] = t[x] + (ok ? q[x] : 0.0) * k;
-            wt[x] = wt[x] + (ok ? 1.0 : 0.0) * k;
+      const float* centre_row = &padded[(y + r) * wp + r];
+      for (int64_t x = 0; x < wv; x += n) {
+        const V c = Load(centre_row + x);
+        V total = {}, weight = {};
+        for (int64_t dy = 0; dy < side; ++dy) {
+          const float* q_row = &padded[(y + dy) * wp + x];  // q at column x + dx - r
+          const float* k_row = kernel + dy * side;
+          for (int64_t dx = 0; dx < side; ++dx) {
+            const V q = Load(q_row + dx);
+            const V diff = q - c;
+            const V mag = reinterpret_cast<V>(reinterpret_cast<Vec<int32_t>::type>(diff) &
+                                              (Vec<int32_t>::type{} + 0x7fffffff));
+            const auto ok = mag < t;  // false for NaN (outside the image)
+            const V k = V{} + k_row[dx];
+            total = total + (ok ? q : zero) * k;
+            weight = weight + (ok ? k : zero);
           }
         }
+        const V v = total / weight;  // the centre always counts (NaN where it is NaN)
+        if (x + n <= w) {
+          Store(out + y * w + x, v);
+        } else {
+          Store(tail, v);
+          std::memcpy(out + y * w + x, tail, sizeof(float) * (w - x));
+        }
       }
-      for (int64_t x = 0; x < w; ++x) out[y * w + x] = static_cast<float>(total[x] / weight[x]);
     }
   });
   return 0;
@@ -796,44 +840,258 @@ extern "C" int sand_sgm_bilateral(const double* d, int64_t h, int64_t w, const d
 // The negative dot-product cost of normalised features, C(y, x, d) = -(sum_c f1(y, x, c)
 // f2(y, x - d, c)) / groups, +inf where x - d < 0; summed channel by channel in float32.
 // f1, f2: (H, W, C) float32; out: (H, W, D). Returns 0.
+// With sizes (the groups' channel counts, n_sizes of them) the features are raw and each
+// descriptor is group-normalised here first (NormalizeGroups, the same operations as
+// sand_sgm_normalize_groups), a row or a pixel at a time: no normalised copies of the maps.
 extern "C" int sand_sgm_dot_cost(const float* f1, const float* f2, int64_t h, int64_t w, int64_t c, int64_t nd,
-                                 double groups, float* out, int64_t threads) {
+                                 double groups, float* out, int64_t threads, const int64_t* sizes,
+                                 int64_t n_sizes) {
   using V = Vec<float>::type;
   constexpr int n = Vec<float>::kLanes;
-  constexpr int kBlock = 4 * n;  // disparities per block, kept in four registers
+  // Disparities per block, in eight registers: eight independent sums keep both adders busy
+  // (four left them waiting on the add latency); each voxel is still summed channel by channel.
+  constexpr int kBlock = 8 * n;
   const int64_t dp = (nd + kBlock - 1) / kBlock * kBlock;
   const int64_t span = w + dp;
   const float g = static_cast<float>(groups);
   ParallelRows(h, threads, [&](int64_t y0, int64_t y1) {
     std::vector<float> rev(static_cast<size_t>(c * span));  // rev[ch][j] = f2(y, w - 1 - j, ch), 0 past the edge
-    std::vector<float> acc(static_cast<size_t>(dp));
+    std::vector<float> acc(static_cast<size_t>(dp)), unit(static_cast<size_t>(c)), own(static_cast<size_t>(c));
     for (int64_t y = y0; y < y1; ++y) {
       std::fill(rev.begin(), rev.end(), 0.0f);
       const float* r2 = f2 + y * w * c;
-      for (int64_t x = 0; x < w; ++x)
-        for (int64_t ch = 0; ch < c; ++ch) rev[ch * span + (w - 1 - x)] = r2[x * c + ch];
+      for (int64_t x = 0; x < w; ++x) {
+        const float* q = r2 + x * c;
+        if (sizes) {
+          NormalizeGroups(q, unit.data(), sizes, n_sizes);
+          q = unit.data();
+        }
+        for (int64_t ch = 0; ch < c; ++ch) rev[ch * span + (w - 1 - x)] = q[ch];
+      }
       for (int64_t x = 0; x < w; ++x) {
         const float* a = f1 + (y * w + x) * c;
+        if (sizes) {
+          NormalizeGroups(a, own.data(), sizes, n_sizes);
+          a = own.data();
+        }
         const float* b0 = rev.data() + (w - 1 - x);  // f2(y, x - d, ch) = b0[ch * span + d]
-        for (int64_t d0 = 0; d0 < dp; d0 += kBlock) {
-          V s0 = {}, s1 = {}, s2 = {}, s3 = {};
+        const int64_t n_ok = std::min(nd, x + 1);
+        for (int64_t d0 = 0; d0 < std::min(dp, (n_ok + kBlock - 1) / kBlock * kBlock); d0 += kBlock) {
+          V s[8] = {};
           for (int64_t ch = 0; ch < c; ++ch) {
             const float* b = b0 + ch * span + d0;
-            const V s = V{} + a[ch];
-            s0 = s0 + s * Load(b);
-            s1 = s1 + s * Load(b + n);
-            s2 = s2 + s * Load(b + 2 * n);
-            s3 = s3 + s * Load(b + 3 * n);
+            const V sv = V{} + a[ch];
+            for (int i = 0; i < 8; ++i) s[i] = s[i] + sv * Load(b + i * n);
           }
-          Store(acc.data() + d0, s0);
-          Store(acc.data() + d0 + n, s1);
-          Store(acc.data() + d0 + 2 * n, s2);
-          Store(acc.data() + d0 + 3 * n, s3);
+          for (int i = 0; i < 8; ++i) Store(acc.data() + d0 + i * n, s[i]);
         }
         float* o = out + (y * w + x) * nd;
-        const int64_t n_ok = std::min(nd, x + 1);
-        for (int64_t d = 0; d < n_ok; ++d) o[d] = -(acc[d] / g);
-        for (int64_t d = n_ok; d < nd; ++d) o[d] = std::numeric_limits<float>::infinity();
+        // Whole vectors, explicitly: GCC leaves this loop scalar (a division per voxel).
+        const V gv = V{} + g;
+        int64_t d = 0;
+        for (; d + n <= n_ok; d += n) Store(o + d, -(Load(acc.data() + d) / gv));
+        for (; d < n_ok; ++d) o[d] = -(acc[d] / g);
+        for (; d < nd; ++d) o[d] = std::numeric_limits<float>::infinity();
+      }
+    }
+  });
+  return 0;
+}
+
+// MC-CNN's left-right labels (sgm.lr_outliers) of integer disparities: for left pixel x with
+// d = dl(x), 0 (match) where x - d >= 0 and |d - dr(x - d)| <= 1; else, where x - d >= 0, 2
+// (mismatch) when some d' has x - d' >= 0 and |d' - dr(x - d')| <= 1, else 1 (occlusion).
+// "Some d'" is found as sgm.lr_outliers' fast path finds it: each right pixel x' marks the
+// left pixels x' + dr(x') + (-1, 0, 1) with a disparity in [0, nd). dl, dr: (h, w) int32 in
+// [0, nd); out: (h, w) uint8. Returns 0.
+extern "C" int sand_sgm_lr_outliers(const int32_t* dl, const int32_t* dr, int64_t h, int64_t w, int64_t nd,
+                                    uint8_t* out, int64_t threads) {
+  ParallelRows(h, threads, [&](int64_t y0, int64_t y1) {
+    std::vector<uint8_t> any(static_cast<size_t>(w));
+    for (int64_t y = y0; y < y1; ++y) {
+      const int32_t* l = dl + y * w;
+      const int32_t* r = dr + y * w;
+      std::fill(any.begin(), any.end(), 0);
+      for (int64_t xr = 0; xr < w; ++xr) {
+        for (int delta = -1; delta <= 1; ++delta) {
+          const int64_t d = static_cast<int64_t>(r[xr]) + delta, target = xr + d;
+          if (d >= 0 && d < nd && target < w) any[target] = 1;
+        }
+      }
+      uint8_t* o = out + y * w;
+      for (int64_t x = 0; x < w; ++x) {
+        const int64_t src = x - l[x];
+        if (src < 0) {
+          o[x] = 1;
+        } else if (std::abs(static_cast<int64_t>(l[x]) - r[src]) <= 1) {
+          o[x] = 0;
+        } else {
+          o[x] = any[x] ? 2 : 1;
+        }
+      }
+    }
+  });
+  return 0;
+}
+
+// MC-CNN's interpolation (sgm.interpolate_outliers): occlusions (1) take the nearest match (0)
+// to their left in the row, else the nearest to their right, else keep their own; then each
+// mismatch (2) walks from itself in the 16 directions (dx, dy given as 32 doubles) with CUDA's
+// rounding (half away from zero) to the first pixel inside the image that is not a mismatch,
+// and takes the upper median of the (occlusion-filled) disparities found, or keeps its own.
+// d: (h, w) float32; labels: (h, w) uint8; out: (h, w) float32. Returns 0.
+extern "C" int sand_sgm_interpolate(const float* d, const uint8_t* labels, int64_t h, int64_t w,
+                                    const double* dirs, float* out, int64_t threads) {
+  std::vector<float> filled(d, d + h * w);
+  ParallelRows(h, threads, [&](int64_t y0, int64_t y1) {
+    for (int64_t y = y0; y < y1; ++y) {
+      const uint8_t* o = labels + y * w;
+      float* f = filled.data() + y * w;
+      int64_t last = -1, next = -1;  // the last match at or left of x; the first match right of it
+      for (int64_t x = 0; x < w; ++x) {
+        if (o[x] == 0) last = x;
+        if (o[x] != 1) continue;
+        if (last >= 0) {
+          f[x] = d[y * w + last];
+          continue;
+        }
+        if (next < x) {
+          next = x + 1;
+          while (next < w && o[next] != 0) ++next;
+        }
+        if (next < w) f[x] = d[y * w + next];
+      }
+    }
+  });
+  auto cuda_round = [](double v) -> int64_t {
+    return static_cast<int64_t>(v >= 0 ? std::floor(v + 0.5) : std::ceil(v - 0.5));
+  };
+  std::memcpy(out, filled.data(), sizeof(float) * h * w);
+  ParallelRows(h, threads, [&](int64_t y0, int64_t y1) {
+    float vals[16];
+    for (int64_t y = y0; y < y1; ++y) {
+      for (int64_t x = 0; x < w; ++x) {
+        if (labels[y * w + x] != 2) continue;
+        int count = 0;
+        for (int j = 0; j < 16; ++j) {
+          const double ddx = dirs[2 * j], ddy = dirs[2 * j + 1];
+          double xx = static_cast<double>(x), yy = static_cast<double>(y);
+          while (true) {
+            const int64_t xi = cuda_round(xx), yi = cuda_round(yy);
+            if (xi < 0 || xi >= w || yi < 0 || yi >= h) break;
+            if (labels[yi * w + xi] != 2) {
+              vals[count++] = filled[yi * w + xi];
+              break;
+            }
+            xx += ddx;
+            yy += ddy;
+          }
+        }
+        if (count) {
+          std::sort(vals, vals + count);
+          out[y * w + x] = vals[count / 2];
+        }
+      }
+    }
+  });
+  return 0;
+}
+
+// MC-CNN's subpixel enhancement (sgm.subpixel) in float64, as the NumPy function computes it:
+// d - clip((C+ - C-) / (2 (C+ + C- - 2 C0)), -1, 1) where 1 <= d < nd - 1, the three costs are
+// finite and the denominator exceeds 1e-5; d elsewhere. di: (h w) int32 in [0, nd); cost:
+// (h w, nd) float32; out: (h w) float32. Returns 0.
+extern "C" int sand_sgm_subpixel(const int32_t* di, const float* cost, int64_t pixels, int64_t nd, float* out,
+                                 int64_t threads) {
+  ParallelRows(pixels, threads, [&](int64_t p0, int64_t p1) {
+    for (int64_t i = p0; i < p1; ++i) {
+      const int64_t k = di[i];
+      double v = static_cast<double>(k);
+      if (k >= 1 && k < nd - 1) {
+        const float* c = cost + i * nd;
+        const double cn = c[k - 1], cz = c[k], cp = c[k + 1];
+        const double denom = 2.0 * (cp + cn - 2.0 * cz);
+        if (std::isfinite(cn) && std::isfinite(cp) && std::isfinite(cz) && denom > 1e-5) {
+          v = static_cast<double>(k) - std::min(1.0, std::max(-1.0, (cp - cn) / denom));
+        }
+      }
+      out[i] = static_cast<float>(v);
+    }
+  });
+  return 0;
+}
+
+// The order statistics of rank r1 <= r2 of the k finite values v[0..k) within [lo, hi] (their
+// minimum and maximum), exactly: the values are spread over 64 buckets of [lo, hi] by a
+// monotone map (double arithmetic, so a larger value never falls in a lower bucket), the
+// bucket holding each rank is found from the counts, and only its few values are partially
+// sorted: about 5x less than std::nth_element over all of them. scratch: k floats.
+static void TwoRanks(const float* v, int64_t k, int64_t r1, int64_t r2, float lo, float hi, float* scratch,
+              float* out1, float* out2) {
+  constexpr int kBuckets = 64;
+  if (!(hi > lo)) {
+    *out1 = *out2 = lo;
+    return;
+  }
+  const double scale = kBuckets / (static_cast<double>(hi) - static_cast<double>(lo));
+  int count[kBuckets + 1] = {};
+  uint8_t bucket[256];
+  const bool small = k <= 256;
+  auto index = [&](float x) {
+    const int b = static_cast<int>((static_cast<double>(x) - lo) * scale);
+    return std::min(b, kBuckets - 1);
+  };
+  for (int64_t j = 0; j < k; ++j) {
+    const int b = index(v[j]);
+    if (small) bucket[j] = static_cast<uint8_t>(b);
+    ++count[b + 1];
+  }
+  for (int b = 0; b < kBuckets; ++b) count[b + 1] += count[b];  // count[b]: values below bucket b
+  auto rank = [&](int64_t r) {
+    int b = 0;
+    while (count[b + 1] <= r) ++b;
+    int64_t m = 0;
+    for (int64_t j = 0; j < k; ++j) {
+      if ((small ? bucket[j] : index(v[j])) == b) scratch[m++] = v[j];
+    }
+    const int64_t i = r - count[b];
+    std::nth_element(scratch, scratch + i, scratch + m);
+    return scratch[i];
+  };
+  *out1 = rank(r1);
+  *out2 = r2 == r1 ? *out1 : rank(r2);
+}
+
+// Per sampled pixel (every stride-th row and column) of a float32 (h, w, nd) cost,
+// sgm.cost_contrast's gap: with the k >= 2 finite values sorted, (s[(k - 1) / 2] + s[k / 2]) / 2
+// - s[0] in float64; NaN where k < 2 (left out by the caller). gaps: (ceil(h / stride),
+// ceil(w / stride)) float64. Returns 0.
+extern "C" int sand_sgm_contrast_gaps(const float* c, int64_t h, int64_t w, int64_t nd, int64_t stride,
+                                      double* gaps, int64_t threads) {
+  const int64_t hs = (h + stride - 1) / stride, ws = (w + stride - 1) / stride;
+  ParallelRows(hs, threads, [&](int64_t r0, int64_t r1) {
+    std::vector<float> v(static_cast<size_t>(nd)), scratch(static_cast<size_t>(nd));
+    for (int64_t r = r0; r < r1; ++r) {
+      for (int64_t s = 0; s < ws; ++s) {
+        const float* p = c + ((r * stride) * w + s * stride) * nd;
+        double* g = gaps + r * ws + s;
+        int64_t k = 0;
+        float lo = std::numeric_limits<float>::infinity(), hi = -lo;
+        for (int64_t j = 0; j < nd; ++j) {
+          const float x = p[j];
+          if (std::isfinite(x)) {
+            v[k++] = x;
+            lo = std::min(lo, x);
+            hi = std::max(hi, x);
+          }
+        }
+        if (k < 2) {
+          *g = std::numeric_limits<double>::quiet_NaN();
+          continue;
+        }
+        float lower, upper;
+        TwoRanks(v.data(), k, (k - 1) / 2, k / 2, lo, hi, scratch.data(), &lower, &upper);
+        *g = (static_cast<double>(lower) + static_cast<double>(upper)) / 2 - static_cast<double>(lo);
       }
     }
   });
