@@ -346,7 +346,9 @@ def cost_contrast(cost: np.ndarray, *, stride: int = 4) -> float:
     """The typical contrast of a cost volume: the median over pixels (every ``stride``-th row
     and column) of ``median_d C(p, d) - min_d C(p, d)`` over the finite costs (the median of an
     even count being the mean of the middle two, as ``np.nanmedian``); pixels with fewer than
-    two finite costs are skipped; 1 where that is not positive (a constant volume).
+    two finite costs are skipped; 1 where that is not positive (a constant volume). The
+    per-pixel gaps of a float32 volume come from C where the kernels build
+    (:func:`sand_jax.sgm_cpu.contrast_gaps`, the same values).
 
     Args:
       cost: ``(H, W, D)`` costs (``+inf`` for impossible disparities).
@@ -824,6 +826,9 @@ def lr_outliers(disp_left: np.ndarray, disp_right: np.ndarray, max_disparity: in
       disp_left, disp_right: ``(H, W)`` integer-valued disparities of the two views.
       max_disparity: ``D``.
 
+    Integer maps with every level in ``[0, D)`` (what :func:`match` gives) are labelled in C
+    where the kernels build (:func:`sand_jax.sgm_cpu.lr_outliers`, equal to the code below).
+
     Returns:
       ``(H, W)`` uint8 labels.
     """
@@ -883,6 +888,9 @@ def interpolate_outliers(disparity: np.ndarray, outliers: np.ndarray) -> np.ndar
     Args:
       disparity: ``(H, W)`` disparities.
       outliers: ``(H, W)`` labels of :func:`lr_outliers`.
+
+    A finite map is interpolated in C where the kernels build (:func:`sand_jax.sgm_cpu.interpolate`,
+    the same walks, equal to the code below).
 
     Returns:
       ``(H, W)`` float32.
@@ -944,6 +952,9 @@ def subpixel(disparity: np.ndarray, cost: np.ndarray) -> np.ndarray:
     Args:
       disparity: ``(H, W)`` integer-valued disparities.
       cost: ``(H, W, D)`` the (aggregated) costs.
+
+    In C where the kernels build (:func:`sand_jax.sgm_cpu.subpixel`, the same float64
+    arithmetic, equal to the code below).
 
     Returns:
       ``(H, W)`` float32.

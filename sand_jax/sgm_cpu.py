@@ -1,6 +1,8 @@
 """Semi-global matching compiled for CPUs: the path recursion as an XLA FFI custom call, and
-the pipeline's heavy NumPy steps (the cost, its input check, the "bilateral" filter) as C
-functions (``sand_jax/csrc/sgm.cc``).
+the rest of :func:`sand_jax.sgm.match` as C functions (``sand_jax/csrc/sgm.cc``): the cost
+(normalisation and dot products), its contrast and input check, the left-right labels and
+interpolation, subpixel enhancement, the "bilateral" filter; each computes what the NumPy code
+in :mod:`sand_jax.sgm` does (equal, or within float32 rounding where its docstring says so).
 
 Why: XLA runs :mod:`sand_jax.sgm`'s ``lax.scan`` recursion one row or column at a time with
 no vectorisation across the disparities it could use, about 9 ns per voxel and path on a 2-core
@@ -39,13 +41,17 @@ __all__ = [
     "bilateral",
     "build_problem",
     "check_cost",
+    "contrast_gaps",
     "default_threads",
     "dot_cost",
     "integer_big",
     "integer_plan",
+    "interpolate",
+    "lr_outliers",
     "normalize_groups",
     "paths",
     "right_argmin",
+    "subpixel",
 ]
 
 _SOURCE = Path(__file__).with_name("csrc") / "sgm.cc"
