@@ -1071,6 +1071,28 @@ def _cost_features(f1, f2, gray_l, gray_r, group_sizes, params: SGMParams):
     return (np.concatenate([f1, c1], axis=-1), np.concatenate([f2, c2], axis=-1), (*sizes, c1.shape[-1]))
 
 
+def _census_cost(f1, f2, gray_l, gray_r, max_disparity, group_sizes, params: SGMParams) -> np.ndarray:
+    """:func:`sand_cost` of :func:`_cost_features`' maps in C without building them: the census
+    as bit masks whose Hamming distance gives its cosine (``census``: alone; ``sand+census``:
+    beside the descriptors' groups). The same cost to float32 rounding."""
+    n_disp = _levels("match", max_disparity)
+    r = params.census_radius
+    n_bits = (2 * r + 1) ** 2 - 1
+    census = (sgm_cpu.census_bits(gray_l, r), sgm_cpu.census_bits(gray_r, r), n_bits)
+    h, w = gray_l.shape
+    if params.cost == "census":
+        empty = np.zeros((h, w, 0), np.float32)
+        return sgm_cpu.dot_cost(empty, empty, n_disp, 1, group_sizes=(), census=census)
+    f1, f2 = np.asarray(f1, np.float32), np.asarray(f2, np.float32)
+    if f1.ndim != 3 or f1.shape != f2.shape:
+        raise ValueError(f"match: features must be two (H, W, C) maps of one shape, got {f1.shape} and {f2.shape}")
+    sizes = tuple(int(s) for s in (group_sizes or (f1.shape[-1],)))
+    if sum(sizes) != f1.shape[-1] or min(sizes) < 1:
+        raise ValueError(f"match: group_sizes {sizes} must be positive and add up to the "
+                         f"{f1.shape[-1]} channels of the features")
+    return sgm_cpu.dot_cost(f1, f2, n_disp, len(sizes) + 1, group_sizes=sizes, census=census)
+
+
 def match(
     f1: np.ndarray,
     f2: np.ndarray,
@@ -1102,8 +1124,11 @@ def match(
     hw = tuple(np.shape(f1)[:2])
     if gray_l.shape != hw or gray_r.shape != hw:
         raise ValueError(f"match: images {gray_l.shape} and {gray_r.shape} do not match the features' {hw}")
-    f1, f2, group_sizes = _cost_features(f1, f2, gray_l, gray_r, group_sizes, params)
-    cost_l = sand_cost(f1, f2, max_disparity=max_disparity, group_sizes=group_sizes)
+    if params.cost != "sand" and params.census_radius <= 3 and sgm_cpu.build_problem() is None:
+        cost_l = _census_cost(f1, f2, gray_l, gray_r, max_disparity, group_sizes, params)
+    else:
+        f1, f2, group_sizes = _cost_features(f1, f2, gray_l, gray_r, group_sizes, params)
+        cost_l = sand_cost(f1, f2, max_disparity=max_disparity, group_sizes=group_sizes)
     contrast = cost_contrast(cost_l) if params.normalize_cost else 1.0
     h, w, n_disp = cost_l.shape
     use_cbca = params.cbca_before or params.cbca_after

@@ -40,6 +40,7 @@ __all__ = [
     "KernelUnavailable",
     "bilateral",
     "build_problem",
+    "census_bits",
     "check_cost",
     "contrast_gaps",
     "default_threads",
@@ -99,7 +100,9 @@ def _library() -> ctypes.CDLL:
     jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.SandSgmPaths), platform="cpu")
     lib.sand_sgm_check_cost.argtypes = [_PTR, _I64, _I64, ctypes.c_double, ctypes.c_double, _PTR, _I64]
     lib.sand_sgm_bilateral.argtypes = [_PTR, _I64, _I64, _PTR, _I64, ctypes.c_double, _PTR, _I64]
-    lib.sand_sgm_dot_cost.argtypes = [_PTR, _PTR, _I64, _I64, _I64, _I64, ctypes.c_double, _PTR, _I64, _PTR, _I64]
+    lib.sand_sgm_dot_cost.argtypes = [_PTR, _PTR, _I64, _I64, _I64, _I64, ctypes.c_double, _PTR, _I64, _PTR, _I64,
+                                      _PTR, _PTR, _I64]
+    lib.sand_sgm_census_bits.argtypes = [_PTR, _I64, _I64, _I64, _PTR, _I64]
     lib.sand_sgm_normalize_groups.argtypes = [_PTR, _I64, _I64, _PTR, _I64, _PTR, _I64]
     lib.sand_sgm_advise_huge_pages.argtypes = [_PTR, _I64]
     lib.sand_sgm_right_argmin.argtypes = [_PTR, _I64, _I64, _I64, _PTR, _I64]
@@ -324,17 +327,40 @@ def normalize_groups(f: np.ndarray, group_sizes: tuple[int, ...]) -> np.ndarray:
 
 
 def dot_cost(f1: np.ndarray, f2: np.ndarray, n_disp: int, groups: int,
-             group_sizes: tuple[int, ...] | None = None) -> np.ndarray:
+             group_sizes: tuple[int, ...] | None = None,
+             census: tuple[np.ndarray, np.ndarray, int] | None = None) -> np.ndarray:
     """``-(f1(y, x) . f2(y, x - d)) / groups`` ``(H, W, D)`` float32 (+inf where ``x - d < 0``)
     of two ``(H, W, C)`` float32 feature maps, summed channel by channel in float32. With
     ``group_sizes`` the maps are raw and every descriptor is first group-normalised as
-    :func:`normalize_groups` does it (the same values, without normalised copies of the maps)."""
+    :func:`normalize_groups` does it (the same values, without normalised copies of the maps).
+    With ``census = (bits1, bits2, n)`` (:func:`census_bits` of both images) the census is one
+    more group: its cosine ``(n - 2 Hamming) / n`` joins each sum before the division by
+    ``groups`` (which counts it); ``C`` may then be 0 (the census alone)."""
     a = np.ascontiguousarray(f1, np.float32)
     b = np.ascontiguousarray(f2, np.float32)
     h, w, c = a.shape
     sizes = None if group_sizes is None else np.ascontiguousarray(group_sizes, np.int64)
     out = aligned_empty((h, w, n_disp), np.float32)
+    bits1 = bits2 = None
+    if census is not None:
+        bits1, bits2 = (np.ascontiguousarray(x, np.uint64) for x in census[:2])
+        if bits1.shape != (h, w) or bits2.shape != (h, w):
+            raise ValueError(f"dot_cost: census masks {bits1.shape} and {bits2.shape} must be the maps' {(h, w)}")
     _library().sand_sgm_dot_cost(_ptr(a), _ptr(b), h, w, c, n_disp, float(groups), out.ctypes.data,
                                  default_threads(), None if sizes is None else _ptr(sizes),
-                                 0 if sizes is None else len(sizes))
+                                 0 if sizes is None else len(sizes),
+                                 None if bits1 is None else _ptr(bits1), None if bits2 is None else _ptr(bits2),
+                                 0 if census is None else int(census[2]))
+    return out
+
+
+def census_bits(gray: np.ndarray, radius: int) -> np.ndarray:
+    """``sgm.census_features`` of a standardised grey ``(H, W)`` image as ``(H, W)`` uint64 bit
+    masks (bit ``k`` set where that channel is +1), ``radius`` 1..3."""
+    g = np.ascontiguousarray(gray, np.float32)
+    if not 1 <= int(radius) <= 3:
+        raise ValueError(f"census_bits: radius must be in 1..3 (48 bits), got {radius}")
+    h, w = g.shape
+    out = np.empty((h, w), np.uint64)
+    _library().sand_sgm_census_bits(_ptr(g), h, w, int(radius), _ptr(out), default_threads())
     return out

@@ -135,8 +135,10 @@ def test_the_shipped_model_loads_and_names_its_groups():
     assert card["command"].startswith("python -m train.main") and config["seed"] == 0
     info = models.load_model_spec("pretrained:32D-GL")
     assert info.n_dims == 32 and info.group_names == ("G", "L") and info.group_sizes == (16, 16)
-    files = [pretrained.WEIGHTS_DIR / f for f in (*card["sha256"], "32D-GL.json")]
-    assert sum(f.stat().st_size for f in files) <= 16 * 2**20  # the issue's bound on the shipped files
+    # Every shipped model's files together within the package budget, none of them large.
+    files = [pretrained.WEIGHTS_DIR / f for name in pretrained.available()
+             for f in (*pretrained.card(name)["sha256"], f"{name}.json")]
+    assert sum(f.stat().st_size for f in files) <= 16 * 2**20  # the issues' bound on the shipped files
     assert max(f.stat().st_size for f in files) < 5 * 2**20  # no large file in the tree
 
 

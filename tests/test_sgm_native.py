@@ -361,3 +361,32 @@ def test_without_a_compiler_and_with_a_truncated_library(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert sgm_cpu._build() == good  # this process's own entry untouched
+
+
+def test_census_in_c_is_the_census_features_and_their_cost():
+    """The census as bit masks (bit k = channel k of sgm.census_features) and the fused cost
+    built from them (census alone, and beside descriptor groups) against the cost of the
+    concatenated +-1 channels, to float32 rounding; radius 1..3."""
+    import dataclasses
+
+    rng = np.random.default_rng(18)
+    h, w = 11, 29
+    left = rng.uniform(size=(h, w, 3)).astype(np.float32)
+    right = np.roll(left, -3, axis=1)
+    f1 = rng.normal(size=(h, w, 6)).astype(np.float32)
+    f2 = np.roll(f1, -3, axis=1)
+    g1, g2 = sgm.standardized_gray(left), sgm.standardized_gray(right)
+    for r in (1, 2, 3):
+        bits = sgm_cpu.census_bits(g1, r)
+        channels = sgm._census_of_gray(g1, r)
+        unpacked = (bits[..., None] >> np.arange(channels.shape[-1], dtype=np.uint64)) & np.uint64(1)
+        np.testing.assert_array_equal(np.where(unpacked == 1, 1.0, -1.0), channels)
+        for cost in ("census", "sand+census"):
+            p = dataclasses.replace(sgm.DEFAULT_PARAMS, cost=cost, census_radius=r)
+            got = sgm._census_cost(f1, f2, g1, g2, 20, (2, 4), p)
+            a, b, sizes = sgm._cost_features(f1, f2, g1, g2, (2, 4), p)
+            want = sgm.sand_cost(a, b, max_disparity=20, group_sizes=sizes)
+            np.testing.assert_array_equal(np.isinf(got), np.isinf(want))
+            np.testing.assert_allclose(got[np.isfinite(want)], want[np.isfinite(want)], rtol=0, atol=3e-6)
+    with pytest.raises(ValueError, match="radius must be in 1..3"):
+        sgm_cpu.census_bits(g1, 4)

@@ -840,12 +840,18 @@ extern "C" int sand_sgm_bilateral(const float* d, int64_t h, int64_t w, const fl
 // The negative dot-product cost of normalised features, C(y, x, d) = -(sum_c f1(y, x, c)
 // f2(y, x - d, c)) / groups, +inf where x - d < 0; summed channel by channel in float32.
 // f1, f2: (H, W, C) float32; out: (H, W, D). Returns 0.
+// With census1 / census2 ((h, w) census bit masks, census_bits of them, from
+// sand_sgm_census_bits) the census is one more group: its cosine, (n - 2 Hamming) / n (what
+// the dot product of the +-1 channels of sgm.census_features, normalised, gives up to
+// float32 rounding), is added to each voxel's sum before the division by groups (which counts
+// it). c may be 0 (the census alone).
 // With sizes (the groups' channel counts, n_sizes of them) the features are raw and each
 // descriptor is group-normalised here first (NormalizeGroups, the same operations as
 // sand_sgm_normalize_groups), a row or a pixel at a time: no normalised copies of the maps.
 extern "C" int sand_sgm_dot_cost(const float* f1, const float* f2, int64_t h, int64_t w, int64_t c, int64_t nd,
                                  double groups, float* out, int64_t threads, const int64_t* sizes,
-                                 int64_t n_sizes) {
+                                 int64_t n_sizes, const uint64_t* census1, const uint64_t* census2,
+                                 int64_t census_bits) {
   using V = Vec<float>::type;
   constexpr int n = Vec<float>::kLanes;
   // Disparities per block, in eight registers: eight independent sums keep both adders busy
@@ -884,6 +890,15 @@ extern "C" int sand_sgm_dot_cost(const float* f1, const float* f2, int64_t h, in
             for (int i = 0; i < 8; ++i) s[i] = s[i] + sv * Load(b + i * n);
           }
           for (int i = 0; i < 8; ++i) Store(acc.data() + d0 + i * n, s[i]);
+        }
+        if (census1) {  // one more group: the census' cosine, (n - 2 Hamming) / n
+          const uint64_t bits = census1[y * w + x];
+          const uint64_t* other = census2 + y * w + x;  // other[-d]: the match at x - d
+          const float nb = static_cast<float>(census_bits);
+          for (int64_t d = 0; d < n_ok; ++d) {
+            const int ham = __builtin_popcountll(bits ^ other[-d]);
+            acc[d] = acc[d] + static_cast<float>(census_bits - 2 * ham) / nb;
+          }
         }
         float* o = out + (y * w + x) * nd;
         // Whole vectors, explicitly: GCC leaves this loop scalar (a division per voxel).
@@ -1092,6 +1107,34 @@ extern "C" int sand_sgm_contrast_gaps(const float* c, int64_t h, int64_t w, int6
         float lower, upper;
         TwoRanks(v.data(), k, (k - 1) / 2, k / 2, lo, hi, scratch.data(), &lower, &upper);
         *g = (static_cast<double>(lower) + static_cast<double>(upper)) / 2 - static_cast<double>(lo);
+      }
+    }
+  });
+  return 0;
+}
+
+// The census transform of a standardised grey image as bit masks (sgm.census_features as
+// bits): bit k of pixel p set where I(q_k) < I(p), q_k the k-th neighbour of the
+// (2r + 1)^2 - 1 in row-major window order, the border replicated. r <= 3 (48 bits).
+// gray: (h, w) float32; out: (h, w) uint64. Returns 0.
+extern "C" int sand_sgm_census_bits(const float* gray, int64_t h, int64_t w, int64_t r, uint64_t* out,
+                                    int64_t threads) {
+  ParallelRows(h, threads, [&](int64_t y0, int64_t y1) {
+    for (int64_t y = y0; y < y1; ++y) {
+      for (int64_t x = 0; x < w; ++x) {
+        const float centre = gray[y * w + x];
+        uint64_t bits = 0;
+        int k = 0;
+        for (int64_t dy = -r; dy <= r; ++dy) {
+          const int64_t yy = std::min(h - 1, std::max<int64_t>(0, y + dy));
+          for (int64_t dx = -r; dx <= r; ++dx) {
+            if (!dy && !dx) continue;
+            const int64_t xx = std::min(w - 1, std::max<int64_t>(0, x + dx));
+            bits |= static_cast<uint64_t>(gray[yy * w + xx] < centre) << k;
+            ++k;
+          }
+        }
+        out[y * w + x] = bits;
       }
     }
   });
