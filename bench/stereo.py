@@ -7,7 +7,8 @@
     penalties) with 4 and 8 paths in the compiled kernel (:mod:`sand_jax.sgm_cpu`) and with 4
     paths in the ``lax.scan`` recursion GPUs run, and SAND's whole pipeline
     (:func:`sand_jax.sgm.match` with the defaults: cost, both views' SGM, left-right check,
-    subpixel, median, bilateral). Prints the median wall and CPU (this process, all threads)
+    subpixel, median, bilateral; then with the right view read from the left volume, the
+    ``sand+census`` cost and the census alone). Prints the median wall and CPU (this process, all threads)
     seconds, each as a ratio to StereoSGBM's in the same invocation, and the peak memory growth
     of each method's first call in a fresh process (Linux ``VmHWM`` reset through
     ``/proc/self/clear_refs``, minus ``VmRSS`` before it), beside the size of one ``(H, W, D)``
@@ -111,6 +112,8 @@ def _methods(args):
             f1, f2, left, right, max_disparity=n, params=dataclasses.replace(d, right_view="left")),
         "SAND pipeline, sand+census cost": lambda: sgm.match(
             f1, f2, left, right, max_disparity=n, params=dataclasses.replace(d, cost="sand+census")),
+        "pipeline, census cost alone": lambda: sgm.match(
+            f1, f2, left, right, max_disparity=n, params=dataclasses.replace(d, cost="census")),
     }
     if args.no_scan:
         del fns["SGM alone, 4 paths (lax.scan)"]

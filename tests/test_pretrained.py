@@ -142,6 +142,21 @@ def test_the_shipped_model_loads_and_names_its_groups():
     assert max(f.stat().st_size for f in files) < 5 * 2**20  # no large file in the tree
 
 
+def test_the_shipped_stereo_model_is_the_chosen_row_objective_checkpoint():
+    """pretrained:32D-stereo: the 32D-GL network fine-tuned on rectified stereo with the row
+    objective, the checkpoint its card's rendered-pair table names, loading like any model."""
+    card = pretrained.card("32D-stereo")
+    config = card["config"]
+    assert config["data"] == "stereo" and config["row_weight"] > 0 and config["init_from"] == "pretrained:32D-GL"
+    choice = card["heldout"]["rendered_choice"]
+    steps = {k: v for k, v in choice["checkpoints"].items() if k.isdigit()}
+    best = min(steps, key=lambda k: steps[k]["SGM + refinement, cost sand"]["bad_2"])
+    assert int(best) == choice["chosen"] == card["step"]
+    assert set(steps) == {str(s) for s in card["selection"]["saved_steps"]}
+    info = models.load_model_spec("pretrained:32D-stereo")  # its digest is checked
+    assert info.group_names == ("G", "L") and info.group_sizes == (16, 16)
+
+
 # ------------------------------------------------------------- issue 36: cards, shards, packing
 
 

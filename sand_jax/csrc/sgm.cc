@@ -860,6 +860,9 @@ extern "C" int sand_sgm_dot_cost(const float* f1, const float* f2, int64_t h, in
   const int64_t dp = (nd + kBlock - 1) / kBlock * kBlock;
   const int64_t span = w + dp;
   const float g = static_cast<float>(groups);
+  float cosine[65];  // the census group's cosine at each Hamming distance (a division saved per voxel)
+  for (int64_t k = 0; k <= std::min<int64_t>(census_bits, 64); ++k)
+    cosine[k] = static_cast<float>(census_bits - 2 * k) / static_cast<float>(census_bits);
   ParallelRows(h, threads, [&](int64_t y0, int64_t y1) {
     std::vector<float> rev(static_cast<size_t>(c * span));  // rev[ch][j] = f2(y, w - 1 - j, ch), 0 past the edge
     std::vector<float> acc(static_cast<size_t>(dp)), unit(static_cast<size_t>(c)), own(static_cast<size_t>(c));
@@ -891,14 +894,10 @@ extern "C" int sand_sgm_dot_cost(const float* f1, const float* f2, int64_t h, in
           }
           for (int i = 0; i < 8; ++i) Store(acc.data() + d0 + i * n, s[i]);
         }
-        if (census1) {  // one more group: the census' cosine, (n - 2 Hamming) / n
+        if (census1) {  // one more group: the census' cosine, (n - 2 Hamming) / n, from a table
           const uint64_t bits = census1[y * w + x];
           const uint64_t* other = census2 + y * w + x;  // other[-d]: the match at x - d
-          const float nb = static_cast<float>(census_bits);
-          for (int64_t d = 0; d < n_ok; ++d) {
-            const int ham = __builtin_popcountll(bits ^ other[-d]);
-            acc[d] = acc[d] + static_cast<float>(census_bits - 2 * ham) / nb;
-          }
+          for (int64_t d = 0; d < n_ok; ++d) acc[d] = acc[d] + cosine[__builtin_popcountll(bits ^ other[-d])];
         }
         float* o = out + (y * w + x) * nd;
         // Whole vectors, explicitly: GCC leaves this loop scalar (a division per voxel).
