@@ -1142,9 +1142,9 @@ def match(
         if params.lr_check and params.right_view == "sgm":
             grads_r = _gradients_of_gray(dirs, gray_r, gray_l)
             results["right"] = _match_view(cost_l, p, dirs, grads_r, sign=1, shear=True)
-    elif params.normalize_cost:
-        cost_l /= np.float32(contrast)
     else:  # cross-based aggregation needs each view's own volume
+        if params.normalize_cost:
+            cost_l /= np.float32(contrast)
         views = [("left", cost_l, left, right, gray_l, gray_r)]
         if params.lr_check and params.right_view == "sgm":
             views.append(("right", stereo.right_view_cost(cost_l), right, left, gray_r, gray_l))

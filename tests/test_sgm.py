@@ -6,6 +6,7 @@ enough to compile in a second; the refinement steps against loop transcriptions 
 CUDA kernels and hand-computed cases.
 """
 
+import dataclasses
 import math
 
 import chex
@@ -579,6 +580,10 @@ def test_pipeline_recovers_a_shifted_pair_and_beats_wta_on_noise():
     sgm_err = np.abs(result.disparity[interior] - shift).mean()
     wta_err = np.abs(wta[interior] - shift).mean()
     assert sgm_err < 0.1 and wta_err > 3 * sgm_err, (sgm_err, wta_err)
+    # With cross-based aggregation (each view's own volume, the rescaled cost) and the census.
+    for change in (dict(cbca_before=1), dict(cbca_after=1, normalize_cost=False), dict(cost="sand+census")):
+        other = sgm.match(noisy, f2, left, right, max_disparity=8, params=dataclasses.replace(sgm.DEFAULT_PARAMS, **change))
+        assert np.abs(other.disparity[interior] - shift).mean() < 0.2, change
 
 
 # ------------------------------------------------------------------------------- census
