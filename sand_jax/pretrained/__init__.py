@@ -54,7 +54,7 @@ class PretrainedError(ValueError):
 
 
 def available() -> tuple[str, ...]:
-    """The names of the shipped models (sorted), e.g. ``('32D-GL',)``."""
+    """The names of the shipped models (sorted), e.g. ``('32D-GL', '32D-stereo')``."""
     if not WEIGHTS_DIR.is_dir():
         return ()
     return tuple(sorted(p.stem for p in WEIGHTS_DIR.glob("*.json") if p.is_file() and _is_plain(p.stem)))
