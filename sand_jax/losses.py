@@ -445,7 +445,7 @@ def batched_row_disparity_nce(
     return jnp.sum(losses * has_pos) / pairs, {k: jnp.sum(v * has_pos) / pairs for k, v in metrics.items()}
 
 
-GRAY_WEIGHTS = (0.299, 0.587, 0.114)  # as sand_jax.sgm.standardized_gray
+GRAY_WEIGHTS = (0.299, 0.587, 0.114)  # R, G, B -> grey (ITU-R 601), here and in sand_jax.sgm.standardized_gray
 
 
 def census_transform(images: jax.Array, *, radius: int = 2) -> jax.Array:

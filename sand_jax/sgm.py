@@ -93,6 +93,7 @@ from jax import lax
 
 from sand_jax import sgm_cpu, stereo
 from sand_jax._api import normalize_groups
+from sand_jax.losses import GRAY_WEIGHTS
 
 __all__ = [
     "COST_BOUND",
@@ -287,14 +288,7 @@ def sand_cost(
       ``(H, W, D)`` float32 in ``[-1, 1]`` (up to rounding), ``+inf`` where ``x - d < 0``.
     """
     n_disp = _levels("sand_cost", max_disparity)
-    f1 = np.asarray(f1, np.float32)
-    f2 = np.asarray(f2, np.float32)
-    if f1.ndim != 3 or f1.shape != f2.shape:
-        raise ValueError(f"sand_cost: features must be two (H, W, C) maps of one shape, got {f1.shape} and {f2.shape}")
-    sizes = tuple(int(s) for s in (group_sizes or (f1.shape[-1],)))
-    if sum(sizes) != f1.shape[-1] or min(sizes) < 1:
-        raise ValueError(f"sand_cost: group_sizes {sizes} must be positive and add up to the "
-                         f"{f1.shape[-1]} channels of the features")
+    f1, f2, sizes = _check_features("sand_cost", f1, f2, group_sizes)
     if sgm_cpu.build_problem() is None:
         return sgm_cpu.dot_cost(f1, f2, n_disp, len(sizes), group_sizes=sizes)  # normalised inside
     n1 = np.asarray(normalize_groups(f1, sizes), np.float32)
@@ -305,6 +299,19 @@ def sand_cost(
     for d in range(min(n_disp, w)):
         cost[:, d:, d] = -(np.einsum("hwc,hwc->hw", n1[:, d:], n2[:, : w - d]) / g)
     return cost
+
+
+def _check_features(name: str, f1, f2, group_sizes) -> tuple[np.ndarray, np.ndarray, tuple[int, ...]]:
+    """Two float32 ``(H, W, C)`` maps of one shape and their groups' channel counts (None: one
+    group), or the one-line error naming the caller."""
+    f1, f2 = np.asarray(f1, np.float32), np.asarray(f2, np.float32)
+    if f1.ndim != 3 or f1.shape != f2.shape:
+        raise ValueError(f"{name}: features must be two (H, W, C) maps of one shape, got {f1.shape} and {f2.shape}")
+    sizes = tuple(int(s) for s in (group_sizes or (f1.shape[-1],)))
+    if sum(sizes) != f1.shape[-1] or min(sizes) < 1:
+        raise ValueError(f"{name}: group_sizes {sizes} must be positive and add up to the "
+                         f"{f1.shape[-1]} channels of the features")
+    return f1, f2, sizes
 
 
 def census_features(image: np.ndarray, *, radius: int = 2) -> np.ndarray:
@@ -389,7 +396,7 @@ def standardized_gray(image: np.ndarray) -> np.ndarray:
     prepares its inputs."""
     x = np.asarray(image, np.float64)
     if x.ndim == 3 and x.shape[-1] == 3:
-        x = x @ np.array([0.299, 0.587, 0.114])
+        x = x @ np.array(GRAY_WEIGHTS)
     elif x.ndim == 3 and x.shape[-1] == 1:
         x = x[..., 0]
     if x.ndim != 2:
@@ -1083,13 +1090,7 @@ def _census_cost(f1, f2, gray_l, gray_r, max_disparity, group_sizes, params: SGM
     if params.cost == "census":
         empty = np.zeros((h, w, 0), np.float32)
         return sgm_cpu.dot_cost(empty, empty, n_disp, 1, group_sizes=(), census=census)
-    f1, f2 = np.asarray(f1, np.float32), np.asarray(f2, np.float32)
-    if f1.ndim != 3 or f1.shape != f2.shape:
-        raise ValueError(f"match: features must be two (H, W, C) maps of one shape, got {f1.shape} and {f2.shape}")
-    sizes = tuple(int(s) for s in (group_sizes or (f1.shape[-1],)))
-    if sum(sizes) != f1.shape[-1] or min(sizes) < 1:
-        raise ValueError(f"match: group_sizes {sizes} must be positive and add up to the "
-                         f"{f1.shape[-1]} channels of the features")
+    f1, f2, sizes = _check_features("match", f1, f2, group_sizes)
     return sgm_cpu.dot_cost(f1, f2, n_disp, len(sizes) + 1, group_sizes=sizes, census=census)
 
 
@@ -1124,7 +1125,7 @@ def match(
     hw = tuple(np.shape(f1)[:2])
     if gray_l.shape != hw or gray_r.shape != hw:
         raise ValueError(f"match: images {gray_l.shape} and {gray_r.shape} do not match the features' {hw}")
-    if params.cost != "sand" and params.census_radius <= 3 and sgm_cpu.build_problem() is None:
+    if params.cost != "sand" and params.census_radius <= sgm_cpu.CENSUS_MAX_RADIUS and sgm_cpu.build_problem() is None:
         cost_l = _census_cost(f1, f2, gray_l, gray_r, max_disparity, group_sizes, params)
     else:
         f1, f2, group_sizes = _cost_features(f1, f2, gray_l, gray_r, group_sizes, params)

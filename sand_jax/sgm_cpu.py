@@ -37,6 +37,7 @@ from sand_jax import _native
 
 __all__ = [
     "FLOAT_EXACT",
+    "CENSUS_MAX_RADIUS",
     "KernelUnavailable",
     "bilateral",
     "build_problem",
@@ -90,6 +91,7 @@ def _build() -> Path:
 
 _I64 = ctypes.c_int64
 _PTR = ctypes.c_void_p
+CENSUS_MAX_RADIUS = 3  # (2r + 1)^2 - 1 bits must fit a uint64 mask: 48 at r = 3
 _HUGE_PAGE_MIN_BYTES = 4 << 20  # volumes this large are backed by huge pages where Linux allows
 
 
@@ -356,10 +358,10 @@ def dot_cost(f1: np.ndarray, f2: np.ndarray, n_disp: int, groups: int,
 
 def census_bits(gray: np.ndarray, radius: int) -> np.ndarray:
     """``sgm.census_features`` of a standardised grey ``(H, W)`` image as ``(H, W)`` uint64 bit
-    masks (bit ``k`` set where that channel is +1), ``radius`` 1..3."""
+    masks (bit ``k`` set where that channel is +1), ``radius`` 1..:data:`CENSUS_MAX_RADIUS`."""
     g = np.ascontiguousarray(gray, np.float32)
-    if not 1 <= int(radius) <= 3:
-        raise ValueError(f"census_bits: radius must be in 1..3 (48 bits), got {radius}")
+    if not 1 <= int(radius) <= CENSUS_MAX_RADIUS:
+        raise ValueError(f"census_bits: radius must be in 1..{CENSUS_MAX_RADIUS} (48 bits), got {radius}")
     h, w = g.shape
     out = np.empty((h, w), np.uint64)
     _library().sand_sgm_census_bits(_ptr(g), h, w, int(radius), _ptr(out), default_threads())

@@ -390,3 +390,15 @@ def test_census_in_c_is_the_census_features_and_their_cost():
             np.testing.assert_allclose(got[np.isfinite(want)], want[np.isfinite(want)], rtol=0, atol=3e-6)
     with pytest.raises(ValueError, match="radius must be in 1..3"):
         sgm_cpu.census_bits(g1, 4)
+
+
+def test_the_kernels_refuse_what_they_cannot_take_in_one_line():
+    """check_cost can divide only a volume it may write in place; dot_cost's census masks must
+    be of the maps' size."""
+    cost = np.ones((2, 3, 4), np.float64)
+    with pytest.raises(ValueError, match="check_cost: divide_by needs a writeable C-contiguous float32 volume"):
+        sgm_cpu.check_cost(cost, 1e30, divide_by=2.0)
+    f = np.ones((2, 3, 4), np.float32)
+    bits = np.zeros((2, 3), np.uint64)
+    with pytest.raises(ValueError, match=r"dot_cost: census masks \(2, 2\) and \(2, 3\) must be the maps' \(2, 3\)"):
+        sgm_cpu.dot_cost(f, f, 2, 2, group_sizes=(4,), census=(bits[:, :2], bits, 24))

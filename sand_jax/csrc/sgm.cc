@@ -885,7 +885,7 @@ extern "C" int sand_sgm_dot_cost(const float* f1, const float* f2, int64_t h, in
         }
         const float* b0 = rev.data() + (w - 1 - x);  // f2(y, x - d, ch) = b0[ch * span + d]
         const int64_t n_ok = std::min(nd, x + 1);
-        for (int64_t d0 = 0; d0 < std::min(dp, (n_ok + kBlock - 1) / kBlock * kBlock); d0 += kBlock) {
+        for (int64_t d0 = 0; d0 < n_ok; d0 += kBlock) {  // the blocks holding a possible disparity
           V s[8] = {};
           for (int64_t ch = 0; ch < c; ++ch) {
             const float* b = b0 + ch * span + d0;
